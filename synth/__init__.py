@@ -1,0 +1,1 @@
+"""insreplay synthesizer: simulated VN-100 flights with truth."""
