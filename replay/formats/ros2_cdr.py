@@ -1,0 +1,725 @@
+"""Vectorised CDR encoding and decoding of a few fixed-layout ROS 2 messages.
+
+The stock ``mcap_ros2`` serializer builds one Python object per message (some 10^4 messages/s).
+Here whole columns of messages are packed and unpacked at once: all messages of one type that share
+the ``header.frame_id`` length (and, for ``JointState``, the name list and array lengths) have the
+same byte layout, so a batch of them is one ``(n, size)`` uint8 buffer viewed through a numpy
+structured dtype with explicit offsets.
+
+Wire format: ROS 2 CDR, XCDR1 little endian (encapsulation kind ``CDR_LE``). A 4-byte
+encapsulation header ``00 01 00 00`` is followed by the fields in order, each primitive aligned to
+its own size relative to the first byte after the header. A ``string`` is a uint32 length
+(counting the terminating NUL) followed by the UTF-8 bytes and the NUL; an unbounded sequence is a
+uint32 element count followed by the elements (aligned only when there is at least one); fixed
+arrays and nested messages are inlined. The encoder writes no trailing padding (byte-identical to
+``mcap_ros2``); the decoder accepts up to 3 trailing padding bytes (DDS middlewares pad the payload
+to a multiple of 4) and ignores the two encapsulation option bytes.
+
+Columns are keyed by dotted field paths of the message (``"orientation.w"``,
+``"angular_velocity_covariance"``, ``"twist.linear.x"``, ``"status.status"``, ``"position"``),
+see :data:`COLUMNS`. Values are in the units of the ROS message definitions (REP-103 axes, SI
+units: rad, rad/s, m/s^2, Pa, degrees for NavSatFix latitude/longitude, metres).
+"""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from types import MappingProxyType
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+__all__ = ["COLUMNS", "MSGDEFS", "MSG_TYPES", "decode", "encode"]
+
+IMU = "sensor_msgs/msg/Imu"
+FLUID_PRESSURE = "sensor_msgs/msg/FluidPressure"
+NAV_SAT_FIX = "sensor_msgs/msg/NavSatFix"
+TWIST_STAMPED = "geometry_msgs/msg/TwistStamped"
+QUATERNION_STAMPED = "geometry_msgs/msg/QuaternionStamped"
+JOINT_STATE = "sensor_msgs/msg/JointState"
+
+MSG_TYPES: tuple[str, ...] = (
+    IMU,
+    FLUID_PRESSURE,
+    NAV_SAT_FIX,
+    TWIST_STAMPED,
+    QUATERNION_STAMPED,
+    JOINT_STATE,
+)
+"""The message types this module encodes and decodes (MCAP schema names)."""
+
+# --------------------------------------------------------------------------------------------------
+# Message definitions (ros2msg), keyed by "pkg/Name" as in the "MSG:" lines of a schema.
+
+_DEFINITIONS: Mapping[str, str] = MappingProxyType(
+    {
+        "builtin_interfaces/Time": "int32 sec\nuint32 nanosec\n",
+        "std_msgs/Header": "builtin_interfaces/Time stamp\nstring frame_id\n",
+        "geometry_msgs/Quaternion": "float64 x\nfloat64 y\nfloat64 z\nfloat64 w\n",
+        "geometry_msgs/Vector3": "float64 x\nfloat64 y\nfloat64 z\n",
+        "geometry_msgs/Twist": "geometry_msgs/Vector3 linear\ngeometry_msgs/Vector3 angular\n",
+        "sensor_msgs/NavSatStatus": (
+            "int8 STATUS_NO_FIX=-1\n"
+            "int8 STATUS_FIX=0\n"
+            "int8 STATUS_SBAS_FIX=1\n"
+            "int8 STATUS_GBAS_FIX=2\n"
+            "int8 status\n"
+            "uint16 SERVICE_GPS=1\n"
+            "uint16 SERVICE_GLONASS=2\n"
+            "uint16 SERVICE_COMPASS=4\n"
+            "uint16 SERVICE_GALILEO=8\n"
+            "uint16 service\n"
+        ),
+        "sensor_msgs/Imu": (
+            "std_msgs/Header header\n"
+            "geometry_msgs/Quaternion orientation\n"
+            "float64[9] orientation_covariance\n"
+            "geometry_msgs/Vector3 angular_velocity\n"
+            "float64[9] angular_velocity_covariance\n"
+            "geometry_msgs/Vector3 linear_acceleration\n"
+            "float64[9] linear_acceleration_covariance\n"
+        ),
+        "sensor_msgs/FluidPressure": (
+            "std_msgs/Header header\nfloat64 fluid_pressure\nfloat64 variance\n"
+        ),
+        "sensor_msgs/NavSatFix": (
+            "std_msgs/Header header\n"
+            "sensor_msgs/NavSatStatus status\n"
+            "float64 latitude\n"
+            "float64 longitude\n"
+            "float64 altitude\n"
+            "float64[9] position_covariance\n"
+            "uint8 COVARIANCE_TYPE_UNKNOWN=0\n"
+            "uint8 COVARIANCE_TYPE_APPROXIMATED=1\n"
+            "uint8 COVARIANCE_TYPE_DIAGONAL_KNOWN=2\n"
+            "uint8 COVARIANCE_TYPE_KNOWN=3\n"
+            "uint8 position_covariance_type\n"
+        ),
+        "geometry_msgs/TwistStamped": "std_msgs/Header header\ngeometry_msgs/Twist twist\n",
+        "geometry_msgs/QuaternionStamped": (
+            "std_msgs/Header header\ngeometry_msgs/Quaternion quaternion\n"
+        ),
+        "sensor_msgs/JointState": (
+            "std_msgs/Header header\n"
+            "string[] name\n"
+            "float64[] position\n"
+            "float64[] velocity\n"
+            "float64[] effort\n"
+        ),
+    }
+)
+
+
+def _short_name(msg_type: str) -> str:
+    """``"sensor_msgs/msg/Imu"`` -> ``"sensor_msgs/Imu"``."""
+    pkg, _, name = msg_type.partition("/msg/")
+    return f"{pkg}/{name}"
+
+
+def _dependencies(short: str, found: list[str]) -> list[str]:
+    """Append the nested message types of ``short`` to ``found`` in depth-first pre-order."""
+    for line in _DEFINITIONS[short].splitlines():
+        tokens = line.split()
+        if tokens and "/" in tokens[0]:
+            dep = tokens[0].split("[")[0]
+            if dep not in found:
+                found.append(dep)
+                _dependencies(dep, found)
+    return found
+
+
+def _schema_text(msg_type: str) -> str:
+    """Concatenated ros2msg definition as embedded in an MCAP schema (profile "ros2")."""
+    short = _short_name(msg_type)
+    parts = [_DEFINITIONS[short]]
+    for dep in _dependencies(short, []):
+        parts.append(f"{'=' * 80}\nMSG: {dep}\n{_DEFINITIONS[dep]}")
+    return "".join(parts)
+
+
+MSGDEFS: Mapping[str, str] = MappingProxyType({t: _schema_text(t) for t in MSG_TYPES})
+"""Full ros2msg schema text (main definition, then ``====``/``MSG: pkg/Name`` sections for each
+dependency) per message type, for an MCAP ``Schema`` with encoding ``"ros2msg"``."""
+
+# --------------------------------------------------------------------------------------------------
+# Field lists. A field is (kind, dotted path, fixed array length or 0 for a scalar).
+# kinds: primitives "f8" "i4" "u4" "u2" "i1" "u1"; "string"; "string[]"; "f8[]".
+
+_Field = tuple[str, str, int]
+_PRIMITIVES: Mapping[str, str] = MappingProxyType(
+    {"f8": "<f8", "i4": "<i4", "u4": "<u4", "u2": "<u2", "i1": "i1", "u1": "u1"}
+)
+_ENCAP = 4  # bytes of encapsulation header, not counted for alignment
+_ENCAP_CDR_LE = b"\x00\x01\x00\x00"
+_U32 = struct.Struct("<I")
+_CHUNK_BYTES = 1 << 18  # messages are packed / unpacked ~256 KiB at a time (stays in L2 cache)
+
+
+def _xyz(path: str, axes: str = "xyz") -> tuple[_Field, ...]:
+    return tuple(("f8", f"{path}.{axis}", 0) for axis in axes)
+
+
+_HEADER: tuple[_Field, ...] = (
+    ("i4", "header.stamp.sec", 0),
+    ("u4", "header.stamp.nanosec", 0),
+    ("string", "header.frame_id", 0),
+)
+_BODIES: Mapping[str, tuple[_Field, ...]] = MappingProxyType(
+    {
+        IMU: (
+            *_xyz("orientation", "xyzw"),
+            ("f8", "orientation_covariance", 9),
+            *_xyz("angular_velocity"),
+            ("f8", "angular_velocity_covariance", 9),
+            *_xyz("linear_acceleration"),
+            ("f8", "linear_acceleration_covariance", 9),
+        ),
+        FLUID_PRESSURE: (("f8", "fluid_pressure", 0), ("f8", "variance", 0)),
+        NAV_SAT_FIX: (
+            ("i1", "status.status", 0),
+            ("u2", "status.service", 0),
+            ("f8", "latitude", 0),
+            ("f8", "longitude", 0),
+            ("f8", "altitude", 0),
+            ("f8", "position_covariance", 9),
+            ("u1", "position_covariance_type", 0),
+        ),
+        TWIST_STAMPED: (*_xyz("twist.linear"), *_xyz("twist.angular")),
+        QUATERNION_STAMPED: _xyz("quaternion", "xyzw"),
+        JOINT_STATE: (
+            ("string[]", "name", 0),
+            ("f8[]", "position", 0),
+            ("f8[]", "velocity", 0),
+            ("f8[]", "effort", 0),
+        ),
+    }
+)
+
+COLUMNS: Mapping[str, tuple[str, ...]] = MappingProxyType(
+    {t: tuple(path for kind, path, _ in body if kind != "string[]") for t, body in _BODIES.items()}
+)
+"""Column paths accepted by :func:`encode` per message type (``decode`` returns these plus
+``"header.stamp_ns"``, ``"header.frame_id"`` and, for JointState, ``"name"``)."""
+
+
+def _fields(msg_type: str) -> tuple[_Field, ...]:
+    try:
+        return _HEADER + _BODIES[msg_type]
+    except KeyError:
+        raise ValueError(f"unsupported message type {msg_type!r}; known: {MSG_TYPES}") from None
+
+
+# --------------------------------------------------------------------------------------------------
+# Layout of one message for given string lengths and sequence counts.
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """Byte layout of one message.
+
+    Attributes
+    ----------
+    dtype
+        Structured dtype of one whole message (itemsize = message length in bytes).
+    size
+        Bytes used by the fields, including the encapsulation header (<= ``dtype.itemsize``).
+    counts
+        ``(dtype field, value)`` of every uint32 string length / sequence count.
+    strings
+        ``(path, element index or -1, dtype field or "", bytes without the NUL)`` per string.
+    values
+        ``(path, dtype field or "", per-message shape, kind)`` per data column.
+    """
+
+    dtype: np.dtype
+    size: int
+    counts: tuple[tuple[str, int], ...]
+    strings: tuple[tuple[str, int, str, int], ...]
+    values: tuple[tuple[str, str, tuple[int, ...], str], ...]
+
+
+def _align(offset: int, size: int) -> int:
+    return offset + (-offset % size)
+
+
+def _walk(
+    fields: tuple[_Field, ...], length_at: Callable[[int, int], int], itemsize: int | None = None
+) -> _Layout:
+    """Lay out one message.
+
+    Parameters
+    ----------
+    fields
+        Field list of the message type.
+    length_at
+        ``length_at(byte_offset, unit_bytes)`` returns the uint32 string length (NUL included) or
+        sequence count stored at ``byte_offset`` (from the start of the message, header included);
+        each counted unit needs at least ``unit_bytes`` bytes after the length field. The decoder
+        reads and bounds-checks it, the encoder returns the lengths it is going to write.
+    itemsize
+        Total message length in bytes when decoding: must be the laid-out size plus 0..3 padding
+        bytes. ``None`` when encoding (itemsize = laid-out size).
+
+    Raises
+    ------
+    ValueError
+        ``itemsize`` does not match the layout (decoding only).
+    """
+    names: list[str] = ["_encap"]
+    formats: list[object] = [("u1", _ENCAP)]
+    offsets: list[int] = [0]
+    counts: list[tuple[str, int]] = []
+    strings: list[tuple[str, int, str, int]] = []
+    values: list[tuple[str, str, tuple[int, ...], str]] = []
+    off = 0  # relative to the end of the encapsulation header
+
+    def put(name: str, fmt: object, rel: int) -> None:
+        names.append(name)
+        formats.append(fmt)
+        offsets.append(_ENCAP + rel)
+
+    def length(name: str, unit: int) -> int:
+        nonlocal off
+        off = _align(off, 4)
+        value = length_at(_ENCAP + off, unit)
+        put(f"{name}#len", "<u4", off)
+        counts.append((f"{name}#len", value))
+        off += 4
+        return value
+
+    def string(path: str, index: int) -> None:
+        nonlocal off
+        name = path if index < 0 else f"{path}[{index}]"
+        n_with_nul = length(name, 1)
+        nbytes = max(n_with_nul - 1, 0)
+        field = ""
+        if nbytes:
+            field = f"{name}#str"
+            put(field, ("u1", nbytes), off)
+        strings.append((path, index, field, nbytes))
+        off += n_with_nul
+
+    for kind, path, count in fields:
+        if kind in _PRIMITIVES:
+            width = np.dtype(_PRIMITIVES[kind]).itemsize
+            off = _align(off, width)
+            put(path, (_PRIMITIVES[kind], (count,)) if count else _PRIMITIVES[kind], off)
+            values.append((path, path, (count,) if count else (), kind))
+            off += width * max(count, 1)
+        elif kind == "string":
+            string(path, -1)
+        elif kind == "string[]":
+            for index in range(length(path, 4)):
+                string(path, index)
+        elif kind == "f8[]":
+            k = length(path, 8)
+            field = ""
+            if k:
+                off = _align(off, 8)
+                field = path
+                put(path, ("<f8", (k,)), off)
+                off += 8 * k
+            values.append((path, field, (k,), "f8"))
+        else:  # pragma: no cover - field tables are static
+            raise AssertionError(kind)
+
+    size = _ENCAP + off
+    if itemsize is not None:
+        if size > itemsize:
+            raise ValueError(f"truncated: the fields need {size} bytes, the message has {itemsize}")
+        if itemsize - size >= 4:
+            raise ValueError(
+                f"{itemsize - size} unexpected trailing bytes after the last field "
+                f"(message has {itemsize} bytes, fields end at {size})"
+            )
+    dtype = np.dtype(
+        {"names": names, "formats": formats, "offsets": offsets, "itemsize": itemsize or size}
+    )
+    return _Layout(dtype, size, tuple(counts), tuple(strings), tuple(values))
+
+
+def _reader(raw: bytes) -> Callable[[int, int], int]:
+    """``length_at`` callback of :func:`_walk` that reads and bounds-checks lengths in ``raw``."""
+    total = len(raw)
+
+    def length_at(pos: int, unit: int) -> int:
+        if pos + 4 > total:
+            raise ValueError(f"truncated: length field at byte {pos}, message has {total} bytes")
+        (value,) = _U32.unpack_from(raw, pos)
+        if pos + 4 + value * unit > total:
+            raise ValueError(
+                f"length {value} at byte {pos} does not fit in the message ({total} bytes)"
+            )
+        return value
+
+    return length_at
+
+
+# --------------------------------------------------------------------------------------------------
+# Encoding
+
+
+def _stamp_parts(stamp_ns: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
+    """Split int64 nanoseconds into builtin_interfaces/Time ``sec`` (int32) and ``nanosec``."""
+    stamp = np.asarray(stamp_ns)
+    if stamp.ndim != 1:
+        raise ValueError(f"stamp_ns must be 1-D (n,), got shape {stamp.shape}")
+    if stamp.size == 0:
+        stamp = stamp.astype(np.int64)
+    if stamp.dtype.kind not in "iu":
+        raise TypeError(f"stamp_ns must be integer nanoseconds, got dtype {stamp.dtype}")
+    if stamp.dtype.kind == "u" and stamp.size and stamp.max() > np.iinfo(np.int64).max:
+        raise ValueError("stamp_ns exceeds the int64 range")
+    sec, nanosec = np.divmod(stamp.astype(np.int64), 1_000_000_000)
+    info = np.iinfo(np.int32)
+    if sec.size and (sec.min() < info.min or sec.max() > info.max):
+        raise ValueError("stamp_ns is outside the int32 seconds range of builtin_interfaces/Time")
+    return sec, nanosec
+
+
+def _column(value: ArrayLike, shape: tuple[int, ...], kind: str, path: str) -> np.ndarray:
+    """Validate one column and broadcast it to ``shape`` (n, ...)."""
+    arr = np.asarray(value)
+    if kind == "f8":
+        if arr.dtype.kind not in "biuf":
+            raise TypeError(f"column {path!r}: expected real numbers, got dtype {arr.dtype}")
+        arr = arr.astype(np.float64, copy=False)
+    else:
+        if arr.dtype.kind == "f":
+            if not np.all(np.isfinite(arr)) or not np.all(arr == np.trunc(arr)):
+                raise ValueError(f"column {path!r}: integer field given non-integral values")
+        elif arr.dtype.kind not in "biu":
+            raise TypeError(f"column {path!r}: expected integers, got dtype {arr.dtype}")
+        info = np.iinfo(_PRIMITIVES[kind])
+        if arr.size and (arr.min() < info.min or arr.max() > info.max):
+            raise ValueError(f"column {path!r}: values outside [{info.min}, {info.max}]")
+    try:
+        return np.broadcast_to(arr, shape)
+    except ValueError:
+        raise ValueError(
+            f"column {path!r} of shape {arr.shape} does not broadcast to {shape}"
+        ) from None
+
+
+def encode(
+    msg_type: str,
+    frame_id: str,
+    stamp_ns: np.ndarray,
+    columns: Mapping[str, ArrayLike],
+    names: Sequence[str] = (),
+) -> list[bytes]:
+    """Pack ``n`` messages of one type into CDR.
+
+    Parameters
+    ----------
+    msg_type
+        One of :data:`MSG_TYPES`, e.g. ``"sensor_msgs/msg/Imu"``.
+    frame_id
+        ``header.frame_id`` of every message.
+    stamp_ns
+        ``(n,)`` integer nanoseconds (e.g. since the Unix epoch) for ``header.stamp``:
+        ``sec = stamp_ns // 10**9`` (floor, must fit int32), ``nanosec = stamp_ns % 10**9``.
+    columns
+        Field values keyed by dotted path (see :data:`COLUMNS`): scalar fields ``(n,)``,
+        ``float64[9]`` fields ``(n, 9)``, JointState ``"position"``/``"velocity"``/``"effort"``
+        ``(n, len(names))``; anything broadcasting to those shapes (scalars, ``(9,)``, ``(k,)``)
+        is accepted. Units as in the ROS message (rad, rad/s, m/s^2, Pa, deg, m). Missing fields
+        are zero; missing JointState arrays are empty. Integer fields (``status.status`` int8,
+        ``status.service`` uint16, ``position_covariance_type`` uint8) are range-checked.
+    names
+        JointState only: the ``name`` list shared by all messages.
+
+    Returns
+    -------
+    list of bytes
+        One CDR message per stamp, each starting with the encapsulation header ``00 01 00 00``,
+        without trailing padding (byte-identical to ``mcap_ros2``'s serializer).
+
+    Raises
+    ------
+    ValueError
+        Unknown message type or column, non-broadcastable or out-of-range values.
+    TypeError
+        Non-integer ``stamp_ns`` or non-numeric columns.
+    """
+    fields = _fields(msg_type)
+    if names and msg_type != JOINT_STATE:
+        raise ValueError(f"names= is only used by {JOINT_STATE}")
+    known = COLUMNS[msg_type]
+    unknown = sorted(set(columns) - set(known))
+    if unknown:
+        raise ValueError(f"unknown columns {unknown} for {msg_type}; known: {known}")
+    if not isinstance(frame_id, str) or not all(isinstance(s, str) for s in names):
+        raise TypeError("frame_id and names must be str")
+    n = np.shape(stamp_ns)[0] if np.ndim(stamp_ns) == 1 else -1
+    if n < 0:
+        raise ValueError(f"stamp_ns must be 1-D (n,), got shape {np.shape(stamp_ns)}")
+
+    texts = {("header.frame_id", -1): frame_id.encode("utf-8")}
+    texts.update({("name", j): s.encode("utf-8") for j, s in enumerate(names)})
+    planned = [len(texts["header.frame_id", -1]) + 1]
+    if msg_type == JOINT_STATE:
+        planned.append(len(names))
+        planned.extend(len(texts["name", j]) + 1 for j in range(len(names)))
+        planned.extend(
+            len(names) if p in columns else 0 for p in ("position", "velocity", "effort")
+        )
+    pending = iter(planned)
+    layout = _walk(fields, lambda _pos, _unit: next(pending))
+
+    given = [
+        (field, _column(columns[path], (n, *shape), kind, path))
+        for path, field, shape, kind in layout.values
+        if field and path in columns
+    ]
+    sec, nanosec = _stamp_parts(stamp_ns)
+    # Packed ~256 KiB at a time into one reused buffer: constant fields are written once.
+    step = max(1, _CHUNK_BYTES // layout.size)
+    buf = np.zeros(min(n, step) * layout.size, dtype=np.uint8)
+    recs = buf.view(layout.dtype)
+    recs["_encap"] = np.frombuffer(_ENCAP_CDR_LE, dtype=np.uint8)
+    for field, value in layout.counts:
+        recs[field] = value
+    for path, index, field, _nbytes in layout.strings:
+        if field:
+            recs[field] = np.frombuffer(texts[path, index], dtype=np.uint8)
+    given += [("header.stamp.sec", sec), ("header.stamp.nanosec", nanosec)]
+    messages: list[bytes] = []
+    for lo in range(0, n, step):
+        hi = min(n, lo + step)
+        part = recs[: hi - lo]
+        for field, value in given:
+            part[field] = value[lo:hi]
+        messages += buf[: (hi - lo) * layout.size].view(f"V{layout.size}").tolist()
+    return messages
+
+
+# --------------------------------------------------------------------------------------------------
+# Decoding
+
+_MIN_SIZE = _ENCAP + 12  # encapsulation header, header.stamp, header.frame_id length
+
+
+def _signature(layout: _Layout) -> tuple[object, ...]:
+    """Output shapes of a layout (JointState: array lengths and the number of names)."""
+    return (
+        tuple((path, shape) for path, _f, shape, _k in layout.values),
+        sum(1 for _p, index, _f, _n in layout.strings if index >= 0),
+    )
+
+
+class _Decoder:
+    """Per-call decoding state: outputs, errors and decoded-string cache (no state is shared)."""
+
+    def __init__(self, msg_type: str, n: int) -> None:
+        self.msg_type = msg_type
+        self.fields = _fields(msg_type)
+        self.n = n
+        self.out: dict[str, np.ndarray] | None = None
+        self.signature: tuple[object, ...] | None = None
+        self.reference = -1  # a message index with the reference signature
+        self.errors: list[tuple[int, str]] = []
+        self.texts: dict[bytes, str] = {}
+
+    def group(self, datas: Sequence[bytes], idx: np.ndarray | None, size: int) -> None:
+        """Decode all messages of length ``size`` (indices ``idx``, ``None`` = all, ascending)."""
+        m = self.n if idx is None else idx.size
+        if size < _MIN_SIZE:
+            self.errors.append((0 if idx is None else int(idx[0]), f"too short ({size} bytes)"))
+            return
+        layouts: list[_Layout] = []
+        step = max(1, _CHUNK_BYTES // size)
+        for lo in range(0, m, step):
+            hi = min(m, lo + step)
+            if idx is None:
+                dest: slice | np.ndarray = slice(lo, hi)
+                raw = b"".join(datas[lo:hi])
+            else:
+                dest = idx[lo:hi]
+                raw = b"".join([datas[i] for i in dest.tolist()])
+            rows = np.frombuffer(raw, dtype=np.uint8).reshape(hi - lo, size)
+            if not self.chunk(rows, dest, layouts):
+                return  # later messages of this group have higher indices than the error
+
+    def chunk(self, rows: np.ndarray, dest: slice | np.ndarray, layouts: list[_Layout]) -> bool:
+        """Decode equally long messages ``rows`` (m, size) into output rows ``dest``.
+
+        ``layouts`` holds the layouts already seen for this size; new ones are appended. Returns
+        False if an error was recorded.
+        """
+        m, size = rows.shape
+        start = len(self.errors)
+        bad = (rows[:, 0] != 0) | (rows[:, 1] != 1)
+        limit = int(np.argmax(bad)) if bad.any() else m
+        if limit < m:
+            header = bytes(rows[limit, :2]).hex(" ")
+            reason = f"encapsulation {header} is not CDR little endian (00 01)"
+            self.errors.append((self.index(dest, limit), reason))
+        flat = rows.reshape(-1)
+        pending: np.ndarray | None = None if limit == m else np.arange(limit)
+        tried = 0
+        while pending is None or pending.size:
+            if tried < len(layouts):
+                layout = layouts[tried]
+            else:
+                first = 0 if pending is None else int(pending[0])
+                try:
+                    layout = _walk(self.fields, _reader(rows[first].tobytes()), size)
+                except ValueError as exc:
+                    # every message before `first` matched a valid layout
+                    self.errors.append((self.index(dest, first), str(exc)))
+                    break
+                layouts.append(layout)
+            tried += 1
+            recs = flat.view(layout.dtype)
+            match = np.ones(m if pending is None else pending.size, dtype=bool)
+            for field, value in layout.counts:
+                match &= (recs[field] if pending is None else recs[field][pending]) == value
+            if pending is None and match.all():
+                self.emit(recs, None, dest, layout)
+                break
+            positions = np.arange(m) if pending is None else pending
+            if match.any():
+                self.emit(recs, positions[match], dest, layout)
+            pending = positions[~match]
+        return len(self.errors) == start
+
+    @staticmethod
+    def index(dest: slice | np.ndarray, pos: int) -> int:
+        """Global message index of chunk position ``pos``."""
+        return int(dest.start + pos) if isinstance(dest, slice) else int(dest[pos])
+
+    def emit(
+        self, recs: np.ndarray, sel: np.ndarray | None, dest: slice | np.ndarray, layout: _Layout
+    ) -> None:
+        """Copy records ``recs[sel]`` (``None`` = all) into output rows ``dest[sel]``."""
+        if sel is not None:
+            dest = dest.start + sel if isinstance(dest, slice) else dest[sel]
+        signature = _signature(layout)
+        if self.out is None:
+            self.allocate(layout)
+            self.signature, self.reference = signature, self.index(dest, 0)
+        elif signature != self.signature:
+            self.errors.append(
+                (
+                    self.index(dest, 0),
+                    f"array lengths {signature} differ from those of message "
+                    f"{self.reference} {self.signature}",
+                )
+            )
+            return
+        out = self.out
+        assert out is not None
+
+        def take(field: str) -> np.ndarray:
+            return recs[field] if sel is None else recs[field][sel]
+
+        for path, field, _shape, _kind in layout.values:
+            if field and not path.startswith("header.stamp."):
+                out[path][dest] = take(field)
+        sec = take("header.stamp.sec").astype(np.int64)
+        out["header.stamp_ns"][dest] = sec * 1_000_000_000 + take("header.stamp.nanosec")
+        for path, index, field, nbytes in layout.strings:
+            target = (dest,) if index < 0 else (dest, index)
+            if not nbytes:
+                out[path][target] = ""
+                continue
+            block = take(field)  # (m, nbytes) uint8
+            first = block[0]
+            if (block == first).all():
+                text = self.text(first.tobytes(), dest, 0)
+                if text is not None:
+                    out[path][target] = text
+                continue
+            keys = np.ascontiguousarray(block).view(f"V{nbytes}").ravel()
+            uniq, first_pos, inverse = np.unique(keys, return_index=True, return_inverse=True)
+            texts = np.empty(uniq.size, dtype=object)
+            for u, key in enumerate(uniq):
+                texts[u] = self.text(key.tobytes(), dest, int(first_pos[u]))
+            out[path][target] = texts[inverse.ravel()]
+
+    def text(self, data: bytes, dest: slice | np.ndarray, pos: int) -> str | None:
+        """UTF-8 decode ``data`` (cached); record an error for message ``dest[pos]`` if invalid."""
+        text = self.texts.get(data)
+        if text is None:
+            try:
+                text = self.texts[data] = data.decode("utf-8")
+            except UnicodeDecodeError as exc:
+                self.errors.append((self.index(dest, pos), f"string is not valid UTF-8 ({exc})"))
+        return text
+
+    def allocate(self, layout: _Layout) -> None:
+        n = self.n
+        out = {"header.stamp_ns": np.empty(n, dtype=np.int64)}
+        out["header.frame_id"] = np.empty(n, dtype=object)
+        for path, _field, shape, kind in layout.values:
+            if not path.startswith("header.stamp."):
+                out[path] = np.empty((n, *shape), dtype=kind)
+        if self.msg_type == JOINT_STATE:
+            out["name"] = np.empty((n, _signature(layout)[1]), dtype=object)
+        self.out = out
+
+    def result(self) -> dict[str, np.ndarray]:
+        if self.errors:
+            index, reason = min(self.errors)
+            raise ValueError(f"{self.msg_type} message {index}: {reason}")
+        if self.out is None:  # no messages: shapes of a message without strings and arrays
+            self.allocate(_walk(self.fields, lambda _pos, _unit: 0))
+        assert self.out is not None
+        return self.out
+
+
+def decode(msg_type: str, datas: Sequence[bytes]) -> dict[str, np.ndarray]:
+    """Unpack ``n`` CDR messages of one type into columns.
+
+    Parameters
+    ----------
+    msg_type
+        One of :data:`MSG_TYPES`.
+    datas
+        ``n`` serialized messages (bytes-like), each with its 4-byte encapsulation header. They may
+        differ in ``header.frame_id`` (and JointState in its name list); JointState messages must
+        all have the same number of names, positions, velocities and efforts.
+
+    Returns
+    -------
+    dict of str to numpy.ndarray
+        ``"header.stamp_ns"`` ``(n,)`` int64 nanoseconds (``sec * 10**9 + nanosec``),
+        ``"header.frame_id"`` ``(n,)`` object array of str, and every column of
+        :data:`COLUMNS` (float64 ``(n,)`` or ``(n, 9)``; ``status.status`` int8,
+        ``status.service`` uint16, ``position_covariance_type`` uint8; JointState ``"name"``
+        ``(n, k)`` object array of str and ``"position"``/``"velocity"``/``"effort"``
+        ``(n, k_i)`` float64), in message order.
+
+    Raises
+    ------
+    ValueError
+        Unknown message type, or a corrupt message: too short, trailing bytes beyond 3 bytes of
+        padding, unsupported encapsulation, a string length or sequence count that does not fit,
+        invalid UTF-8, or inconsistent JointState array lengths. The message names the lowest
+        offending index (``"... message 17: ..."``).
+
+    Notes
+    -----
+    Messages are grouped by total length. Each group is joined ~256 KiB at a time into an
+    ``(m, size)`` uint8 buffer; the first message of a chunk whose layout is unknown is parsed in
+    Python and every message whose length fields equal its ones shares the layout, so it is read
+    through one structured view and scattered into the outputs.
+    """
+    _fields(msg_type)  # validate the type before touching the data
+    if not isinstance(datas, list | tuple):
+        datas = list(datas)
+    n = len(datas)
+    decoder = _Decoder(msg_type, n)
+    lengths = np.fromiter(map(len, datas), dtype=np.int64, count=n)
+    if n and (lengths == lengths[0]).all():
+        decoder.group(datas, None, int(lengths[0]))
+    elif n:
+        order = np.argsort(lengths, kind="stable")
+        groups = np.split(order, np.flatnonzero(np.diff(lengths[order])) + 1)
+        # in order of first message: the layout of message 0 is the reference for JointState
+        for idx in sorted(groups, key=lambda idx: int(idx[0])):
+            decoder.group(datas, idx, int(lengths[idx[0]]))
+    return decoder.result()
