@@ -1,0 +1,187 @@
+"""``inssynth``: write a simulated VN-100 flight with truth as MCAP or MAVLink tlog.
+
+Exit codes: 0 written; 2 bad arguments, scenario or spec; 3 the output cannot be written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from replay.formats.mcap_log import write_mcap
+from replay.formats.tlog import write_tlog
+from replay.specs import PRESETS, SpecError, load_spec
+from synth.scenario import BUILTIN, ScenarioError, load_scenario
+from synth.simulate import EXPERIMENTS, SimulationConfig, format_outages, parse_outages, simulate
+
+EXIT_OK, EXIT_USAGE, EXIT_OUTPUT = 0, 2, 3
+WRITERS = {".mcap": "mcap", ".tlog": "tlog"}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser (exposed for the docs and the tests)."""
+    p = argparse.ArgumentParser(
+        prog="inssynth",
+        description="Simulate IMU (400 Hz), baro (100 Hz) and GNSS (10 Hz) of a flight, with "
+        "truth, and write it as MCAP (ROS 2 messages) or a MAVLink 2 tlog.",
+        epilog="Example: inssynth -o paper_exp2.mcap --experiment 2 --seed 1",
+    )
+    p.add_argument(
+        "-o",
+        "--output",
+        required=True,
+        type=Path,
+        help="output file; the format follows the extension: .mcap or .tlog",
+    )
+    p.add_argument(
+        "--scenario",
+        default="paper",
+        help=f"built-in scenario ({', '.join(BUILTIN)}) or a scenario TOML file (default: paper)",
+    )
+    outages = p.add_mutually_exclusive_group()
+    outages.add_argument(
+        "--experiment",
+        type=int,
+        choices=sorted(EXPERIMENTS),
+        help="the paper's experiment: 1 no outages, 2 GNSS outages at "
+        + format_outages(EXPERIMENTS[2])
+        + " s",
+    )
+    outages.add_argument(
+        "--outages",
+        default=None,
+        help="GNSS outage windows START-END in s, comma separated, e.g. 22-55,64-95",
+    )
+    p.add_argument(
+        "--imu",
+        "--spec",
+        dest="spec",
+        default="vn100",
+        help=f"sensor spec: {' | '.join(PRESETS)} (noise-free) | FILE.toml (default: vn100)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
+    p.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        help="flight length in s: shorter cuts the scenario, longer repeats its "
+        "segment list from the state reached (default: the scenario's own)",
+    )
+    p.add_argument(
+        "--truth-rate",
+        type=float,
+        default=50.0,
+        help="truth output rate in Hz, a divisor of the IMU rate (default: 50)",
+    )
+    p.add_argument("-q", "--quiet", action="store_true", help="print nothing on success")
+    return p
+
+
+def _progress_bar(enabled: bool):
+    """A callback drawing a progress bar on stderr, or None."""
+    if not enabled:
+        return None, None
+    from tqdm import tqdm
+
+    bar = tqdm(total=100, desc="truth", unit="%", file=sys.stderr, leave=False)
+
+    def update(fraction: float) -> None:
+        bar.n = round(100 * fraction)
+        bar.refresh()
+
+    return update, bar
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; returns the exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    fmt = WRITERS.get(args.output.suffix.lower())
+    if fmt is None:
+        parser.error(f"output {args.output} must end in .mcap or .tlog")
+    if not args.output.parent.is_dir():
+        parser.error(f"output folder {args.output.parent} does not exist")
+    if args.duration is not None and not args.duration > 0:
+        parser.error("--duration must be > 0")
+    try:
+        scenario = load_scenario(args.scenario)
+        spec = load_spec(args.spec)
+        if args.outages is not None:
+            windows = parse_outages(args.outages)
+        else:
+            windows = EXPERIMENTS[args.experiment] if args.experiment else ()
+        if not args.truth_rate > 0 or spec.imu.rate_hz % args.truth_rate > 1e-9:
+            raise ValueError(
+                f"--truth-rate {args.truth_rate} must divide the IMU rate {spec.imu.rate_hz:g} Hz"
+            )
+        config = SimulationConfig(
+            seed=args.seed,
+            outages=windows,
+            duration_s=args.duration,
+            truth_rate_hz=args.truth_rate,
+            experiment=args.experiment,
+        )
+    except (ScenarioError, SpecError, ValueError) as exc:
+        print(f"inssynth: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+
+    started = time.perf_counter()
+    long_run = (args.duration or 0.0) > 600.0 and sys.stderr.isatty() and not args.quiet
+    progress, bar = _progress_bar(long_run)
+    try:
+        log = simulate(scenario, spec, config, progress=progress)
+    except (ScenarioError, ValueError) as exc:
+        print(f"inssynth: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    finally:
+        if bar is not None:
+            bar.close()
+    simulated = time.perf_counter()
+    variances = {
+        "gyro": spec.imu.gyro.noise_sigma(spec.imu.rate_hz) ** 2,
+        "accel": spec.imu.accel.noise_sigma(spec.imu.rate_hz) ** 2,
+        "baro_m2": spec.baro.noise_sigma_m**2,
+    }
+    try:
+        if fmt == "mcap":
+            n_messages = write_mcap(args.output, log, variances)
+        else:
+            n_messages = write_tlog(args.output, log)
+    except OSError as exc:
+        print(
+            f"inssynth: error: cannot write {args.output}: {exc.strerror or exc}", file=sys.stderr
+        )
+        return EXIT_OUTPUT
+    done = time.perf_counter()
+    if not args.quiet:
+        print(summary(args.output, log, n_messages, simulated - started, done - simulated))
+    return EXIT_OK
+
+
+def summary(path: Path, log, n_messages: int, t_sim: float, t_write: float) -> str:
+    """A few lines on what was written."""
+    lines = [f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB, {n_messages} messages)"]
+    m = log.metadata
+    lines.append(
+        f"  scenario {m['scenario']}, spec {m['spec']}, seed {m['seed']}, "
+        f"{float(m['duration_s']):g} s"
+    )
+    for name in ("imu", "baro", "gnss", "truth"):
+        s = getattr(log, name)
+        if s is not None and s.t.size > 1:
+            rate = (s.t.size - 1) / (s.t[-1] - s.t[0])
+            lines.append(f"  {name:5s} {s.t.size:8d} samples at {rate:g} Hz")
+    outages = m["outages_s"] or "none"
+    lines.append(f"  GNSS outages (no fix): {outages} s")
+    lines.append(
+        f"  simulated in {t_sim:.2f} s, written in {t_write:.2f} s "
+        f"({n_messages / max(t_write, 1e-9):,.0f} messages/s)"
+    )
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
