@@ -20,7 +20,7 @@ from mcap_ros2.decoder import DecoderFactory
 from mcap_ros2.writer import Writer as Ros2Writer
 
 from replay.formats import ros2_cdr
-from replay.formats.ros2_cdr import COLUMNS, MSG_TYPES, MSGDEFS, decode, encode
+from replay.formats.ros2_cdr import COLUMNS, MSG_TYPES, MSGDEFS, decode, decode_buffer, encode
 
 with warnings.catch_warnings():
     # mcap_ros2.reader warns about its own import (a docstring copied from mcap_ros1.reader)
@@ -583,3 +583,151 @@ def test_module_has_no_mutable_globals() -> None:
         if name.startswith("__"):
             continue
         assert not isinstance(value, list | dict | set | np.ndarray | bytearray), name
+
+
+# --------------------------------------------------------------------------------------------------
+# decode_buffer: the same path as decode, from one byte buffer
+
+
+def _as_buffer(
+    datas: Sequence[bytes], rng: np.random.Generator | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Messages back to back, or (with ``rng``) scattered in shuffled slots with gaps."""
+    lengths = np.array([len(d) for d in datas], dtype=np.int64)
+    if rng is None:
+        offsets = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
+        return np.frombuffer(b"".join(datas), dtype=np.uint8), offsets, lengths
+    slot = np.maximum(lengths, 1) + rng.integers(0, 5, size=len(datas))
+    place = rng.permutation(len(datas))
+    starts = np.concatenate([[0], np.cumsum(slot[place])[:-1]])
+    offsets = np.empty(len(datas), dtype=np.int64)
+    offsets[place] = starts + 3
+    buf = rng.integers(0, 256, size=int(slot.sum()) + 3, dtype=np.uint8)
+    for data, off in zip(datas, offsets.tolist(), strict=True):
+        buf[off : off + len(data)] = np.frombuffer(data, dtype=np.uint8)
+    return buf, offsets, lengths
+
+
+def _assert_same_columns(got: Mapping[str, np.ndarray], want: Mapping[str, np.ndarray]) -> None:
+    assert set(got) == set(want)
+    for key, value in want.items():
+        assert got[key].dtype == value.dtype and got[key].shape == value.shape, key
+        if value.dtype == object:
+            assert got[key].tolist() == value.tolist(), key
+        else:
+            assert np.array_equal(_bits(got[key]), _bits(value)), key
+
+
+def _outcome(fn: Any, *args: Any) -> tuple[str, Any]:
+    try:
+        return "ok", fn(*args)
+    except ValueError as exc:
+        return "error", str(exc)
+
+
+@pytest.mark.parametrize("msg_type", MSG_TYPES)
+def test_decode_buffer_matches_decode(msg_type: str) -> None:
+    rng = np.random.default_rng([42, MSG_TYPES.index(msg_type)])
+    names = JOINT_NAMES if msg_type == JOINT_STATE else ()
+    datas: list[bytes] = []
+    for frame_id in FRAME_IDS:
+        n = 300
+        datas += encode(
+            msg_type, frame_id, _stamps(n, rng), _columns(msg_type, n, rng, len(names)), names
+        )
+    if msg_type == "sensor_msgs/msg/FluidPressure":  # DDS padding: other lengths, same layout
+        datas[5] += b"\0\0"
+    datas = [datas[i] for i in rng.permutation(len(datas))]
+    want = decode(msg_type, datas)
+    for scatter in (None, rng):
+        buf, offsets, lengths = _as_buffer(datas, scatter)
+        _assert_same_columns(decode_buffer(msg_type, buf, offsets, lengths), want)
+    # one layout back to back: the zero-copy path
+    same = encode(msg_type, "imu", np.arange(1000), {}, names)
+    buf, offsets, lengths = _as_buffer(same)
+    _assert_same_columns(decode_buffer(msg_type, buf, offsets, lengths), decode(msg_type, same))
+    _assert_same_columns(
+        decode_buffer(msg_type, buf.tobytes(), offsets.astype(np.uint32), lengths),
+        decode(msg_type, same),
+    )
+    _assert_same_columns(
+        decode_buffer(msg_type, buf[:0], offsets[:0], lengths[:0]), decode(msg_type, [])
+    )
+
+
+@pytest.mark.parametrize("msg_type", MSG_TYPES)
+def test_decode_buffer_errors_match_decode(msg_type: str) -> None:
+    datas = _valid(msg_type)
+    cases: list[list[bytes]] = []
+    for cut in (0, 3, 15, len(datas[3]) - 1):
+        cases.append([*datas[:3], datas[3][:cut], *datas[4:]])
+    for length in (0xFFFFFFFF, len(datas[2])):
+        cases.append([*datas[:2], datas[2][:12] + struct.pack("<I", length) + datas[2][16:]])
+    cases.append([datas[0], b"\x00\x00" + datas[1][2:], *datas[2:]])
+    cases.append([*datas[:4], datas[4] + b"\0" * 4])
+    if msg_type == JOINT_STATE:
+        other = encode(JOINT_STATE, "abc", np.array([1]), {"position": [1.0]}, ("x",))
+        cases.append([*datas, *other])
+    else:
+        cases.append([*datas[:2], datas[2][:16] + b"\xff" + datas[2][17:], *datas[3:]])
+    rng = np.random.default_rng(9)
+    for case in cases:
+        kind, want = _outcome(decode, msg_type, case)
+        assert kind == "error"
+        for scatter in (None, rng):
+            assert _outcome(decode_buffer, msg_type, *_as_buffer(case, scatter)) == (kind, want)
+
+
+def test_decode_buffer_rejects_bad_arguments() -> None:
+    imu = "sensor_msgs/msg/Imu"
+    datas = _valid(imu, n=3)
+    buf, offsets, lengths = _as_buffer(datas)
+    with pytest.raises(ValueError, match="unsupported message type"):
+        decode_buffer("x/msg/Y", buf, offsets, lengths)
+    bad_calls: list[tuple[Any, Any, Any]] = [
+        (buf.view(np.int8), offsets, lengths),
+        (buf.reshape(3, -1), offsets, lengths),
+        ("text", offsets, lengths),
+        (buf, offsets[:2], lengths),
+        (buf, offsets.astype(float), lengths),
+        (buf, -offsets - 1, lengths),
+        (buf, offsets + 1, lengths),
+        (buf, offsets, lengths.reshape(3, 1)),
+        (buf, offsets, np.array([2**64 - 1] * 3, dtype=np.uint64)),
+    ]
+    for args in bad_calls:
+        with pytest.raises(ValueError):
+            decode_buffer(imu, *args)
+
+
+@_FUZZ
+@given(
+    msg_type=st.sampled_from(MSG_TYPES),
+    edits=st.lists(
+        st.tuples(st.integers(0, 5), st.integers(0, 400), st.integers(0, 255)),
+        max_size=4,
+    ),
+    scatter=st.booleans(),
+)
+def test_decode_buffer_fuzz_matches_decode(
+    msg_type: str, edits: list[tuple[int, int, int]], scatter: bool
+) -> None:
+    datas = [bytearray(d) for d in _valid(msg_type, n=6)]
+    for which, pos, byte in edits:
+        data = datas[which]
+        if pos < len(data):
+            data[pos] = byte
+        else:
+            del data[pos % (len(data) + 1) :]
+    messages = [bytes(d) for d in datas]
+    want = _outcome(decode, msg_type, messages)
+    got = _outcome(
+        decode_buffer,
+        msg_type,
+        *_as_buffer(messages, np.random.default_rng(1) if scatter else None),
+    )
+    assert got[0] == want[0]
+    if want[0] == "ok":
+        _assert_same_columns(got[1], want[1])
+    else:
+        assert got[1] == want[1]

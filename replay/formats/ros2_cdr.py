@@ -31,7 +31,7 @@ from types import MappingProxyType
 import numpy as np
 from numpy.typing import ArrayLike
 
-__all__ = ["COLUMNS", "MSGDEFS", "MSG_TYPES", "decode", "encode"]
+__all__ = ["COLUMNS", "MSGDEFS", "MSG_TYPES", "decode", "decode_buffer", "encode"]
 
 IMU = "sensor_msgs/msg/Imu"
 FLUID_PRESSURE = "sensor_msgs/msg/FluidPressure"
@@ -500,6 +500,7 @@ def encode(
 # Decoding
 
 _MIN_SIZE = _ENCAP + 12  # encapsulation header, header.stamp, header.frame_id length
+_RowsOf = Callable[[slice | np.ndarray, int], np.ndarray]
 
 
 def _signature(layout: _Layout) -> tuple[object, ...]:
@@ -523,8 +524,12 @@ class _Decoder:
         self.errors: list[tuple[int, str]] = []
         self.texts: dict[bytes, str] = {}
 
-    def group(self, datas: Sequence[bytes], idx: np.ndarray | None, size: int) -> None:
-        """Decode all messages of length ``size`` (indices ``idx``, ``None`` = all, ascending)."""
+    def group(self, rows_of: _RowsOf, idx: np.ndarray | None, size: int) -> None:
+        """Decode all messages of length ``size`` (indices ``idx``, ``None`` = all, ascending).
+
+        ``rows_of(dest, size)`` returns the messages ``dest`` (a slice or an index array of
+        message indices) as an ``(m, size)`` uint8 array.
+        """
         m = self.n if idx is None else idx.size
         if size < _MIN_SIZE:
             self.errors.append((0 if idx is None else int(idx[0]), f"too short ({size} bytes)"))
@@ -533,14 +538,8 @@ class _Decoder:
         step = max(1, _CHUNK_BYTES // size)
         for lo in range(0, m, step):
             hi = min(m, lo + step)
-            if idx is None:
-                dest: slice | np.ndarray = slice(lo, hi)
-                raw = b"".join(datas[lo:hi])
-            else:
-                dest = idx[lo:hi]
-                raw = b"".join([datas[i] for i in dest.tolist()])
-            rows = np.frombuffer(raw, dtype=np.uint8).reshape(hi - lo, size)
-            if not self.chunk(rows, dest, layouts):
+            dest: slice | np.ndarray = slice(lo, hi) if idx is None else idx[lo:hi]
+            if not self.chunk(rows_of(dest, size), dest, layouts):
                 return  # later messages of this group have higher indices than the error
 
     def chunk(self, rows: np.ndarray, dest: slice | np.ndarray, layouts: list[_Layout]) -> bool:
@@ -712,14 +711,127 @@ def decode(msg_type: str, datas: Sequence[bytes]) -> dict[str, np.ndarray]:
     if not isinstance(datas, list | tuple):
         datas = list(datas)
     n = len(datas)
-    decoder = _Decoder(msg_type, n)
     lengths = np.fromiter(map(len, datas), dtype=np.int64, count=n)
+
+    def rows_of(dest: slice | np.ndarray, size: int) -> np.ndarray:
+        if isinstance(dest, slice):
+            raw = b"".join(datas[dest])
+        else:
+            raw = b"".join([datas[i] for i in dest.tolist()])
+        return np.frombuffer(raw, dtype=np.uint8).reshape(-1, size)
+
+    return _decode_groups(msg_type, lengths, rows_of)
+
+
+def _decode_groups(msg_type: str, lengths: np.ndarray, rows_of: _RowsOf) -> dict[str, np.ndarray]:
+    """Shared body of :func:`decode` and :func:`decode_buffer`: decode by groups of equal length.
+
+    Parameters
+    ----------
+    msg_type
+        Validated message type.
+    lengths
+        ``(n,)`` int64 message lengths in bytes.
+    rows_of
+        ``rows_of(dest, size)``: the messages ``dest`` (slice or ascending index array), all of
+        length ``size``, as an ``(m, size)`` uint8 array.
+    """
+    n = lengths.size
+    decoder = _Decoder(msg_type, n)
     if n and (lengths == lengths[0]).all():
-        decoder.group(datas, None, int(lengths[0]))
+        decoder.group(rows_of, None, int(lengths[0]))
     elif n:
         order = np.argsort(lengths, kind="stable")
         groups = np.split(order, np.flatnonzero(np.diff(lengths[order])) + 1)
         # in order of first message: the layout of message 0 is the reference for JointState
         for idx in sorted(groups, key=lambda idx: int(idx[0])):
-            decoder.group(datas, idx, int(lengths[idx[0]]))
+            decoder.group(rows_of, idx, int(lengths[idx[0]]))
     return decoder.result()
+
+
+def _index_array(value: ArrayLike, name: str) -> np.ndarray:
+    """``value`` as a 1-D int64 array of non-negative integers (``ValueError`` otherwise)."""
+    arr = np.asarray(value)
+    if arr.ndim != 1:
+        raise ValueError(f"{name} must be 1-D (n,), got shape {arr.shape}")
+    if arr.size == 0:
+        return np.zeros(0, dtype=np.int64)
+    if arr.dtype.kind not in "iu":
+        raise ValueError(f"{name} must be integers, got dtype {arr.dtype}")
+    if arr.dtype.kind == "u" and int(arr.max()) > np.iinfo(np.int64).max:
+        raise ValueError(f"{name} exceed the int64 range")
+    arr = arr.astype(np.int64, copy=False)
+    if int(arr.min()) < 0:
+        raise ValueError(f"{name} must be >= 0")
+    return arr
+
+
+def decode_buffer(
+    msg_type: str, buffer: np.ndarray, offsets: np.ndarray, lengths: np.ndarray
+) -> dict[str, np.ndarray]:
+    """Unpack ``n`` CDR messages stored in one byte buffer into columns.
+
+    Same output as ``decode(msg_type, [bytes(buffer[o:o + l]) for o, l in zip(offsets,
+    lengths)])`` (the same columns, values and errors, naming the same message index), without
+    making a bytes object per message.
+
+    Parameters
+    ----------
+    msg_type
+        One of :data:`MSG_TYPES`.
+    buffer
+        1-D uint8 array (or any bytes-like object) holding the serialized messages, e.g.
+        :attr:`replay.formats.mcap_bulk.ChannelMessages.buffer`.
+    offsets
+        ``(n,)`` integer start of each message in ``buffer``, bytes.
+    lengths
+        ``(n,)`` integer length of each message, bytes. Messages may lie anywhere in the buffer,
+        in any order, and overlap.
+
+    Returns
+    -------
+    dict of str to numpy.ndarray
+        As :func:`decode`.
+
+    Raises
+    ------
+    ValueError
+        As :func:`decode`; also when ``buffer`` is not a 1-D uint8 array or bytes-like, or
+        ``offsets``/``lengths`` are not 1-D non-negative integers of one shape that stay inside
+        the buffer.
+
+    Notes
+    -----
+    Equally long messages that lie back to back in the buffer (as the bulk MCAP reader lays
+    them out) are viewed in place as ``(m, size)`` blocks, without copying; others are gathered
+    ~256 KiB at a time.
+    """
+    _fields(msg_type)  # validate the type before touching the data
+    if isinstance(buffer, np.ndarray):
+        if buffer.ndim != 1 or buffer.dtype != np.uint8:
+            raise ValueError(
+                f"buffer must be a 1-D uint8 array, got {buffer.dtype} of shape {buffer.shape}"
+            )
+        buf = buffer
+    else:
+        try:
+            buf = np.frombuffer(memoryview(buffer).cast("B"), dtype=np.uint8)
+        except TypeError:
+            raise ValueError(
+                f"buffer must be a uint8 array or bytes-like, got {type(buffer).__name__}"
+            ) from None
+    starts = _index_array(offsets, "offsets")
+    sizes = _index_array(lengths, "lengths")
+    if starts.shape != sizes.shape:
+        raise ValueError(f"offsets {starts.shape} and lengths {sizes.shape} differ in shape")
+    if starts.size and int((starts + sizes).max()) > buf.size:
+        raise ValueError(f"offsets + lengths run past the end of the buffer ({buf.size} bytes)")
+
+    def rows_of(dest: slice | np.ndarray, size: int) -> np.ndarray:
+        at = starts[dest]
+        if at.size == 1 or (np.diff(at) == size).all():
+            first = int(at[0])
+            return buf[first : first + at.size * size].reshape(at.size, size)
+        return buf[at[:, None] + np.arange(size)]
+
+    return _decode_groups(msg_type, sizes, rows_of)
