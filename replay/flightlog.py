@@ -181,11 +181,29 @@ class SensorErrorStream:
 
 
 @dataclass(frozen=True)
+class MagStream:
+    """Magnetometer: field in body FRD, tesla."""
+
+    t: FloatArray
+    field_b: FloatArray
+
+    def __post_init__(self) -> None:
+        _check("mag", self.t, {"field_b": (self.field_b, 3)})
+
+
+#: stream names of a FlightLog, in the order they are reported
+STREAM_NAMES = ("imu", "baro", "gnss", "mag", "reference", "truth", "sensor_errors")
+
+
+@dataclass(frozen=True)
 class FlightLog:
     """All streams of one flight; absent streams are None.
 
-    ``metadata`` holds strings about the source (file, format, generator, seed, scenario,
-    geoid undulation used, outages, notes on skipped records).
+    ``metadata`` holds what is known about the source: ``source`` (file), ``format``,
+    ``vehicle``, ``firmware``, ``generator`` / ``seed`` / ``scenario`` for synthetic logs,
+    ``geoid_undulation_m``, ``outages_s``, ``clock`` (how times were put on the vehicle clock),
+    ``selected`` (which instance or topic each stream came from) and ``skipped``
+    (``{stream: {reason: count}}`` of records dropped while reading).
     """
 
     imu: ImuStream | None = None
@@ -194,4 +212,9 @@ class FlightLog:
     truth: NavStream | None = None
     sensor_errors: SensorErrorStream | None = None
     reference: NavStream | None = None
+    mag: MagStream | None = None
     metadata: dict[str, Any] = field(default_factory=dict)
+
+    def streams(self) -> dict[str, Any]:
+        """The streams present, by name, in :data:`STREAM_NAMES` order."""
+        return {n: getattr(self, n) for n in STREAM_NAMES if getattr(self, n) is not None}

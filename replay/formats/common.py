@@ -1,0 +1,158 @@
+"""What every reader shares: the error type, read options, and the bookkeeping of skipped records.
+
+A reader keeps every good record, drops bad ones (bad time stamps, NaN / inf values, records of
+another boot) and counts them per stream and reason in ``metadata["skipped"]``; it raises
+:class:`LogFormatError` (file, what, where) only when nothing usable remains.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from replay.flightlog import NavStream
+from replay.timebase import clean_times
+
+
+class LogFormatError(ValueError):
+    """A log cannot be read: one line saying which file, what is wrong, and where."""
+
+
+@dataclass(frozen=True)
+class ReadOptions:
+    """Choices a user can make when a log holds several sources of one stream.
+
+    Attributes
+    ----------
+    imu, baro, gnss, mag : int
+        Sensor instance (0 = first), as the autopilot numbers them.
+    ekf_core : int
+        EKF core of the reference estimate (DataFlash XKF1 ``C``).
+    topics : mapping
+        MCAP topic overrides by stream name (``{"imu": "/my/imu"}``).
+    """
+
+    imu: int = 0
+    baro: int = 0
+    gnss: int = 0
+    mag: int = 0
+    ekf_core: int = 0
+    topics: Mapping[str, str] = field(default_factory=dict)
+
+
+class Skipped:
+    """Counts of dropped records, ``{stream: {reason: count}}``."""
+
+    def __init__(self) -> None:
+        self.counts: dict[str, dict[str, int]] = {}
+
+    def add(self, stream: str, reason: str, n: int) -> None:
+        """Count ``n`` records of ``stream`` dropped for ``reason`` (ignores n == 0)."""
+        if n:
+            per = self.counts.setdefault(stream, {})
+            per[reason] = per.get(reason, 0) + int(n)
+
+    def as_dict(self) -> dict[str, dict[str, int]]:
+        """A copy for the metadata."""
+        return {k: dict(v) for k, v in self.counts.items()}
+
+
+def clean_columns(
+    stream: str,
+    t: NDArray[np.float64],
+    columns: Mapping[str, np.ndarray],
+    skipped: Skipped,
+    required: tuple[str, ...] | None = None,
+) -> tuple[NDArray[np.float64], dict[str, np.ndarray]]:
+    """Drop samples with bad time stamps or non-finite values; count them in ``skipped``.
+
+    Parameters
+    ----------
+    stream : str
+        Stream name for the counts.
+    t : (n,) float64
+        Time stamps on the vehicle clock, s, in file order.
+    columns : mapping of (n, ...) arrays
+        The stream's data columns.
+    required : tuple of str, optional
+        Columns that must be finite (default: all float columns). NaN in other columns is data
+        (e.g. no velocity without a fix).
+
+    Returns
+    -------
+    t, columns
+        The kept samples, time strictly increasing.
+    """
+    t = np.asarray(t, dtype=np.float64)
+    names = tuple(columns) if required is None else required
+    finite = np.ones(t.shape, dtype=bool)
+    for name in names:
+        col = np.asarray(columns[name])
+        if col.dtype.kind == "f":
+            finite &= np.isfinite(col.reshape(col.shape[0], -1)).all(axis=1)
+    t_ok = np.isfinite(t)
+    skipped.add(stream, "non-finite time", int((~t_ok).sum()))
+    skipped.add(stream, "non-finite value", int((t_ok & ~finite).sum()))
+    cleaning = clean_times(np.where(finite, t, np.nan))
+    for reason, n in cleaning.counts().items():
+        if reason != "non-finite time":  # counted above, split into time and value
+            skipped.add(stream, reason, n)
+    keep = cleaning.keep
+    return t[keep], {name: np.asarray(col)[keep] for name, col in columns.items()}
+
+
+def describe_skipped(skipped: Mapping[str, Mapping[str, int]]) -> str:
+    """One line: ``imu: 3 time going backwards; gnss: 2 non-finite value``."""
+    parts = []
+    for stream, reasons in skipped.items():
+        text = ", ".join(f"{n} {reason}" for reason, n in reasons.items())
+        parts.append(f"{stream}: {text}")
+    return "; ".join(parts)
+
+
+def metadata_base(path: Any, fmt: str) -> dict[str, Any]:
+    """The metadata every reader starts from."""
+    return {"source": str(path), "format": fmt}
+
+
+def nav_from_sources(
+    t: NDArray[np.float64],
+    quat_nb: NDArray[np.float64],
+    position: tuple[NDArray[np.float64], ...] | None,
+    velocity: tuple[NDArray[np.float64], NDArray[np.float64]] | None,
+    height_datum: str,
+    max_gap_s: float = 2.0,
+) -> NavStream:
+    """A NavStream on the attitude times ``t`` from separately timed sources.
+
+    Parameters
+    ----------
+    t, quat_nb : (n,), (n, 4)
+        Attitude samples (these set the stream's times).
+    position : (t_pos, lat, lon, height) or None
+        Interpolated linearly onto ``t``; NaN where absent or across gaps over ``max_gap_s``.
+    velocity : (t_vel, velocity_n (m, 3)) or None
+    """
+    from replay.timebase import interp_columns
+
+    n = t.size
+    cols: dict[str, np.ndarray] = {"quat_nb": quat_nb}
+    if position is not None:
+        t_pos, lat, lon, h = position
+        geo = interp_columns(t, t_pos, np.column_stack([lat, lon, h]), max_gap_s)
+        cols |= {"lat": geo[:, 0], "lon": geo[:, 1], "height_m": geo[:, 2]}
+    else:
+        cols |= {
+            "lat": np.full(n, np.nan),
+            "lon": np.full(n, np.nan),
+            "height_m": np.full(n, np.nan),
+        }
+    if velocity is not None:
+        cols["velocity_n"] = interp_columns(t, velocity[0], velocity[1], max_gap_s)
+    else:
+        cols["velocity_n"] = np.full((n, 3), np.nan)
+    return NavStream(t=t, height_datum=height_datum, **cols)  # type: ignore[arg-type]
