@@ -31,10 +31,9 @@ import os
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
-from mcap.exceptions import McapError
-from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 from numpy.typing import NDArray
 
@@ -51,6 +50,14 @@ from replay.flightlog import (
 )
 from replay.formats import ros2_cdr
 from replay.formats.atomic import atomic_output
+from replay.formats.common import (
+    LogFormatError,
+    ReadOptions,
+    Skipped,
+    clean_columns,
+    nav_from_sources,
+)
+from replay.formats.mcap_bulk import ChannelMessages, scan_mcap
 from replay.rotation import quat_enu_flu_from_quat_nb, quat_nb_from_quat_enu_flu
 
 FloatArray = NDArray[np.float64]
@@ -77,10 +84,8 @@ SENSOR_ERROR_NAMES = (
 )
 
 _FLU = np.array([1.0, -1.0, -1.0])  # FRD <-> FLU, per component
-
-
-class McapFormatError(ValueError):
-    """An MCAP file cannot be read as an insreplay log (says which file and what)."""
+#: uncompressed chunk size: ~2.5 s of the paper's streams, so corruption costs at most that
+_CHUNK_BYTES = 1024 * 1024
 
 
 def _ns(t: FloatArray) -> NDArray[np.int64]:
@@ -311,7 +316,7 @@ def write_mcap(
     prio = np.concatenate([np.full(tp.stamp_ns.size, tp.priority) for tp in topics])
     order = np.lexsort((row, which, prio, stamps))
     with atomic_output(path) as f:
-        writer = Writer(f, compression=CompressionType.ZSTD, chunk_size=4 * 1024 * 1024)
+        writer = Writer(f, compression=CompressionType.ZSTD, chunk_size=_CHUNK_BYTES)
         writer.start(profile="ros2", library=f"insreplay {__version__}")
         channels = []
         schema_ids: dict[str, int] = {}
@@ -336,49 +341,82 @@ def write_mcap(
     return int(stamps.size)
 
 
-# --- reading ----------------------------------------------------------------------------------
+# --- reading any ROS 2 MCAP ----------------------------------------------------------------------
+
+#: stream -> (message type, preferred topic); the truth topics are insreplay's own
+_STREAM_TYPES = {
+    "imu": (IMU_TYPE, "/imu"),
+    "baro": (PRESSURE_TYPE, "/baro"),
+    "gnss": (FIX_TYPE, "/gnss/fix"),
+    "gnss_vel": (TWIST_TYPE, "/gnss/vel"),
+}
+_TRUTH_TOPICS = {
+    "/truth/fix": FIX_TYPE,
+    "/truth/vel": TWIST_TYPE,
+    "/truth/attitude": QUAT_TYPE,
+    "/truth/sensor_errors": JOINT_TYPE,
+}
+_UNIX_NS = 10**17  # stamps above this (1973 on) are Unix time, not time since boot
 
 
-def _collect(path: Path) -> tuple[dict[str, list[bytes]], dict[str, str], dict[str, str]]:
-    """Raw message bytes per topic (file order), topic -> type, and the insreplay metadata."""
-    datas: dict[str, list[bytes]] = {}
-    types: dict[str, str] = {}
-    meta: dict[str, str] = {}
-    try:
-        with open(path, "rb") as f:
-            reader = make_reader(f)
-            for schema, channel, message in reader.iter_messages(log_time_order=False):
-                if channel.topic not in datas:
-                    datas[channel.topic] = []
-                    types[channel.topic] = schema.name if schema is not None else ""
-                datas[channel.topic].append(message.data)
-            for record in reader.iter_metadata():
-                if record.name == "insreplay":
-                    meta.update(record.metadata)
-    except OSError as exc:
-        raise McapFormatError(f"{path}: cannot read: {exc.strerror or exc}") from None
-    except (McapError, ValueError, EOFError, KeyError, IndexError) as exc:
-        raise McapFormatError(f"{path}: not a readable MCAP file: {exc}") from None
-    return datas, types, meta
-
-
-def _decode(
-    path: Path, topic: str, datas: dict[str, list[bytes]], types: dict[str, str], msg_type: str
-) -> dict[str, np.ndarray] | None:
-    if topic not in datas:
+def _choose(
+    channels: list[ChannelMessages], stream: str, options: ReadOptions, path: Path
+) -> ChannelMessages | None:
+    """The channel of a stream: the --topic override, else the preferred name, else the largest."""
+    msg_type, preferred = _STREAM_TYPES[stream]
+    wanted = options.topics.get(stream)
+    if wanted is not None:
+        for ch in channels:
+            if ch.topic == wanted:
+                if ch.schema_name != msg_type:
+                    raise LogFormatError(
+                        f"{path}: topic {wanted} is {ch.schema_name}, "
+                        f"a {stream} stream needs {msg_type}"
+                    )
+                return ch
+        raise LogFormatError(
+            f"{path}: no topic {wanted} (topics: {', '.join(sorted(c.topic for c in channels))})"
+        )
+    candidates = [c for c in channels if c.schema_name == msg_type and c.topic not in _TRUTH_TOPICS]
+    if not candidates:
         return None
-    if types[topic] != msg_type:
-        raise McapFormatError(f"{path}: topic {topic} has type {types[topic]}, expected {msg_type}")
+    named = [c for c in candidates if c.topic == preferred]
+    return named[0] if named else max(candidates, key=lambda c: c.log_time_ns.size)
+
+
+def _decode_channel(
+    ch: ChannelMessages, path: Path, skipped: Skipped, stream: str
+) -> dict[str, np.ndarray] | None:
+    """CDR-decode a channel; a channel that does not decode is skipped and counted."""
+    if ch.message_encoding != "cdr":
+        skipped.add(
+            stream,
+            f"messages in {ch.message_encoding or 'no'} encoding on {ch.topic}",
+            ch.log_time_ns.size,
+        )
+        return None
     try:
-        cols = ros2_cdr.decode(msg_type, datas[topic])
+        return ros2_cdr.decode_buffer(ch.schema_name, ch.buffer, ch.offsets, ch.lengths)
     except ValueError as exc:
-        raise McapFormatError(f"{path}: topic {topic}: {exc}") from None
-    order = np.argsort(cols["header.stamp_ns"], kind="stable")
-    return {k: np.asarray(v)[order] for k, v in cols.items()}
+        # one corrupt message must not cost the channel: decode message by message
+        good = []
+        for i in range(ch.offsets.size):
+            try:
+                ros2_cdr.decode_buffer(
+                    ch.schema_name, ch.buffer, ch.offsets[i : i + 1], ch.lengths[i : i + 1]
+                )
+                good.append(i)
+            except ValueError:
+                pass
+        skipped.add(stream, "undecodable messages", ch.offsets.size - len(good))
+        if not good:
+            raise LogFormatError(f"{path}: topic {ch.topic}: {exc}") from None
+        idx = np.array(good)
+        return ros2_cdr.decode_buffer(ch.schema_name, ch.buffer, ch.offsets[idx], ch.lengths[idx])
 
 
-def _t(cols: Mapping[str, np.ndarray]) -> FloatArray:
-    return cols["header.stamp_ns"].astype(np.int64) / 1e9
+def _stamp_s(cols: Mapping[str, np.ndarray], origin_ns: int) -> FloatArray:
+    return (cols["header.stamp_ns"].astype(np.int64) - origin_ns) / 1e9
 
 
 def _vec(cols: Mapping[str, np.ndarray], prefix: str) -> FloatArray:
@@ -389,86 +427,207 @@ def _ned(v_enu: FloatArray) -> FloatArray:
     return np.stack([v_enu[:, 1], v_enu[:, 0], -v_enu[:, 2]], axis=-1)
 
 
-def read_mcap(path: str | os.PathLike[str]) -> FlightLog:
-    """Read an insreplay MCAP log back into a :class:`FlightLog` (FRD / NED, SI, radians).
+def _pair_velocity(t_fix: FloatArray, t_vel: FloatArray, vel: FloatArray) -> FloatArray:
+    """GNSS velocity onto the fixes: the same stamp, or the nearest within half an epoch."""
+    out = np.full((t_fix.size, 3), np.nan)
+    if t_vel.size == 0 or t_fix.size == 0:
+        return out
+    k = np.clip(np.searchsorted(t_vel, t_fix), 0, t_vel.size - 1)
+    k_prev = np.maximum(k - 1, 0)
+    k = np.where(np.abs(t_vel[k_prev] - t_fix) < np.abs(t_vel[k] - t_fix), k_prev, k)
+    half = 0.5 * float(np.median(np.diff(t_fix))) if t_fix.size > 1 else 0.05
+    near = np.abs(t_vel[k] - t_fix) <= half
+    out[near] = vel[k[near]]
+    return out
+
+
+def read_mcap(path: str | os.PathLike[str], options: ReadOptions | None = None) -> FlightLog:
+    """Read an MCAP of ROS 2 messages (insreplay's own or any other) into a :class:`FlightLog`.
+
+    Streams are chosen by message type (sensor_msgs/msg/Imu, FluidPressure, NavSatFix,
+    geometry_msgs/msg/TwistStamped), preferring insreplay's topic names, then the busiest topic;
+    ``options.topics`` overrides. REP-103 frames (FLU, ENU) become FRD / NED. Time is the header
+    stamp; Unix-time stamps are counted from the whole second before the first one (stated in
+    ``metadata["clock"]``). insreplay's ``/truth/*`` topics become ``truth`` and
+    ``sensor_errors``.
 
     Raises
     ------
-    McapFormatError
-        The file is unreadable or a topic does not have the expected type or layout.
+    LogFormatError
+        Unreadable, not MCAP, or no message of a known type.
     """
+    options = options or ReadOptions()
     path = Path(path)
-    datas, types, meta = _collect(path)
-    imu = baro = gnss = truth = errors = None
-    if (c := _decode(path, "/imu", datas, types, IMU_TYPE)) is not None:
-        imu = ImuStream(
-            t=_t(c),
-            gyro_b=_vec(c, "angular_velocity") * _FLU,
-            accel_b=_vec(c, "linear_acceleration") * _FLU,
-            sample_kind="interval_average"
-            if meta.get("imu_sample_kind") == "interval_average"
-            else "point",
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise LogFormatError(f"{path}: cannot read: {exc.strerror}") from None
+    scan = scan_mcap(data)
+    channels = [c for c in scan.channels.values() if c.log_time_ns.size]
+    if not channels:
+        why = "; ".join(scan.errors) or "no messages"
+        raise LogFormatError(f"{path}: not a readable MCAP: {why}")
+    skipped = Skipped()
+    skipped.add("file", "chunks that failed to decompress or check", scan.n_bad_chunks)
+    skipped.add("file", "records with impossible lengths", scan.n_bad_records)
+    skipped.add("file", "truncated at the end", int(scan.truncated))
+    meta: dict[str, Any] = {"source": str(path), "format": "mcap", "selected": {}}
+    meta |= scan.metadata.get("insreplay", {})
+    by_topic = {c.topic: c for c in channels}
+    decoded: dict[str, dict[str, np.ndarray]] = {}
+    for stream in _STREAM_TYPES:
+        ch = _choose(channels, stream, options, path)
+        if ch is not None and (cols := _decode_channel(ch, path, skipped, stream)) is not None:
+            decoded[stream] = cols
+            meta["selected"][stream] = ch.topic
+    for topic, msg_type in _TRUTH_TOPICS.items():
+        ch = by_topic.get(topic)
+        if ch is not None and ch.schema_name == msg_type:
+            cols = _decode_channel(ch, path, skipped, "truth")
+            if cols is not None:
+                decoded[topic] = cols
+    stamps = [
+        int(c["header.stamp_ns"].min()) for c in decoded.values() if c["header.stamp_ns"].size
+    ]
+    if not stamps:
+        raise LogFormatError(
+            f"{path}: no sensor_msgs Imu, FluidPressure, NavSatFix or "
+            f"TwistStamped messages (topics: {', '.join(sorted(by_topic))})"
         )
-    if (c := _decode(path, "/baro", datas, types, PRESSURE_TYPE)) is not None:
-        baro = BaroStream(t=_t(c), pressure_pa=c["fluid_pressure"].astype(float))
-    if (c := _decode(path, "/gnss/fix", datas, types, FIX_TYPE)) is not None:
-        ok = c["status.status"] >= STATUS_FIX
-        cov = c["position_covariance"]
-        n = ok.size
-        vel = np.full((n, 3), np.nan)
-        if (v := _decode(path, "/gnss/vel", datas, types, TWIST_TYPE)) is not None:
-            # pair each velocity with the fix of the same stamp
-            idx = np.searchsorted(c["header.stamp_ns"], v["header.stamp_ns"])
-            hit = (idx < n) & (c["header.stamp_ns"][np.minimum(idx, n - 1)] == v["header.stamp_ns"])
-            vel[idx[hit]] = _ned(_vec(v, "twist.linear"))[hit]
-        gnss = GnssStream(
-            t=_t(c),
-            lat=np.radians(c["latitude"]),
-            lon=np.radians(c["longitude"]),
-            height_m=c["altitude"].astype(float),
-            velocity_n=vel,
-            fix=np.where(ok, FIX_3D, FIX_NONE).astype(np.int8),
-            h_acc_m=np.where(ok, np.sqrt(cov[:, 0]), np.nan),
-            v_acc_m=np.where(ok, np.sqrt(cov[:, 8]), np.nan),
-            speed_acc_mps=np.full(n, np.nan),
+    first = min(stamps)
+    origin = (first // 10**9) * 10**9 if first > _UNIX_NS else 0
+    meta["clock"] = (
+        "header stamps (s since boot)"
+        if origin == 0
+        else f"header stamps in Unix time, counted from {origin // 10**9} s"
+    )
+    kind = "interval_average" if meta.get("imu_sample_kind") == "interval_average" else "point"
+    log = FlightLog(
+        imu=_imu(decoded, origin, skipped, kind),
+        baro=_baro(decoded, origin, skipped),
+        gnss=_gnss(decoded, origin, skipped, meta),
+        truth=_truth(decoded, origin, skipped, path),
+        sensor_errors=_errors(decoded, origin, skipped, path),
+        metadata=meta,
+    )
+    meta["skipped"] = skipped.as_dict()
+    return log
+
+
+def _imu(decoded, origin: int, skipped: Skipped, kind: str) -> ImuStream | None:
+    c = decoded.get("imu")
+    if c is None:
+        return None
+    t, cols = clean_columns(
+        "imu",
+        _stamp_s(c, origin),
+        {
+            "gyro_b": _vec(c, "angular_velocity") * _FLU,
+            "accel_b": _vec(c, "linear_acceleration") * _FLU,
+        },
+        skipped,
+    )
+    return ImuStream(t=t, sample_kind=kind, **cols)  # type: ignore[arg-type]
+
+
+def _baro(decoded, origin: int, skipped: Skipped) -> BaroStream | None:
+    c = decoded.get("baro")
+    if c is None:
+        return None
+    t, cols = clean_columns(
+        "baro", _stamp_s(c, origin), {"pressure_pa": c["fluid_pressure"].astype(float)}, skipped
+    )
+    ok = cols["pressure_pa"] > 0.0
+    skipped.add("baro", "non-positive pressure", int((~ok).sum()))
+    return BaroStream(t=t[ok], pressure_pa=cols["pressure_pa"][ok], altitude_datum="isa_msl")
+
+
+def _gnss(decoded, origin: int, skipped: Skipped, meta: dict) -> GnssStream | None:
+    c = decoded.get("gnss")
+    if c is None:
+        return None
+    ok = c["status.status"] >= STATUS_FIX
+    nan = np.where(ok, 1.0, np.nan)
+    cov = c["position_covariance"]
+    known = c["position_covariance_type"] != COVARIANCE_TYPE_UNKNOWN
+    t = _stamp_s(c, origin)
+    vel = np.full((t.size, 3), np.nan)
+    if (v := decoded.get("gnss_vel")) is not None:
+        order = np.argsort(v["header.stamp_ns"], kind="stable")
+        vel = _pair_velocity(t, _stamp_s(v, origin)[order], _ned(_vec(v, "twist.linear"))[order])
+    with np.errstate(invalid="ignore"):
+        h_acc = np.where(ok & known, np.sqrt(np.maximum(cov[:, 0], cov[:, 4])), np.nan)
+        v_acc = np.where(ok & known, np.sqrt(cov[:, 8]), np.nan)
+    t, cols = clean_columns(
+        "gnss",
+        t,
+        {
+            "lat": np.radians(c["latitude"]) * nan,
+            "lon": np.radians(c["longitude"]) * nan,
+            "height_m": c["altitude"].astype(float) * nan,
+            "velocity_n": vel * nan[:, None],
+            "fix": np.where(ok, FIX_3D, FIX_NONE).astype(np.int8),
+            "h_acc_m": h_acc,
+            "v_acc_m": v_acc,
+            "speed_acc_mps": np.full(t.size, np.nan),
+        },
+        skipped,
+        required=(),
+    )
+    latency = meta.get("gnss_latency_s")
+    return GnssStream(
+        t=t, height_datum="ellipsoid", latency_s=None if latency is None else float(latency), **cols
+    )
+
+
+def _truth(decoded, origin: int, skipped: Skipped, path: Path) -> NavStream | None:
+    fix, vel, att = (decoded.get(k) for k in ("/truth/fix", "/truth/vel", "/truth/attitude"))
+    if fix is None or att is None:
+        return None
+    t = _stamp_s(att, origin)
+    q = quat_nb_from_quat_enu_flu(
+        np.column_stack([att[f"quaternion.{ax}"] for ax in "wxyz"]).astype(float)
+    )
+    t, cq = clean_columns("truth", t, {"q": q}, skipped)
+    tf = _stamp_s(fix, origin)
+    position = (
+        tf,
+        np.radians(fix["latitude"]),
+        np.radians(fix["longitude"]),
+        fix["altitude"].astype(float),
+    )
+    velocity = None if vel is None else (_stamp_s(vel, origin), _ned(_vec(vel, "twist.linear")))
+    same = np.array_equal(tf, t) and (velocity is None or np.array_equal(velocity[0], t))
+    if same:  # our own logs: one stamp per record, no interpolation
+        v = velocity[1] if velocity is not None else np.full((t.size, 3), np.nan)
+        return NavStream(
+            t=t,
+            lat=position[1],
+            lon=position[2],
+            height_m=position[3],
+            velocity_n=v,
+            quat_nb=cq["q"],
             height_datum="ellipsoid",
-            latency_s=float(meta["gnss_latency_s"]) if "gnss_latency_s" in meta else None,
         )
-    fix = _decode(path, "/truth/fix", datas, types, FIX_TYPE)
-    vel_t = _decode(path, "/truth/vel", datas, types, TWIST_TYPE)
-    att = _decode(path, "/truth/attitude", datas, types, QUAT_TYPE)
-    if fix is not None and vel_t is not None and att is not None:
-        if not (
-            np.array_equal(fix["header.stamp_ns"], vel_t["header.stamp_ns"])
-            and np.array_equal(fix["header.stamp_ns"], att["header.stamp_ns"])
-        ):
-            raise McapFormatError(
-                f"{path}: /truth/fix, /truth/vel and /truth/attitude stamps differ"
-            )
-        q = np.column_stack([att[f"quaternion.{ax}"] for ax in "wxyz"]).astype(float)
-        truth = NavStream(
-            t=_t(fix),
-            lat=np.radians(fix["latitude"]),
-            lon=np.radians(fix["longitude"]),
-            height_m=fix["altitude"].astype(float),
-            velocity_n=_ned(_vec(vel_t, "twist.linear")),
-            quat_nb=quat_nb_from_quat_enu_flu(q),
-            height_datum="ellipsoid",
-        )
-    if (c := _decode(path, "/truth/sensor_errors", datas, types, JOINT_TYPE)) is not None:
-        names = tuple(c["name"][0]) if len(c["name"]) else ()
-        if names != SENSOR_ERROR_NAMES:
-            raise McapFormatError(f"{path}: /truth/sensor_errors names {names} are not ours")
-        p = np.asarray(c["position"], dtype=float)
-        errors = SensorErrorStream(
-            t=_t(c),
-            accel_bias_b=p[:, 0:3] * _FLU,
-            accel_drift_b=p[:, 3:6] * _FLU,
-            gyro_bias_b=p[:, 6:9] * _FLU,
-            gyro_drift_b=p[:, 9:12] * _FLU,
-            baro_dynamic_error_m=p[:, 12],
-        )
-    metadata = {"source": str(path), "format": "mcap", **meta}
-    return FlightLog(
-        imu=imu, baro=baro, gnss=gnss, truth=truth, sensor_errors=errors, metadata=metadata
+    return nav_from_sources(t, cq["q"], position, velocity, "ellipsoid", max_gap_s=1.0)
+
+
+def _errors(decoded, origin: int, skipped: Skipped, path: Path) -> SensorErrorStream | None:
+    c = decoded.get("/truth/sensor_errors")
+    if c is None or not len(c["name"]):
+        return None
+    names = tuple(c["name"][0])
+    if names != SENSOR_ERROR_NAMES:
+        skipped.add("sensor_errors", "unknown layout of /truth/sensor_errors", len(c["name"]))
+        return None
+    p = np.asarray(c["position"], dtype=float)
+    t, cols = clean_columns("sensor_errors", _stamp_s(c, origin), {"p": p}, skipped)
+    p = cols["p"]
+    return SensorErrorStream(
+        t=t,
+        accel_bias_b=p[:, 0:3] * _FLU,
+        accel_drift_b=p[:, 3:6] * _FLU,
+        gyro_bias_b=p[:, 6:9] * _FLU,
+        gyro_drift_b=p[:, 9:12] * _FLU,
+        baro_dynamic_error_m=p[:, 12],
     )

@@ -33,25 +33,37 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from replay import atmosphere
 from replay.flightlog import (
     FIX_3D,
-    FIX_NONE,
     BaroStream,
     FlightLog,
     GnssStream,
     ImuStream,
+    MagStream,
     NavStream,
     SensorErrorStream,
 )
 from replay.formats.atomic import atomic_output
+from replay.formats.common import (
+    LogFormatError,
+    ReadOptions,
+    Skipped,
+    clean_columns,
+    metadata_base,
+    nav_from_sources,
+)
 from replay.formats.mavlink_bulk import MavBatch, decode_tlog, encode_tlog
-from replay.rotation import euler_from_quat
+from replay.rotation import euler_from_quat, quat_from_euler
+from replay.timebase import boot_segments, fit_offset_us, unwrap_counter
 
 FloatArray = NDArray[np.float64]
 
@@ -70,10 +82,6 @@ SENSOR_ERROR_VECTORS = {
     "GYR_DRIFT": "gyro_drift_b",
 }
 STATUSTEXT_PREFIX = "insreplay:"
-
-
-class TlogFormatError(ValueError):
-    """A tlog cannot be read as an insreplay log (says which file and what)."""
 
 
 def _us(t: FloatArray) -> NDArray[np.int64]:
@@ -313,14 +321,450 @@ def write_tlog(path: str | os.PathLike[str], log: FlightLog) -> int:
     return sum(int(b.record_time_us.size) for b in batches)
 
 
-# --- reading ----------------------------------------------------------------------------------
+# --- reading any tlog ---------------------------------------------------------------------------
+
+_UNIX_US = 10**15  # a time_usec above this is Unix time (2001 onwards), not time since boot
+_MG = 9.80665e-3  # m/s^2 per milli-g
+_MGAUSS_T = 1e-7  # tesla per milligauss
+_GAUSS_T = 1e-4
+#: messages whose time field is the vehicle's time since boot, in µs (``_us``) or ms
+_BOOT_TIMED = {
+    "SYSTEM_TIME": "time_boot_ms",
+    "ATTITUDE": "time_boot_ms",
+    "GLOBAL_POSITION_INT": "time_boot_ms",
+    "SCALED_IMU": "time_boot_ms",
+    "SCALED_IMU2": "time_boot_ms",
+    "SCALED_IMU3": "time_boot_ms",
+    "SCALED_PRESSURE": "time_boot_ms",
+    "SCALED_PRESSURE2": "time_boot_ms",
+    "SCALED_PRESSURE3": "time_boot_ms",
+    "RAW_IMU": "time_usec",
+    "HIGHRES_IMU": "time_usec",
+}
+_IMU_SOURCES = (
+    ("HIGHRES_IMU", 0),
+    ("RAW_IMU", 0),
+    ("SCALED_IMU", 0),
+    ("SCALED_IMU2", 1),
+    ("SCALED_IMU3", 2),
+)
+_BARO_SOURCES = (("SCALED_PRESSURE", 0), ("SCALED_PRESSURE2", 1), ("SCALED_PRESSURE3", 2))
+_VEHICLE_HINTS = (
+    "HEARTBEAT",
+    "SYS_STATUS",
+    "ATTITUDE",
+    "RAW_IMU",
+    "HIGHRES_IMU",
+    "SCALED_IMU",
+    "GPS_RAW_INT",
+    "GPS_INPUT",
+    "SCALED_PRESSURE",
+    "GLOBAL_POSITION_INT",
+)
+_GCS_TYPE = 6  # MAV_TYPE_GCS
+_ANCHOR_MAX_US = 1_000_000  # an untimed message borrows the time of a timed one this recent
+
+
+@dataclass
+class _Clock:
+    """How a tlog's records are put on the vehicle clock."""
+
+    offset_us: int  # logger time - vehicle time, fitted over the chosen boot
+    unix_to_boot_us: int | None  # vehicle boot time in Unix µs (from SYSTEM_TIME), if known
+    record_range_us: tuple[int, int]  # the chosen boot's records
+    note: str
+    anchor_record_us: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    anchor_boot_us: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+
+
+def _vehicle_sysid(msgs: Mapping[str, np.ndarray]) -> int:
+    """The system id of the vehicle: the one sending most sensor and state messages (not a GCS)."""
+    counts: dict[int, int] = {}
+    for name in _VEHICLE_HINTS:
+        m = msgs.get(name)
+        if m is None or not m.size:
+            continue
+        ids = m["sysid"]
+        if name == "HEARTBEAT":
+            ids = ids[m["type"] != _GCS_TYPE]
+        for sysid, n in zip(*np.unique(ids, return_counts=True), strict=True):
+            counts[int(sysid)] = counts.get(int(sysid), 0) + int(n)
+    if not counts:
+        raise ValueError("no vehicle messages")
+    return max(counts, key=lambda k: counts[k])
+
+
+def _boot_pairs(msgs: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """(record µs, boot µs) of every message that carries the vehicle's boot time."""
+    rec, boot = [], []
+    for name, fieldname in _BOOT_TIMED.items():
+        m = msgs.get(name)
+        if m is None or not m.size:
+            continue
+        if fieldname == "time_boot_ms":
+            b = unwrap_counter(m[fieldname], 32) * 1000
+        else:
+            b = m[fieldname].astype(np.int64)
+            ok = (b > 0) & (b < _UNIX_US)
+            m, b = m[ok], b[ok]
+        rec.append(m["record_time_us"].astype(np.int64))
+        boot.append(b)
+    if not rec:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    r, b = np.concatenate(rec), np.concatenate(boot)
+    order = np.argsort(r, kind="stable")
+    return r[order], b[order]
+
+
+def _clock(msgs: Mapping[str, np.ndarray]) -> _Clock:
+    rec, boot = _boot_pairs(msgs)
+    all_rec = np.concatenate([m["record_time_us"] for m in msgs.values()])
+    full = (int(all_rec.min()), int(all_rec.max()))
+    if rec.size == 0:
+        return _Clock(
+            int(all_rec.min()),
+            None,
+            full,
+            "no time-stamped vehicle messages: times are the logger's clock from the first record",
+        )
+    seg = boot_segments(rec, boot)
+    n_seg = int(seg[-1]) + 1
+    best = int(np.argmax(np.bincount(seg)))
+    sel = seg == best
+    lo = int(rec[sel][0]) if best > 0 else full[0]
+    hi = int(rec[seg == best + 1][0]) - 1 if best + 1 < n_seg else full[1]
+    offset = fit_offset_us(rec[sel], boot[sel])
+    jitter = np.percentile((rec[sel] - boot[sel] - offset) / 1e6, [5, 95])
+    note = (
+        "vehicle time since boot from time_boot_ms / time_usec; messages without a time field "
+        "take the time of the latest time-stamped message received before them (the fitted "
+        f"logger-vehicle offset when that is over {_ANCHOR_MAX_US / 1e6:g} s older); record-time "
+        f"jitter 5-95 % {jitter[0]:+.3f} .. {jitter[1]:+.3f} s"
+    )
+    if n_seg > 1:
+        note += f"; the log spans {n_seg} boots, boot {best + 1} (most samples) is used"
+    unix = None
+    st = msgs.get("SYSTEM_TIME")
+    if st is not None and st.size:
+        ok = st["time_unix_usec"] > _UNIX_US
+        if ok.any():
+            unix = int(
+                np.median(
+                    st["time_unix_usec"][ok].astype(np.int64)
+                    - unwrap_counter(st["time_boot_ms"], 32)[ok] * 1000
+                )
+            )
+    return _Clock(offset, unix, (lo, hi), note, rec[sel], boot[sel])
+
+
+def _select(
+    msgs: Mapping[str, np.ndarray], sysid: int, clock: _Clock, skipped: Skipped
+) -> dict[str, np.ndarray]:
+    """Messages of the vehicle in the chosen boot; counts the rest."""
+    out = {}
+    lo, hi = clock.record_range_us
+    for name, m in msgs.items():
+        mine = m["sysid"] == sysid
+        in_boot = (m["record_time_us"] >= lo) & (m["record_time_us"] <= hi)
+        skipped.add(name, "other boot", int((mine & ~in_boot).sum()))
+        out[name] = m[mine & in_boot]
+    return out
+
+
+def _time_s(
+    m: np.ndarray, clock: _Clock, fieldname: str | None, zero_is_unset: bool = False
+) -> NDArray[np.float64]:
+    """Vehicle time of each message, s: its own time field, or the record time less the offset.
+
+    ``zero_is_unset``: a zero ``time_usec`` means "not stamped" (ArduPilot's GPS_RAW_INT before
+    the first fix) and gives NaN.
+    """
+    if fieldname is None:
+        rec = m["record_time_us"].astype(np.int64)
+        t_us = rec - clock.offset_us
+        if clock.anchor_record_us.size:
+            k = np.searchsorted(clock.anchor_record_us, rec, side="right") - 1
+            lag = rec - clock.anchor_record_us[np.maximum(k, 0)]
+            near = (k >= 0) & (lag <= _ANCHOR_MAX_US)
+            anchored = clock.anchor_boot_us[np.maximum(k, 0)] + lag
+            t_us = np.where(near, anchored, t_us)
+        return t_us / 1e6
+    if fieldname == "time_boot_ms":
+        return unwrap_counter(m[fieldname], 32) / 1e3
+    us = m[fieldname].astype(np.int64)
+    if clock.unix_to_boot_us is not None:
+        us = np.where(us > _UNIX_US, us - clock.unix_to_boot_us, us)
+    valid = (us < _UNIX_US) & ((us > 0) if zero_is_unset else (us >= 0))
+    return np.where(valid, us / 1e6, np.nan)
+
+
+def _xyz(m: np.ndarray, prefix: str, suffix: str = "", scale: float = 1.0) -> FloatArray:
+    return np.column_stack([m[f"{ax}{prefix}{suffix}"] for ax in "xyz"]).astype(float) * scale
+
+
+def _imu(msgs, options: ReadOptions, clock: _Clock, skipped: Skipped, meta: dict):
+    for name, instance in _IMU_SOURCES:
+        m = msgs.get(name)
+        if m is None or not m.size:
+            continue
+        if name == "HIGHRES_IMU":
+            m = m[m["id"] == options.imu]
+            if not m.size:
+                continue
+            gyro, accel = _xyz(m, "gyro"), _xyz(m, "acc")
+            mag = _xyz(m, "mag", scale=_GAUSS_T)
+        elif instance != options.imu:
+            continue
+        else:  # RAW_IMU (ArduPilot fills mG, mrad/s, mgauss) and SCALED_IMU*
+            gyro, accel = _xyz(m, "gyro", scale=1e-3), _xyz(m, "acc", scale=_MG)
+            mag = _xyz(m, "mag", scale=_MGAUSS_T)
+        t = _time_s(m, clock, _BOOT_TIMED[name])
+        t, cols = clean_columns("imu", t, {"gyro_b": gyro, "accel_b": accel, "mag": mag}, skipped)
+        meta["selected"]["imu"] = f"{name} (instance {options.imu})"
+        kind = "interval_average" if meta.get("imu_sample_kind") == "interval_average" else "point"
+        imu = ImuStream(t=t, gyro_b=cols["gyro_b"], accel_b=cols["accel_b"], sample_kind=kind)
+        mag_stream = MagStream(t=t, field_b=cols["mag"]) if np.any(cols["mag"]) else None
+        return imu, mag_stream
+    return None, None
+
+
+def _baro(msgs, options: ReadOptions, clock: _Clock, skipped: Skipped, meta: dict):
+    for name, instance in _BARO_SOURCES:
+        m = msgs.get(name)
+        if instance != options.baro or m is None or not m.size:
+            continue
+        t = _time_s(m, clock, "time_boot_ms")
+        t, cols = clean_columns("baro", t, {"p": m["press_abs"].astype(float) * 100.0}, skipped)
+        ok = cols["p"] > 0.0
+        skipped.add("baro", "non-positive pressure", int((~ok).sum()))
+        meta["selected"]["baro"] = name
+        return BaroStream(t=t[ok], pressure_pa=cols["p"][ok], altitude_datum="isa_msl")
+    return None
+
+
+def _gnss(msgs, options: ReadOptions, clock: _Clock, skipped: Skipped, meta: dict):
+    name = "GPS_INPUT" if options.gnss == 0 and msgs.get("GPS_INPUT", np.zeros(0)).size else None
+    if name is None:
+        for cand in ("GPS_RAW_INT", "HIL_GPS") if options.gnss == 0 else ("GPS2_RAW",):
+            if msgs.get(cand) is not None and msgs[cand].size:
+                name = cand
+                break
+    if name is None:
+        return None
+    m = msgs[name]
+    if name == "GPS_INPUT":
+        m = m[m["gps_id"] == options.gnss]
+    fix = m["fix_type"].astype(np.int8)
+    ok = fix >= FIX_3D
+    nan = np.where(ok, 1.0, np.nan)
+    lat = np.radians(m["lat"] / 1e7) * nan
+    lon = np.radians(m["lon"] / 1e7) * nan
+    if name == "GPS_INPUT":
+        height = m["alt"].astype(float) * nan
+        vel = np.column_stack([m["vn"], m["ve"], m["vd"]]).astype(float)
+        h_acc, v_acc = m["horiz_accuracy"].astype(float), m["vert_accuracy"].astype(float)
+        s_acc = m["speed_accuracy"].astype(float)
+    else:
+        height = m["alt"] / 1e3 * nan
+        speed = m["vel"] / 100.0
+        cog = np.radians(m["cog"] / 100.0)
+        known = (m["vel"] != _UINT16_MAX) & (m["cog"] != _UINT16_MAX)
+        vd = m["vd"] / 100.0 if name == "HIL_GPS" else np.full(m.size, np.nan)
+        vel = np.column_stack([speed * np.cos(cog), speed * np.sin(cog), vd])
+        vel[~known, :2] = np.nan
+        if name == "HIL_GPS":
+            vel = np.column_stack([m["vn"], m["ve"], m["vd"]]) / 100.0
+
+        def acc(field: str) -> FloatArray:
+            if field in m.dtype.names:
+                a = m[field].astype(float) / 1e3
+                return np.where(a > 0, a, np.nan)
+            return np.full(m.size, np.nan)
+
+        h_acc, v_acc, s_acc = acc("h_acc"), acc("v_acc"), acc("vel_acc")
+    vel = vel * nan[:, None]
+    t = _time_s(m, clock, "time_usec", zero_is_unset=name != "GPS_INPUT")
+    t, cols = clean_columns(
+        "gnss",
+        t,
+        {
+            "lat": lat,
+            "lon": lon,
+            "height_m": height,
+            "velocity_n": vel,
+            "fix": fix,
+            "h_acc_m": np.where(ok, h_acc, np.nan),
+            "v_acc_m": np.where(ok, v_acc, np.nan),
+            "speed_acc_mps": np.where(ok, s_acc, np.nan),
+        },
+        skipped,
+        required=(),
+    )
+    meta["selected"]["gnss"] = name
+    latency = meta.get("gnss_latency_s")
+    return GnssStream(
+        t=t, height_datum="msl", latency_s=None if latency is None else float(latency), **cols
+    )
+
+
+def _reference(msgs, clock: _Clock, skipped: Skipped, meta: dict) -> NavStream | None:
+    att = msgs.get("ATTITUDE")
+    name, timed = "ATTITUDE", "time_boot_ms"
+    if att is None or not att.size:
+        att, name, timed = msgs.get("AHRS2"), "AHRS2", None
+    if att is None or not att.size:
+        return None
+    t = _time_s(att, clock, timed)
+    q = quat_from_euler(
+        att["roll"].astype(float), att["pitch"].astype(float), att["yaw"].astype(float)
+    )
+    t, cols = clean_columns("reference", t, {"q": q}, skipped)
+    pos = vel = None
+    gpi = msgs.get("GLOBAL_POSITION_INT")
+    if gpi is not None and gpi.size:
+        tp = _time_s(gpi, clock, "time_boot_ms")
+        geo = np.column_stack(
+            [np.radians(gpi["lat"] / 1e7), np.radians(gpi["lon"] / 1e7), gpi["alt"] / 1e3]
+        )
+        v = np.column_stack([gpi["vx"], gpi["vy"], gpi["vz"]]) / 100.0
+        tp, c = clean_columns("reference", tp, {"geo": geo, "v": v}, Skipped())
+        pos = (tp, c["geo"][:, 0], c["geo"][:, 1], c["geo"][:, 2])
+        vel = (tp, c["v"])
+        name += " + GLOBAL_POSITION_INT"
+    elif name == "AHRS2":
+        pos = (t, np.radians(att["lat"] / 1e7), np.radians(att["lng"] / 1e7), att["altitude"])
+    meta["selected"]["reference"] = name
+    return nav_from_sources(t, cols["q"], pos, vel, "msl")
+
+
+def _truth(msgs, clock: _Clock, skipped: Skipped, meta: dict) -> NavStream | None:
+    m = msgs.get("SIM_STATE")
+    if m is not None and m.size:
+        t = _time_s(m, clock, None)
+        q = np.column_stack([m["q1"], m["q2"], m["q3"], m["q4"]]).astype(float)
+        has_int = "lat_int" in m.dtype.names and np.any(m["lat_int"])
+        lat = np.radians(m["lat_int"] / 1e7) if has_int else np.radians(m["lat"].astype(float))
+        lon = np.radians(m["lon_int"] / 1e7) if has_int else np.radians(m["lon"].astype(float))
+        cols = {
+            "quat_nb": q / np.linalg.norm(q, axis=1, keepdims=True),
+            "lat": lat,
+            "lon": lon,
+            "height_m": m["alt"].astype(float),
+            "velocity_n": np.column_stack([m["vn"], m["ve"], m["vd"]]).astype(float),
+        }
+        t, cols = clean_columns("truth", t, cols, skipped)
+        meta["selected"]["truth"] = "SIM_STATE"
+        return NavStream(t=t, height_datum="msl", **cols)
+    m = msgs.get("SIMSTATE")
+    if m is not None and m.size:  # ArduPilot SITL: attitude and position, no height or velocity
+        t = _time_s(m, clock, None)
+        q = quat_from_euler(
+            m["roll"].astype(float), m["pitch"].astype(float), m["yaw"].astype(float)
+        )
+        t, cols = clean_columns(
+            "truth",
+            t,
+            {"q": q, "lat": np.radians(m["lat"] / 1e7), "lon": np.radians(m["lng"] / 1e7)},
+            skipped,
+        )
+        meta["selected"]["truth"] = "SIMSTATE (no height or velocity)"
+        return nav_from_sources(
+            t, cols["q"], (t, cols["lat"], cols["lon"], np.full(t.size, np.nan)), None, "msl"
+        )
+    return None
+
+
+def _firmware(msgs: Mapping[str, np.ndarray]) -> tuple[str, str]:
+    """(vehicle, firmware) from HEARTBEAT, AUTOPILOT_VERSION and STATUSTEXT."""
+    vehicle = firmware = ""
+    hb = msgs.get("HEARTBEAT")
+    if hb is not None and hb.size:
+        kind = int(np.bincount(hb["type"].astype(np.int64)).argmax())
+        enum = mavlink.enums["MAV_TYPE"].get(kind)
+        vehicle = enum.name.removeprefix("MAV_TYPE_").lower() if enum else str(kind)
+    st = msgs.get("STATUSTEXT")
+    if st is not None and st.size:
+        for raw in st["text"]:
+            text = raw.split(b"\0", 1)[0].decode("ascii", "replace")
+            if text.startswith(("ArduCopter", "ArduPlane", "ArduRover", "ArduSub", "APM:")):
+                return vehicle, text
+    av = msgs.get("AUTOPILOT_VERSION")
+    if av is not None and av.size:
+        v = int(av["flight_sw_version"][0])
+        firmware = f"{v >> 24 & 0xFF}.{v >> 16 & 0xFF}.{v >> 8 & 0xFF}"
+    return vehicle, firmware
+
+
+def read_tlog(path: str | os.PathLike[str], options: ReadOptions | None = None) -> FlightLog:
+    """Read any MAVLink telemetry log into a :class:`FlightLog` on the vehicle clock.
+
+    Streams: ``imu`` (HIGHRES_IMU, RAW_IMU, SCALED_IMU/2/3 by instance), ``baro``
+    (SCALED_PRESSURE/2/3), ``gnss`` (GPS_INPUT, GPS_RAW_INT, HIL_GPS; heights MSL),
+    ``mag``, ``reference`` (ATTITUDE + GLOBAL_POSITION_INT, or AHRS2), ``truth`` (SIM_STATE,
+    SIMSTATE) and insreplay's DEBUG_VECT sensor errors. Messages of other systems (a GCS) and of
+    other boots are left out and counted.
+
+    Raises
+    ------
+    LogFormatError
+        Unreadable, or no MAVLink frames at all.
+    """
+    options = options or ReadOptions()
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise LogFormatError(f"{path}: cannot read: {exc.strerror}") from None
+    scan = decode_tlog(data)
+    msgs = {k: v for k, v in scan.messages.items() if v.size}
+    if not msgs:
+        raise LogFormatError(
+            f"{path}: no MAVLink frames found in {len(data)} bytes "
+            f"({scan.n_garbage_bytes} unreadable, {scan.n_bad_crc} with a bad CRC)"
+        )
+    skipped = Skipped()
+    skipped.add("file", "bytes of garbage", scan.n_garbage_bytes)
+    skipped.add("file", "frames with a bad CRC", scan.n_bad_crc)
+    skipped.add("file", "frames of unknown message id", scan.n_unknown_id)
+    skipped.add("file", "truncated record at the end", scan.n_truncated)
+    try:
+        sysid = _vehicle_sysid(msgs)
+    except ValueError:
+        raise LogFormatError(
+            f"{path}: no vehicle messages (only {', '.join(sorted(msgs))})"
+        ) from None
+    mine = {k: v[v["sysid"] == sysid] for k, v in msgs.items()}
+    clock = _clock({k: v for k, v in mine.items() if v.size})
+    msgs = _select(msgs, sysid, clock, skipped)
+    meta: dict[str, Any] = metadata_base(path, "tlog")
+    meta |= _statustext_metadata(msgs)
+    meta["vehicle"], meta["firmware"] = _firmware(msgs)
+    meta["sysid"] = str(sysid)
+    meta["clock"] = clock.note
+    meta["selected"] = {}
+    imu, mag = _imu(msgs, options, clock, skipped, meta)
+    log = FlightLog(
+        imu=imu,
+        baro=_baro(msgs, options, clock, skipped, meta),
+        gnss=_gnss(msgs, options, clock, skipped, meta),
+        mag=mag,
+        reference=_reference(msgs, clock, skipped, meta),
+        truth=_truth(msgs, clock, skipped, meta),
+        sensor_errors=_sensor_errors(msgs["DEBUG_VECT"], skipped) if "DEBUG_VECT" in msgs else None,
+        metadata=meta,
+    )
+    meta["skipped"] = skipped.as_dict()
+    return log
 
 
 def _statustext_metadata(msgs: Mapping[str, np.ndarray]) -> dict[str, str]:
+    """insreplay's own ``insreplay:key=value`` STATUSTEXT lines (long values run on)."""
     if "STATUSTEXT" not in msgs:
         return {}
     text = "".join(
-        (raw.split(b"\0", 1)[0]).decode("utf-8", "replace") for raw in msgs["STATUSTEXT"]["text"]
+        raw.split(b"\0", 1)[0].decode("utf-8", "replace")
+        for raw in msgs["STATUSTEXT"]["text"]
+        if raw.startswith(STATUSTEXT_PREFIX.encode()) or not raw.startswith(b"Ardu")
     )
     meta: dict[str, str] = {}
     for chunk in text.split(STATUSTEXT_PREFIX)[1:]:
@@ -329,103 +773,25 @@ def _statustext_metadata(msgs: Mapping[str, np.ndarray]) -> dict[str, str]:
     return meta
 
 
-def _boot_offset_us(msgs: Mapping[str, np.ndarray]) -> int:
-    """Record time minus vehicle time, from SYSTEM_TIME (else time-stamped messages)."""
-    if "SYSTEM_TIME" in msgs and msgs["SYSTEM_TIME"].size:
-        m = msgs["SYSTEM_TIME"]
-        return int(
-            np.median(
-                m["time_unix_usec"].astype(np.int64) - m["time_boot_ms"].astype(np.int64) * 1000
-            )
-        )
-    if "HIGHRES_IMU" in msgs and msgs["HIGHRES_IMU"].size:
-        m = msgs["HIGHRES_IMU"]
-        return int(np.median(m["record_time_us"] - m["time_usec"].astype(np.int64)))
-    return EPOCH_BASE_US
-
-
-def read_tlog(path: str | os.PathLike[str]) -> FlightLog:
-    """Read an insreplay tlog back into a :class:`FlightLog` (GNSS and truth heights MSL)."""
-    path = Path(path)
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise TlogFormatError(f"{path}: cannot read: {exc.strerror}") from None
-    scan = decode_tlog(data)
-    msgs = scan.messages
-    meta = _statustext_metadata(msgs)
-    offset = _boot_offset_us(msgs)
-    imu = baro = gnss = truth = errors = None
-    if "HIGHRES_IMU" in msgs:
-        m = msgs["HIGHRES_IMU"]
-        imu = ImuStream(
-            t=m["time_usec"].astype(np.int64) / 1e6,
-            gyro_b=np.column_stack([m["xgyro"], m["ygyro"], m["zgyro"]]).astype(float),
-            accel_b=np.column_stack([m["xacc"], m["yacc"], m["zacc"]]).astype(float),
-            sample_kind="interval_average"
-            if meta.get("imu_sample_kind") == "interval_average"
-            else "point",
-        )
-    if "SCALED_PRESSURE" in msgs:
-        m = msgs["SCALED_PRESSURE"]
-        baro = BaroStream(
-            t=m["time_boot_ms"].astype(np.int64) / 1e3,
-            pressure_pa=m["press_abs"].astype(float) * 100.0,
-        )
-    if "GPS_INPUT" in msgs:
-        m = msgs["GPS_INPUT"]
-        ok = m["fix_type"] >= _FIX_3D_MAV
-        nan = np.where(ok, 1.0, np.nan)
-        gnss = GnssStream(
-            t=m["time_usec"].astype(np.int64) / 1e6,
-            lat=np.radians(m["lat"] / 1e7) * nan,
-            lon=np.radians(m["lon"] / 1e7) * nan,
-            height_m=m["alt"].astype(float) * nan,
-            velocity_n=np.column_stack([m["vn"], m["ve"], m["vd"]]).astype(float) * nan[:, None],
-            fix=np.where(ok, FIX_3D, FIX_NONE).astype(np.int8),
-            h_acc_m=m["horiz_accuracy"].astype(float) * nan,
-            v_acc_m=m["vert_accuracy"].astype(float) * nan,
-            speed_acc_mps=m["speed_accuracy"].astype(float) * nan,
-            height_datum="msl",
-            latency_s=float(meta["gnss_latency_s"]) if "gnss_latency_s" in meta else None,
-        )
-    if "SIM_STATE" in msgs:
-        m = msgs["SIM_STATE"]
-        q = np.column_stack([m["q1"], m["q2"], m["q3"], m["q4"]]).astype(float)
-        truth = NavStream(
-            t=(m["record_time_us"] - offset) / 1e6,
-            lat=np.radians(m["lat_int"] / 1e7),
-            lon=np.radians(m["lon_int"] / 1e7),
-            height_m=m["alt"].astype(float),
-            velocity_n=np.column_stack([m["vn"], m["ve"], m["vd"]]).astype(float),
-            quat_nb=q / np.linalg.norm(q, axis=1, keepdims=True),
-            height_datum="msl",
-        )
-    if "DEBUG_VECT" in msgs:
-        errors = _sensor_errors(path, msgs["DEBUG_VECT"])
-    metadata = {
-        "source": str(path),
-        "format": "tlog",
-        **meta,
-        "tlog_bad_crc": str(scan.n_bad_crc),
-        "tlog_garbage_bytes": str(scan.n_garbage_bytes),
-    }
-    return FlightLog(
-        imu=imu, baro=baro, gnss=gnss, truth=truth, sensor_errors=errors, metadata=metadata
-    )
-
-
-def _sensor_errors(path: Path, m: np.ndarray) -> SensorErrorStream | None:
+def _sensor_errors(m: np.ndarray, skipped: Skipped) -> SensorErrorStream | None:
+    """insreplay's DEBUG_VECT sensor-error series, aligned on the stamps all five share."""
     names = np.array([raw.split(b"\0", 1)[0].decode("ascii", "replace") for raw in m["name"]])
-    parts: dict[str, np.ndarray] = {}
-    for name in (*SENSOR_ERROR_VECTORS, "BARO_DH"):
-        parts[name] = m[names == name]
-    sizes = {p.size for p in parts.values()}
-    if sizes == {0}:
+    parts = {name: m[names == name] for name in (*SENSOR_ERROR_VECTORS, "BARO_DH")}
+    if any(p.size == 0 for p in parts.values()):
         return None
-    if len(sizes) != 1:
-        raise TlogFormatError(f"{path}: DEBUG_VECT sensor-error series have different lengths")
-    t = parts["ACC_BIAS"]["time_usec"].astype(np.int64) / 1e6
+    common = parts["ACC_BIAS"]["time_usec"]
+    for p in parts.values():
+        common = np.intersect1d(common, p["time_usec"])
+    for name, p in parts.items():
+        _, first = np.unique(p["time_usec"], return_index=True)
+        p = p[first]  # one record per stamp
+        parts[name] = p[np.isin(p["time_usec"], common)]
+        skipped.add(
+            "sensor_errors",
+            f"{name} without its companions",
+            int(m[names == name].size - parts[name].size),
+        )
+    t = common.astype(np.int64) / 1e6
     vec = {
         attr: np.column_stack([parts[name][ax] for ax in "xyz"]).astype(float)
         for name, attr in SENSOR_ERROR_VECTORS.items()

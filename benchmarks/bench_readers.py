@@ -1,0 +1,141 @@
+"""Reader speed on an hour of 400 Hz data, beside pymavlink and mcap_ros2 measured the same way.
+
+Run on purpose (not a test):  python benchmarks/bench_readers.py [--duration 3600]
+
+For MCAP and tlog a synthetic flight (default 1 h) is written once into a temporary folder, then:
+- ``read_log`` end to end (file -> FlightLog of every stream), IMU messages/s and all messages/s;
+- the container scan alone (``scan_mcap`` / ``decode_tlog``);
+- the stock per-message decoders over a prefix of the same file: ``mcap_ros2``'s
+  ``read_ros2_messages`` and pymavlink's ``recv_match`` loop, in messages/s.
+For DataFlash: each real log in ../shared/realdata (when present) and one large log made by
+repeating a real log's messages, ``read_log`` and ``scan_dataflash`` against pymavlink's
+``DFReader`` ``recv_msg`` loop.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import tempfile
+import time
+from pathlib import Path
+
+from replay.formats.dataflash_bulk import scan_dataflash
+from replay.formats.mavlink_bulk import decode_tlog
+from replay.formats.mcap_bulk import scan_mcap
+from replay.formats.mcap_log import write_mcap
+from replay.formats.tlog import write_tlog
+from replay.logs import read_log
+from replay.specs import load_spec
+from synth.scenario import load_scenario
+from synth.simulate import SimulationConfig, simulate
+
+REALDATA = Path(__file__).resolve().parents[2] / "shared" / "realdata"
+BASELINE_MESSAGES = 200_000
+
+
+def _best(fn, repeat: int = 3) -> float:
+    """Best wall time of ``repeat`` calls, s (the first call also warms numba's cache)."""
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
+def _row(label: str, n: int, seconds: float, n_imu: int | None = None) -> None:
+    imu = f"{n_imu / seconds:12,.0f}" if n_imu is not None else " " * 12
+    print(f"  {label:44s} {n:10d} msgs {seconds:8.3f} s {n / seconds:12,.0f} msg/s {imu} IMU/s")
+
+
+def _pymavlink_rate(path: Path, limit: int) -> tuple[int, float]:
+    from pymavlink import mavutil
+
+    conn = mavutil.mavlink_connection(str(path), dialect="ardupilotmega")
+    t0 = time.perf_counter()
+    n = 0
+    while n < limit and conn.recv_match(blocking=False) is not None:
+        n += 1
+    return n, time.perf_counter() - t0
+
+
+def _mcap_ros2_rate(path: Path, limit: int) -> tuple[int, float]:
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        from mcap_ros2.reader import read_ros2_messages
+    t0 = time.perf_counter()
+    n = sum(1 for _ in itertools.islice(read_ros2_messages(str(path)), limit))
+    return n, time.perf_counter() - t0
+
+
+def _dfreader_rate(path: Path) -> tuple[int, float]:
+    from pymavlink import DFReader
+
+    t0 = time.perf_counter()
+    reader = DFReader.DFReader_binary(str(path), zero_time_base=False)
+    n = 0
+    while reader.recv_msg() is not None:
+        n += 1
+    return n, time.perf_counter() - t0
+
+
+def bench_synthetic(duration: float, folder: Path) -> None:
+    flight = simulate(
+        load_scenario("paper"), load_spec("vn100"), SimulationConfig(seed=1, duration_s=duration)
+    )
+    n_imu = flight.imu.t.size
+    for fmt, writer in (("mcap", write_mcap), ("tlog", write_tlog)):
+        path = folder / f"flight.{fmt}"
+        n_all = writer(path, flight)
+        data = path.read_bytes()
+        print(f"{fmt}: {duration:g} s flight, {path.stat().st_size / 1e6:.0f} MB, {n_all} messages")
+        _row(
+            "read_log (file -> FlightLog, all streams)",
+            n_all,
+            _best(lambda p=path: read_log(p)),
+            n_imu,
+        )
+        scan = (lambda d=data: scan_mcap(d)) if fmt == "mcap" else (lambda d=data: decode_tlog(d))
+        _row("container scan alone", n_all, _best(scan))
+        n, seconds = (_mcap_ros2_rate if fmt == "mcap" else _pymavlink_rate)(
+            path, BASELINE_MESSAGES
+        )
+        name = "mcap_ros2 read_ros2_messages" if fmt == "mcap" else "pymavlink recv_match loop"
+        _row(f"{name} (first {n} messages)", n, seconds)
+
+
+def bench_dataflash(folder: Path) -> None:
+    if not REALDATA.is_dir():
+        print(f"dataflash: {REALDATA} absent, skipped")
+        return
+    logs = sorted(p for p in REALDATA.iterdir() if p.suffix.lower() == ".bin")
+    print("dataflash (real logs):")
+    for path in logs:
+        data = path.read_bytes()
+        n = scan_dataflash(data).n_messages
+        _row(f"{path.name}: read_log", n, _best(lambda p=path: read_log(p)))
+        _row(f"{path.name}: scan_dataflash", n, _best(lambda d=data: scan_dataflash(d)))
+        _row(f"{path.name}: pymavlink DFReader loop", *_dfreader_rate(path))
+    big = folder / "big.bin"
+    body = logs[-1].read_bytes()
+    big.write_bytes(body * 14)
+    n = scan_dataflash(big.read_bytes()).n_messages
+    print(f"dataflash: {logs[-1].name} x 14, {big.stat().st_size / 1e6:.0f} MB")
+    _row("read_log", n, _best(lambda: read_log(big), 2))
+    _row("pymavlink DFReader loop", *_dfreader_rate(big))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--duration", type=float, default=3600.0)
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        bench_synthetic(args.duration, Path(tmp))
+        bench_dataflash(Path(tmp))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,241 @@
+"""Bad input gets a clear error and loses nothing: corrupted, truncated, NaN, time jumps, fuzz."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from replay.flightlog import FlightLog
+from replay.formats.common import LogFormatError
+from replay.formats.mavlink_bulk import MavBatch, encode_tlog
+from replay.formats.mcap_log import write_mcap
+from replay.formats.tlog import EPOCH_BASE_US, write_tlog
+from replay.logs import read_log, usability
+from replay.specs import load_spec
+from synth.scenario import load_scenario
+from synth.simulate import SimulationConfig, simulate
+
+SHORT = simulate(
+    load_scenario("paper"),
+    load_spec("vn100"),
+    SimulationConfig(seed=2, duration_s=2.0, outages=((0.5, 1.0),)),
+)
+
+
+@pytest.fixture(scope="module")
+def small_logs(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("small")
+    write_tlog(folder / "s.tlog", SHORT)
+    write_mcap(folder / "s.mcap", SHORT)
+    return {"tlog": (folder / "s.tlog").read_bytes(), "mcap": (folder / "s.mcap").read_bytes()}
+
+
+def _imu_tlog(path, t, accel, gyro):
+    """A tlog of HIGHRES_IMU samples at the given times (s), with a SYSTEM_TIME clock."""
+    us = np.round(np.asarray(t) * 1e6).astype(np.int64)
+    rec = EPOCH_BASE_US + np.arange(us.size) * 2500  # arrival order = file order
+    batch = MavBatch(
+        "HIGHRES_IMU",
+        rec,
+        {
+            "time_usec": np.where(us > 0, us, 0).astype(np.uint64),
+            "xacc": accel[:, 0],
+            "yacc": accel[:, 1],
+            "zacc": accel[:, 2],
+            "xgyro": gyro[:, 0],
+            "ygyro": gyro[:, 1],
+            "zgyro": gyro[:, 2],
+            "fields_updated": 0x3F,
+        },
+    )
+    clock = MavBatch(
+        "SYSTEM_TIME",
+        rec[::400],
+        {"time_unix_usec": rec[::400], "time_boot_ms": np.arange(rec[::400].size) * 1000},
+    )
+    path.write_bytes(encode_tlog([batch, clock]))
+
+
+def test_nan_values_and_time_faults_are_dropped_and_counted(tmp_path):
+    n = 4000
+    t = np.arange(1, n + 1) / 400.0
+    accel = np.tile([0.0, 0.0, -9.81], (n, 1))
+    gyro = np.zeros((n, 3))
+    accel[100] = np.nan
+    gyro[200, 1] = np.inf
+    t = t.copy()
+    t[300] = t[299]  # duplicated stamp
+    t[400] = t[398] - 1.0  # backwards
+    t[500] = t[499] + 5000.0  # a corrupted stamp, then back on the timeline
+    _imu_tlog(tmp_path / "faults.tlog", t, accel, gyro)
+    log = read_log(tmp_path / "faults.tlog")
+    assert log.imu.t.size == n - 5
+    assert np.all(np.diff(log.imu.t) > 0) and np.all(np.isfinite(log.imu.accel_b))
+    assert log.metadata["skipped"]["imu"] == {
+        "non-finite value": 2,
+        "duplicate time": 1,
+        "time going backwards": 1,
+        "time jump": 1,
+    }
+
+
+def test_missing_streams_are_said(tmp_path):
+    n = 800
+    _imu_tlog(
+        tmp_path / "imu_only.tlog",
+        np.arange(1, n + 1) / 400.0,
+        np.tile([0.0, 0.0, -9.81], (n, 1)),
+        np.zeros((n, 3)),
+    )
+    log = read_log(tmp_path / "imu_only.tlog")
+    use = usability(log)
+    assert not use.replayable
+    assert use.problems == ["no usable GNSS fix: nothing to aid the INS with"]
+    assert "no barometer" in use.warnings[0]
+    imu_less = FlightLog(gnss=SHORT.gnss)
+    assert "no IMU data" in usability(imu_less).problems[0]
+
+
+@pytest.fixture(scope="module")
+def longer_logs(tmp_path_factory):
+    """20 s: several MCAP chunks, so that a cut loses only the chunks after it."""
+    flight = simulate(
+        load_scenario("paper"), load_spec("vn100"), SimulationConfig(seed=2, duration_s=20.0)
+    )
+    folder = tmp_path_factory.mktemp("longer")
+    write_tlog(folder / "l.tlog", flight)
+    write_mcap(folder / "l.mcap", flight)
+    return {"tlog": (folder / "l.tlog").read_bytes(), "mcap": (folder / "l.mcap").read_bytes()}
+
+
+@pytest.mark.parametrize("fmt", ["tlog", "mcap"])
+def test_truncated_logs_keep_what_came_before(tmp_path, longer_logs, fmt):
+    data = longer_logs[fmt]
+    full = read_log(_write(tmp_path / f"full.{fmt}", data))
+    for frac in (0.9, 0.5):
+        cut = read_log(_write(tmp_path / f"cut.{fmt}", data[: int(len(data) * frac)]))
+        assert 0 < cut.imu.t.size < full.imu.t.size
+        assert "truncated" in " ".join(cut.metadata["skipped"]["file"])
+        np.testing.assert_array_equal(cut.imu.accel_b, full.imu.accel_b[: cut.imu.t.size])
+
+
+def test_corrupted_bytes_in_a_tlog_lose_only_those_frames(tmp_path, small_logs):
+    data = bytearray(small_logs["tlog"])
+    rng = np.random.default_rng(13)
+    for pos in rng.integers(1000, len(data) - 1000, 20):
+        data[pos] ^= 0xFF
+    data[5000:5000] = rng.integers(0, 256, 300, dtype=np.uint8).tobytes()  # garbage inserted
+    log = read_log(_write(tmp_path / "bad.tlog", bytes(data)))
+    assert SHORT.imu.t.size - 25 <= log.imu.t.size < SHORT.imu.t.size
+    assert log.metadata["skipped"]["file"]["bytes of garbage"] >= 300
+    kept = np.isin(SHORT.imu.t, log.imu.t)
+    np.testing.assert_allclose(log.imu.accel_b, SHORT.imu.accel_b[kept], rtol=1e-6)
+
+
+@pytest.mark.parametrize(
+    ("content", "message"),
+    [
+        (b"", "empty"),
+        (b"hello world, not a log", "not a log insreplay reads"),
+        (bytes(range(256)) * 40, "not a log"),
+    ],
+)
+def test_unreadable_files_give_one_line(tmp_path, content, message):
+    path = _write(tmp_path / "junk.dat", content)
+    with pytest.raises(LogFormatError, match=message) as info:
+        read_log(path)
+    assert str(path) in str(info.value) and "\n" not in str(info.value)
+
+
+def test_garbage_with_a_log_name_says_so(tmp_path):
+    rng = np.random.default_rng(14)
+    junk = rng.integers(0, 256, 50_000, dtype=np.uint8).tobytes()
+    for name in ("junk.tlog", "junk.mcap"):
+        with pytest.raises(LogFormatError) as info:
+            read_log(_write(tmp_path / name, junk))
+        assert name in str(info.value)
+
+
+def _write(path, data: bytes):
+    path.write_bytes(data)
+    return path
+
+
+_CLEAN_IMU: dict[bytes, int] = {}
+
+
+def _clean_imu_count(tmp_path_factory, data: bytes, suffix: str) -> int:
+    """IMU samples of the unmutated data (cached per input)."""
+    key = data[:64] + len(data).to_bytes(8, "little")
+    if key not in _CLEAN_IMU:
+        path = tmp_path_factory.mktemp("clean") / f"c{suffix}"
+        path.write_bytes(data)
+        _CLEAN_IMU[key] = read_log(path).imu.t.size
+    return _CLEAN_IMU[key]
+
+
+def _fuzz(tmp_path_factory, data: bytes, suffix: str, mutations, cut: int | None) -> None:
+    """A mutated log either reads (no more IMU samples than the clean one) or raises
+    LogFormatError; nothing else escapes."""
+    clean = _clean_imu_count(tmp_path_factory, data, suffix)
+    buf = bytearray(data)
+    for pos, value in mutations:
+        buf[pos % len(buf)] = value
+    if cut is not None:
+        buf = buf[: cut % (len(buf) + 1)]
+    path = tmp_path_factory.mktemp("fuzz") / f"f{suffix}"
+    path.write_bytes(bytes(buf))
+    try:
+        log = read_log(path)
+    except LogFormatError:
+        return
+    if log.imu is not None:
+        # tlog frames and MCAP chunks carry CRCs; a DataFlash message has none, so a mutated
+        # type byte can turn another message of the same length into an IMU sample
+        if suffix != ".bin":
+            assert log.imu.t.size <= clean
+        assert np.all(np.diff(log.imu.t) > 0)
+
+
+MUTATIONS = st.lists(st.tuples(st.integers(0, 10**9), st.integers(0, 255)), max_size=30)
+FUZZ = settings(max_examples=40, suppress_health_check=[HealthCheck.function_scoped_fixture])
+
+
+@FUZZ
+@given(mutations=MUTATIONS, cut=st.one_of(st.none(), st.integers(0, 10**9)))
+def test_fuzzed_tlog_never_crashes(tmp_path_factory, small_logs, mutations, cut):
+    _fuzz(tmp_path_factory, small_logs["tlog"], ".tlog", mutations, cut)
+
+
+@FUZZ
+@given(mutations=MUTATIONS, cut=st.one_of(st.none(), st.integers(0, 10**9)))
+def test_fuzzed_mcap_never_crashes(tmp_path_factory, small_logs, mutations, cut):
+    _fuzz(tmp_path_factory, small_logs["mcap"], ".mcap", mutations, cut)
+
+
+@pytest.fixture(scope="module")
+def real_bin(realdata):
+    return (realdata / "sitl_copter_loiter.BIN").read_bytes()
+
+
+def test_truncated_and_corrupted_dataflash(tmp_path, real_bin):
+    full = read_log(_write(tmp_path / "full.bin", real_bin))
+    cut = read_log(_write(tmp_path / "cut.bin", real_bin[: len(real_bin) // 2]))
+    assert 0 < cut.imu.t.size < full.imu.t.size
+    np.testing.assert_array_equal(cut.imu.accel_b, full.imu.accel_b[: cut.imu.t.size])
+    bad = bytearray(real_bin)
+    rng = np.random.default_rng(15)
+    for pos in rng.integers(10_000, len(bad) - 10_000, 50):
+        bad[pos] ^= 0x5A
+    bad[20_000:20_000] = b"\xa3\x95" + bytes(500)  # a fake header and garbage
+    log = read_log(_write(tmp_path / "bad.bin", bytes(bad)))
+    assert full.imu.t.size - 60 <= log.imu.t.size <= full.imu.t.size
+    assert log.metadata["skipped"]["file"]["bytes of garbage"] >= 500
+
+
+@FUZZ
+@given(mutations=MUTATIONS, cut=st.one_of(st.none(), st.integers(0, 10**9)))
+def test_fuzzed_dataflash_never_crashes(tmp_path_factory, real_bin, mutations, cut):
+    _fuzz(tmp_path_factory, real_bin[:200_000], ".bin", mutations, cut)

@@ -1,0 +1,127 @@
+"""Reading real DataFlash logs, ArduPilot 3.1 to 4.5: the streams and rates their README states,
+SI units in FRD / NED, one boot clock across messages."""
+
+import numpy as np
+import pytest
+
+from replay.formats.common import ReadOptions
+from replay.logs import describe, read_log
+from replay.rotation import euler_from_quat
+from replay.timebase import interp_columns, interp_quaternions
+
+# file -> expected rates (Hz) of the streams ../shared/realdata/README.md describes
+EXPECTED = {
+    "plane40_box_pilot.BIN": {"imu": 50, "baro": 10, "gnss": 5, "reference": 25},
+    "copter313_2014-10-18_20-04-24.bin": {"imu": 50, "gnss": 5, "reference": 10},
+    "copter36_chibios.bin": {"imu": 25, "baro": 10, "gnss": 5, "reference": 10},  # ATT (DCM)
+    "copter344_mechanical_failure.bin": {"imu": 25, "baro": 10, "gnss": 5, "reference": 10},
+    "sitl_copter_loiter.BIN": {"imu": 25, "baro": 10, "gnss": 5, "reference": 10, "truth": 10},
+    "sitl_plane_soaring.bin": {"imu": 50, "baro": 10, "gnss": 5, "truth": 25},
+}
+FIRMWARE = {
+    "plane40_box_pilot.BIN": "ArduPlane V4.0.8",
+    "copter313_2014-10-18_20-04-24.bin": "ArduCopter V3.1.3",
+    "copter36_chibios.bin": "ArduCopter V3.6",
+    "copter344_mechanical_failure.bin": "V3.4.4",
+    "sitl_copter_loiter.BIN": "ArduCopter V4.5.0",
+    "sitl_plane_soaring.bin": "ArduPlane V4.4.3",
+}
+
+
+@pytest.fixture(scope="module")
+def logs(realdata):
+    return {name: read_log(realdata / name) for name in EXPECTED}
+
+
+@pytest.mark.parametrize("name", list(EXPECTED))
+def test_streams_and_rates_as_the_readme_says(logs, name):
+    info = describe(logs[name])
+    for stream, rate in EXPECTED[name].items():
+        assert stream in info["streams"], stream
+        assert info["streams"][stream]["rate_hz"] == pytest.approx(rate, rel=0.03), stream
+    assert FIRMWARE[name] in info["firmware"]
+    assert info["replayable"]
+
+
+@pytest.mark.parametrize("name", list(EXPECTED))
+def test_si_units_frd_and_one_clock(logs, name):
+    log = logs[name]
+    accel = np.linalg.norm(log.imu.accel_b, axis=1)
+    assert 9.0 < np.median(accel) < 10.8  # m/s^2
+    assert np.median(log.imu.accel_b[:, 2]) < -5.0  # FRD
+    assert np.percentile(np.abs(log.imu.gyro_b), 90) < 3.0  # rad/s, not deg/s
+    if log.baro.pressure_pa is not None:
+        assert 8.0e4 < np.median(log.baro.pressure_pa) < 1.06e5
+    fix = log.gnss.fix >= 3
+    # GNSS on the same clock as the IMU (3.1: GPS.T, not GPS.TimeMS, the GPS time of week)
+    assert log.imu.t[0] - 5 < log.gnss.t[fix][0] and log.gnss.t[-1] < log.imu.t[-1] + 5
+    if log.mag is not None:
+        assert 1e-5 < np.median(np.linalg.norm(log.mag.field_b, axis=1)) < 1.5e-4  # tesla
+
+
+@pytest.mark.parametrize("name", [n for n in EXPECTED if n != "copter313_2014-10-18_20-04-24.bin"])
+def test_gnss_agrees_with_the_autopilot_estimate(logs, name):
+    """The GNSS fixes and the EKF position (POS) on one clock, same datum: metres apart."""
+    log = logs[name]
+    ref = log.reference if log.reference is not None else log.truth
+    fix = log.gnss.fix >= 3
+    geo = interp_columns(
+        log.gnss.t[fix], ref.t, np.column_stack([ref.lat, ref.lon, ref.height_m]), 1.0
+    )
+    ok = np.isfinite(geo[:, 0])
+    assert ok.sum() > 100
+    dn = (log.gnss.lat[fix][ok] - geo[ok, 0]) * 6.37e6
+    de = (log.gnss.lon[fix][ok] - geo[ok, 1]) * 6.37e6 * np.cos(geo[ok, 0])
+    assert np.median(np.hypot(dn, de)) < 10.0
+    offset = np.median(log.gnss.height_m[fix][ok] - geo[ok, 2])
+    if name == "copter36_chibios.bin":  # flew on DCM with a home altitude of 0: not MSL
+        assert log.metadata["selected"]["reference"].endswith("(AHRS_EKF_TYPE=0: DCM)")
+        assert (
+            15.0 < offset < 35.0 and "not mean sea level" in log.metadata["reference_height_note"]
+        )
+    else:
+        assert abs(offset) < 10.0 and "reference_height_note" not in log.metadata
+    # GNSS velocity (course and speed) against the EKF's NED velocity
+    if np.isfinite(ref.velocity_n).any():
+        v = interp_columns(log.gnss.t[fix], ref.t, ref.velocity_n, 1.0)[ok]
+        dv = np.linalg.norm(log.gnss.velocity_n[fix][ok] - v, axis=1)
+        assert np.nanmedian(dv) < 1.0
+
+
+def test_no_baro_message_falls_back_to_ctun(logs):
+    log = logs["copter313_2014-10-18_20-04-24.bin"]
+    assert log.metadata["selected"]["baro"].startswith("CTUN.BarAlt")
+    assert log.baro.pressure_pa is None and log.baro.altitude_datum == "arming"
+    assert log.reference.t.size and np.isnan(log.reference.lat).all()  # ATT only: no EKF, no POS
+
+
+def test_instances_and_cores(realdata, logs):
+    loiter = logs["sitl_copter_loiter.BIN"]
+    assert loiter.metadata["selected"]["reference"].startswith("XKF1 C=0")
+    other = read_log(realdata / "sitl_copter_loiter.BIN", ReadOptions(imu=1, ekf_core=1))
+    assert other.metadata["selected"]["imu"] == "IMU I=1"
+    assert other.metadata["selected"]["reference"].startswith("XKF1 C=1")
+    old = read_log(realdata / "copter36_chibios.bin", ReadOptions(imu=1))
+    assert old.metadata["selected"]["imu"] == "IMU2"
+    np.testing.assert_allclose(np.median(np.linalg.norm(old.imu.accel_b, axis=1)), 9.8, atol=0.6)
+
+
+def test_sitl_truth_matches_its_reference(logs):
+    soar = logs["sitl_plane_soaring.bin"]
+    assert "AHRS_EKF_TYPE=10" in soar.metadata["selected"]["reference"]
+    q = interp_quaternions(soar.truth.t, soar.reference.t, soar.reference.quat_nb, 0.5)
+    ok = np.isfinite(q[:, 0])
+    dot = np.abs(np.sum(q[ok] * soar.truth.quat_nb[ok], axis=1))
+    assert np.median(np.degrees(2 * np.arccos(np.clip(dot, 0, 1)))) < 0.5
+    # violent flight, as the README says: beyond 170 deg of roll
+    roll = np.degrees(euler_from_quat(soar.truth.quat_nb)[0])
+    assert np.abs(roll).max() > 170.0
+    loiter = logs["sitl_copter_loiter.BIN"]
+    assert np.isfinite(loiter.truth.velocity_n).mean() > 0.9  # SIM2 velocity merged onto SIM
+
+
+def test_plane40_no_fix_first(logs):
+    log = logs["plane40_box_pilot.BIN"]
+    fix = log.gnss.fix >= 3
+    assert not fix[0] and log.gnss.t[fix][0] - log.gnss.t[0] > 15.0
+    assert np.isnan(log.gnss.lat[~fix]).all()
