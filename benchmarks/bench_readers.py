@@ -20,6 +20,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from replay.formats import ros2_cdr
 from replay.formats.dataflash_bulk import scan_dataflash
 from replay.formats.mavlink_bulk import decode_tlog
 from replay.formats.mcap_bulk import scan_mcap
@@ -72,14 +73,30 @@ def _mcap_ros2_rate(path: Path, limit: int) -> tuple[int, float]:
 
 
 def _dfreader_rate(path: Path) -> tuple[int, float]:
+    import contextlib
+    import io
+
     from pymavlink import DFReader
 
-    t0 = time.perf_counter()
-    reader = DFReader.DFReader_binary(str(path), zero_time_base=False)
-    n = 0
-    while reader.recv_msg() is not None:
-        n += 1
-    return n, time.perf_counter() - t0
+    sink = io.StringIO()
+    with contextlib.redirect_stdout(sink), contextlib.redirect_stderr(sink):  # it prints skips
+        t0 = time.perf_counter()
+        reader = DFReader.DFReader_binary(str(path), zero_time_base=False)
+        n = 0
+        while reader.recv_msg() is not None:
+            n += 1
+        return n, time.perf_counter() - t0
+
+
+def _imu_only(path: Path) -> int:
+    """The IMU stream alone, the way the replay needs it first (MCAP: /imu only)."""
+    if path.suffix == ".mcap":
+        scan = scan_mcap(path.read_bytes(), topics=["/imu"])
+        ch = next(iter(scan.channels.values()))
+        cols = ros2_cdr.decode_buffer(ch.schema_name, ch.buffer, ch.offsets, ch.lengths)
+        return cols["header.stamp_ns"].size
+    scan = decode_tlog(path.read_bytes())
+    return scan.messages["HIGHRES_IMU"].size
 
 
 def bench_synthetic(duration: float, folder: Path) -> None:
@@ -100,6 +117,7 @@ def bench_synthetic(duration: float, folder: Path) -> None:
         )
         scan = (lambda d=data: scan_mcap(d)) if fmt == "mcap" else (lambda d=data: decode_tlog(d))
         _row("container scan alone", n_all, _best(scan))
+        _row("IMU stream alone (scan + decode)", n_imu, _best(lambda p=path: _imu_only(p)), n_imu)
         n, seconds = (_mcap_ros2_rate if fmt == "mcap" else _pymavlink_rate)(
             path, BASELINE_MESSAGES
         )
@@ -120,10 +138,11 @@ def bench_dataflash(folder: Path) -> None:
         _row(f"{path.name}: scan_dataflash", n, _best(lambda d=data: scan_dataflash(d)))
         _row(f"{path.name}: pymavlink DFReader loop", *_dfreader_rate(path))
     big = folder / "big.bin"
-    body = logs[-1].read_bytes()
+    base = next(p for p in logs if p.name.startswith("sitl_copter_loiter"))  # ends cleanly
+    body = base.read_bytes()
     big.write_bytes(body * 14)
     n = scan_dataflash(big.read_bytes()).n_messages
-    print(f"dataflash: {logs[-1].name} x 14, {big.stat().st_size / 1e6:.0f} MB")
+    print(f"dataflash: {base.name} x 14, {big.stat().st_size / 1e6:.0f} MB")
     _row("read_log", n, _best(lambda: read_log(big), 2))
     _row("pymavlink DFReader loop", *_dfreader_rate(big))
 

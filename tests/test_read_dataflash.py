@@ -120,6 +120,14 @@ def test_sitl_truth_matches_its_reference(logs):
     assert np.isfinite(loiter.truth.velocity_n).mean() > 0.9  # SIM2 velocity merged onto SIM
 
 
+def test_receiver_latency_from_parameters(logs):
+    log = logs["copter344_mechanical_failure.bin"]
+    assert log.gnss.latency_s == pytest.approx(0.22)  # EK2_GPS_DELAY = 220 ms
+    assert log.metadata["gnss_latency_source"] == "parameter EK2_GPS_DELAY"
+    # GPS_DELAY_MS = 0 means "the driver's default", which the log does not state
+    assert logs["sitl_copter_loiter.BIN"].gnss.latency_s is None
+
+
 def test_plane40_no_fix_first(logs):
     log = logs["plane40_box_pilot.BIN"]
     fix = log.gnss.fix >= 3

@@ -23,6 +23,7 @@ def _bag(path, imu_topics=("/mavros/imu/data",), with_fix=True):
                 "sensor_msgs/msg/Imu",
                 "sensor_msgs/msg/NavSatFix",
                 "geometry_msgs/msg/TwistStamped",
+                "sensor_msgs/msg/MagneticField",
             )
         }
         for k in range(200):
@@ -47,6 +48,17 @@ def _bag(path, imu_topics=("/mavros/imu/data",), with_fix=True):
                     log_time=stamp,
                     publish_time=stamp,
                 )
+            w.write_message(
+                "/imu/mag",
+                schemas["sensor_msgs/msg/MagneticField"],
+                {
+                    "header": header,
+                    "magnetic_field": {"x": 2e-5, "y": 1e-6, "z": -4.5e-5},
+                    "magnetic_field_covariance": [0.0] * 9,
+                },
+                log_time=stamp,
+                publish_time=stamp,
+            )
             if with_fix and k % 10 == 0:
                 w.write_message(
                     "/fix",
@@ -86,7 +98,9 @@ def test_foreign_bag_by_message_type(tmp_path):
         "imu": "/mavros/imu/data",
         "gnss": "/fix",
         "gnss_vel": "/fix_velocity",
+        "mag": "/imu/mag",
     }
+    np.testing.assert_allclose(log.mag.field_b[0], [2e-5, -1e-6, 4.5e-5])  # tesla, FRD
     assert "Unix time, counted from 1700000000 s" in log.metadata["clock"]
     np.testing.assert_allclose(log.imu.t[:2], [0.123, 0.133], atol=1e-9)
     # FLU -> FRD: z up becomes z down

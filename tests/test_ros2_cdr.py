@@ -167,6 +167,11 @@ def test_msgdefs_layout() -> None:
             "geometry_msgs/Quaternion",
         ],
         JOINT_STATE: ["std_msgs/Header", "builtin_interfaces/Time"],
+        "sensor_msgs/msg/MagneticField": [
+            "std_msgs/Header",
+            "builtin_interfaces/Time",
+            "geometry_msgs/Vector3",
+        ],
     }
     assert set(MSGDEFS) == set(MSG_TYPES) == set(deps)
     for msg_type, text in MSGDEFS.items():

@@ -102,6 +102,8 @@ def clean_columns(
         if reason != "non-finite time":  # counted above, split into time and value
             skipped.add(stream, reason, n)
     keep = cleaning.keep
+    if keep.all():  # the usual case: no copies
+        return t, {name: np.asarray(col) for name, col in columns.items()}
     return t[keep], {name: np.asarray(col)[keep] for name, col in columns.items()}
 
 
@@ -112,6 +114,26 @@ def describe_skipped(skipped: Mapping[str, Mapping[str, int]]) -> str:
         text = ", ".join(f"{n} {reason}" for reason, n in reasons.items())
         parts.append(f"{stream}: {text}")
     return "; ".join(parts)
+
+
+#: parameters that state the GNSS receiver latency (ms), in order of precedence
+LATENCY_PARAMS = ("GPS_DELAY_MS", "EK3_GPS_DELAY", "EK2_GPS_DELAY")
+
+
+def gnss_latency_from_params(
+    params: Mapping[str, float], instance: int = 0
+) -> tuple[float | None, str]:
+    """Receiver latency (s) stated by ArduPilot parameters, and the parameter it came from.
+
+    ``GPS_DELAY_MS`` (``GPS_DELAY_MS2`` for the second receiver) when set above 0 (0 means
+    "the driver's default", which the log does not state), else the EKF's ``EK3_GPS_DELAY`` /
+    ``EK2_GPS_DELAY``. ``(None, "")`` when none is stated.
+    """
+    names = (f"GPS_DELAY_MS{instance + 1}" if instance else "GPS_DELAY_MS", *LATENCY_PARAMS[1:])
+    for name in names:
+        if params.get(name, 0.0) > 0.0:
+            return params[name] / 1e3, name
+    return None, ""
 
 
 def metadata_base(path: Any, fmt: str) -> dict[str, Any]:

@@ -50,6 +50,7 @@ from replay.formats.common import (
     ReadOptions,
     Skipped,
     clean_columns,
+    gnss_latency_from_params,
     metadata_base,
     nav_from_sources,
 )
@@ -257,16 +258,7 @@ def _gnss(msgs, options: ReadOptions, skipped: Skipped, meta: dict, params: dict
         skipped,
         required=(),
     )
-    latency, source = None, ""
-    for key in (
-        f"GPS_DELAY_MS{options.gnss + 1 if options.gnss else ''}",
-        "GPS_DELAY_MS",
-        "EK3_GPS_DELAY",
-        "EK2_GPS_DELAY",
-    ):
-        if params.get(key, 0.0) > 0.0:
-            latency, source = params[key] / 1e3, key
-            break
+    latency, source = gnss_latency_from_params(params, options.gnss)
     if source:
         meta["gnss_latency_source"] = f"parameter {source}"
     meta["selected"]["gnss"] = label + (" + GPA" if gpa is not None else "")

@@ -45,6 +45,7 @@ from replay.flightlog import (
     FlightLog,
     GnssStream,
     ImuStream,
+    MagStream,
     NavStream,
     SensorErrorStream,
 )
@@ -349,6 +350,7 @@ _STREAM_TYPES = {
     "baro": (PRESSURE_TYPE, "/baro"),
     "gnss": (FIX_TYPE, "/gnss/fix"),
     "gnss_vel": (TWIST_TYPE, "/gnss/vel"),
+    "mag": (ros2_cdr.MAGNETIC_FIELD, "/mag"),
 }
 _TRUTH_TOPICS = {
     "/truth/fix": FIX_TYPE,
@@ -506,6 +508,7 @@ def read_mcap(path: str | os.PathLike[str], options: ReadOptions | None = None) 
         imu=_imu(decoded, origin, skipped, kind),
         baro=_baro(decoded, origin, skipped),
         gnss=_gnss(decoded, origin, skipped, meta),
+        mag=_mag(decoded, origin, skipped),
         truth=_truth(decoded, origin, skipped, path),
         sensor_errors=_errors(decoded, origin, skipped, path),
         metadata=meta,
@@ -528,6 +531,15 @@ def _imu(decoded, origin: int, skipped: Skipped, kind: str) -> ImuStream | None:
         skipped,
     )
     return ImuStream(t=t, sample_kind=kind, **cols)  # type: ignore[arg-type]
+
+
+def _mag(decoded, origin: int, skipped: Skipped) -> MagStream | None:
+    c = decoded.get("mag")
+    if c is None:
+        return None
+    field_b = _vec(c, "magnetic_field") * _FLU  # tesla, FLU -> FRD
+    t, cols = clean_columns("mag", _stamp_s(c, origin), {"field_b": field_b}, skipped)
+    return MagStream(t=t, **cols)
 
 
 def _baro(decoded, origin: int, skipped: Skipped) -> BaroStream | None:

@@ -39,6 +39,7 @@ NAV_SAT_FIX = "sensor_msgs/msg/NavSatFix"
 TWIST_STAMPED = "geometry_msgs/msg/TwistStamped"
 QUATERNION_STAMPED = "geometry_msgs/msg/QuaternionStamped"
 JOINT_STATE = "sensor_msgs/msg/JointState"
+MAGNETIC_FIELD = "sensor_msgs/msg/MagneticField"
 
 MSG_TYPES: tuple[str, ...] = (
     IMU,
@@ -47,6 +48,7 @@ MSG_TYPES: tuple[str, ...] = (
     TWIST_STAMPED,
     QUATERNION_STAMPED,
     JOINT_STATE,
+    MAGNETIC_FIELD,
 )
 """The message types this module encodes and decodes (MCAP schema names)."""
 
@@ -100,6 +102,11 @@ _DEFINITIONS: Mapping[str, str] = MappingProxyType(
         "geometry_msgs/TwistStamped": "std_msgs/Header header\ngeometry_msgs/Twist twist\n",
         "geometry_msgs/QuaternionStamped": (
             "std_msgs/Header header\ngeometry_msgs/Quaternion quaternion\n"
+        ),
+        "sensor_msgs/MagneticField": (
+            "std_msgs/Header header\n"
+            "geometry_msgs/Vector3 magnetic_field\n"
+            "float64[9] magnetic_field_covariance\n"
         ),
         "sensor_msgs/JointState": (
             "std_msgs/Header header\n"
@@ -188,6 +195,7 @@ _BODIES: Mapping[str, tuple[_Field, ...]] = MappingProxyType(
         ),
         TWIST_STAMPED: (*_xyz("twist.linear"), *_xyz("twist.angular")),
         QUATERNION_STAMPED: _xyz("quaternion", "xyzw"),
+        MAGNETIC_FIELD: (*_xyz("magnetic_field"), ("f8", "magnetic_field_covariance", 9)),
         JOINT_STATE: (
             ("string[]", "name", 0),
             ("f8[]", "position", 0),

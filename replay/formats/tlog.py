@@ -58,6 +58,7 @@ from replay.formats.common import (
     ReadOptions,
     Skipped,
     clean_columns,
+    gnss_latency_from_params,
     metadata_base,
     nav_from_sources,
 )
@@ -387,8 +388,9 @@ def _vehicle_sysid(msgs: Mapping[str, np.ndarray]) -> int:
         ids = m["sysid"]
         if name == "HEARTBEAT":
             ids = ids[m["type"] != _GCS_TYPE]
-        for sysid, n in zip(*np.unique(ids, return_counts=True), strict=True):
-            counts[int(sysid)] = counts.get(int(sysid), 0) + int(n)
+        for sysid, n in enumerate(np.bincount(ids.astype(np.int64), minlength=256)):
+            if n:
+                counts[sysid] = counts.get(sysid, 0) + int(n)
     if not counts:
         raise ValueError("no vehicle messages")
     return max(counts, key=lambda k: counts[k])
@@ -602,16 +604,32 @@ def _gnss(msgs, options: ReadOptions, clock: _Clock, skipped: Skipped, meta: dic
     )
     meta["selected"]["gnss"] = name
     latency = meta.get("gnss_latency_s")
+    if latency is None:
+        latency, source = gnss_latency_from_params(_params(msgs), options.gnss)
+        if source:
+            meta["gnss_latency_source"] = f"parameter {source}"
     return GnssStream(
         t=t, height_datum="msl", latency_s=None if latency is None else float(latency), **cols
     )
 
 
+def _params(msgs: Mapping[str, np.ndarray]) -> dict[str, float]:
+    """PARAM_VALUE messages as ``{name: value}`` (the last value of each name)."""
+    m = msgs.get("PARAM_VALUE")
+    if m is None or not m.size:
+        return {}
+    return {
+        raw.split(b"\0", 1)[0].decode("ascii", "replace"): float(v)
+        for raw, v in zip(m["param_id"], m["param_value"], strict=True)
+    }
+
+
 def _reference(msgs, clock: _Clock, skipped: Skipped, meta: dict) -> NavStream | None:
     att = msgs.get("ATTITUDE")
     name, timed = "ATTITUDE", "time_boot_ms"
-    if att is None or not att.size:
-        att, name, timed = msgs.get("AHRS2"), "AHRS2", None
+    for fallback in ("AHRS2", "AHRS3"):  # no time field: placed on the vehicle clock
+        if att is None or not att.size:
+            att, name, timed = msgs.get(fallback), fallback, None
     if att is None or not att.size:
         return None
     t = _time_s(att, clock, timed)
@@ -631,7 +649,7 @@ def _reference(msgs, clock: _Clock, skipped: Skipped, meta: dict) -> NavStream |
         pos = (tp, c["geo"][:, 0], c["geo"][:, 1], c["geo"][:, 2])
         vel = (tp, c["v"])
         name += " + GLOBAL_POSITION_INT"
-    elif name == "AHRS2":
+    elif name in ("AHRS2", "AHRS3"):
         pos = (t, np.radians(att["lat"] / 1e7), np.radians(att["lng"] / 1e7), att["altitude"])
     meta["selected"]["reference"] = name
     return nav_from_sources(t, cols["q"], pos, vel, "msl")
@@ -700,7 +718,7 @@ def read_tlog(path: str | os.PathLike[str], options: ReadOptions | None = None) 
 
     Streams: ``imu`` (HIGHRES_IMU, RAW_IMU, SCALED_IMU/2/3 by instance), ``baro``
     (SCALED_PRESSURE/2/3), ``gnss`` (GPS_INPUT, GPS_RAW_INT, HIL_GPS; heights MSL),
-    ``mag``, ``reference`` (ATTITUDE + GLOBAL_POSITION_INT, or AHRS2), ``truth`` (SIM_STATE,
+    ``mag``, ``reference`` (ATTITUDE + GLOBAL_POSITION_INT, or AHRS2 / AHRS3), ``truth`` (SIM_STATE,
     SIMSTATE) and insreplay's DEBUG_VECT sensor errors. Messages of other systems (a GCS) and of
     other boots are left out and counted.
 
@@ -775,11 +793,23 @@ def _statustext_metadata(msgs: Mapping[str, np.ndarray]) -> dict[str, str]:
 
 def _sensor_errors(m: np.ndarray, skipped: Skipped) -> SensorErrorStream | None:
     """insreplay's DEBUG_VECT sensor-error series, aligned on the stamps all five share."""
-    names = np.array([raw.split(b"\0", 1)[0].decode("ascii", "replace") for raw in m["name"]])
-    parts = {name: m[names == name] for name in (*SENSOR_ERROR_VECTORS, "BARO_DH")}
+    names = m["name"]  # fixed-width bytes: compares without the trailing NULs
+    parts = {name: m[names == name.encode()] for name in (*SENSOR_ERROR_VECTORS, "BARO_DH")}
     if any(p.size == 0 for p in parts.values()):
         return None
     common = parts["ACC_BIAS"]["time_usec"]
+    if all(np.array_equal(p["time_usec"], common) for p in parts.values()) and np.all(
+        np.diff(common.astype(np.int64)) > 0
+    ):  # the usual case: five complete series
+        vec = {
+            attr: np.column_stack([parts[name][ax] for ax in "xyz"]).astype(float)
+            for name, attr in SENSOR_ERROR_VECTORS.items()
+        }
+        return SensorErrorStream(
+            t=common.astype(np.int64) / 1e6,
+            baro_dynamic_error_m=parts["BARO_DH"]["x"].astype(float),
+            **vec,
+        )
     for p in parts.values():
         common = np.intersect1d(common, p["time_usec"])
     for name, p in parts.items():
