@@ -239,3 +239,17 @@ def test_truncated_and_corrupted_dataflash(tmp_path, real_bin):
 @given(mutations=MUTATIONS, cut=st.one_of(st.none(), st.integers(0, 10**9)))
 def test_fuzzed_dataflash_never_crashes(tmp_path_factory, real_bin, mutations, cut):
     _fuzz(tmp_path_factory, real_bin[:200_000], ".bin", mutations, cut)
+
+
+def test_non_positive_pressure_is_dropped_and_counted(tmp_path):
+    n = 200
+    rec = EPOCH_BASE_US + np.arange(n) * 10_000
+    press = np.full(n, 1000.0)
+    press[[5, 6]] = [0.0, -3.0]
+    press[7] = np.nan
+    baro = MavBatch("SCALED_PRESSURE", rec, {"time_boot_ms": np.arange(n) * 10, "press_abs": press})
+    path = tmp_path / "baro.tlog"
+    path.write_bytes(encode_tlog([baro]))
+    log = read_log(path)
+    assert log.baro.t.size == n - 3 and np.all(log.baro.pressure_pa == 100_000.0)
+    assert log.metadata["skipped"]["baro"] == {"non-finite value": 1, "non-positive pressure_pa": 2}

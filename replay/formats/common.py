@@ -67,6 +67,7 @@ def clean_columns(
     columns: Mapping[str, np.ndarray],
     skipped: Skipped,
     required: tuple[str, ...] | None = None,
+    positive: tuple[str, ...] = (),
 ) -> tuple[NDArray[np.float64], dict[str, np.ndarray]]:
     """Drop samples with bad time stamps or non-finite values; count them in ``skipped``.
 
@@ -81,6 +82,9 @@ def clean_columns(
     required : tuple of str, optional
         Columns that must be finite (default: all float columns). NaN in other columns is data
         (e.g. no velocity without a fix).
+    positive : tuple of str
+        Columns that must also be > 0 (pressures); other samples are counted as
+        ``non-positive <column>``.
 
     Returns
     -------
@@ -97,6 +101,11 @@ def clean_columns(
     t_ok = np.isfinite(t)
     skipped.add(stream, "non-finite time", int((~t_ok).sum()))
     skipped.add(stream, "non-finite value", int((t_ok & ~finite).sum()))
+    for name in positive:
+        with np.errstate(invalid="ignore"):
+            bad = t_ok & finite & ~(np.asarray(columns[name]) > 0.0)
+        skipped.add(stream, f"non-positive {name}", int(bad.sum()))
+        finite &= ~bad
     cleaning = clean_times(np.where(finite, t, np.nan))
     for reason, n in cleaning.counts().items():
         if reason != "non-finite time":  # counted above, split into time and value

@@ -186,16 +186,10 @@ def _baro(msgs, options: ReadOptions, skipped: Skipped, meta: dict):
             _time_s(m, "BARO"),
             {"pressure_pa": m["Press"].astype(float), "altitude_m": m["Alt"].astype(float)},
             skipped,
+            positive=("pressure_pa",),
         )
-        ok = cols["pressure_pa"] > 0.0
-        skipped.add("baro", "non-positive pressure", int((~ok).sum()))
         meta["selected"]["baro"] = label
-        return BaroStream(
-            t=t[ok],
-            pressure_pa=cols["pressure_pa"][ok],
-            altitude_m=cols["altitude_m"][ok],
-            altitude_datum="arming",
-        )
+        return BaroStream(t=t, altitude_datum="arming", **cols)
     ctun = msgs.get("CTUN")
     if options.baro == 0 and ctun is not None and ctun.size and "BarAlt" in ctun.dtype.names:
         t, cols = clean_columns(

@@ -546,12 +546,11 @@ def _baro(decoded, origin: int, skipped: Skipped) -> BaroStream | None:
     c = decoded.get("baro")
     if c is None:
         return None
+    pressure = c["fluid_pressure"].astype(float)
     t, cols = clean_columns(
-        "baro", _stamp_s(c, origin), {"pressure_pa": c["fluid_pressure"].astype(float)}, skipped
+        "baro", _stamp_s(c, origin), {"pressure_pa": pressure}, skipped, positive=("pressure_pa",)
     )
-    ok = cols["pressure_pa"] > 0.0
-    skipped.add("baro", "non-positive pressure", int((~ok).sum()))
-    return BaroStream(t=t[ok], pressure_pa=cols["pressure_pa"][ok], altitude_datum="isa_msl")
+    return BaroStream(t=t, altitude_datum="isa_msl", **cols)
 
 
 def _gnss(decoded, origin: int, skipped: Skipped, meta: dict) -> GnssStream | None:

@@ -536,11 +536,12 @@ def _baro(msgs, options: ReadOptions, clock: _Clock, skipped: Skipped, meta: dic
         if instance != options.baro or m is None or not m.size:
             continue
         t = _time_s(m, clock, "time_boot_ms")
-        t, cols = clean_columns("baro", t, {"p": m["press_abs"].astype(float) * 100.0}, skipped)
-        ok = cols["p"] > 0.0
-        skipped.add("baro", "non-positive pressure", int((~ok).sum()))
+        pressure = m["press_abs"].astype(float) * 100.0
+        t, cols = clean_columns(
+            "baro", t, {"pressure_pa": pressure}, skipped, positive=("pressure_pa",)
+        )
         meta["selected"]["baro"] = name
-        return BaroStream(t=t[ok], pressure_pa=cols["p"][ok], altitude_datum="isa_msl")
+        return BaroStream(t=t, altitude_datum="isa_msl", **cols)
     return None
 
 
