@@ -323,12 +323,34 @@ def _build(name: str, p: Mapping[str, Mapping[str, float | str]], where: str) ->
     return SensorSpec(name=name, imu=imu, baro=baro, gnss=gnss)
 
 
-def _preset_doc(name: str) -> dict[str, Any]:
-    text = resources.files("replay").joinpath("specs", f"{name}.toml").read_text()
-    doc = tomllib.loads(text)
-    if doc.get("base", name) != "vn100" and name != "vn100":
-        raise SpecError(f"preset {name}: a base preset must build on vn100 only")
-    return doc
+def _overlay(
+    base: Mapping[str, Mapping[str, float | str]], own: Mapping[str, Mapping[str, float | str]]
+) -> dict[str, dict[str, float | str]]:
+    """``own`` quantities over ``base``; a noise given either way replaces both forms."""
+    merged: dict[str, dict[str, float | str]] = {}
+    for section in _SECTIONS:
+        merged[section] = dict(base.get(section, {}))
+        if {"noise_density", "noise_sigma"} & set(own[section]):
+            merged[section].pop("noise_density", None)
+            merged[section].pop("noise_sigma", None)
+        merged[section].update(own[section])
+    return merged
+
+
+def _resolved(
+    doc: Mapping[str, Any], where: str, depth: int = 0
+) -> dict[str, dict[str, float | str]]:
+    """A document's quantities over those of its base preset, following the chain of bases."""
+    own = _flatten(doc, where)
+    if doc.get("name") == "vn100" and "base" not in doc:
+        return _overlay({}, own)
+    base_name = str(doc.get("base", "vn100"))
+    if base_name not in PRESETS:
+        raise SpecError(f"{where}: unknown base {base_name!r} (presets: {', '.join(PRESETS)})")
+    if depth > len(PRESETS):
+        raise SpecError(f"{where}: the chain of bases loops")
+    text = resources.files("replay").joinpath("specs", f"{base_name}.toml").read_text()
+    return _overlay(_resolved(tomllib.loads(text), f"preset {base_name}", depth + 1), own)
 
 
 def spec_from_toml(text: str, where: str = "<string>") -> SensorSpec:
@@ -337,19 +359,7 @@ def spec_from_toml(text: str, where: str = "<string>") -> SensorSpec:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise SpecError(f"{where}: not valid TOML: {exc}") from None
-    base_name = str(doc.get("base", "vn100"))
-    if base_name not in PRESETS:
-        raise SpecError(f"{where}: unknown base {base_name!r} (presets: {', '.join(PRESETS)})")
-    base = _flatten(_preset_doc(base_name), f"preset {base_name}")
-    own = _flatten(doc, where)
-    merged: dict[str, dict[str, float | str]] = {}
-    for section in _SECTIONS:
-        merged[section] = dict(base[section])
-        if {"noise_density", "noise_sigma"} & set(own[section]):
-            merged[section].pop("noise_density", None)
-            merged[section].pop("noise_sigma", None)
-        merged[section].update(own[section])
-    return _build(str(doc.get("name", Path(where).stem)), merged, where)
+    return _build(str(doc.get("name", Path(where).stem)), _resolved(doc, where), where)
 
 
 PRESETS = ("vn100", "ideal")

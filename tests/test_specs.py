@@ -100,3 +100,10 @@ def test_bad_spec_files_say_what_is_wrong(text, message):
 def test_missing_spec_file(tmp_path):
     with pytest.raises(SpecError, match="cannot read"):
         load_spec(tmp_path / "absent.toml")
+
+
+def test_a_file_can_build_on_the_ideal_preset():
+    s = spec_from_toml('base = "ideal"\n[imu.gyro]\nbias_sigma_degph = 10\n', "x.toml")
+    assert s.imu.rate_hz == 400 and s.gnss.rate_hz == 10  # ideal's own base, vn100, gives rates
+    assert s.imu.gyro.bias_sigma == pytest.approx(math.radians(10) / 3600)
+    assert s.imu.accel.noise_density == 0.0 and s.gnss.position_gm.sigma == 0.0

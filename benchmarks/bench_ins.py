@@ -1,0 +1,63 @@
+"""Strapdown and separate-scheme speed on one core, in IMU steps per second.
+
+Run on purpose (not a test):  python benchmarks/bench_ins.py [--duration 3600]
+A synthetic flight (default 1 h at 400 Hz, VN-100) is simulated once; then the best of three:
+the mechanization alone (numba recursion over the whole flight), and the separate scheme with
+baro height at 10 Hz and 0.2 Hz restarts, with and without the receiver Kalman filter.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+from replay.initial import initial_state
+from replay.separate import SeparateOptions, run_separate
+from replay.specs import load_spec
+from replay.strapdown import mechanize
+from synth.scenario import load_scenario
+from synth.simulate import EXPERIMENTS, SimulationConfig, simulate
+
+
+def _best(fn, repeat: int = 3) -> float:
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--duration", type=float, default=3600.0)
+    args = parser.parse_args()
+    spec = load_spec("vn100")
+    flight = simulate(
+        load_scenario("paper"),
+        spec,
+        SimulationConfig(seed=1, duration_s=args.duration, outages=EXPERIMENTS[2]),
+    )
+    start, _ = initial_state(flight, "truth", t0=0.0)
+    n = flight.imu.t.size
+    mechanize(flight.imu, start)  # compile / load the numba cache
+    seconds = _best(lambda: mechanize(flight.imu, start))
+    print(f"{args.duration:g} s flight, {n} IMU samples")
+    print(
+        f"  {'mechanization':34s} {seconds:7.3f} s {n / seconds / 1e6:6.2f} M steps/s "
+        f"{seconds / n * 1e9:6.0f} ns/step"
+    )
+    for options in (
+        SeparateOptions(height_source="baro", restart_hz=10.0),
+        SeparateOptions(height_source="baro", restart_hz=0.2),
+        SeparateOptions(height_source="gnss", restart_hz=10.0, receiver_kf=True),
+    ):
+        seconds = _best(lambda o=options: run_separate(flight, start, spec, o, undulation_m=17.0))
+        print(
+            f"  {options.label():34s} {seconds:7.3f} s {n / seconds / 1e6:6.2f} M steps/s "
+            f"{seconds / n * 1e9:6.0f} ns/step"
+        )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,173 @@
+"""Initial navigation state: from truth, from the autopilot's estimate, or aligned from the data.
+
+``align`` levels from the accelerometers over a still period at the start (roll and pitch from
+the mean specific force) and takes the heading from the reference, else the magnetometer
+(no declination applied: stated), else the GNSS course once moving faster than 3 m/s (wings
+level, no crab assumed). Without a still period the tilt comes from the accelerometers assuming
+unaccelerated flight, and the report says so. Position and velocity come from the first GNSS fix.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from replay.flightlog import FIX_3D, FlightLog, NavStream
+from replay.rotation import euler_from_quat, quat_from_euler
+from replay.strapdown import NavState
+from replay.timebase import interp_columns, interp_quaternions
+
+STILL_ACCEL_MPS2 = 0.25  # per sample | |f| - g | below this (10 sigma of VN-100 noise) ...
+STILL_GYRO_RADPS = 0.02  # ... and |w| below this, for STILL_MIN_S: a still period
+STILL_MIN_S = 2.0
+STILL_SPEED_MPS = 0.5  # and the GNSS speed below this
+COURSE_MIN_SPEED_MPS = 3.0
+
+
+@dataclass(frozen=True)
+class InitReport:
+    """How the initial state was found and how well it is known (1-sigma)."""
+
+    method: str
+    note: str
+    sigma_position_m: float
+    sigma_velocity_mps: float
+    sigma_tilt_rad: float
+    sigma_heading_rad: float
+
+
+def ellipsoidal(nav: NavStream, undulation_m: float) -> np.ndarray:
+    """Heights of a NavStream above the ellipsoid (m), converting from MSL when needed."""
+    return nav.height_m + (undulation_m if nav.height_datum == "msl" else 0.0)
+
+
+def _from_nav(nav: NavStream, t0: float, undulation_m: float) -> NavState:
+    t = np.array([t0])
+    geo = interp_columns(
+        t, nav.t, np.column_stack([nav.lat, nav.lon, ellipsoidal(nav, undulation_m)])
+    )[0]
+    v = interp_columns(t, nav.t, nav.velocity_n)[0]
+    q = interp_quaternions(t, nav.t, nav.quat_nb)[0]
+    if not np.all(np.isfinite(np.concatenate([geo, v, q]))):
+        raise ValueError(f"the estimate has no complete state at t = {t0:.3f} s")
+    return NavState(t0, geo[0], geo[1], geo[2], v, q)
+
+
+def still_period(log: FlightLog) -> tuple[float, float] | None:
+    """The first still stretch of at least STILL_MIN_S from the start, as (t_start, t_end)."""
+    imu = log.imu
+    if imu is None or imu.t.size < 2:
+        return None
+    g = 9.80665
+    still = (np.abs(np.linalg.norm(imu.accel_b, axis=1) - g) < STILL_ACCEL_MPS2) & (
+        np.linalg.norm(imu.gyro_b, axis=1) < STILL_GYRO_RADPS
+    )
+    if not still[0]:
+        return None
+    end = int(np.argmin(still)) if not still.all() else imu.t.size
+    span = (float(imu.t[0]), float(imu.t[end - 1]))
+    if span[1] - span[0] < STILL_MIN_S:
+        return None
+    # unaccelerated straight flight reads like rest to an IMU: the GNSS must say "not moving"
+    gnss = log.gnss
+    if gnss is not None:
+        sel = (gnss.t >= span[0]) & (gnss.t <= span[1]) & (gnss.fix >= FIX_3D)
+        speed = np.linalg.norm(gnss.velocity_n[sel], axis=1)
+        if not sel.any() or not np.all(speed < STILL_SPEED_MPS):
+            return None
+    return span
+
+
+def initial_state(
+    log: FlightLog, method: str = "truth", t0: float | None = None, undulation_m: float = 0.0
+) -> tuple[NavState, InitReport]:
+    """The state to start the INS from, at ``t0`` (default: the first GNSS fix).
+
+    Parameters
+    ----------
+    method : {"truth", "reference", "align"}
+    undulation_m : float
+        Geoid undulation to turn MSL heights into ellipsoidal ones.
+    """
+    if log.gnss is None or not np.any(log.gnss.fix >= FIX_3D):
+        raise ValueError("no GNSS fix to start from")
+    fix = log.gnss.fix >= FIX_3D
+    t_fix = float(log.gnss.t[fix][0])
+    t0 = t_fix if t0 is None else t0
+    if method in ("truth", "reference"):
+        nav = log.truth if method == "truth" else log.reference
+        if nav is None:
+            raise ValueError(f"the log has no {method} to start from")
+        state = _from_nav(nav, t0, undulation_m)
+        exact = method == "truth"
+        report = InitReport(
+            method,
+            f"state of the log's {method} at {t0:.3f} s",
+            0.0 if exact else 2.0,
+            0.0 if exact else 0.2,
+            0.0 if exact else math.radians(1.0),
+            0.0 if exact else math.radians(3.0),
+        )
+        return state, report
+    if method != "align":
+        raise ValueError(f"unknown initialisation {method!r}: truth, reference or align")
+    return _align(log, t0, undulation_m)
+
+
+def _align(log: FlightLog, t0: float, undulation_m: float) -> tuple[NavState, InitReport]:
+    imu, gnss = log.imu, log.gnss
+    span = still_period(log)
+    if span is not None:
+        sel = (imu.t >= span[0]) & (imu.t <= span[1])
+        tilt_note = f"levelled over the still period {span[0]:.1f}-{span[1]:.1f} s"
+        sigma_tilt = math.radians(0.1)
+    else:
+        sel = (imu.t >= t0 - 1.0) & (imu.t <= t0 + 1.0)
+        tilt_note = "no still period: tilt from the accelerometers assuming unaccelerated flight"
+        sigma_tilt = math.radians(3.0)
+    f = imu.accel_b[sel].mean(axis=0)
+    roll = math.atan2(-f[1], -f[2])
+    pitch = math.atan2(f[0], math.hypot(f[1], f[2]))
+    fix = gnss.fix >= FIX_3D
+    k = int(np.searchsorted(gnss.t[fix], t0))
+    k = min(k, int(fix.sum()) - 1)
+    lat, lon, h = gnss.lat[fix][k], gnss.lon[fix][k], gnss.height_m[fix][k]
+    h = h + (undulation_m if gnss.height_datum == "msl" else 0.0)
+    v = gnss.velocity_n[fix][k]
+    v = np.where(np.isfinite(v), v, 0.0)
+    speed = float(np.hypot(v[0], v[1]))
+    if log.reference is not None and np.isfinite(log.reference.quat_nb).all():
+        yaw = float(
+            euler_from_quat(
+                interp_quaternions(np.array([t0]), log.reference.t, log.reference.quat_nb)[0]
+            )[2]
+        )
+        heading_note, sigma_heading = "heading from the reference", math.radians(3.0)
+    elif speed > COURSE_MIN_SPEED_MPS:
+        yaw = math.atan2(v[1], v[0])
+        heading_note, sigma_heading = "heading from the GNSS course", math.radians(5.0)
+    elif log.mag is not None:
+        m = log.mag.field_b[np.searchsorted(log.mag.t, t0).clip(0, log.mag.t.size - 1)]
+        cr, sr, cp, sp = math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch)
+        mx = m[0] * cp + m[1] * sr * sp + m[2] * cr * sp
+        my = m[1] * cr - m[2] * sr
+        yaw = math.atan2(-my, mx)
+        heading_note, sigma_heading = (
+            "heading from the magnetometer (no declination)",
+            math.radians(10.0),
+        )
+    else:
+        raise ValueError("align: no reference, no GNSS course above 3 m/s and no magnetometer")
+    state = NavState(t0, lat, lon, h, v, quat_from_euler(roll, pitch, yaw))
+    acc = gnss.h_acc_m[fix][k]
+    report = InitReport(
+        "align",
+        f"{tilt_note}; {heading_note}; position and velocity from the GNSS fix",
+        float(acc) if np.isfinite(acc) else 5.0,
+        0.3,
+        sigma_tilt,
+        sigma_heading,
+    )
+    return state, report

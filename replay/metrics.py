@@ -1,0 +1,98 @@
+"""Accuracy against a reference: error time series and the statistics SPEC.md's Table 1 names.
+
+For one run: per-sample errors of horizontal position (m), height (m), velocity (m/s, norm of the
+NED difference) and attitude (deg, angle of the rotation between the two attitudes), on the
+solution's times, with the reference interpolated onto them. Over runs:
+
+- ``ensemble_rms``: sqrt of the mean squared error over all runs and times;
+- ``median_rms``: the median of the per-run RMS, with its 5-95 % range.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from replay import earth
+from replay.flightlog import NavStream
+from replay.timebase import interp_columns, interp_quaternions
+
+FloatArray = NDArray[np.float64]
+QUANTITIES = ("horizontal_m", "height_m", "velocity_mps", "attitude_deg")
+
+
+@dataclass(frozen=True)
+class Errors:
+    """Per-sample errors of a solution against a reference (NaN where the reference is absent)."""
+
+    t: FloatArray
+    horizontal_m: FloatArray
+    height_m: FloatArray  # signed, solution minus reference (up positive)
+    velocity_mps: FloatArray
+    attitude_deg: FloatArray
+
+    def rms(self, mask: NDArray[np.bool_] | None = None) -> dict[str, float]:
+        """RMS of each quantity over the samples (where finite, and in ``mask``)."""
+        out = {}
+        for q in QUANTITIES:
+            x = getattr(self, q)
+            x = x if mask is None else x[mask]
+            out[q] = float(np.sqrt(np.nanmean(x**2))) if np.isfinite(x).any() else float("nan")
+        return out
+
+
+def errors(solution: NavStream, reference: NavStream, max_gap_s: float = 1.0) -> Errors:
+    """Errors of ``solution`` against ``reference`` (same height datum) on the solution's times."""
+    if solution.height_datum != reference.height_datum:
+        raise ValueError(
+            f"height datums differ: {solution.height_datum} vs {reference.height_datum}"
+        )
+    t = solution.t
+    geo = interp_columns(
+        t,
+        reference.t,
+        np.column_stack([reference.lat, reference.lon, reference.height_m]),
+        max_gap_s,
+    )
+    r_m, r_n = earth.radii(geo[:, 0])
+    dn = (solution.lat - geo[:, 0]) * (r_m + geo[:, 2])
+    de = (solution.lon - geo[:, 1]) * (r_n + geo[:, 2]) * np.cos(geo[:, 0])
+    v = interp_columns(t, reference.t, reference.velocity_n, max_gap_s)
+    q = interp_quaternions(t, reference.t, reference.quat_nb, max_gap_s)
+    dot = np.abs(np.sum(q * solution.quat_nb, axis=1))
+    angle = np.degrees(2.0 * np.arccos(np.clip(dot, 0.0, 1.0)))
+    return Errors(
+        t=t,
+        horizontal_m=np.hypot(dn, de),
+        height_m=solution.height_m - geo[:, 2],
+        velocity_mps=np.linalg.norm(solution.velocity_n - v, axis=1),
+        attitude_deg=angle,
+    )
+
+
+@dataclass(frozen=True)
+class Summary:
+    """Statistics of one quantity over runs."""
+
+    ensemble_rms: float
+    median_rms: float
+    p05_rms: float
+    p95_rms: float
+    runs: int
+
+
+def summarise(per_run_sq_sums: Sequence[float], per_run_counts: Sequence[int]) -> Summary:
+    """Ensemble RMS and the per-run RMS distribution from each run's sum of squares and count."""
+    s = np.asarray(per_run_sq_sums, dtype=float)
+    n = np.asarray(per_run_counts, dtype=float)
+    per_run = np.sqrt(s / n)
+    return Summary(
+        ensemble_rms=float(np.sqrt(s.sum() / n.sum())),
+        median_rms=float(np.median(per_run)),
+        p05_rms=float(np.percentile(per_run, 5)),
+        p95_rms=float(np.percentile(per_run, 95)),
+        runs=int(s.size),
+    )

@@ -1,0 +1,279 @@
+"""Strapdown mechanization in the local-level NED frame on WGS-84.
+
+Per IMU interval ``(t_{k-1}, t_k]`` with increments ``dtheta = gyro dt`` and ``dv = accel dt``
+(interval averages as they are; point samples by the trapezoid between neighbours):
+
+- attitude: body rotation vector ``phi = dtheta_k + dtheta_{k-1} x dtheta_k / 12`` (two-sample
+  coning), then the navigation frame's rotation ``zeta = (w_ie + w_en) dt`` at mid-interval:
+  ``q_nb <- q(-zeta) * q_nb * q(phi)``, renormalised;
+- velocity: ``dv_b + dtheta x dv / 2 + (dtheta_{k-1} x dv_k + dv_{k-1} x dtheta_k) / 12`` (rotation
+  and two-sample sculling), rotated to n with ``(I - [zeta x] / 2) mat_nb``, plus normal gravity
+  and Coriolis ``-(2 w_ie + w_en) x v`` at the extrapolated mid-interval state;
+- position: latitude, longitude and ellipsoidal height by the trapezoid of the NED velocity over
+  the radii at mid-interval.
+
+The two-sample terms are used only when the two intervals are equal within 10 % (a dropped or
+jittered sample falls back to the one-sample rotation term), so any rate and irregular intervals
+work. The recursion runs in numba on preallocated arrays; a schedule of *resets* (position,
+height, velocity replaced after a given sample) lets the separate scheme restart the INS without
+leaving the compiled loop.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numba import njit
+from numpy.typing import NDArray
+
+from replay import earth
+from replay.flightlog import ImuStream
+
+FloatArray = NDArray[np.float64]
+
+#: reset flags (bits), per reset
+RESET_HORIZONTAL, RESET_HEIGHT, RESET_VELOCITY = 1, 2, 4
+_REGULAR = 0.1  # relative interval mismatch up to which the two-sample corrections apply
+
+_A, _E2, _W = earth.A, earth.E2, earth.RATE
+_GE, _GK, _F, _M = earth.GAMMA_E, earth.GAMMA_K, earth.F, earth.M_RATIO
+
+
+@dataclass(frozen=True)
+class NavState:
+    """A navigation state: time (s), geodetic position (rad, rad, m above the ellipsoid), NED
+    velocity (m/s), attitude ``quat_nb``."""
+
+    t: float
+    lat: float
+    lon: float
+    height_m: float
+    velocity_n: FloatArray
+    quat_nb: FloatArray
+
+
+@dataclass(frozen=True)
+class Resets:
+    """States to impose after given IMU samples (the separate scheme's restarts).
+
+    Attributes
+    ----------
+    index : (m,) int64
+        Sample index after whose integration the reset applies, increasing.
+    values : (m, 6) float64
+        ``lat, lon, height_m, vN, vE, vD`` (rad, rad, m, m/s).
+    flags : (m,) int64
+        Bitwise OR of :data:`RESET_HORIZONTAL`, :data:`RESET_HEIGHT`, :data:`RESET_VELOCITY`.
+    """
+
+    index: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
+    values: FloatArray = field(default_factory=lambda: np.zeros((0, 6)))
+    flags: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """INS output at the IMU sample times (ellipsoidal heights)."""
+
+    t: FloatArray
+    lat: FloatArray
+    lon: FloatArray
+    height_m: FloatArray
+    velocity_n: FloatArray
+    quat_nb: FloatArray
+
+
+def increments(imu: ImuStream, t0: float) -> tuple[FloatArray, FloatArray, FloatArray, int]:
+    """Angle and velocity increments of the samples after ``t0``.
+
+    Returns
+    -------
+    t : (m,) float64
+        Interval ends, s (samples with ``t > t0``).
+    dtheta, dvel : (m, 3) float64
+        rad and m/s over each interval; the first interval starts at ``t0``.
+    first : int
+        Index in ``imu`` of the first sample used.
+    """
+    first = int(np.searchsorted(imu.t, t0, side="right"))
+    t = imu.t[first:]
+    prev = np.concatenate([[t0], t[:-1]])
+    dt = (t - prev)[:, None]
+    gyro, accel = imu.gyro_b[first:], imu.accel_b[first:]
+    if imu.sample_kind == "point" and first > 0:
+        gyro_prev = np.vstack([imu.gyro_b[first - 1 : first], gyro[:-1]])
+        accel_prev = np.vstack([imu.accel_b[first - 1 : first], accel[:-1]])
+        return t, 0.5 * (gyro + gyro_prev) * dt, 0.5 * (accel + accel_prev) * dt, first
+    if imu.sample_kind == "point" and t.size > 1:
+        gyro_prev = np.vstack([gyro[:1], gyro[:-1]])
+        accel_prev = np.vstack([accel[:1], accel[:-1]])
+        return t, 0.5 * (gyro + gyro_prev) * dt, 0.5 * (accel + accel_prev) * dt, first
+    return t, gyro * dt, accel * dt, first
+
+
+@njit(cache=True)
+def _radii(lat):  # pragma: no cover - compiled
+    s2 = np.sin(lat) ** 2
+    w = np.sqrt(1.0 - _E2 * s2)
+    return _A * (1.0 - _E2) / w**3, _A / w
+
+
+@njit(cache=True)
+def _gravity(lat, h):  # pragma: no cover - compiled
+    s2 = np.sin(lat) ** 2
+    g0 = _GE * (1.0 + _GK * s2) / np.sqrt(1.0 - _E2 * s2)
+    return g0 * (1.0 - 2.0 / _A * (1.0 + _F + _M - 2.0 * _F * s2) * h + 3.0 * h * h / (_A * _A))
+
+
+@njit(cache=True)
+def _qmul(p, q, out):  # pragma: no cover - compiled
+    out[0] = p[0] * q[0] - p[1] * q[1] - p[2] * q[2] - p[3] * q[3]
+    out[1] = p[0] * q[1] + p[1] * q[0] + p[2] * q[3] - p[3] * q[2]
+    out[2] = p[0] * q[2] - p[1] * q[3] + p[2] * q[0] + p[3] * q[1]
+    out[3] = p[0] * q[3] + p[1] * q[2] - p[2] * q[1] + p[3] * q[0]
+
+
+@njit(cache=True)
+def _qrv(x, y, z, out):  # pragma: no cover - compiled
+    a = np.sqrt(x * x + y * y + z * z)
+    k = 0.5 - a * a / 48.0 if a < 1e-8 else np.sin(0.5 * a) / a
+    out[0] = np.cos(0.5 * a)
+    out[1] = k * x
+    out[2] = k * y
+    out[3] = k * z
+
+
+@njit(cache=True)
+def _mechanize(t0, t, dth, dv, lat, lon, h, v0, q0, r_idx, r_val, r_flag):  # pragma: no cover
+    n = t.shape[0]
+    out_lat = np.empty(n)
+    out_lon = np.empty(n)
+    out_h = np.empty(n)
+    out_v = np.empty((n, 3))
+    out_q = np.empty((n, 4))
+    v = v0.copy()
+    v_prev = v0.copy()
+    q = q0.copy()
+    q_tmp = np.empty(4)
+    q_a = np.empty(4)
+    q_b = np.empty(4)
+    t_prev = t0
+    dt_last = -1.0
+    j = 0
+    for k in range(n):
+        dt = t[k] - t_prev
+        ax, ay, az = dth[k, 0], dth[k, 1], dth[k, 2]
+        bx, by, bz = dv[k, 0], dv[k, 1], dv[k, 2]
+        # body increments: rotation term, then two-sample coning and sculling
+        px, py, pz = ax, ay, az
+        ux = bx + 0.5 * (ay * bz - az * by)
+        uy = by + 0.5 * (az * bx - ax * bz)
+        uz = bz + 0.5 * (ax * by - ay * bx)
+        if k > 0 and dt_last > 0.0 and abs(dt - dt_last) <= _REGULAR * dt_last:
+            cx, cy, cz = dth[k - 1, 0], dth[k - 1, 1], dth[k - 1, 2]
+            ex, ey, ez = dv[k - 1, 0], dv[k - 1, 1], dv[k - 1, 2]
+            px += (cy * az - cz * ay) / 12.0
+            py += (cz * ax - cx * az) / 12.0
+            pz += (cx * ay - cy * ax) / 12.0
+            ux += ((cy * bz - cz * by) + (ey * az - ez * ay)) / 12.0
+            uy += ((cz * bx - cx * bz) + (ez * ax - ex * az)) / 12.0
+            uz += ((cx * by - cy * bx) + (ex * ay - ey * ax)) / 12.0
+        # navigation-frame rates at mid-interval (extrapolated velocity)
+        vmn = 1.5 * v[0] - 0.5 * v_prev[0]
+        vme = 1.5 * v[1] - 0.5 * v_prev[1]
+        vmd = 1.5 * v[2] - 0.5 * v_prev[2]
+        rm, rn = _radii(lat)
+        lat_m = lat + 0.5 * dt * vmn / (rm + h)
+        h_m = h - 0.5 * dt * vmd
+        rm, rn = _radii(lat_m)
+        sl, cl = np.sin(lat_m), np.cos(lat_m)
+        wie_n, wie_d = _W * cl, -_W * sl
+        wen_n = vme / (rn + h_m)
+        wen_e = -vmn / (rm + h_m)
+        wen_d = -vme * sl / cl / (rn + h_m)
+        zx, zy, zz = (wie_n + wen_n) * dt, wen_e * dt, (wie_d + wen_d) * dt
+        # specific-force increment in n: (I - [zeta x] / 2) mat_nb u
+        w, x, y, z = q[0], q[1], q[2], q[3]
+        fn = (1 - 2 * (y * y + z * z)) * ux + 2 * (x * y - w * z) * uy + 2 * (x * z + w * y) * uz
+        fe = 2 * (x * y + w * z) * ux + (1 - 2 * (x * x + z * z)) * uy + 2 * (y * z - w * x) * uz
+        fd = 2 * (x * z - w * y) * ux + 2 * (y * z + w * x) * uy + (1 - 2 * (x * x + y * y)) * uz
+        fn2 = fn - 0.5 * (zy * fd - zz * fe)
+        fe2 = fe - 0.5 * (zz * fn - zx * fd)
+        fd2 = fd - 0.5 * (zx * fe - zy * fn)
+        # Coriolis and gravity at mid-interval
+        cn, ce, cd = 2 * wie_n + wen_n, wen_e, 2 * wie_d + wen_d
+        g = _gravity(lat_m, h_m)
+        vn = v[0] + fn2 - (ce * vmd - cd * vme) * dt
+        ve = v[1] + fe2 - (cd * vmn - cn * vmd) * dt
+        vd = v[2] + fd2 - (cn * vme - ce * vmn) * dt + g * dt
+        # position: trapezoid of the velocity
+        an, ae, ad = 0.5 * (v[0] + vn), 0.5 * (v[1] + ve), 0.5 * (v[2] + vd)
+        lat_new = lat + dt * an / (rm + h_m)
+        lon = lon + dt * ae / ((rn + h_m) * np.cos(0.5 * (lat + lat_new)))
+        lat = lat_new
+        h = h - dt * ad
+        # attitude
+        _qrv(-zx, -zy, -zz, q_a)
+        _qrv(px, py, pz, q_b)
+        _qmul(q_a, q, q_tmp)
+        _qmul(q_tmp, q_b, q)
+        norm = np.sqrt(q[0] ** 2 + q[1] ** 2 + q[2] ** 2 + q[3] ** 2)
+        for i in range(4):
+            q[i] /= norm
+        v_prev[0], v_prev[1], v_prev[2] = v[0], v[1], v[2]
+        v[0], v[1], v[2] = vn, ve, vd
+        # restarts scheduled after this sample
+        while j < r_idx.shape[0] and r_idx[j] == k:
+            flag = r_flag[j]
+            if flag & 1:
+                lat, lon = r_val[j, 0], r_val[j, 1]
+            if flag & 2:
+                h = r_val[j, 2]
+            if flag & 4:
+                v[0], v[1], v[2] = r_val[j, 3], r_val[j, 4], r_val[j, 5]
+                v_prev[0], v_prev[1], v_prev[2] = v[0], v[1], v[2]
+            j += 1
+        out_lat[k], out_lon[k], out_h[k] = lat, lon, h
+        out_v[k, 0], out_v[k, 1], out_v[k, 2] = v[0], v[1], v[2]
+        for i in range(4):
+            out_q[k, i] = q[i]
+        t_prev = t[k]
+        dt_last = dt
+    return out_lat, out_lon, out_h, out_v, out_q
+
+
+def mechanize(imu: ImuStream, start: NavState, resets: Resets | None = None) -> Trajectory:
+    """Integrate the IMU samples after ``start.t`` from ``start``.
+
+    Parameters
+    ----------
+    imu : ImuStream
+        Body FRD rates (rad/s) and specific forces (m/s^2), interval averages or point samples.
+    start : NavState
+        Initial state; heights above the ellipsoid.
+    resets : Resets, optional
+        States imposed after given samples, indices into the samples *after* ``start.t``.
+
+    Returns
+    -------
+    Trajectory
+        The state after each sample (after any reset at that sample).
+    """
+    t, dth, dv, _ = increments(imu, start.t)
+    r = resets or Resets()
+    lat, lon, h, v, q = _mechanize(
+        float(start.t),
+        t,
+        np.ascontiguousarray(dth),
+        np.ascontiguousarray(dv),
+        float(start.lat),
+        float(start.lon),
+        float(start.height_m),
+        np.asarray(start.velocity_n, dtype=float).copy(),
+        np.asarray(start.quat_nb, dtype=float).copy(),
+        np.asarray(r.index, np.int64),
+        np.ascontiguousarray(r.values, dtype=float),
+        np.asarray(r.flags, np.int64),
+    )
+    return Trajectory(t=t, lat=lat, lon=lon, height_m=h, velocity_n=v, quat_nb=q)
