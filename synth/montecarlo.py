@@ -12,6 +12,7 @@ a campaign can later be spread with Dask (``run_one`` pickles; no global state).
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -111,11 +112,21 @@ def format_table(table: dict[tuple[int, str], dict[str, Summary]]) -> str:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m synth.montecarlo", description=__doc__)
-    parser.add_argument("scheme", choices=["separate"])
+    parser.add_argument("scheme", choices=["separate", "loose"])
     parser.add_argument("--seeds", type=int, default=30)
     parser.add_argument("--first-seed", type=int, default=1)
     args = parser.parse_args(argv)
     spec = load_spec("vn100")
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
+    if args.scheme == "loose":
+        print(
+            f"loose filter, paper flight, {args.seeds} seeds, vn100 spec; start at the first "
+            "fix (position/velocity from it, height from the first baro sample or the fix), "
+            "attitude truth + N(0, 0.1 deg tilt, 1 deg heading); R inflated for coloured "
+            "noise; gate 99.9 %"
+        )
+        print(loose_campaign(list(seeds), spec))
+        return 0
     configs = separate_configs()
     results = []
     for seed in range(args.first_seed, args.first_seed + args.seeds):
@@ -128,6 +139,179 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     print(format_table(summarise_runs(results)))
     return 0
+
+
+# --- the loosely coupled filter ---------------------------------------------------------------
+
+#: SPEC.md Table 1, loose scheme height error RMS (m)
+PAPER_LOOSE = {"gnss": 0.6, "baro": 0.57}
+TILT_SIGMA_RAD = math.radians(0.1)
+HEADING_SIGMA_RAD = math.radians(1.0)
+
+
+def loose_start(flight, spec: SensorSpec, height_source: str, rng: np.random.Generator):
+    """The issue's set-up: at the first GNSS fix, position and velocity from it, height from the
+    first baro sample (baro mode) or the fix, attitude = truth + an error drawn from the initial
+    covariance; returns (start, InitialUncertainty)."""
+    from replay import atmosphere
+    from replay.loose import InitialUncertainty
+    from replay.rotation import quat_from_rotvec, quat_multiply
+    from replay.strapdown import NavState
+
+    g = flight.gnss
+    i = int(np.argmax(g.fix >= 3))
+    t0 = float(g.t[i])
+    truth_state, _ = initial_state(flight, "truth", t0=t0)
+    undulation = float(flight.metadata["geoid_undulation_m"])
+    if height_source == "baro":
+        k = int(np.searchsorted(flight.baro.t, t0))
+        h0 = float(atmosphere.altitude_from_pressure(flight.baro.pressure_pa[k])) + undulation
+        sigma_h = math.hypot(spec.baro.noise_sigma_m, spec.baro.dynamic_error.sigma)
+    else:
+        h0, sigma_h = float(g.height_m[i]), spec.gnss.position_sigma_m
+    phi = rng.normal(0.0, [TILT_SIGMA_RAD, TILT_SIGMA_RAD, HEADING_SIGMA_RAD])
+    q0 = quat_multiply(quat_from_rotvec(phi), truth_state.quat_nb)
+    start = NavState(t0, float(g.lat[i]), float(g.lon[i]), h0, g.velocity_n[i].copy(), q0)
+    init = InitialUncertainty(
+        spec.gnss.position_sigma_m,
+        sigma_h,
+        spec.gnss.velocity_sigma_mps,
+        TILT_SIGMA_RAD,
+        HEADING_SIGMA_RAD,
+    )
+    return start, init
+
+
+def run_loose_one(seed: int, experiment: int, height_source: str, spec: SensorSpec) -> dict:
+    """One loose-filter run: squared-error sums, predicted variances, NEES, convergence."""
+    from replay.error_model import ACC_BIAS
+    from replay.loose import LooseOptions, run_loose
+    from replay.rotation import quat_conjugate, quat_multiply, rotvec_from_quat
+    from replay.timebase import interp_columns, interp_quaternions
+
+    flight = simulate(
+        load_scenario("paper"), spec, SimulationConfig(seed=seed, outages=EXPERIMENTS[experiment])
+    )
+    undulation = float(flight.metadata["geoid_undulation_m"])
+    rng = np.random.default_rng([seed, experiment, 7])
+    start, init = loose_start(flight, spec, height_source, rng)
+    result = run_loose(
+        flight,
+        start,
+        spec,
+        init,
+        LooseOptions(height_source=height_source),
+        baro_offset_m=undulation,
+    )
+    sol, diag = result.solution, result.diagnostics
+    err = errors(sol.nav, flight.truth)
+    q_true = interp_quaternions(sol.nav.t, flight.truth.t, flight.truth.quat_nb)
+    phi = rotvec_from_quat(quat_multiply(q_true, quat_conjugate(sol.nav.quat_nb)))
+    tilt = np.hypot(phi[:, 0], phi[:, 1])
+    heading = np.abs(phi[:, 2])
+    truth_geo = interp_columns(
+        sol.nav.t,
+        flight.truth.t,
+        np.column_stack([flight.truth.lat, flight.truth.lon, flight.truth.height_m]),
+    )
+    from replay import earth
+
+    r_m, r_n = earth.radii(truth_geo[:, 0])
+    e_ned = np.column_stack(
+        [
+            (sol.nav.lat - truth_geo[:, 0]) * r_m,
+            (sol.nav.lon - truth_geo[:, 1]) * r_n * np.cos(truth_geo[:, 0]),
+            -(sol.nav.height_m - truth_geo[:, 2]),
+        ]
+    )
+    sig = sol.sigma_position_n
+    nees = np.sum((e_ned / sig) ** 2, axis=1)
+    out = {
+        "sq": {
+            "height_m": np.sum(err.height_m**2),
+            "horizontal_m": np.sum(err.horizontal_m**2),
+            "velocity_mps": np.sum(err.velocity_mps**2),
+            "tilt_deg": np.sum(np.degrees(tilt) ** 2),
+            "heading_deg": np.sum(np.degrees(heading) ** 2),
+        },
+        "pred": {
+            "height_m": np.sum(sig[:, 2] ** 2),
+            "horizontal_m": np.sum(sig[:, 0] ** 2 + sig[:, 1] ** 2),
+        },
+        "n": int(err.t.size),
+        "nees_sum": float(np.sum(nees)),
+        "in3sigma_height": float(np.mean(np.abs(e_ned[:, 2]) < 3 * sig[:, 2])),
+        "rejected": dict(diag.rejected),
+        "resets": diag.resets,
+    }
+    # vertical accelerometer bias: converged when the filter's sigma of the body-z bias first
+    # drops below half its initial value (a rule on the covariance, not on one realisation)
+    sigma_bz = np.array(diag.sigma)[:, ACC_BIAS][:, 2]
+    below = np.nonzero(sigma_bz < 0.5 * spec.imu.accel.bias_sigma)[0]
+    out["bz_converged_s"] = float(diag.t[below[0]] - start.t) if below.size else float("nan")
+    # height error through each outage (experiment 2)
+    out["outage_height_sq"] = [
+        float(np.sum(err.height_m[(err.t >= a) & (err.t < b)] ** 2)) for a, b in EXPERIMENTS[2]
+    ]
+    out["outage_n"] = [int(np.sum((err.t >= a) & (err.t < b))) for a, b in EXPERIMENTS[2]]
+    return out
+
+
+def loose_campaign(seeds: Sequence[int], spec: SensorSpec) -> str:
+    """Both experiments and both height sources over the seeds, as a text report."""
+    lines = [
+        "exp height paper | height m: ens median [5-95 %] pred | horiz m: ens median pred |"
+        " vel m/s | tilt deg | heading deg | NEES pos | h in 3sig | a_z conv s (median)"
+    ]
+    outages = []
+    for experiment in (1, 2):
+        for hs in ("baro", "gnss"):
+            runs = [run_loose_one(s, experiment, hs, spec) for s in seeds]
+            n = np.array([r["n"] for r in runs], float)
+
+            def stat(key, runs=runs, n=n):
+                s = np.array([r["sq"][key] for r in runs])
+                per = np.sqrt(s / n)
+                return (
+                    math.sqrt(s.sum() / n.sum()),
+                    float(np.median(per)),
+                    float(np.percentile(per, 5)),
+                    float(np.percentile(per, 95)),
+                )
+
+            def pred(key, runs=runs, n=n):
+                return math.sqrt(sum(r["pred"][key] for r in runs) / n.sum())
+
+            h, hz, v = stat("height_m"), stat("horizontal_m"), stat("velocity_mps")
+            tl, hd = stat("tilt_deg"), stat("heading_deg")
+            nees = sum(r["nees_sum"] for r in runs) / n.sum()
+            in3 = float(np.mean([r["in3sigma_height"] for r in runs]))
+            conv = float(np.nanmedian([r["bz_converged_s"] for r in runs]))
+            lines.append(
+                f"{experiment:3d} {hs:5s} {PAPER_LOOSE[hs]:5.2f} | {h[0]:5.3f} {h[1]:5.3f} "
+                f"[{h[2]:.3f}-{h[3]:.3f}] {pred('height_m'):5.3f} | {hz[0]:5.2f} {hz[1]:5.2f} "
+                f"{pred('horizontal_m'):5.2f} | {v[0]:6.3f} | {tl[0]:6.3f} | {hd[0]:6.3f} | "
+                f"{nees:5.2f} | {in3:6.4f} | {conv:6.1f}"
+            )
+            if experiment == 2:
+                sq = np.sum([r["outage_height_sq"] for r in runs], axis=0)
+                cnt = np.sum([r["outage_n"] for r in runs], axis=0)
+                outages.append(
+                    f"  exp 2, {hs} height, height RMS through the outages "
+                    + ", ".join(
+                        f"{a:g}-{b:g} s: {math.sqrt(q / c):.3f} m"
+                        for (a, b), q, c in zip(EXPERIMENTS[2], sq, cnt, strict=True)
+                    )
+                )
+            rejected: dict[str, int] = {}
+            for r in runs:
+                for k, c in r["rejected"].items():
+                    rejected[k] = rejected.get(k, 0) + c
+            outages.append(
+                f"  exp {experiment}, {hs}: gated out {rejected}, resets "
+                f"{sum(r['resets'] for r in runs)}"
+            )
+    return "\n".join(lines + outages)
 
 
 if __name__ == "__main__":

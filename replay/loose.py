@@ -1,0 +1,385 @@
+"""The loosely coupled INS/GNSS/baro filter: a 22-state error-state Kalman filter, closed loop.
+
+Between measurement epochs the INS (``replay.strapdown``) integrates the IMU samples corrected by
+the current sensor-error estimates; at each epoch the covariance is propagated over the elapsed
+interval (``Phi = I + F dt + (F dt)^2 / 2`` with F from ``replay.error_model`` at the current
+state, ``Qd`` exact per SPEC.md) and the measurements of that epoch update it:
+
+- baro height: ``y = h_ins - (h_baro - dH_est)``, H = -1 on the down-position error and -1 on
+  the baro state (SPEC.md's row, in NED);
+- GNSS position (north, east, and down when the height source is GNSS) and velocity, INS minus
+  receiver, H = I on the position / velocity errors.
+
+The INS is propagated to the measurement time (position extrapolated by the velocity from the
+last IMU sample). After each update the navigation errors are fed back into the INS and the
+sensor errors into the IMU compensation (the drift and baro parts decaying with their
+correlation times between epochs), and the error state is reset to zero.
+
+Coloured GNSS noise: SPEC.md's GNSS errors are Gauss-Markov with tau = 1 s sampled at 10 Hz; the
+default ``coloured_noise="inflate"`` multiplies the Gauss-Markov part of R by
+``(1 + rho) / (1 - rho)``, ``rho = exp(-dt / tau)`` (the variance of the mean of correlated
+samples: the filter then takes in no more information than the independent samples hold), and
+gates with the uninflated R so that the gate keeps its meaning. ``"white"`` treats them as white
+(inconsistent: for comparison).
+
+Gating: a chi-square test on each measurement vector (``gate_probability``); GNSS rejected for
+longer than ``glitch_reset_s`` resets the INS position and velocity to the receiver and their
+covariance to its noise, as ArduPilot's GLITCH_RAD does.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.stats import chi2
+
+from replay import atmosphere, earth, kalman
+from replay.error_model import (
+    ACC_BIAS,
+    ACC_DRIFT,
+    ATT,
+    BARO,
+    GYRO_BIAS,
+    GYRO_DRIFT,
+    N_STATES,
+    POS,
+    VEL,
+    discrete_noise,
+    transition_matrix,
+)
+from replay.flightlog import FIX_3D, FlightLog, ImuStream, NavStream
+from replay.rotation import mat_from_quat, quat_from_rotvec, quat_multiply, quat_normalize
+from replay.separate import Solution
+from replay.specs import SensorSpec
+from replay.strapdown import NavState, mechanize
+
+FloatArray = NDArray[np.float64]
+F_REFRESH_S = 0.1  # how often F and Qd are rebuilt, s
+
+
+@dataclass(frozen=True)
+class LooseOptions:
+    """Configuration of the loosely coupled filter (module docstring)."""
+
+    height_source: str = "baro"
+    coloured_noise: str = "inflate"
+    gate_probability: float = 0.999
+    glitch_reset_s: float = 5.0
+    lever_arm_b: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def label(self) -> str:
+        return f"loose/{self.height_source}"
+
+
+@dataclass(frozen=True)
+class InitialUncertainty:
+    """1-sigma of the initial state errors."""
+
+    position_ne_m: float
+    height_m: float
+    velocity_mps: float
+    tilt_rad: float
+    heading_rad: float
+
+
+@dataclass
+class Diagnostics:
+    """Per epoch and per measurement: what the filter did."""
+
+    t: list[float] = field(default_factory=list)
+    sigma: list[FloatArray] = field(default_factory=list)  # sqrt(diag P) after the epoch, (22,)
+    sensor_errors: list[FloatArray] = field(default_factory=list)  # compensation totals, (13,)
+    innovations: dict[str, list[tuple[float, FloatArray, FloatArray, float, bool]]] = field(
+        default_factory=dict
+    )
+    rejected: dict[str, int] = field(default_factory=dict)
+    resets: int = 0
+
+    def arrays(
+        self, kind: str
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, NDArray[np.bool_]]:
+        """(t, innovation, S diagonal, NIS, accepted) of one measurement kind."""
+        rows = self.innovations.get(kind, [])
+        if not rows:
+            empty = np.zeros(0)
+            return empty, empty, empty, empty, np.zeros(0, bool)
+        t, y, s, nis, ok = zip(*rows, strict=True)
+        return np.array(t), np.array(y), np.array(s), np.array(nis), np.array(ok)
+
+
+@dataclass(frozen=True)
+class LooseResult:
+    """The solution at the IMU times and the filter's diagnostics."""
+
+    solution: Solution
+    diagnostics: Diagnostics
+
+
+def baro_row() -> FloatArray:
+    """H of the baro height innovation ``h_ins - h_baro``: -1 on the down error, -1 on dH."""
+    h = np.zeros((1, N_STATES))
+    h[0, POS.start + 2], h[0, BARO.start] = -1.0, -1.0
+    return h
+
+
+def position_rows(n: int) -> FloatArray:
+    """H of the GNSS position innovation (north, east[, down]), INS minus receiver."""
+    h = np.zeros((n, N_STATES))
+    h[:, POS.start : POS.start + n] = np.eye(n)
+    return h
+
+
+def velocity_rows() -> FloatArray:
+    """H of the GNSS velocity innovation, INS minus receiver."""
+    h = np.zeros((3, N_STATES))
+    h[:, VEL] = np.eye(3)
+    return h
+
+
+def _inflation(dt: float, tau: float, mode: str) -> float:
+    if mode == "white":
+        return 1.0
+    if mode != "inflate":
+        raise ValueError("coloured_noise must be 'inflate' or 'white'")
+    rho = math.exp(-dt / tau)
+    return (1.0 + rho) / (1.0 - rho)
+
+
+def _initial_covariance(sensors: SensorSpec, init: InitialUncertainty) -> FloatArray:
+    p = np.zeros(N_STATES)
+    p[0:2] = init.position_ne_m**2
+    p[2] = init.height_m**2
+    p[VEL] = init.velocity_mps**2
+    p[6:8] = init.tilt_rad**2
+    p[8] = init.heading_rad**2
+    imu = sensors.imu
+    p[ACC_BIAS] = imu.accel.bias_sigma**2
+    p[ACC_DRIFT] = imu.accel.drift.sigma**2
+    p[GYRO_BIAS] = imu.gyro.bias_sigma**2
+    p[GYRO_DRIFT] = imu.gyro.drift.sigma**2
+    p[21] = sensors.baro.dynamic_error.sigma**2
+    return np.diag(np.maximum(p, 1e-30))
+
+
+def _baro_heights(log: FlightLog, offset_m: float) -> tuple[FloatArray, FloatArray]:
+    baro = log.baro
+    h = (
+        atmosphere.altitude_from_pressure(baro.pressure_pa)
+        if baro.pressure_pa is not None
+        else baro.altitude_m.astype(float)
+    )
+    return baro.t, h + offset_m
+
+
+def run_loose(
+    log: FlightLog,
+    start: NavState,
+    sensors: SensorSpec,
+    init: InitialUncertainty,
+    options: LooseOptions | None = None,
+    baro_offset_m: float = 0.0,
+    gnss_height_offset_m: float = 0.0,
+    filter_spec: SensorSpec | None = None,
+) -> LooseResult:
+    """Run the loosely coupled filter on a log from ``start``.
+
+    Parameters
+    ----------
+    sensors : SensorSpec
+        The spec the filter believes (Q and R); ``filter_spec`` is an alias kept for mis-tuning
+        studies (when given it wins).
+    init : InitialUncertainty
+        1-sigma of the initial errors (it should match how ``start`` was obtained).
+    baro_offset_m, gnss_height_offset_m : float
+        Added to baro altitudes and GNSS heights to put them on the INS's height datum (e.g. the
+        geoid undulation for ISA altitudes and MSL GNSS heights).
+    """
+    options = options or LooseOptions()
+    spec = filter_spec or sensors
+    if log.imu is None or log.gnss is None:
+        raise ValueError("the loose filter needs an IMU and GNSS")
+    use_baro = options.height_source == "baro"
+    if use_baro and log.baro is None:
+        raise ValueError("height_source 'baro' needs a barometer")
+    gnss = log.gnss
+    fix = (gnss.fix >= FIX_3D) & np.all(np.isfinite(gnss.velocity_n), axis=1)
+    g_dt = 1.0 / spec.gnss.rate_hz
+    infl_p = _inflation(g_dt, spec.gnss.position_gm.tau_s, options.coloured_noise)
+    infl_v = _inflation(g_dt, spec.gnss.velocity_gm.tau_s, options.coloured_noise)
+    gp, gv = spec.gnss, spec.gnss
+    r_pos = gp.position_sv_sigma_m**2 + gp.position_gm.sigma**2 * infl_p
+    r_pos_gate = gp.position_sigma_m**2
+    r_vel = gv.velocity_sys_sigma_mps**2 + gv.velocity_gm.sigma**2 * infl_v
+    r_vel_gate = gv.velocity_sigma_mps**2
+    r_baro = max(spec.baro.noise_sigma_m, 1e-3) ** 2
+    n_pos = 3 if not use_baro else 2
+    gate_pos = chi2.ppf(options.gate_probability, n_pos)
+    gate_vel = chi2.ppf(options.gate_probability, 3)
+    gate_baro = chi2.ppf(options.gate_probability, 1)
+    # event times: baro samples (baro mode) and GNSS epochs after the start
+    t_b, h_b = _baro_heights(log, baro_offset_m) if use_baro else (np.zeros(0), np.zeros(0))
+    events = np.union1d(t_b[t_b > start.t], gnss.t[(gnss.t > start.t)])
+    events = events[events <= log.imu.t[-1]]
+    baro_at = dict(zip(t_b.tolist(), h_b.tolist(), strict=True)) if use_baro else {}
+    gnss_at = {float(t): i for i, t in enumerate(gnss.t)}
+    imu = log.imu
+    tau_a, tau_g = spec.imu.accel.drift.tau_s, spec.imu.gyro.drift.tau_s
+    tau_b = spec.baro.dynamic_error.tau_s
+    p = _initial_covariance(spec, init)
+    comp = np.zeros(13)  # b_a, d_a, b_g, d_g, baro error
+    lat, lon, h = start.lat, start.lon, start.height_m
+    v, q = np.array(start.velocity_n, float), np.array(start.quat_nb, float)
+    t_cur = start.t
+    k_cur = int(np.searchsorted(imu.t, start.t, side="right"))
+    diag = Diagnostics()
+    out_t, out_lat, out_lon, out_h, out_v, out_q, out_sig_p, out_sig_v = ([] for _ in range(8))
+    last_gnss_ok = start.t
+    f_cache: tuple[float, float, FloatArray, FloatArray] | None = None
+    h_baro, h_pos, h_vel = baro_row(), position_rows(n_pos), velocity_rows()
+    lever = np.asarray(options.lever_arm_b, float)
+    for t_e in events:
+        k_end = int(np.searchsorted(imu.t, t_e, side="right"))
+        if k_end > k_cur:
+            seg = slice(k_cur, k_end)
+            accel = imu.accel_b[seg] - (comp[0:3] + comp[3:6])
+            gyro = imu.gyro_b[seg] - (comp[6:9] + comp[9:12])
+            seg_imu = ImuStream(
+                t=imu.t[seg], gyro_b=gyro, accel_b=accel, sample_kind=imu.sample_kind
+            )
+            traj = mechanize(seg_imu, NavState(t_cur, lat, lon, h, v, q))
+            lat, lon, h = traj.lat[-1], traj.lon[-1], traj.height_m[-1]
+            v, q = traj.velocity_n[-1].copy(), traj.quat_nb[-1].copy()
+            f_b = accel.mean(axis=0)
+            t_prev, t_cur = t_cur, float(traj.t[-1])
+            k_cur = k_end
+        else:
+            f_b, t_prev = None, t_cur
+        dt = t_e - t_prev
+        mat_nb = mat_from_quat(q)
+        if f_b is None:
+            f_b = mat_nb.T @ np.array([0.0, 0.0, -earth.gravity(lat, h)])
+        # covariance over the interval: Phi = I + F dt + (F dt)^2 / 2; F and Qd are rebuilt
+        # every F_REFRESH_S (they change little in that time: a turn moves the attitude by
+        # ~0.015 rad) or when the step changes
+        if (
+            f_cache is None
+            or t_e - f_cache[0] >= F_REFRESH_S - 1e-9
+            or abs(dt - f_cache[1]) > (0.01 * f_cache[1])
+        ):
+            f = transition_matrix(lat, h, v, mat_nb, f_b, spec.imu, tau_b)
+            fdt = f * dt
+            phi = np.eye(N_STATES) + fdt + 0.5 * fdt @ fdt
+            f_cache = (t_e, dt, phi, discrete_noise(spec, mat_nb, dt))
+        _, p = kalman.predict(np.zeros(N_STATES), p, f_cache[2], f_cache[3])
+        comp[3:6] *= math.exp(-dt / tau_a)
+        comp[9:12] *= math.exp(-dt / tau_g)
+        comp[12] *= math.exp(-dt / tau_b)
+        # the INS at the measurement time (position by the velocity from the last sample)
+        lead = t_e - t_cur
+        r_m, r_n = earth.radii(lat)
+        lat_e = lat + lead * v[0] / (r_m + h)
+        lon_e = lon + lead * v[1] / ((r_n + h) * math.cos(lat))
+        h_e = h - lead * v[2]
+        x = np.zeros(N_STATES)
+        if use_baro and t_e in baro_at:
+            z = np.array([h_e - (baro_at[t_e] - comp[12])])
+            x, p, res = kalman.update(x, p, h_baro, z, np.array([r_baro]), gate_baro)
+            _record(diag, "baro", t_e, res)
+        i = gnss_at.get(float(t_e))
+        if i is not None and fix[i]:
+            arm_n = mat_nb @ lever
+            dp = np.array(
+                [
+                    (lat_e - gnss.lat[i]) * (r_m + h),
+                    (lon_e - gnss.lon[i]) * (r_n + h) * math.cos(lat),
+                    -(h_e - (gnss.height_m[i] + gnss_height_offset_m)),
+                ]
+            )
+            dp += arm_n
+            x, p, res_p = kalman.update(
+                x, p, h_pos, dp[:n_pos], np.full(n_pos, r_pos), gate_pos, np.full(n_pos, r_pos_gate)
+            )
+            _record(diag, "gnss_position", t_e, res_p)
+            dv = v - gnss.velocity_n[i]
+            x, p, res_v = kalman.update(
+                x, p, h_vel, dv, np.full(3, r_vel), gate_vel, np.full(3, r_vel_gate)
+            )
+            _record(diag, "gnss_velocity", t_e, res_v)
+            if res_p.accepted or res_v.accepted:
+                last_gnss_ok = t_e
+            elif t_e - last_gnss_ok > options.glitch_reset_s:
+                lat, lon = float(gnss.lat[i]), float(gnss.lon[i])
+                if not use_baro:
+                    h = float(gnss.height_m[i] + gnss_height_offset_m)
+                v = gnss.velocity_n[i].astype(float).copy()
+                lat_e, lon_e, h_e = lat, lon, h
+                p[POS, :], p[:, POS] = 0.0, 0.0
+                p[VEL, :], p[:, VEL] = 0.0, 0.0
+                p[POS, POS] = np.eye(3) * r_pos_gate
+                p[VEL, VEL] = np.eye(3) * r_vel_gate
+                diag.resets += 1
+                last_gnss_ok = t_e
+        # closed-loop feedback, then the error state is zero again
+        if np.any(x[ATT]):
+            q = quat_normalize(quat_multiply(quat_from_rotvec(x[ATT]), q))
+        if np.any(x):
+            lat_e -= x[0] / (r_m + h)
+            lon_e -= x[1] / ((r_n + h) * math.cos(lat))
+            h_e += x[2]
+            v = v - x[VEL]
+            comp[0:3] += x[ACC_BIAS]
+            comp[3:6] += x[ACC_DRIFT]
+            comp[6:9] += x[GYRO_BIAS]
+            comp[9:12] += x[GYRO_DRIFT]
+            comp[12] += x[21]
+        # carry the corrected state back to the last IMU sample time
+        lat = lat_e - lead * v[0] / (r_m + h)
+        lon = lon_e - lead * v[1] / ((r_n + h) * math.cos(lat))
+        h = h_e + lead * v[2]
+        sigma = np.sqrt(np.diag(p))
+        diag.t.append(float(t_e))
+        diag.sigma.append(sigma)
+        diag.sensor_errors.append(comp.copy())
+        out_t.append(t_cur)
+        out_lat.append(lat)
+        out_lon.append(lon)
+        out_h.append(h)
+        out_v.append(v.copy())
+        out_q.append(q.copy())
+        out_sig_p.append(sigma[POS])
+        out_sig_v.append(sigma[VEL])
+    t_out = np.array(out_t)
+    keep = np.concatenate([np.diff(t_out) > 0, [True]]) if t_out.size else np.zeros(0, bool)
+    datum = log.gnss.height_datum if gnss_height_offset_m == 0.0 else "ellipsoid"
+    nav = NavStream(
+        t=t_out[keep],
+        lat=np.array(out_lat)[keep],
+        lon=np.array(out_lon)[keep],
+        height_m=np.array(out_h)[keep],
+        velocity_n=np.array(out_v)[keep],
+        quat_nb=np.array(out_q)[keep],
+        height_datum=datum,
+    )
+    solution = Solution(
+        scheme=options.label(),
+        nav=nav,
+        sigma_position_n=np.array(out_sig_p)[keep],
+        sigma_velocity_n=np.array(out_sig_v)[keep],
+        notes={
+            "options": repr(options),
+            "coloured noise": options.coloured_noise,
+            "R inflation (pos, vel)": f"{infl_p:.1f}, {infl_v:.1f}",
+        },
+    )
+    return LooseResult(solution=solution, diagnostics=diag)
+
+
+def _record(diag: Diagnostics, kind: str, t: float, res: kalman.UpdateResult) -> None:
+    diag.innovations.setdefault(kind, []).append(
+        (t, res.innovation, res.s_diag, res.nis, res.accepted)
+    )
+    if not res.accepted:
+        diag.rejected[kind] = diag.rejected.get(kind, 0) + 1

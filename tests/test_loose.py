@@ -1,0 +1,149 @@
+"""The loosely coupled filter: consistency on seeded flights, gating, coloured noise, H rows."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from replay import earth
+from replay.flightlog import FlightLog, GnssStream
+from replay.loose import LooseOptions, run_loose
+from replay.metrics import errors
+from replay.specs import load_spec
+from synth.montecarlo import loose_start
+from synth.scenario import load_scenario
+from synth.simulate import EXPERIMENTS, SimulationConfig, simulate
+
+SPEC = load_spec("vn100")
+
+
+def _run(seed, experiment=1, height="baro", duration=None, options=None, edit=None):
+    flight = simulate(
+        load_scenario("paper"),
+        SPEC,
+        SimulationConfig(seed=seed, outages=EXPERIMENTS[experiment], duration_s=duration),
+    )
+    if edit is not None:
+        flight = edit(flight)
+    start, init = loose_start(flight, SPEC, height, np.random.default_rng(seed))
+    result = run_loose(
+        flight, start, SPEC, init, options or LooseOptions(height_source=height), baro_offset_m=17.0
+    )
+    return flight, result, errors(result.solution.nav, flight.truth)
+
+
+@pytest.fixture(scope="module")
+def baro_runs():
+    return [_run(seed) for seed in (11, 12)]
+
+
+def test_baro_height_is_consistent_and_accurate(baro_runs):
+    for _, result, err in baro_runs:
+        sig = result.solution.sigma_position_n
+        inside = np.abs(err.height_m) < 3 * sig[:, 2]
+        assert inside.mean() >= 0.99  # height inside its own 3 sigma
+        achieved = np.sqrt(np.mean(err.height_m**2))
+        predicted = np.sqrt(np.mean(sig[:, 2] ** 2))
+        assert achieved < 0.6  # SPEC's model: ~0.4 m is what a careful filter reaches
+        assert 0.4 * predicted < achieved < 1.6 * predicted
+        horizontal = np.sqrt(np.mean(err.horizontal_m**2))
+        assert horizontal < 6.0 and horizontal < 3 * np.sqrt(
+            np.mean(sig[:, 0] ** 2 + sig[:, 1] ** 2)
+        )
+
+
+def test_a_100_m_gnss_spike_is_rejected():
+    def spike(flight: FlightLog) -> FlightLog:
+        g = flight.gnss
+        lat = g.lat.copy()
+        k = int(np.searchsorted(g.t, 30.0))
+        lat[k] += 100.0 / earth.radii(lat[k])[0]
+        spiked = GnssStream(
+            t=g.t,
+            lat=lat,
+            lon=g.lon,
+            height_m=g.height_m,
+            velocity_n=g.velocity_n,
+            fix=g.fix,
+            h_acc_m=g.h_acc_m,
+            v_acc_m=g.v_acc_m,
+            speed_acc_mps=g.speed_acc_mps,
+            height_datum=g.height_datum,
+            latency_s=g.latency_s,
+        )
+        return FlightLog(
+            imu=flight.imu,
+            baro=flight.baro,
+            gnss=spiked,
+            truth=flight.truth,
+            sensor_errors=flight.sensor_errors,
+            metadata=flight.metadata,
+        )
+
+    _, result, err = _run(13, duration=40.0, edit=spike)
+    t, _, _, nis, accepted = result.diagnostics.arrays("gnss_position")
+    k = int(np.argmin(np.abs(t - 30.0)))
+    assert not accepted[k] and nis[k] > 100
+    # and the solution did not jump
+    near = (err.t > 29.9) & (err.t < 31.0)
+    assert np.max(err.horizontal_m[near]) < 15.0
+
+
+def test_coloured_noise_needs_handling():
+    """Treating the tau = 1 s GNSS errors as white makes the filter overconfident."""
+    nees = {}
+    for mode in ("inflate", "white"):
+        flight, result, _ = _run(
+            14,
+            height="gnss",
+            duration=100.0,
+            options=LooseOptions(height_source="gnss", coloured_noise=mode),
+        )
+        sol = result.solution
+        tr = flight.truth
+        lat = np.interp(sol.nav.t, tr.t, tr.lat)
+        r_m = earth.radii(lat)[0]
+        e_n = (sol.nav.lat - lat) * r_m
+        nees[mode] = float(np.mean((e_n / sol.sigma_position_n[:, 0]) ** 2))
+    assert nees["inflate"] < 3.0  # one axis: about 1 when consistent
+    assert nees["white"] > 3 * nees["inflate"]
+
+
+def _state_error(lat, lon, h, v, lat_i, lon_i, h_i, v_i):
+    """The error state's position and velocity (error_model's definitions), INS minus true."""
+    r_m, r_n = earth.radii(lat)
+    return np.concatenate(
+        [
+            [(lat_i - lat) * (r_m + h), (lon_i - lon) * (r_n + h) * math.cos(lat), -(h_i - h)],
+            v_i - v,
+        ]
+    )
+
+
+def test_measurement_rows_against_finite_differences():
+    """The filter's H rows are the Jacobians of its innovations with respect to the errors."""
+    from replay.error_model import N_STATES
+    from replay.loose import baro_row, position_rows, velocity_rows
+
+    lat, lon, h, v = math.radians(50.0), 0.2, 100.0, np.array([12.0, -3.0, 1.0])
+    r_m, r_n = earth.radii(lat)
+
+    def innovations(dx):
+        """Perturb the INS by error dx (22,) about the truth; sensors read the truth."""
+        lat_i = lat + dx[0] / (r_m + h)
+        lon_i = lon + dx[1] / ((r_n + h) * math.cos(lat))
+        h_i, v_i = h - dx[2], v + dx[3:6]
+        dh_dyn = dx[21]  # the baro's own error
+        baro = h_i - (h + dh_dyn)
+        pos = _state_error(lat, lon, h, v, lat_i, lon_i, h_i, v_i)[:3]
+        return np.concatenate([[baro], pos, v_i - v])
+
+    jac = np.column_stack(
+        [(innovations(0.5 * e) - innovations(-0.5 * e)) for e in np.eye(N_STATES)]
+    )
+    np.testing.assert_allclose(jac[0:1], baro_row(), atol=1e-9)
+    np.testing.assert_allclose(jac[1:4], position_rows(3), atol=1e-9)
+    np.testing.assert_allclose(jac[1:3], position_rows(2), atol=1e-9)
+    np.testing.assert_allclose(jac[4:7], velocity_rows(), atol=1e-9)
