@@ -97,6 +97,12 @@ class Diagnostics:
     )
     rejected: dict[str, int] = field(default_factory=dict)
     resets: int = 0
+    #: for the smoother (``store_smoother=True``): per epoch the update's correction x+, P+
+    #: after the update, P- before it and the Phi that led to it
+    x_plus: list[FloatArray] = field(default_factory=list)
+    p_plus: list[FloatArray] = field(default_factory=list)
+    p_minus: list[FloatArray] = field(default_factory=list)
+    phi: list[FloatArray] = field(default_factory=list)
 
     def arrays(
         self, kind: str
@@ -183,6 +189,7 @@ def run_loose(
     baro_offset_m: float = 0.0,
     gnss_height_offset_m: float = 0.0,
     filter_spec: SensorSpec | None = None,
+    store_smoother: bool = False,
 ) -> LooseResult:
     """Run the loosely coupled filter on a log from ``start``.
 
@@ -196,6 +203,9 @@ def run_loose(
     baro_offset_m, gnss_height_offset_m : float
         Added to baro altitudes and GNSS heights to put them on the INS's height datum (e.g. the
         geoid undulation for ISA altitudes and MSL GNSS heights).
+    store_smoother : bool
+        Keep what :func:`replay.smoother.smooth` needs at every epoch (22x22 matrices: about
+        12 kB an epoch).
     """
     options = options or LooseOptions()
     spec = filter_spec or sensors
@@ -274,6 +284,9 @@ def run_loose(
             phi = np.eye(N_STATES) + fdt + 0.5 * fdt @ fdt
             f_cache = (t_e, dt, phi, discrete_noise(spec, mat_nb, dt))
         _, p = kalman.predict(np.zeros(N_STATES), p, f_cache[2], f_cache[3])
+        if store_smoother:
+            diag.p_minus.append(p.copy())
+            diag.phi.append(f_cache[2])
         comp[3:6] *= math.exp(-dt / tau_a)
         comp[9:12] *= math.exp(-dt / tau_g)
         comp[12] *= math.exp(-dt / tau_b)
@@ -322,6 +335,9 @@ def run_loose(
                 p[VEL, VEL] = np.eye(3) * r_vel_gate
                 diag.resets += 1
                 last_gnss_ok = t_e
+        if store_smoother:
+            diag.x_plus.append(x.copy())
+            diag.p_plus.append(p.copy())
         # closed-loop feedback, then the error state is zero again
         if np.any(x[ATT]):
             q = quat_normalize(quat_multiply(quat_from_rotvec(x[ATT]), q))

@@ -147,3 +147,21 @@ def test_measurement_rows_against_finite_differences():
     np.testing.assert_allclose(jac[1:4], position_rows(3), atol=1e-9)
     np.testing.assert_allclose(jac[1:3], position_rows(2), atol=1e-9)
     np.testing.assert_allclose(jac[4:7], velocity_rows(), atol=1e-9)
+
+
+def test_the_smoother_beats_the_filter_and_stays_consistent():
+    from replay.smoother import smooth
+
+    flight = simulate(load_scenario("paper"), SPEC, SimulationConfig(seed=15, duration_s=60.0))
+    start, init = loose_start(flight, SPEC, "baro", np.random.default_rng(15))
+    result = run_loose(
+        flight, start, SPEC, init, LooseOptions(), baro_offset_m=17.0, store_smoother=True
+    )
+    smoothed = smooth(result)
+    filt, smo = errors(result.solution.nav, flight.truth), errors(smoothed.nav, flight.truth)
+    for q in ("horizontal_m", "height_m", "velocity_mps"):
+        assert np.sqrt(np.mean(getattr(smo, q) ** 2)) < np.sqrt(np.mean(getattr(filt, q) ** 2)), q
+    assert np.mean(np.abs(smo.height_m) < 3 * smoothed.sigma[:, 2]) >= 0.99
+    assert np.all(smoothed.sigma[:, 2] <= result.solution.sigma_position_n[:, 2] + 1e-9)
+    with pytest.raises(ValueError, match="store_smoother"):
+        smooth(run_loose(flight, start, SPEC, init, LooseOptions(), baro_offset_m=17.0))
