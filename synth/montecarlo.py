@@ -202,7 +202,12 @@ def run_loose_one(seed: int, experiment: int, height_source: str, spec: SensorSp
         init,
         LooseOptions(height_source=height_source),
         baro_offset_m=undulation,
+        store_smoother=True,
     )
+    from replay.smoother import smooth
+
+    smoothed = smooth(result)
+    err_s = errors(smoothed.nav, flight.truth)
     sol, diag = result.solution, result.diagnostics
     err = errors(sol.nav, flight.truth)
     q_true = interp_quaternions(sol.nav.t, flight.truth.t, flight.truth.quat_nb)
@@ -237,6 +242,14 @@ def run_loose_one(seed: int, experiment: int, height_source: str, spec: SensorSp
         "pred": {
             "height_m": np.sum(sig[:, 2] ** 2),
             "horizontal_m": np.sum(sig[:, 0] ** 2 + sig[:, 1] ** 2),
+        },
+        "sq_smoothed": {
+            "height_m": np.sum(err_s.height_m**2),
+            "horizontal_m": np.sum(err_s.horizontal_m**2),
+        },
+        "pred_smoothed": {
+            "height_m": np.sum(smoothed.sigma[:, 2] ** 2),
+            "horizontal_m": np.sum(smoothed.sigma[:, 0] ** 2 + smoothed.sigma[:, 1] ** 2),
         },
         "n": int(err.t.size),
         "nees_sum": float(np.sum(nees)),
@@ -285,13 +298,28 @@ def loose_campaign(seeds: Sequence[int], spec: SensorSpec) -> str:
             h, hz, v = stat("height_m"), stat("horizontal_m"), stat("velocity_mps")
             tl, hd = stat("tilt_deg"), stat("heading_deg")
             nees = sum(r["nees_sum"] for r in runs) / n.sum()
+            smoothed = {
+                k: (
+                    math.sqrt(sum(r["sq_smoothed"][k] for r in runs) / n.sum()),
+                    math.sqrt(sum(r["pred_smoothed"][k] for r in runs) / n.sum()),
+                )
+                for k in ("height_m", "horizontal_m")
+            }
             in3 = float(np.mean([r["in3sigma_height"] for r in runs]))
-            conv = float(np.nanmedian([r["bz_converged_s"] for r in runs]))
+            conv_all = np.array([r["bz_converged_s"] for r in runs])
+            met = np.isfinite(conv_all)
+            conv = float(np.median(conv_all[met])) if met.any() else float("nan")
             lines.append(
                 f"{experiment:3d} {hs:5s} {PAPER_LOOSE[hs]:5.2f} | {h[0]:5.3f} {h[1]:5.3f} "
                 f"[{h[2]:.3f}-{h[3]:.3f}] {pred('height_m'):5.3f} | {hz[0]:5.2f} {hz[1]:5.2f} "
                 f"{pred('horizontal_m'):5.2f} | {v[0]:6.3f} | {tl[0]:6.3f} | {hd[0]:6.3f} | "
                 f"{nees:5.2f} | {in3:6.4f} | {conv:6.1f}"
+            )
+            outages.append(
+                f"  exp {experiment}, {hs}: smoothed height RMS {smoothed['height_m'][0]:.3f} m "
+                f"(predicted {smoothed['height_m'][1]:.3f}), smoothed horizontal RMS "
+                f"{smoothed['horizontal_m'][0]:.2f} m (predicted {smoothed['horizontal_m'][1]:.2f})"
+                f"; a_z sigma halved in {int(met.sum())}/{len(runs)} runs"
             )
             if experiment == 2:
                 sq = np.sum([r["outage_height_sq"] for r in runs], axis=0)
