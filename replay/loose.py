@@ -52,7 +52,7 @@ from replay.error_model import (
 )
 from replay.flightlog import FIX_3D, FlightLog, ImuStream, NavStream
 from replay.rotation import mat_from_quat, quat_from_rotvec, quat_multiply, quat_normalize
-from replay.separate import Solution
+from replay.solution import Solution
 from replay.specs import SensorSpec
 from replay.strapdown import NavState, mechanize
 
@@ -188,7 +188,6 @@ def run_loose(
     options: LooseOptions | None = None,
     baro_offset_m: float = 0.0,
     gnss_height_offset_m: float = 0.0,
-    filter_spec: SensorSpec | None = None,
     store_smoother: bool = False,
 ) -> LooseResult:
     """Run the loosely coupled filter on a log from ``start``.
@@ -196,8 +195,8 @@ def run_loose(
     Parameters
     ----------
     sensors : SensorSpec
-        The spec the filter believes (Q and R); ``filter_spec`` is an alias kept for mis-tuning
-        studies (when given it wins).
+        The spec the filter believes (Q and R). It need not be the one that made the data:
+        passing another one is a mis-tuning study.
     init : InitialUncertainty
         1-sigma of the initial errors (it should match how ``start`` was obtained).
     baro_offset_m, gnss_height_offset_m : float
@@ -208,7 +207,7 @@ def run_loose(
         12 kB an epoch).
     """
     options = options or LooseOptions()
-    spec = filter_spec or sensors
+    spec = sensors
     if log.imu is None or log.gnss is None:
         raise ValueError("the loose filter needs an IMU and GNSS")
     use_baro = options.height_source == "baro"
@@ -219,11 +218,11 @@ def run_loose(
     g_dt = 1.0 / spec.gnss.rate_hz
     infl_p = _inflation(g_dt, spec.gnss.position_gm.tau_s, options.coloured_noise)
     infl_v = _inflation(g_dt, spec.gnss.velocity_gm.tau_s, options.coloured_noise)
-    gp, gv = spec.gnss, spec.gnss
-    r_pos = gp.position_sv_sigma_m**2 + gp.position_gm.sigma**2 * infl_p
-    r_pos_gate = gp.position_sigma_m**2
-    r_vel = gv.velocity_sys_sigma_mps**2 + gv.velocity_gm.sigma**2 * infl_v
-    r_vel_gate = gv.velocity_sigma_mps**2
+    gs = spec.gnss
+    r_pos = gs.position_sv_sigma_m**2 + gs.position_gm.sigma**2 * infl_p
+    r_pos_gate = gs.position_sigma_m**2
+    r_vel = gs.velocity_sys_sigma_mps**2 + gs.velocity_gm.sigma**2 * infl_v
+    r_vel_gate = gs.velocity_sigma_mps**2
     r_baro = max(spec.baro.noise_sigma_m, 1e-3) ** 2
     n_pos = 3 if not use_baro else 2
     gate_pos = chi2.ppf(options.gate_probability, n_pos)

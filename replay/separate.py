@@ -23,7 +23,7 @@ the log states it, else by its median offset to the GNSS height over the first 1
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
@@ -32,6 +32,7 @@ from scipy.signal import lfilter
 
 from replay import atmosphere, earth
 from replay.flightlog import FIX_3D, FlightLog, GnssStream, ImuStream, NavStream
+from replay.solution import Solution
 from replay.specs import GnssSpec, SensorSpec
 from replay.strapdown import (
     RESET_HEIGHT,
@@ -67,28 +68,6 @@ class SeparateOptions:
         if self.receiver_kf:
             parts.append("kf")
         return "/".join(parts)
-
-
-@dataclass(frozen=True)
-class Solution:
-    """A navigation solution of a scheme, comparable across schemes.
-
-    Attributes
-    ----------
-    nav : NavStream
-        At the IMU times; heights above the ellipsoid, or MSL when the log's GNSS heights are
-        MSL and the geoid undulation is not known (``nav.height_datum`` says which).
-    sigma_position_n, sigma_velocity_n : (n, 3) float64
-        The scheme's own 1-sigma per NED axis (m, m/s).
-    notes : dict
-        How it was made (options, datum conversions, counts of restarts).
-    """
-
-    scheme: str
-    nav: NavStream
-    sigma_position_n: FloatArray
-    sigma_velocity_n: FloatArray
-    notes: dict[str, str] = field(default_factory=dict)
 
 
 def lowpass(x: FloatArray, rate_hz: float, cutoff_hz: float) -> FloatArray:

@@ -1,0 +1,34 @@
+"""The navigation solution every scheme returns, so that schemes compare on equal terms."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from replay.flightlog import NavStream
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class Solution:
+    """A navigation solution of a scheme, comparable across schemes.
+
+    Attributes
+    ----------
+    nav : NavStream
+        At the IMU times; heights above the ellipsoid, or MSL when the log's GNSS heights are
+        MSL and the geoid undulation is not known (``nav.height_datum`` says which).
+    sigma_position_n, sigma_velocity_n : (n, 3) float64
+        The scheme's own 1-sigma per NED axis (m, m/s).
+    notes : dict
+        How it was made (options, datum conversions, counts of restarts).
+    """
+
+    scheme: str
+    nav: NavStream
+    sigma_position_n: FloatArray
+    sigma_velocity_n: FloatArray
+    notes: dict[str, str] = field(default_factory=dict)
