@@ -51,7 +51,13 @@ from replay.error_model import (
     transition_matrix,
 )
 from replay.flightlog import FIX_3D, FlightLog, ImuStream, NavStream
-from replay.rotation import mat_from_quat, quat_from_rotvec, quat_multiply, quat_normalize
+from replay.rotation import (
+    mat_from_quat,
+    quat_from_rotvec,
+    quat_multiply,
+    quat_normalize,
+    skew,
+)
 from replay.solution import Solution
 from replay.specs import SensorSpec
 from replay.strapdown import NavState, mechanize
@@ -131,10 +137,16 @@ def baro_row() -> FloatArray:
     return h
 
 
-def position_rows(n: int) -> FloatArray:
-    """H of the GNSS position innovation (north, east[, down]), INS minus receiver."""
+def position_rows(n: int, arm_n: FloatArray | None = None) -> FloatArray:
+    """H of the GNSS position innovation (north, east[, down]), INS minus receiver.
+
+    With a lever arm (``arm_n = mat_nb @ imu_to_antenna_b``, m) the predicted antenna position
+    ``p + mat_nb l`` also moves with the misalignment: ``d(mat_nb l) = [(mat_nb l) x] phi``.
+    """
     h = np.zeros((n, N_STATES))
     h[:, POS.start : POS.start + n] = np.eye(n)
+    if arm_n is not None:
+        h[:, ATT] = skew(np.asarray(arm_n, float))[:n]
     return h
 
 
@@ -312,7 +324,13 @@ def run_loose(
             )
             dp += arm_n
             x, p, res_p = kalman.update(
-                x, p, h_pos, dp[:n_pos], np.full(n_pos, r_pos), gate_pos, np.full(n_pos, r_pos_gate)
+                x,
+                p,
+                position_rows(n_pos, arm_n) if lever.any() else h_pos,
+                dp[:n_pos],
+                np.full(n_pos, r_pos),
+                gate_pos,
+                np.full(n_pos, r_pos_gate),
             )
             _record(diag, "gnss_position", t_e, res_p)
             dv = v - gnss.velocity_n[i]

@@ -165,3 +165,20 @@ def test_the_smoother_beats_the_filter_and_stays_consistent():
     assert np.all(smoothed.sigma[:, 2] <= result.solution.sigma_position_n[:, 2] + 1e-9)
     with pytest.raises(ValueError, match="store_smoother"):
         smooth(run_loose(flight, start, SPEC, init, LooseOptions(), baro_offset_m=17.0))
+
+
+def test_lever_arm_row_against_finite_differences():
+    """The antenna at p + mat_nb l: its position moves with the misalignment as [(C l) x] phi."""
+    from replay.loose import position_rows
+    from replay.rotation import mat_from_euler, skew
+
+    c = mat_from_euler(0.2, -0.1, 1.3)
+    lever_b = np.array([0.5, -0.2, -0.3])
+
+    def antenna(phi):
+        return (np.eye(3) - skew(phi)) @ c @ lever_b  # the INS attitude (I - [phi x]) C
+
+    jac = np.column_stack([(antenna(1e-6 * e) - antenna(-1e-6 * e)) / 2e-6 for e in np.eye(3)])
+    h = position_rows(3, c @ lever_b)
+    np.testing.assert_allclose(h[:, 6:9], jac, atol=1e-9)
+    np.testing.assert_array_equal(h[:, 0:3], np.eye(3))
