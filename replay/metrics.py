@@ -73,6 +73,18 @@ def errors(solution: NavStream, reference: NavStream, max_gap_s: float = 1.0) ->
     )
 
 
+def euler_angle_errors(quat_est: FloatArray, quat_ref: FloatArray) -> FloatArray:
+    """Roll, pitch and yaw errors (estimate minus reference, rad, yaw wrapped to +-pi), (n, 3).
+
+    The filter carries a misalignment vector; reports in Euler angles are derived here.
+    """
+    from replay.rotation import euler_from_quat
+
+    est = np.column_stack(euler_from_quat(quat_est))
+    ref = np.column_stack(euler_from_quat(quat_ref))
+    return np.angle(np.exp(1j * (est - ref)))
+
+
 @dataclass(frozen=True)
 class Summary:
     """Statistics of one quantity over runs."""

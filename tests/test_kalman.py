@@ -61,3 +61,13 @@ def test_nis_of_a_consistent_filter_is_chi_square():
     nis = np.array(nis[100:])
     assert nis.mean() == pytest.approx(1.0, abs=5 * np.sqrt(2 / nis.size))  # white innovations
     assert np.mean(nis > chi2.ppf(0.99, 1)) == pytest.approx(0.01, abs=0.004)
+
+
+def test_euler_angle_errors_from_quaternions():
+    from replay.metrics import euler_angle_errors
+    from replay.rotation import quat_from_euler
+
+    ref = quat_from_euler(np.array([0.1]), np.array([-0.2]), np.array([3.1]))
+    est = quat_from_euler(np.array([0.1 + 1e-3]), np.array([-0.2 - 2e-3]), np.array([-3.1]))
+    err = euler_angle_errors(est, ref)[0]
+    np.testing.assert_allclose(err, [1e-3, -2e-3, 2 * np.pi - 6.2], atol=1e-9)  # yaw wrapped
