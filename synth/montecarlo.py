@@ -262,6 +262,19 @@ def run_loose_one(seed: int, experiment: int, height_source: str, spec: SensorSp
     sigma_bz = np.array(diag.sigma)[:, ACC_BIAS][:, 2]
     below = np.nonzero(sigma_bz < 0.5 * spec.imu.accel.bias_sigma)[0]
     out["bz_converged_s"] = float(diag.t[below[0]] - start.t) if below.size else float("nan")
+    # ... and on the estimate: the time after which the body-z bias + drift estimate stays within
+    # half the initial sigma of the truth for the rest of the flight
+    est = np.array(diag.sensor_errors)
+    est_z = est[:, 2] + est[:, 5]
+    se = flight.sensor_errors
+    true_z = np.interp(diag.t, se.t, se.accel_bias_b[:, 2] + se.accel_drift_b[:, 2])
+    outside = np.nonzero(np.abs(est_z - true_z) >= 0.5 * spec.imu.accel.bias_sigma)[0]
+    if outside.size == 0:
+        out["bz_settled_s"] = 0.0
+    elif outside[-1] + 1 < len(diag.t):
+        out["bz_settled_s"] = float(diag.t[outside[-1] + 1] - start.t)
+    else:
+        out["bz_settled_s"] = float("nan")
     # height error through each outage (experiment 2)
     out["outage_height_sq"] = [
         float(np.sum(err.height_m[(err.t >= a) & (err.t < b)] ** 2)) for a, b in EXPERIMENTS[2]
@@ -308,6 +321,12 @@ def loose_campaign(seeds: Sequence[int], spec: SensorSpec) -> str:
             in3 = float(np.mean([r["in3sigma_height"] for r in runs]))
             conv_all = np.array([r["bz_converged_s"] for r in runs])
             met = np.isfinite(conv_all)
+            settled_all = np.array([r["bz_settled_s"] for r in runs])
+            settled = (
+                f"{np.median(settled_all[np.isfinite(settled_all)]):.1f}"
+                if np.isfinite(settled_all).any()
+                else "never"
+            )
             conv = float(np.median(conv_all[met])) if met.any() else float("nan")
             lines.append(
                 f"{experiment:3d} {hs:5s} {PAPER_LOOSE[hs]:5.2f} | {h[0]:5.3f} {h[1]:5.3f} "
@@ -319,7 +338,9 @@ def loose_campaign(seeds: Sequence[int], spec: SensorSpec) -> str:
                 f"  exp {experiment}, {hs}: smoothed height RMS {smoothed['height_m'][0]:.3f} m "
                 f"(predicted {smoothed['height_m'][1]:.3f}), smoothed horizontal RMS "
                 f"{smoothed['horizontal_m'][0]:.2f} m (predicted {smoothed['horizontal_m'][1]:.2f})"
-                f"; a_z sigma halved in {int(met.sum())}/{len(runs)} runs"
+                f"; a_z sigma halved in {int(met.sum())}/{len(runs)} runs; a_z estimate within "
+                f"0.5 sigma0 of the truth for good after {settled} s (median; "
+                f"{int(np.isfinite(settled_all).sum())}/{len(runs)} runs settle)"
             )
             if experiment == 2:
                 sq = np.sum([r["outage_height_sq"] for r in runs], axis=0)
