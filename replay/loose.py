@@ -253,7 +253,7 @@ def run_loose(
     comp = np.zeros(13)  # b_a, d_a, b_g, d_g, baro error
     lat, lon, h = start.lat, start.lon, start.height_m
     v, q = np.array(start.velocity_n, float), np.array(start.quat_nb, float)
-    t_cur = start.t
+    t_cur = t_cov = start.t
     k_cur = int(np.searchsorted(imu.t, start.t, side="right"))
     diag = Diagnostics()
     out_t, out_lat, out_lon, out_h, out_v, out_q, out_sig_p, out_sig_v = ([] for _ in range(8))
@@ -274,11 +274,12 @@ def run_loose(
             lat, lon, h = traj.lat[-1], traj.lon[-1], traj.height_m[-1]
             v, q = traj.velocity_n[-1].copy(), traj.quat_nb[-1].copy()
             f_b = accel.mean(axis=0)
-            t_prev, t_cur = t_cur, float(traj.t[-1])
+            t_cur = float(traj.t[-1])
             k_cur = k_end
         else:
-            f_b, t_prev = None, t_cur
-        dt = t_e - t_prev
+            f_b = None
+        dt = t_e - t_cov  # the covariance runs from epoch to epoch, the INS sample to sample
+        t_cov = t_e
         mat_nb = mat_from_quat(q)
         if f_b is None:
             f_b = mat_nb.T @ np.array([0.0, 0.0, -earth.gravity(lat, h)])
