@@ -182,3 +182,19 @@ def test_lever_arm_row_against_finite_differences():
     h = position_rows(3, c @ lever_b)
     np.testing.assert_allclose(h[:, 6:9], jac, atol=1e-9)
     np.testing.assert_array_equal(h[:, 0:3], np.eye(3))
+
+
+def test_a_mistuned_filter_shows_in_its_nis():
+    """Told a baro 3x better than it is, the filter's baro NIS grows by about 3^2."""
+    from replay.specs import spec_from_toml
+
+    flight = simulate(load_scenario("paper"), SPEC, SimulationConfig(seed=16, duration_s=40.0))
+    start, init = loose_start(flight, SPEC, "baro", np.random.default_rng(16))
+    optimistic = spec_from_toml("[baro]\nnoise_sigma_m = 3.3\n", "optimistic.toml")
+    mean_nis = {}
+    for label, spec in (("true", SPEC), ("optimistic", optimistic)):
+        result = run_loose(flight, start, spec, init, LooseOptions(), baro_offset_m=17.0)
+        _, _, _, nis, accepted = result.diagnostics.arrays("baro")
+        mean_nis[label] = float(np.mean(nis[200:]))
+    assert 0.8 < mean_nis["true"] < 1.2  # 1 degree of freedom
+    assert mean_nis["optimistic"] > 5.0
