@@ -194,7 +194,7 @@ def test_a_mistuned_filter_shows_in_its_nis():
     mean_nis = {}
     for label, spec in (("true", SPEC), ("optimistic", optimistic)):
         result = run_loose(flight, start, spec, init, LooseOptions(), baro_offset_m=17.0)
-        _, _, _, nis, accepted = result.diagnostics.arrays("baro")
+        _, _, _, nis, _ = result.diagnostics.arrays("baro")
         mean_nis[label] = float(np.mean(nis[200:]))
     assert 0.8 < mean_nis["true"] < 1.2  # 1 degree of freedom
     assert mean_nis["optimistic"] > 5.0
