@@ -73,18 +73,29 @@ def bench_loose(spec, span: float) -> None:
     start, init = loose_start(flight, spec, "baro", np.random.default_rng(1))
     m = flight.imu.t.size
     t0 = time.perf_counter()
-    result = run_loose(flight, start, spec, init, LooseOptions(height_source="baro"),
-                       baro_offset_m=17.0, store_smoother=True)
+    result = run_loose(
+        flight,
+        start,
+        spec,
+        init,
+        LooseOptions(height_source="baro"),
+        baro_offset_m=17.0,
+        store_smoother=True,
+    )
     seconds = time.perf_counter() - t0
-    print(f"  {f'loose/baro ({span:g} s)':34s} {seconds:7.3f} s {m / seconds / 1e6:6.3f} M "
-          f"steps/s {seconds / m * 1e9:6.0f} ns/step")
+    print(
+        f"  {f'loose/baro ({span:g} s)':34s} {seconds:7.3f} s {m / seconds / 1e6:6.3f} M "
+        f"steps/s {seconds / m * 1e9:6.0f} ns/step"
+    )
     t0 = time.perf_counter()
     smooth(result)
     seconds = time.perf_counter() - t0
     nodes = len(result.diagnostics.p_plus)
-    print(f"  {'RTS smoother':34s} {seconds:7.3f} s {m / seconds / 1e6:6.3f} M steps/s "
-          f"{seconds / m * 1e9:6.0f} ns/step; {nodes} nodes, "
-          f"{nodes * 3 * 22 * 22 * 8 / 1e6 / span * 3600:.0f} MB per hour of storage")
+    print(
+        f"  {'RTS smoother':34s} {seconds:7.3f} s {m / seconds / 1e6:6.3f} M steps/s "
+        f"{seconds / m * 1e9:6.0f} ns/step; {nodes} nodes, "
+        f"{nodes * 3 * 22 * 22 * 8 / 1e6 / span * 3600:.0f} MB per hour of storage"
+    )
 
 
 if __name__ == "__main__":
