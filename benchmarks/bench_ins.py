@@ -58,44 +58,52 @@ def main() -> None:
             f"{seconds / n * 1e9:6.0f} ns/step"
         )
 
-    bench_loose(spec, min(args.duration, 300.0))
+    bench_loose(spec, args.duration, min(args.duration, 300.0))
 
 
-def bench_loose(spec, span: float) -> None:
-    """The loosely coupled filter (baro 100 Hz, GNSS 10 Hz) over ``span`` s, and its smoother."""
+def bench_loose(spec, duration: float, smoother_span: float) -> None:
+    """The loose filter (baro 100 Hz, GNSS 10 Hz), compiled, over ``duration`` s; the RTS
+    smoother over ``smoother_span`` s (its node storage runs the Python loop)."""
     import numpy as np
 
     from replay.loose import LooseOptions, run_loose
     from replay.smoother import smooth
     from synth.montecarlo import loose_start
 
-    flight = simulate(load_scenario("paper"), spec, SimulationConfig(seed=1, duration_s=span))
-    start, init = loose_start(flight, spec, "baro", np.random.default_rng(1))
-    m = flight.imu.t.size
-    t0 = time.perf_counter()
-    result = run_loose(
-        flight,
-        start,
-        spec,
-        init,
-        LooseOptions(height_source="baro"),
-        baro_offset_m=17.0,
-        store_smoother=True,
-    )
-    seconds = time.perf_counter() - t0
-    print(
-        f"  {f'loose/baro ({span:g} s)':34s} {seconds:7.3f} s {m / seconds / 1e6:6.3f} M "
-        f"steps/s {seconds / m * 1e9:6.0f} ns/step"
-    )
-    t0 = time.perf_counter()
-    smooth(result)
-    seconds = time.perf_counter() - t0
-    nodes = len(result.diagnostics.p_plus)
-    print(
-        f"  {'RTS smoother':34s} {seconds:7.3f} s {m / seconds / 1e6:6.3f} M steps/s "
-        f"{seconds / m * 1e9:6.0f} ns/step; {nodes} nodes, "
-        f"{nodes * 3 * 22 * 22 * 8 / 1e6 / span * 3600:.0f} MB per hour of storage"
-    )
+    for span, store in ((duration, False), (smoother_span, True)):
+        flight = simulate(load_scenario("paper"), spec, SimulationConfig(seed=1, duration_s=span))
+        start, init = loose_start(flight, spec, "baro", np.random.default_rng(1))
+        m = flight.imu.t.size
+
+        def once(flight=flight, start=start, init=init, store=store):
+            return run_loose(
+                flight,
+                start,
+                spec,
+                init,
+                LooseOptions(height_source="baro"),
+                baro_offset_m=17.0,
+                store_smoother=store,
+            )
+
+        if not store:
+            once()  # compile / load the numba cache
+            seconds = _best(once, 2)
+            print(
+                f"  {f'loose/baro compiled ({span:g} s)':34s} {seconds:7.3f} s "
+                f"{m / seconds / 1e6:6.3f} M steps/s {seconds / m * 1e9:6.0f} ns/step"
+            )
+            continue
+        result = once()
+        t0 = time.perf_counter()
+        smooth(result)
+        seconds = time.perf_counter() - t0
+        nodes = len(result.diagnostics.p_plus)
+        print(
+            f"  {f'RTS smoother ({span:g} s)':34s} {seconds:7.3f} s {m / seconds / 1e6:6.3f} M "
+            f"steps/s {seconds / m * 1e9:6.0f} ns/step; {nodes} nodes, "
+            f"{nodes * 3 * 22 * 22 * 8 / 1e6 / span * 3600:.0f} MB per hour of storage"
+        )
 
 
 if __name__ == "__main__":

@@ -201,6 +201,7 @@ def run_loose(
     baro_offset_m: float = 0.0,
     gnss_height_offset_m: float = 0.0,
     store_smoother: bool = False,
+    engine: str = "compiled",
 ) -> LooseResult:
     """Run the loosely coupled filter on a log from ``start``.
 
@@ -214,6 +215,10 @@ def run_loose(
     baro_offset_m, gnss_height_offset_m : float
         Added to baro altitudes and GNSS heights to put them on the INS's height datum (e.g. the
         geoid undulation for ISA altitudes and MSL GNSS heights).
+    engine : {"compiled", "python"}
+        The numba loop (``replay.loose_kernel``) or this module's readable loop; the same
+        equations and, as a test holds, the same results. The smoother's storage runs the
+        Python loop.
     store_smoother : bool
         Keep what :func:`replay.smoother.smooth` needs at every epoch (22x22 matrices: about
         12 kB an epoch).
@@ -250,6 +255,47 @@ def run_loose(
     tau_a, tau_g = spec.imu.accel.drift.tau_s, spec.imu.gyro.drift.tau_s
     tau_b = spec.baro.dynamic_error.tau_s
     p = _initial_covariance(spec, init)
+    if engine not in ("compiled", "python"):
+        raise ValueError("engine must be 'compiled' or 'python'")
+    if engine == "compiled" and not store_smoother:
+        prm = np.array(
+            [
+                r_pos,
+                r_pos_gate,
+                r_vel,
+                r_vel_gate,
+                r_baro,
+                gate_pos,
+                gate_vel,
+                gate_baro,
+                options.glitch_reset_s,
+                tau_a,
+                tau_g,
+                tau_b,
+                spec.imu.accel.noise_density,
+                spec.imu.gyro.noise_density,
+                spec.imu.accel.drift.sigma,
+                spec.imu.gyro.drift.sigma,
+                spec.baro.dynamic_error.sigma,
+                F_REFRESH_S,
+            ]
+        )
+        return _run_compiled(
+            log,
+            start,
+            p,
+            prm,
+            events,
+            t_b,
+            h_b,
+            n_pos,
+            use_baro,
+            fix,
+            gnss_height_offset_m,
+            options,
+            infl_p,
+            infl_v,
+        )
     comp = np.zeros(13)  # b_a, d_a, b_g, d_g, baro error
     lat, lon, h = start.lat, start.lon, start.height_m
     v, q = np.array(start.velocity_n, float), np.array(start.quat_nb, float)
@@ -406,6 +452,111 @@ def run_loose(
             "options": repr(options),
             "coloured noise": options.coloured_noise,
             "R inflation (pos, vel)": f"{infl_p:.1f}, {infl_v:.1f}",
+        },
+    )
+    return LooseResult(solution=solution, diagnostics=diag)
+
+
+def _run_compiled(
+    log: FlightLog,
+    start: NavState,
+    p0: FloatArray,
+    prm: FloatArray,
+    events: FloatArray,
+    t_b: FloatArray,
+    h_b: FloatArray,
+    n_pos: int,
+    use_baro: bool,
+    fix: NDArray[np.bool_],
+    gnss_height_offset_m: float,
+    options: LooseOptions,
+    infl_p: float,
+    infl_v: float,
+) -> LooseResult:
+    """Prepare the arrays, run ``replay.loose_kernel.run``, and package its outputs."""
+    from replay.loose_kernel import run
+
+    gnss, imu = log.gnss, log.imu
+    m = events.size
+    ev_baro = np.full(m, np.nan)
+    if use_baro and t_b.size:
+        k = np.clip(np.searchsorted(t_b, events), 0, t_b.size - 1)
+        hit = t_b[k] == events
+        ev_baro[hit] = h_b[k[hit]]
+    k = np.clip(np.searchsorted(gnss.t, events), 0, gnss.t.size - 1)
+    ev_gnss = np.where(gnss.t[k] == events, k, -1).astype(np.int64)
+    g_vel = np.ascontiguousarray(np.nan_to_num(gnss.velocity_n))
+    g_h = np.nan_to_num(gnss.height_m + gnss_height_offset_m)
+    (out_t, geo, vel, quat, sig, comp, inn, inn_s, nis, ok, resets) = run(
+        imu.t,
+        np.ascontiguousarray(imu.gyro_b),
+        np.ascontiguousarray(imu.accel_b),
+        imu.sample_kind == "point",
+        events,
+        ev_baro,
+        ev_gnss,
+        np.nan_to_num(gnss.lat),
+        np.nan_to_num(gnss.lon),
+        g_h,
+        g_vel,
+        fix,
+        prm,
+        n_pos,
+        use_baro,
+        float(start.t),
+        float(start.lat),
+        float(start.lon),
+        float(start.height_m),
+        np.asarray(start.velocity_n, float).copy(),
+        np.asarray(start.quat_nb, float).copy(),
+        np.ascontiguousarray(p0),
+        np.asarray(options.lever_arm_b, float),
+    )
+    diag = Diagnostics(
+        t=events.tolist(), sigma=list(sig), sensor_errors=list(comp), resets=int(resets)
+    )
+    kinds = (
+        ("baro", 0, slice(0, 1)),
+        ("gnss_position", 1, slice(1, 1 + n_pos)),
+        ("gnss_velocity", 2, slice(4, 7)),
+    )
+    for kind, col, cols in kinds:
+        rows = np.nonzero(np.isfinite(nis[:, col]))[0]
+        if rows.size:
+            diag.innovations[kind] = [
+                (
+                    float(events[r]),
+                    inn[r, cols],
+                    inn_s[r, cols],
+                    float(nis[r, col]),
+                    bool(ok[r, col]),
+                )
+                for r in rows
+            ]
+            rejected = int((~ok[rows, col]).sum())
+            if rejected:
+                diag.rejected[kind] = rejected
+    keep = np.concatenate([np.diff(out_t) > 0, [True]]) if m else np.zeros(0, bool)
+    datum = gnss.height_datum if gnss_height_offset_m == 0.0 else "ellipsoid"
+    nav = NavStream(
+        t=out_t[keep],
+        lat=geo[keep, 0],
+        lon=geo[keep, 1],
+        height_m=geo[keep, 2],
+        velocity_n=vel[keep],
+        quat_nb=quat[keep],
+        height_datum=datum,
+    )
+    solution = Solution(
+        scheme=options.label(),
+        nav=nav,
+        sigma_position_n=sig[keep][:, POS],
+        sigma_velocity_n=sig[keep][:, VEL],
+        notes={
+            "options": repr(options),
+            "coloured noise": options.coloured_noise,
+            "R inflation (pos, vel)": f"{infl_p:.1f}, {infl_v:.1f}",
+            "engine": "compiled",
         },
     )
     return LooseResult(solution=solution, diagnostics=diag)

@@ -198,3 +198,33 @@ def test_a_mistuned_filter_shows_in_its_nis():
         mean_nis[label] = float(np.mean(nis[200:]))
     assert 0.8 < mean_nis["true"] < 1.2  # 1 degree of freedom
     assert mean_nis["optimistic"] > 5.0
+
+
+@pytest.mark.parametrize(
+    ("height", "lever"), [("baro", (0.0, 0.0, 0.0)), ("gnss", (0.3, -0.1, -0.2))]
+)
+def test_the_compiled_loop_is_the_python_loop(height, lever):
+    """replay.loose_kernel runs the same equations: the same solution, gates and sigmas."""
+    flight = simulate(
+        load_scenario("paper"),
+        SPEC,
+        SimulationConfig(seed=17, duration_s=40.0, outages=((20.0, 26.0),)),
+    )
+    start, init = loose_start(flight, SPEC, height, np.random.default_rng(17))
+    options = LooseOptions(height_source=height, lever_arm_b=lever)
+    py = run_loose(flight, start, SPEC, init, options, baro_offset_m=17.0, engine="python")
+    nb = run_loose(flight, start, SPEC, init, options, baro_offset_m=17.0, engine="compiled")
+    a, b = py.solution.nav, nb.solution.nav
+    np.testing.assert_array_equal(a.t, b.t)
+    np.testing.assert_allclose(b.lat, a.lat, rtol=0, atol=1e-13)
+    np.testing.assert_allclose(b.height_m, a.height_m, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(b.velocity_n, a.velocity_n, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(b.quat_nb, a.quat_nb, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(
+        nb.solution.sigma_position_n, py.solution.sigma_position_n, rtol=1e-9
+    )
+    assert nb.diagnostics.rejected == py.diagnostics.rejected
+    for kind in ("gnss_position", "gnss_velocity"):
+        np.testing.assert_allclose(
+            nb.diagnostics.arrays(kind)[3], py.diagnostics.arrays(kind)[3], rtol=1e-6
+        )

@@ -1,0 +1,430 @@
+"""The loosely coupled filter's recursion compiled with numba (the same equations as
+``replay.loose``, which stays the readable reference; a test holds the two to one result).
+
+Everything per IMU sample and per epoch runs inside one compiled loop on preallocated arrays:
+the mechanization of the samples up to each epoch (``replay.strapdown._mechanize``), the
+covariance step (F and Qd rebuilt every 0.1 s), the gated sequential scalar updates and the
+closed-loop feedback.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from replay import earth
+from replay.strapdown import _gravity, _mechanize
+
+_A, _E2, _W = earth.A, earth.E2, earth.RATE
+N = 22
+
+
+@njit(cache=True)
+def _skew_into(out, r0, c0, x, y, z, sign):  # pragma: no cover - compiled
+    """out[r0:r0+3, c0:c0+3] = sign * [v x]."""
+    out[r0, c0 + 1] = -z * sign
+    out[r0, c0 + 2] = y * sign
+    out[r0 + 1, c0] = z * sign
+    out[r0 + 1, c0 + 2] = -x * sign
+    out[r0 + 2, c0] = -y * sign
+    out[r0 + 2, c0 + 1] = x * sign
+
+
+@njit(cache=True)
+def transition(lat, h, v, c, f_b, tau_a, tau_g, tau_b, f):  # pragma: no cover - compiled
+    """F into ``f`` (22, 22): the same matrix as ``replay.error_model.transition_matrix``."""
+    f[:, :] = 0.0
+    vn, ve, vd = v[0], v[1], v[2]
+    s, co = np.sin(lat), np.cos(lat)
+    w2 = 1.0 - _E2 * s * s
+    r_m = _A * (1.0 - _E2) / w2**1.5
+    r_n = _A / np.sqrt(w2)
+    dr_m = 3.0 * _A * (1.0 - _E2) * _E2 * s * co / w2**2.5
+    dr_n = _A * _E2 * s * co / w2**1.5
+    rmh, rnh = r_m + h, r_n + h
+    t = s / co
+    lat_dot = vn / rmh
+    h_dot = -vd
+    f[0, 3] = 1.0
+    f[0, 0] = h_dot / rmh
+    f[0, 2] = vn / rmh
+    f[1, 4] = 1.0
+    f[1, 0] = ve * (t - dr_n / rnh) / rmh
+    f[1, 1] = (dr_n * lat_dot + h_dot) / rnh - t * lat_dot
+    f[1, 2] = ve / rnh
+    f[2, 5] = 1.0
+    w_ie = np.array([_W * co, 0.0, -_W * s])
+    w_en = np.array([ve / rnh, -vn / rmh, -ve * t / rnh])
+    dwie_dlat = np.array([-_W * s, 0.0, -_W * co])
+    dwen_dlat = np.array(
+        [-ve * dr_n / rnh**2, vn * dr_m / rmh**2, -ve * (1.0 / (co * co) / rnh - t * dr_n / rnh**2)]
+    )
+    dwen_dh = np.array([-ve / rnh**2, vn / rmh**2, ve * t / rnh**2])
+    dwen_dv = np.zeros((3, 3))
+    dwen_dv[0, 1] = 1.0 / rnh
+    dwen_dv[1, 0] = -1.0 / rmh
+    dwen_dv[2, 1] = -t / rnh
+    # d(w)/d(position error): columns N (via dlat = dp_N / rmh) and D (dh = -dp_D)
+    dwie_dp = np.zeros((3, 3))
+    dwen_dp = np.zeros((3, 3))
+    for i in range(3):
+        dwie_dp[i, 0] = dwie_dlat[i] / rmh
+        dwen_dp[i, 0] = dwen_dlat[i] / rmh
+        dwen_dp[i, 2] = -dwen_dh[i]
+    sv = np.zeros((3, 3))
+    _skew_into(sv, 0, 0, vn, ve, vd, 1.0)
+    f_n = c @ f_b
+    _skew_into(f, 3, 6, f_n[0], f_n[1], f_n[2], 1.0)
+    wc = 2.0 * w_ie + w_en
+    _skew_into(f, 3, 3, wc[0], wc[1], wc[2], -1.0)
+    f[3:6, 3:6] += sv @ dwen_dv
+    f[3:6, 0:3] = sv @ (2.0 * dwie_dp + dwen_dp)
+    eps_lat, eps_h = 1e-7, 1e-2
+    dg_dlat = (_gravity(lat + eps_lat, h) - _gravity(lat - eps_lat, h)) / (2 * eps_lat)
+    dg_dh = (_gravity(lat, h + eps_h) - _gravity(lat, h - eps_h)) / (2 * eps_h)
+    f[5, 0] += dg_dlat / rmh
+    f[5, 2] += -dg_dh
+    f[3:6, 9:12] = c
+    f[3:6, 12:15] = c
+    wi = w_ie + w_en
+    _skew_into(f, 6, 6, wi[0], wi[1], wi[2], -1.0)
+    f[6:9, 0:3] = dwie_dp + dwen_dp
+    f[6:9, 3:6] = dwen_dv
+    f[6:9, 15:18] = -c
+    f[6:9, 18:21] = -c
+    for i in range(3):
+        f[12 + i, 12 + i] = -1.0 / tau_a
+        f[18 + i, 18 + i] = -1.0 / tau_g
+    f[21, 21] = -1.0 / tau_b
+
+
+@njit(cache=True)
+def noise(c, dt, n_a, n_g, s_a, tau_a, s_g, tau_g, s_b, tau_b, q):  # pragma: no cover
+    """G Q G' into ``q``: the same matrix as ``replay.error_model.discrete_noise``."""
+    q[:, :] = 0.0
+    qa, qg = n_a * n_a * dt, n_g * n_g * dt
+    q[3:6, 3:6] = qa * (c @ c.T)
+    q[6:9, 6:9] = qg * (c @ c.T)
+    for i in range(3):
+        q[12 + i, 12 + i] = s_a * s_a * (1.0 - np.exp(-2.0 * dt / tau_a))
+        q[18 + i, 18 + i] = s_g * s_g * (1.0 - np.exp(-2.0 * dt / tau_g))
+    q[21, 21] = s_b * s_b * (1.0 - np.exp(-2.0 * dt / tau_b))
+
+
+@njit(cache=True)
+def scalar_update(x, p, h, z, r):  # pragma: no cover - compiled
+    """One scalar Joseph update in place; returns (innovation, s)."""
+    u = p @ h
+    s = h @ u + r
+    y = z - h @ x
+    k = u / s
+    x += k * y
+    for i in range(N):
+        for j in range(N):
+            p[i, j] += -u[i] * k[j] - k[i] * u[j] + s * k[i] * k[j]
+    return y, s
+
+
+@njit(cache=True)
+def _gated_update(x, p, hm, z, r_upd, r_gate, gate):  # pragma: no cover - compiled
+    """Vector measurement: NIS with the gate's R, then sequential scalar updates (in place).
+
+    Returns (nis, accepted, innovation (m,), s_diag (m,)).
+    """
+    m = hm.shape[0]
+    y = z - hm @ x
+    s_full = hm @ p @ hm.T
+    s_gate = s_full.copy()
+    s_diag = np.empty(m)
+    for i in range(m):
+        s_gate[i, i] += r_gate[i]
+        s_diag[i] = s_full[i, i] + r_upd[i]
+    nis = y @ np.linalg.solve(s_gate, y)
+    if nis > gate:
+        return nis, False, y, s_diag
+    for i in range(m):
+        scalar_update(x, p, hm[i].copy(), z[i], r_upd[i])
+    return nis, True, y, s_diag
+
+
+@njit(cache=True)
+def run(
+    imu_t,
+    gyro,
+    accel,
+    point,
+    events,
+    ev_baro,
+    ev_gnss,
+    g_lat,
+    g_lon,
+    g_h,
+    g_vel,
+    g_ok,
+    prm,
+    n_pos,
+    use_baro,
+    t0,
+    lat,
+    lon,
+    h,
+    v0,
+    q0,
+    p0,
+    lever,
+):  # pragma: no cover
+    """The loosely coupled filter over all epochs; see ``replay.loose.run_loose``."""
+    (
+        r_pos,
+        r_pos_gate,
+        r_vel,
+        r_vel_gate,
+        r_baro,
+        gate_pos,
+        gate_vel,
+        gate_baro,
+        glitch_s,
+        tau_a,
+        tau_g,
+        tau_b,
+        n_a,
+        n_g,
+        s_a,
+        s_g,
+        s_b,
+        f_refresh,
+    ) = (
+        prm[0],
+        prm[1],
+        prm[2],
+        prm[3],
+        prm[4],
+        prm[5],
+        prm[6],
+        prm[7],
+        prm[8],
+        prm[9],
+        prm[10],
+        prm[11],
+        prm[12],
+        prm[13],
+        prm[14],
+        prm[15],
+        prm[16],
+        prm[17],
+    )
+    m = events.shape[0]
+    out_t = np.empty(m)
+    out_geo = np.empty((m, 3))
+    out_v = np.empty((m, 3))
+    out_q = np.empty((m, 4))
+    out_sig = np.empty((m, N))
+    out_comp = np.empty((m, 13))
+    inn = np.full((m, 7), np.nan)  # baro y, gnss pos y (3), gnss vel y (3)
+    inn_s = np.full((m, 7), np.nan)
+    nis = np.full((m, 3), np.nan)  # baro, position, velocity
+    ok = np.zeros((m, 3), np.bool_)
+    p = p0.copy()
+    comp = np.zeros(13)
+    v = v0.copy()
+    q = q0.copy()
+    t_cur = t0
+    t_cov = t0
+    k_cur = np.searchsorted(imu_t, t0, side="right")
+    last_ok = t0
+    resets = 0
+    have_f = False
+    t_f, dt_f = 0.0, 0.0
+    f = np.zeros((N, N))
+    phi = np.eye(N)
+    qd = np.zeros((N, N))
+    eye = np.eye(N)
+    no_idx = np.zeros(0, np.int64)
+    no_val = np.zeros((0, 6))
+    h_baro = np.zeros((1, N))
+    h_baro[0, 2], h_baro[0, 21] = -1.0, -1.0
+    h_vel = np.zeros((3, N))
+    for i in range(3):
+        h_vel[i, 3 + i] = 1.0
+    has_lever = lever[0] != 0.0 or lever[1] != 0.0 or lever[2] != 0.0
+    qa = np.empty(4)
+    qb = np.empty(4)
+    for e in range(m):
+        t_e = events[e]
+        k_end = np.searchsorted(imu_t, t_e, side="right")
+        have_seg = k_end > k_cur
+        f_b = np.zeros(3)
+        if have_seg:
+            ns = k_end - k_cur
+            ts = imu_t[k_cur:k_end]
+            a_c = accel[k_cur:k_end] - (comp[0:3] + comp[3:6])
+            g_c = gyro[k_cur:k_end] - (comp[6:9] + comp[9:12])
+            dth = np.empty((ns, 3))
+            dvl = np.empty((ns, 3))
+            prev_t = t_cur
+            for j in range(ns):
+                dt_j = ts[j] - prev_t
+                jp = j - 1 if j > 0 else 0
+                for a in range(3):
+                    if point:
+                        dth[j, a] = 0.5 * (g_c[j, a] + g_c[jp, a]) * dt_j
+                        dvl[j, a] = 0.5 * (a_c[j, a] + a_c[jp, a]) * dt_j
+                    else:
+                        dth[j, a] = g_c[j, a] * dt_j
+                        dvl[j, a] = a_c[j, a] * dt_j
+                prev_t = ts[j]
+            o_lat, o_lon, o_h, o_v, o_q = _mechanize(
+                t_cur, ts, dth, dvl, lat, lon, h, v.copy(), q.copy(), no_idx, no_val, no_idx
+            )
+            lat, lon, h = o_lat[-1], o_lon[-1], o_h[-1]
+            v = o_v[-1].copy()
+            q = o_q[-1].copy()
+            for a in range(3):
+                f_b[a] = a_c[:, a].mean()
+            t_cur = ts[-1]
+            k_cur = k_end
+        dt = t_e - t_cov
+        t_cov = t_e
+        w, x_, y_, z_ = q[0], q[1], q[2], q[3]
+        c = np.array(
+            [
+                [1 - 2 * (y_ * y_ + z_ * z_), 2 * (x_ * y_ - w * z_), 2 * (x_ * z_ + w * y_)],
+                [2 * (x_ * y_ + w * z_), 1 - 2 * (x_ * x_ + z_ * z_), 2 * (y_ * z_ - w * x_)],
+                [2 * (x_ * z_ - w * y_), 2 * (y_ * z_ + w * x_), 1 - 2 * (x_ * x_ + y_ * y_)],
+            ]
+        )
+        if not have_seg:
+            g_here = _gravity(lat, h)
+            for a in range(3):
+                f_b[a] = -c[2, a] * g_here
+        if (not have_f) or t_e - t_f >= f_refresh - 1e-9 or abs(dt - dt_f) > 0.01 * dt_f:
+            transition(lat, h, v, c, f_b, tau_a, tau_g, tau_b, f)
+            fdt = f * dt
+            phi = eye + fdt + 0.5 * fdt @ fdt
+            noise(c, dt, n_a, n_g, s_a, tau_a, s_g, tau_g, s_b, tau_b, qd)
+            have_f, t_f, dt_f = True, t_e, dt
+        p = phi @ p @ phi.T + qd  # P = Phi P Phi' + Qd
+        p = 0.5 * (p + p.T)
+        da, dg, db = np.exp(-dt / tau_a), np.exp(-dt / tau_g), np.exp(-dt / tau_b)
+        for a in range(3):
+            comp[3 + a] *= da
+            comp[9 + a] *= dg
+        comp[12] *= db
+        lead = t_e - t_cur
+        sl = np.sin(lat)
+        wq = np.sqrt(1.0 - _E2 * sl * sl)
+        r_m = _A * (1.0 - _E2) / wq**3
+        r_n = _A / wq
+        lat_e = lat + lead * v[0] / (r_m + h)
+        lon_e = lon + lead * v[1] / ((r_n + h) * np.cos(lat))
+        h_e = h - lead * v[2]
+        x = np.zeros(N)
+        if use_baro and not np.isnan(ev_baro[e]):
+            z = np.array([h_e - (ev_baro[e] - comp[12])])
+            nb, acc, yb, sb = _gated_update(
+                x, p, h_baro, z, np.array([r_baro]), np.array([r_baro]), gate_baro
+            )
+            inn[e, 0], inn_s[e, 0], nis[e, 0], ok[e, 0] = yb[0], sb[0], nb, acc
+        gi = ev_gnss[e]
+        if gi >= 0 and g_ok[gi]:
+            arm = c @ lever
+            dp = (
+                np.array(
+                    [
+                        (lat_e - g_lat[gi]) * (r_m + h),
+                        (lon_e - g_lon[gi]) * (r_n + h) * np.cos(lat),
+                        -(h_e - g_h[gi]),
+                    ]
+                )
+                + arm
+            )
+            h_pos = np.zeros((n_pos, N))
+            for i in range(n_pos):
+                h_pos[i, i] = 1.0
+            if has_lever:
+                sk = np.zeros((3, 3))
+                _skew_into(sk, 0, 0, arm[0], arm[1], arm[2], 1.0)
+                h_pos[:, 6:9] = sk[:n_pos]
+            n_p, acc_p, yp, sp = _gated_update(
+                x, p, h_pos, dp[:n_pos], np.full(n_pos, r_pos), np.full(n_pos, r_pos_gate), gate_pos
+            )
+            for i in range(n_pos):
+                inn[e, 1 + i], inn_s[e, 1 + i] = yp[i], sp[i]
+            nis[e, 1], ok[e, 1] = n_p, acc_p
+            dvv = v - g_vel[gi]
+            n_v, acc_v, yv, svv = _gated_update(
+                x, p, h_vel, dvv, np.full(3, r_vel), np.full(3, r_vel_gate), gate_vel
+            )
+            for i in range(3):
+                inn[e, 4 + i], inn_s[e, 4 + i] = yv[i], svv[i]
+            nis[e, 2], ok[e, 2] = n_v, acc_v
+            if acc_p or acc_v:
+                last_ok = t_e
+            elif t_e - last_ok > glitch_s:
+                lat, lon = g_lat[gi], g_lon[gi]
+                if not use_baro:
+                    h = g_h[gi]
+                v = g_vel[gi].copy()
+                lat_e, lon_e, h_e = lat, lon, h
+                p[0:6, :] = 0.0
+                p[:, 0:6] = 0.0
+                for i in range(3):
+                    p[i, i] = r_pos_gate
+                    p[3 + i, 3 + i] = r_vel_gate
+                resets += 1
+                last_ok = t_e
+        if x[6] != 0.0 or x[7] != 0.0 or x[8] != 0.0:
+            from_rv = qa
+            _qrv_local(x[6], x[7], x[8], from_rv)
+            _qmul_local(from_rv, q, qb)
+            nq = np.sqrt(qb[0] ** 2 + qb[1] ** 2 + qb[2] ** 2 + qb[3] ** 2)
+            sign = -1.0 if qb[0] < 0.0 else 1.0
+            for i in range(4):
+                q[i] = sign * qb[i] / nq
+        anyx = False
+        for i in range(N):
+            if x[i] != 0.0:
+                anyx = True
+                break
+        if anyx:
+            lat_e -= x[0] / (r_m + h)
+            lon_e -= x[1] / ((r_n + h) * np.cos(lat))
+            h_e += x[2]
+            for a in range(3):
+                v[a] -= x[3 + a]
+                comp[a] += x[9 + a]
+                comp[3 + a] += x[12 + a]
+                comp[6 + a] += x[15 + a]
+                comp[9 + a] += x[18 + a]
+            comp[12] += x[21]
+        lat = lat_e - lead * v[0] / (r_m + h)
+        lon = lon_e - lead * v[1] / ((r_n + h) * np.cos(lat))
+        h = h_e + lead * v[2]
+        out_t[e] = t_cur
+        out_geo[e, 0], out_geo[e, 1], out_geo[e, 2] = lat, lon, h
+        out_v[e] = v
+        out_q[e] = q
+        for i in range(N):
+            out_sig[e, i] = np.sqrt(p[i, i])
+        out_comp[e] = comp
+    return out_t, out_geo, out_v, out_q, out_sig, out_comp, inn, inn_s, nis, ok, resets
+
+
+@njit(cache=True)
+def _qrv_local(x, y, z, out):  # pragma: no cover - compiled
+    """Quaternion of a rotation vector, as ``replay.rotation.quat_from_rotvec``."""
+    a = np.sqrt(x * x + y * y + z * z)
+    half = 0.5 * a
+    k = 0.5 - a * a / 48.0 if a < 1e-6 else np.sin(half) / a
+    out[0] = np.cos(half)
+    out[1] = k * x
+    out[2] = k * y
+    out[3] = k * z
+
+
+@njit(cache=True)
+def _qmul_local(p, q, out):  # pragma: no cover - compiled
+    out[0] = p[0] * q[0] - p[1] * q[1] - p[2] * q[2] - p[3] * q[3]
+    out[1] = p[0] * q[1] + p[1] * q[0] + p[2] * q[3] - p[3] * q[2]
+    out[2] = p[0] * q[2] - p[1] * q[3] + p[2] * q[0] + p[3] * q[1]
+    out[3] = p[0] * q[3] + p[1] * q[2] - p[2] * q[1] + p[3] * q[0]
