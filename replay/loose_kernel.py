@@ -112,6 +112,37 @@ def noise(c, dt, n_a, n_g, s_a, tau_a, s_g, tau_g, s_b, tau_b, q):  # pragma: no
 
 
 @njit(cache=True)
+def propagate(p, phi, qd, out):  # pragma: no cover - compiled
+    """``out = Phi P Phi' + Qd`` using Phi's structure: rows 9..21 (biases, Gauss-Markov
+    drifts, baro error) are diagonal, so only the 9 navigation rows are dense."""
+    m = np.empty((N, N))  # Phi P
+    for i in range(9):
+        for j in range(N):
+            acc = 0.0
+            for k in range(N):
+                acc += phi[i, k] * p[k, j]
+            m[i, j] = acc
+    for i in range(9, N):
+        d = phi[i, i]
+        for j in range(N):
+            m[i, j] = d * p[i, j]
+    for i in range(N):
+        for j in range(9):
+            acc = 0.0
+            for k in range(N):
+                acc += m[i, k] * phi[j, k]
+            out[i, j] = acc
+        for j in range(9, N):
+            out[i, j] = m[i, j] * phi[j, j]
+    for i in range(N):
+        for j in range(i + 1, N):
+            s = 0.5 * (out[i, j] + out[j, i]) + 0.5 * (qd[i, j] + qd[j, i])
+            out[i, j] = s
+            out[j, i] = s
+        out[i, i] += qd[i, i]
+
+
+@njit(cache=True)
 def scalar_update(x, p, h, z, r):  # pragma: no cover - compiled
     """One scalar Joseph update in place; returns (innovation, s)."""
     u = p @ h
@@ -123,6 +154,31 @@ def scalar_update(x, p, h, z, r):  # pragma: no cover - compiled
         for j in range(N):
             p[i, j] += -u[i] * k[j] - k[i] * u[j] + s * k[i] * k[j]
     return y, s
+
+
+@njit(cache=True)
+def _baro_update(x, p, z, r, gate, u):  # pragma: no cover - compiled
+    """The baro row h = -e_down - e_baro, gated, in place without temporaries.
+
+    Returns (innovation, s, nis, accepted).
+    """
+    for i in range(N):
+        u[i] = -p[i, 2] - p[i, 21]  # P h
+    hu = -u[2] - u[21]
+    y = z + x[2] + x[21]  # z - h x
+    s = hu + r
+    nis = y * y / s
+    if nis > gate:
+        return y, s, nis, False
+    for i in range(N):
+        k_i = u[i] / s
+        x[i] += k_i * y
+    for i in range(N):
+        k_i = u[i] / s
+        for j in range(N):
+            k_j = u[j] / s
+            p[i, j] += -u[i] * k_j - k_i * u[j] + s * k_i * k_j  # Joseph, O(n^2)
+    return y, s, nis, True
 
 
 @njit(cache=True)
@@ -139,7 +195,10 @@ def _gated_update(x, p, hm, z, r_upd, r_gate, gate):  # pragma: no cover - compi
     for i in range(m):
         s_gate[i, i] += r_gate[i]
         s_diag[i] = s_full[i, i] + r_upd[i]
-    nis = y @ np.linalg.solve(s_gate, y)
+    if m == 1:  # a scalar: no linear solve
+        nis = y[0] * y[0] / s_gate[0, 0]
+    else:
+        nis = y @ np.linalg.solve(s_gate, y)
     if nis > gate:
         return nis, False, y, s_diag
     for i in range(m):
@@ -225,6 +284,8 @@ def run(
     nis = np.full((m, 3), np.nan)  # baro, position, velocity
     ok = np.zeros((m, 3), np.bool_)
     p = p0.copy()
+    p_next = np.empty((N, N))
+    u_work = np.empty(N)
     comp = np.zeros(13)
     v = v0.copy()
     q = q0.copy()
@@ -234,6 +295,7 @@ def run(
     last_ok = t0
     resets = 0
     have_f = False
+    structured = False
     t_f, dt_f = 0.0, 0.0
     f = np.zeros((N, N))
     phi = np.eye(N)
@@ -241,8 +303,6 @@ def run(
     eye = np.eye(N)
     no_idx = np.zeros(0, np.int64)
     no_val = np.zeros((0, 6))
-    h_baro = np.zeros((1, N))
-    h_baro[0, 2], h_baro[0, 21] = -1.0, -1.0
     h_vel = np.zeros((3, N))
     for i in range(3):
         h_vel[i, 3 + i] = 1.0
@@ -303,8 +363,17 @@ def run(
             phi = eye + fdt + 0.5 * fdt @ fdt
             noise(c, dt, n_a, n_g, s_a, tau_a, s_g, tau_g, s_b, tau_b, qd)
             have_f, t_f, dt_f = True, t_e, dt
-        p = phi @ p @ phi.T + qd  # P = Phi P Phi' + Qd
-        p = 0.5 * (p + p.T)
+            structured = True  # the sensor-state rows of Phi are diagonal (checked)
+            for i in range(9, N):
+                for j in range(N):
+                    if j != i and phi[i, j] != 0.0:
+                        structured = False
+        if structured:
+            propagate(p, phi, qd, p_next)  # P = Phi P Phi' + Qd
+            p, p_next = p_next, p
+        else:
+            p = phi @ p @ phi.T + qd  # P = Phi P Phi' + Qd
+            p = 0.5 * (p + p.T)
         da, dg, db = np.exp(-dt / tau_a), np.exp(-dt / tau_g), np.exp(-dt / tau_b)
         for a in range(3):
             comp[3 + a] *= da
@@ -320,11 +389,10 @@ def run(
         h_e = h - lead * v[2]
         x = np.zeros(N)
         if use_baro and not np.isnan(ev_baro[e]):
-            z = np.array([h_e - (ev_baro[e] - comp[12])])
-            nb, acc, yb, sb = _gated_update(
-                x, p, h_baro, z, np.array([r_baro]), np.array([r_baro]), gate_baro
+            yb, sb, nb, acc = _baro_update(
+                x, p, h_e - (ev_baro[e] - comp[12]), r_baro, gate_baro, u_work
             )
-            inn[e, 0], inn_s[e, 0], nis[e, 0], ok[e, 0] = yb[0], sb[0], nb, acc
+            inn[e, 0], inn_s[e, 0], nis[e, 0], ok[e, 0] = yb, sb, nb, acc
         gi = ev_gnss[e]
         if gi >= 0 and g_ok[gi]:
             arm = c @ lever
