@@ -28,14 +28,13 @@ velocity, the gravity gradient; attitude with ``-w_in x phi + dw_in - mat_nb dw_
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
 from replay import earth
-from replay.rotation import skew
 from replay.specs import ImuSpec, SensorSpec
+from replay.strapdown import _gravity
 
 FloatArray = NDArray[np.float64]
 
@@ -61,23 +60,105 @@ NAMES = (
 )
 
 
-def _radii_derivatives(lat: float) -> tuple[float, float, float, float]:
-    """``R_M, R_N`` and their derivatives with latitude (m, m/rad)."""
-    s, c = math.sin(lat), math.cos(lat)
-    w2 = 1.0 - earth.E2 * s * s
-    r_m = earth.A * (1.0 - earth.E2) / w2**1.5
-    r_n = earth.A / math.sqrt(w2)
-    dr_m = 3.0 * earth.A * (1.0 - earth.E2) * earth.E2 * s * c / w2**2.5
-    dr_n = earth.A * earth.E2 * s * c / w2**1.5
-    return r_m, r_n, dr_m, dr_n
+_A, _E2, _W = earth.A, earth.E2, earth.RATE
+N = N_STATES
 
 
-def _gravity_derivatives(lat: float, h: float) -> tuple[float, float]:
-    """``dg/dlat`` (m/s^2/rad) and ``dg/dh`` (1/s^2) of the normal gravity model."""
+@njit(cache=True)
+def _skew_into(out, r0, c0, x, y, z, sign):  # pragma: no cover - compiled
+    """out[r0:r0+3, c0:c0+3] = sign * [v x]."""
+    out[r0, c0 + 1] = -z * sign
+    out[r0, c0 + 2] = y * sign
+    out[r0 + 1, c0] = z * sign
+    out[r0 + 1, c0 + 2] = -x * sign
+    out[r0 + 2, c0] = -y * sign
+    out[r0 + 2, c0 + 1] = x * sign
+
+
+@njit(cache=True)
+def transition_into(lat, h, v, c, f_b, tau_a, tau_g, tau_b, f):  # pragma: no cover - compiled
+    """F at one navigation state into ``f`` (22, 22); see :func:`transition_matrix`."""
+    f[:, :] = 0.0
+    vn, ve, vd = v[0], v[1], v[2]
+    s, co = np.sin(lat), np.cos(lat)
+    w2 = 1.0 - _E2 * s * s
+    r_m = _A * (1.0 - _E2) / w2**1.5
+    r_n = _A / np.sqrt(w2)
+    dr_m = 3.0 * _A * (1.0 - _E2) * _E2 * s * co / w2**2.5
+    dr_n = _A * _E2 * s * co / w2**1.5
+    rmh, rnh = r_m + h, r_n + h
+    t = s / co
+    lat_dot = vn / rmh
+    h_dot = -vd
+    f[0, 3] = 1.0
+    f[0, 0] = h_dot / rmh
+    f[0, 2] = vn / rmh
+    f[1, 4] = 1.0
+    f[1, 0] = ve * (t - dr_n / rnh) / rmh
+    f[1, 1] = (dr_n * lat_dot + h_dot) / rnh - t * lat_dot
+    f[1, 2] = ve / rnh
+    f[2, 5] = 1.0
+    w_ie = np.array([_W * co, 0.0, -_W * s])
+    w_en = np.array([ve / rnh, -vn / rmh, -ve * t / rnh])
+    dwie_dlat = np.array([-_W * s, 0.0, -_W * co])
+    dwen_dlat = np.array(
+        [-ve * dr_n / rnh**2, vn * dr_m / rmh**2, -ve * (1.0 / (co * co) / rnh - t * dr_n / rnh**2)]
+    )
+    dwen_dh = np.array([-ve / rnh**2, vn / rmh**2, ve * t / rnh**2])
+    dwen_dv = np.zeros((3, 3))
+    dwen_dv[0, 1] = 1.0 / rnh
+    dwen_dv[1, 0] = -1.0 / rmh
+    dwen_dv[2, 1] = -t / rnh
+    # d(w)/d(position error): columns N (via dlat = dp_N / rmh) and D (dh = -dp_D)
+    dwie_dp = np.zeros((3, 3))
+    dwen_dp = np.zeros((3, 3))
+    for i in range(3):
+        dwie_dp[i, 0] = dwie_dlat[i] / rmh
+        dwen_dp[i, 0] = dwen_dlat[i] / rmh
+        dwen_dp[i, 2] = -dwen_dh[i]
+    sv = np.zeros((3, 3))
+    _skew_into(sv, 0, 0, vn, ve, vd, 1.0)
+    f_n = c @ f_b
+    _skew_into(f, 3, 6, f_n[0], f_n[1], f_n[2], 1.0)
+    wc = 2.0 * w_ie + w_en
+    _skew_into(f, 3, 3, wc[0], wc[1], wc[2], -1.0)
+    f[3:6, 3:6] += sv @ dwen_dv
+    f[3:6, 0:3] = sv @ (2.0 * dwie_dp + dwen_dp)
     eps_lat, eps_h = 1e-7, 1e-2
-    d_lat = (earth.gravity(lat + eps_lat, h) - earth.gravity(lat - eps_lat, h)) / (2 * eps_lat)
-    d_h = (earth.gravity(lat, h + eps_h) - earth.gravity(lat, h - eps_h)) / (2 * eps_h)
-    return float(d_lat), float(d_h)
+    dg_dlat = (_gravity(lat + eps_lat, h) - _gravity(lat - eps_lat, h)) / (2 * eps_lat)
+    dg_dh = (_gravity(lat, h + eps_h) - _gravity(lat, h - eps_h)) / (2 * eps_h)
+    f[5, 0] += dg_dlat / rmh
+    f[5, 2] += -dg_dh
+    f[3:6, 9:12] = c
+    f[3:6, 12:15] = c
+    wi = w_ie + w_en
+    _skew_into(f, 6, 6, wi[0], wi[1], wi[2], -1.0)
+    f[6:9, 0:3] = dwie_dp + dwen_dp
+    f[6:9, 3:6] = dwen_dv
+    f[6:9, 15:18] = -c
+    f[6:9, 18:21] = -c
+    for i in range(3):
+        f[12 + i, 12 + i] = -1.0 / tau_a
+        f[18 + i, 18 + i] = -1.0 / tau_g
+    f[21, 21] = -1.0 / tau_b
+
+
+@njit(cache=True)
+def noise_into(c, dt, n_a, n_g, s_a, tau_a, s_g, tau_g, s_b, tau_b, q):  # pragma: no cover
+    """``G Q G'`` over ``dt`` into ``q`` (22, 22); see :func:`discrete_noise`.
+
+    G maps the accelerometer white noise (body) into the velocity rows through ``mat_nb``, the
+    gyro noise into the attitude rows through ``-mat_nb``, and the drives of the drifts and the
+    baro error onto their own states.
+    """
+    q[:, :] = 0.0
+    qa, qg = n_a * n_a * dt, n_g * n_g * dt
+    q[3:6, 3:6] = qa * (c @ c.T)
+    q[6:9, 6:9] = qg * (c @ c.T)
+    for i in range(3):
+        q[12 + i, 12 + i] = s_a * s_a * (1.0 - np.exp(-2.0 * dt / tau_a))
+        q[18 + i, 18 + i] = s_g * s_g * (1.0 - np.exp(-2.0 * dt / tau_g))
+    q[21, 21] = s_b * s_b * (1.0 - np.exp(-2.0 * dt / tau_b))
 
 
 def transition_matrix(
@@ -106,71 +187,19 @@ def transition_matrix(
     baro_tau_s : float
         Correlation time of the baro dynamic error, s.
     """
-    vn, ve, vd = velocity_n
-    r_m, r_n, dr_m, dr_n = _radii_derivatives(lat)
-    rmh, rnh = r_m + h, r_n + h
-    s, c = math.sin(lat), math.cos(lat)
-    t = s / c
-    w = earth.RATE
-    lat_dot = vn / rmh
-    h_dot = -vd
-    # position-error map: dlat = dp_N / rmh, dlon = dp_E / (rnh c), dh = -dp_D
-    d_lat = np.array([1.0 / rmh, 0.0, 0.0])
-    d_h = np.array([0.0, 0.0, -1.0])
     f = np.zeros((N_STATES, N_STATES))
-    # position rows (derived from the geodetic rates; the R_M' terms cancel in the north row)
-    f[0, 3] = 1.0
-    f[0, 0] = h_dot / rmh
-    f[0, 2] = vn / rmh
-    f[1, 4] = 1.0
-    f[1, 0] = ve * (t - dr_n / rnh) / rmh
-    f[1, 1] = (dr_n * lat_dot + h_dot) / rnh - t * lat_dot
-    f[1, 2] = ve / rnh
-    f[2, 5] = 1.0
-    # rates and their variations
-    w_ie = np.array([w * c, 0.0, -w * s])
-    w_en = np.array([ve / rnh, -vn / rmh, -ve * t / rnh])
-    dwie_dlat = np.array([-w * s, 0.0, -w * c])
-    dwen_dlat = np.array(
-        [-ve * dr_n / rnh**2, vn * dr_m / rmh**2, -ve * (1.0 / (c * c) / rnh - t * dr_n / rnh**2)]
+    transition_into(
+        float(lat),
+        float(h),
+        np.ascontiguousarray(velocity_n, dtype=float),
+        np.ascontiguousarray(mat_nb, dtype=float),
+        np.ascontiguousarray(f_b, dtype=float),
+        imu.accel.drift.tau_s,
+        imu.gyro.drift.tau_s,
+        float(baro_tau_s),
+        f,
     )
-    dwen_dh = np.array([-ve / rnh**2, vn / rmh**2, ve * t / rnh**2])
-    dwen_dv = np.array([[0.0, 1.0 / rnh, 0.0], [-1.0 / rmh, 0.0, 0.0], [0.0, -t / rnh, 0.0]])
-    # d(w) / d(pos error) as 3x3 blocks
-    dwie_dp = np.outer(dwie_dlat, d_lat)
-    dwen_dp = np.outer(dwen_dlat, d_lat) + np.outer(dwen_dh, d_h)
-    v = np.asarray(velocity_n, dtype=float)
-    f_n = mat_nb @ f_b
-    # velocity rows: dv' = [f_n x] phi + C db_a - (2 w_ie + w_en) x dv - (2 dw_ie + dw_en) x v + dg
-    f[VEL, ATT] = skew(f_n)
-    f[VEL, VEL] = -skew(2.0 * w_ie + w_en) + skew(v) @ dwen_dv
-    f[VEL, POS] = skew(v) @ (2.0 * dwie_dp + dwen_dp)
-    dg_dlat, dg_dh = _gravity_derivatives(lat, h)
-    f[5, POS] += dg_dlat * d_lat + dg_dh * d_h
-    f[VEL, ACC_BIAS] = mat_nb
-    f[VEL, ACC_DRIFT] = mat_nb
-    # attitude rows: phi' = -w_in x phi + dw_in - C dw_b
-    f[ATT, ATT] = -skew(w_ie + w_en)
-    f[ATT, POS] = dwie_dp + dwen_dp
-    f[ATT, VEL] = dwen_dv
-    f[ATT, GYRO_BIAS] = -mat_nb
-    f[ATT, GYRO_DRIFT] = -mat_nb
-    # sensor error states: constants and Gauss-Markov decays
-    f[ACC_DRIFT, ACC_DRIFT] = -np.eye(3) / imu.accel.drift.tau_s
-    f[GYRO_DRIFT, GYRO_DRIFT] = -np.eye(3) / imu.gyro.drift.tau_s
-    f[BARO, BARO] = -1.0 / baro_tau_s
     return f
-
-
-def noise_input(mat_nb: FloatArray) -> FloatArray:
-    """G, (22, 13): white accelerometer and gyro noise (body), the drifts' and baro's drives."""
-    g = np.zeros((N_STATES, 13))
-    g[VEL, 0:3] = mat_nb
-    g[ATT, 3:6] = -mat_nb
-    g[ACC_DRIFT, 6:9] = np.eye(3)
-    g[GYRO_DRIFT, 9:12] = np.eye(3)
-    g[21, 12] = 1.0
-    return g
 
 
 def discrete_noise(sensors: SensorSpec, mat_nb: FloatArray, dt: float) -> FloatArray:
@@ -179,13 +208,19 @@ def discrete_noise(sensors: SensorSpec, mat_nb: FloatArray, dt: float) -> FloatA
     White sensor noise of density N adds ``N^2 dt`` to the velocity / attitude error variance; a
     Gauss-Markov state adds ``sigma^2 (1 - exp(-2 dt / tau))`` (exact for the step).
     """
-    imu = sensors.imu
-    g = noise_input(mat_nb)
-    q = np.zeros(13)
-    q[0:3] = imu.accel.noise_density**2 * dt
-    q[3:6] = imu.gyro.noise_density**2 * dt
-    q[6:9] = imu.accel.drift.sigma**2 * (1.0 - math.exp(-2.0 * dt / imu.accel.drift.tau_s))
-    q[9:12] = imu.gyro.drift.sigma**2 * (1.0 - math.exp(-2.0 * dt / imu.gyro.drift.tau_s))
-    b = sensors.baro.dynamic_error
-    q[12] = b.sigma**2 * (1.0 - math.exp(-2.0 * dt / b.tau_s))
-    return (g * q) @ g.T
+    imu, b = sensors.imu, sensors.baro.dynamic_error
+    q = np.zeros((N_STATES, N_STATES))
+    noise_into(
+        np.ascontiguousarray(mat_nb, dtype=float),
+        float(dt),
+        imu.accel.noise_density,
+        imu.gyro.noise_density,
+        imu.accel.drift.sigma,
+        imu.accel.drift.tau_s,
+        imu.gyro.drift.sigma,
+        imu.gyro.drift.tau_s,
+        b.sigma,
+        b.tau_s,
+        q,
+    )
+    return q

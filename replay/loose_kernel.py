@@ -13,102 +13,11 @@ import numpy as np
 from numba import njit
 
 from replay import earth
+from replay.error_model import N_STATES, _skew_into, noise_into, transition_into
 from replay.strapdown import _gravity, _mechanize
 
 _A, _E2, _W = earth.A, earth.E2, earth.RATE
-N = 22
-
-
-@njit(cache=True)
-def _skew_into(out, r0, c0, x, y, z, sign):  # pragma: no cover - compiled
-    """out[r0:r0+3, c0:c0+3] = sign * [v x]."""
-    out[r0, c0 + 1] = -z * sign
-    out[r0, c0 + 2] = y * sign
-    out[r0 + 1, c0] = z * sign
-    out[r0 + 1, c0 + 2] = -x * sign
-    out[r0 + 2, c0] = -y * sign
-    out[r0 + 2, c0 + 1] = x * sign
-
-
-@njit(cache=True)
-def transition(lat, h, v, c, f_b, tau_a, tau_g, tau_b, f):  # pragma: no cover - compiled
-    """F into ``f`` (22, 22): the same matrix as ``replay.error_model.transition_matrix``."""
-    f[:, :] = 0.0
-    vn, ve, vd = v[0], v[1], v[2]
-    s, co = np.sin(lat), np.cos(lat)
-    w2 = 1.0 - _E2 * s * s
-    r_m = _A * (1.0 - _E2) / w2**1.5
-    r_n = _A / np.sqrt(w2)
-    dr_m = 3.0 * _A * (1.0 - _E2) * _E2 * s * co / w2**2.5
-    dr_n = _A * _E2 * s * co / w2**1.5
-    rmh, rnh = r_m + h, r_n + h
-    t = s / co
-    lat_dot = vn / rmh
-    h_dot = -vd
-    f[0, 3] = 1.0
-    f[0, 0] = h_dot / rmh
-    f[0, 2] = vn / rmh
-    f[1, 4] = 1.0
-    f[1, 0] = ve * (t - dr_n / rnh) / rmh
-    f[1, 1] = (dr_n * lat_dot + h_dot) / rnh - t * lat_dot
-    f[1, 2] = ve / rnh
-    f[2, 5] = 1.0
-    w_ie = np.array([_W * co, 0.0, -_W * s])
-    w_en = np.array([ve / rnh, -vn / rmh, -ve * t / rnh])
-    dwie_dlat = np.array([-_W * s, 0.0, -_W * co])
-    dwen_dlat = np.array(
-        [-ve * dr_n / rnh**2, vn * dr_m / rmh**2, -ve * (1.0 / (co * co) / rnh - t * dr_n / rnh**2)]
-    )
-    dwen_dh = np.array([-ve / rnh**2, vn / rmh**2, ve * t / rnh**2])
-    dwen_dv = np.zeros((3, 3))
-    dwen_dv[0, 1] = 1.0 / rnh
-    dwen_dv[1, 0] = -1.0 / rmh
-    dwen_dv[2, 1] = -t / rnh
-    # d(w)/d(position error): columns N (via dlat = dp_N / rmh) and D (dh = -dp_D)
-    dwie_dp = np.zeros((3, 3))
-    dwen_dp = np.zeros((3, 3))
-    for i in range(3):
-        dwie_dp[i, 0] = dwie_dlat[i] / rmh
-        dwen_dp[i, 0] = dwen_dlat[i] / rmh
-        dwen_dp[i, 2] = -dwen_dh[i]
-    sv = np.zeros((3, 3))
-    _skew_into(sv, 0, 0, vn, ve, vd, 1.0)
-    f_n = c @ f_b
-    _skew_into(f, 3, 6, f_n[0], f_n[1], f_n[2], 1.0)
-    wc = 2.0 * w_ie + w_en
-    _skew_into(f, 3, 3, wc[0], wc[1], wc[2], -1.0)
-    f[3:6, 3:6] += sv @ dwen_dv
-    f[3:6, 0:3] = sv @ (2.0 * dwie_dp + dwen_dp)
-    eps_lat, eps_h = 1e-7, 1e-2
-    dg_dlat = (_gravity(lat + eps_lat, h) - _gravity(lat - eps_lat, h)) / (2 * eps_lat)
-    dg_dh = (_gravity(lat, h + eps_h) - _gravity(lat, h - eps_h)) / (2 * eps_h)
-    f[5, 0] += dg_dlat / rmh
-    f[5, 2] += -dg_dh
-    f[3:6, 9:12] = c
-    f[3:6, 12:15] = c
-    wi = w_ie + w_en
-    _skew_into(f, 6, 6, wi[0], wi[1], wi[2], -1.0)
-    f[6:9, 0:3] = dwie_dp + dwen_dp
-    f[6:9, 3:6] = dwen_dv
-    f[6:9, 15:18] = -c
-    f[6:9, 18:21] = -c
-    for i in range(3):
-        f[12 + i, 12 + i] = -1.0 / tau_a
-        f[18 + i, 18 + i] = -1.0 / tau_g
-    f[21, 21] = -1.0 / tau_b
-
-
-@njit(cache=True)
-def noise(c, dt, n_a, n_g, s_a, tau_a, s_g, tau_g, s_b, tau_b, q):  # pragma: no cover
-    """G Q G' into ``q``: the same matrix as ``replay.error_model.discrete_noise``."""
-    q[:, :] = 0.0
-    qa, qg = n_a * n_a * dt, n_g * n_g * dt
-    q[3:6, 3:6] = qa * (c @ c.T)
-    q[6:9, 6:9] = qg * (c @ c.T)
-    for i in range(3):
-        q[12 + i, 12 + i] = s_a * s_a * (1.0 - np.exp(-2.0 * dt / tau_a))
-        q[18 + i, 18 + i] = s_g * s_g * (1.0 - np.exp(-2.0 * dt / tau_g))
-    q[21, 21] = s_b * s_b * (1.0 - np.exp(-2.0 * dt / tau_b))
+N = N_STATES
 
 
 @njit(cache=True)
@@ -358,10 +267,10 @@ def run(
             for a in range(3):
                 f_b[a] = -c[2, a] * g_here
         if (not have_f) or t_e - t_f >= f_refresh - 1e-9 or abs(dt - dt_f) > 0.01 * dt_f:
-            transition(lat, h, v, c, f_b, tau_a, tau_g, tau_b, f)
+            transition_into(lat, h, v, c, f_b, tau_a, tau_g, tau_b, f)
             fdt = f * dt
             phi = eye + fdt + 0.5 * fdt @ fdt
-            noise(c, dt, n_a, n_g, s_a, tau_a, s_g, tau_g, s_b, tau_b, qd)
+            noise_into(c, dt, n_a, n_g, s_a, tau_a, s_g, tau_g, s_b, tau_b, qd)
             have_f, t_f, dt_f = True, t_e, dt
             structured = True  # the sensor-state rows of Phi are diagonal (checked)
             for i in range(9, N):
