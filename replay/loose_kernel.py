@@ -14,7 +14,7 @@ from numba import njit
 
 from replay import earth
 from replay.error_model import N_STATES, _skew_into, noise_into, transition_into
-from replay.strapdown import _gravity, _mechanize
+from replay.strapdown import _gravity, _mechanize, _qmul, _qrv
 
 _A, _E2, _W = earth.A, earth.E2, earth.RATE
 N = N_STATES
@@ -351,9 +351,8 @@ def run(
                 resets += 1
                 last_ok = t_e
         if x[6] != 0.0 or x[7] != 0.0 or x[8] != 0.0:
-            from_rv = qa
-            _qrv_local(x[6], x[7], x[8], from_rv)
-            _qmul_local(from_rv, q, qb)
+            _qrv(x[6], x[7], x[8], qa)
+            _qmul(qa, q, qb)
             nq = np.sqrt(qb[0] ** 2 + qb[1] ** 2 + qb[2] ** 2 + qb[3] ** 2)
             sign = -1.0 if qb[0] < 0.0 else 1.0
             for i in range(4):
@@ -385,23 +384,3 @@ def run(
             out_sig[e, i] = np.sqrt(p[i, i])
         out_comp[e] = comp
     return out_t, out_geo, out_v, out_q, out_sig, out_comp, inn, inn_s, nis, ok, resets
-
-
-@njit(cache=True)
-def _qrv_local(x, y, z, out):  # pragma: no cover - compiled
-    """Quaternion of a rotation vector, as ``replay.rotation.quat_from_rotvec``."""
-    a = np.sqrt(x * x + y * y + z * z)
-    half = 0.5 * a
-    k = 0.5 - a * a / 48.0 if a < 1e-6 else np.sin(half) / a
-    out[0] = np.cos(half)
-    out[1] = k * x
-    out[2] = k * y
-    out[3] = k * z
-
-
-@njit(cache=True)
-def _qmul_local(p, q, out):  # pragma: no cover - compiled
-    out[0] = p[0] * q[0] - p[1] * q[1] - p[2] * q[2] - p[3] * q[3]
-    out[1] = p[0] * q[1] + p[1] * q[0] + p[2] * q[3] - p[3] * q[2]
-    out[2] = p[0] * q[2] - p[1] * q[3] + p[2] * q[0] + p[3] * q[1]
-    out[3] = p[0] * q[3] + p[1] * q[2] - p[2] * q[1] + p[3] * q[0]
