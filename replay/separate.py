@@ -23,7 +23,7 @@ the log states it, else by its median offset to the GNSS height over the first 1
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numba import njit
@@ -31,7 +31,7 @@ from numpy.typing import NDArray
 from scipy.signal import lfilter
 
 from replay import atmosphere, earth
-from replay.flightlog import FIX_3D, FlightLog, GnssStream, ImuStream, NavStream
+from replay.flightlog import FIX_3D, FlightLog, GnssStream, ImuStream
 from replay.solution import Solution
 from replay.specs import GnssSpec, SensorSpec
 from replay.strapdown import (
@@ -346,18 +346,9 @@ def run_separate(
     )
     notes["restarts"] = f"{int(fresh.sum())} with GNSS of {t_restart.size} epochs"
     notes["baro during outages"] = str(options.baro_during_outage)
-    traj = mechanize(imu, start, resets)
-    nav = NavStream(
-        t=traj.t,
-        lat=traj.lat,
-        lon=traj.lon,
-        height_m=traj.height_m,
-        velocity_n=traj.velocity_n,
-        quat_nb=traj.quat_nb,
-        height_datum=datum,
-    )
+    nav = replace(mechanize(imu, start, resets), height_datum=datum)
     sig_p, sig_v = _sigmas(
-        traj.t, t_imu[idx[keep]], flags[keep], k[keep], sig_p_fix, sig_v_fix, options, log, sensors
+        nav.t, t_imu[idx[keep]], flags[keep], k[keep], sig_p_fix, sig_v_fix, options, log, sensors
     )
     return Solution(
         scheme=options.label(), nav=nav, sigma_position_n=sig_p, sigma_velocity_n=sig_v, notes=notes

@@ -28,7 +28,7 @@ from numba import njit
 from numpy.typing import NDArray
 
 from replay import earth
-from replay.flightlog import ImuStream
+from replay.flightlog import ImuStream, NavStream
 
 FloatArray = NDArray[np.float64]
 
@@ -70,18 +70,6 @@ class Resets:
     index: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
     values: FloatArray = field(default_factory=lambda: np.zeros((0, 6)))
     flags: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
-
-
-@dataclass(frozen=True)
-class Trajectory:
-    """INS output at the IMU sample times (ellipsoidal heights)."""
-
-    t: FloatArray
-    lat: FloatArray
-    lon: FloatArray
-    height_m: FloatArray
-    velocity_n: FloatArray
-    quat_nb: FloatArray
 
 
 def increments(imu: ImuStream, t0: float) -> tuple[FloatArray, FloatArray, FloatArray, int]:
@@ -243,7 +231,7 @@ def _mechanize(t0, t, dth, dv, lat, lon, h, v0, q0, r_idx, r_val, r_flag):  # pr
     return out_lat, out_lon, out_h, out_v, out_q
 
 
-def mechanize(imu: ImuStream, start: NavState, resets: Resets | None = None) -> Trajectory:
+def mechanize(imu: ImuStream, start: NavState, resets: Resets | None = None) -> NavStream:
     """Integrate the IMU samples after ``start.t`` from ``start``.
 
     Parameters
@@ -257,7 +245,7 @@ def mechanize(imu: ImuStream, start: NavState, resets: Resets | None = None) -> 
 
     Returns
     -------
-    Trajectory
+    NavStream
         The state after each sample (after any reset at that sample).
     """
     t, dth, dv, _ = increments(imu, start.t)
@@ -276,4 +264,6 @@ def mechanize(imu: ImuStream, start: NavState, resets: Resets | None = None) -> 
         np.ascontiguousarray(r.values, dtype=float),
         np.asarray(r.flags, np.int64),
     )
-    return Trajectory(t=t, lat=lat, lon=lon, height_m=h, velocity_n=v, quat_nb=q)
+    return NavStream(
+        t=t, lat=lat, lon=lon, height_m=h, velocity_n=v, quat_nb=q, height_datum="ellipsoid"
+    )  # a NavState's heights are ellipsoidal
