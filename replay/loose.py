@@ -249,8 +249,7 @@ def run_loose(
     t_b, h_b = _baro_heights(log, baro_offset_m) if use_baro else (np.zeros(0), np.zeros(0))
     events = np.union1d(t_b[t_b > start.t], gnss.t[(gnss.t > start.t)])
     events = events[events <= log.imu.t[-1]]
-    baro_at = dict(zip(t_b.tolist(), h_b.tolist(), strict=True)) if use_baro else {}
-    gnss_at = {float(t): i for i, t in enumerate(gnss.t)}
+    ev_baro, ev_gnss = _event_lookups(events, t_b, h_b, gnss.t)
     imu = log.imu
     tau_a, tau_g = spec.imu.accel.drift.tau_s, spec.imu.gyro.drift.tau_s
     tau_b = spec.baro.dynamic_error.tau_s
@@ -286,8 +285,8 @@ def run_loose(
             p,
             prm,
             events,
-            t_b,
-            h_b,
+            ev_baro,
+            ev_gnss,
             n_pos,
             use_baro,
             fix,
@@ -307,7 +306,7 @@ def run_loose(
     f_cache: tuple[float, float, FloatArray, FloatArray] | None = None
     h_baro, h_pos, h_vel = baro_row(), position_rows(n_pos), velocity_rows()
     lever = np.asarray(options.lever_arm_b, float)
-    for t_e in events:
+    for e, t_e in enumerate(events):
         k_end = int(np.searchsorted(imu.t, t_e, side="right"))
         if k_end > k_cur:
             seg = slice(k_cur, k_end)
@@ -355,12 +354,12 @@ def run_loose(
         lon_e = lon + lead * v[1] / ((r_n + h) * math.cos(lat))
         h_e = h - lead * v[2]
         x = np.zeros(N_STATES)
-        if use_baro and t_e in baro_at:
-            z = np.array([h_e - (baro_at[t_e] - comp[12])])
+        if not np.isnan(ev_baro[e]):
+            z = np.array([h_e - (ev_baro[e] - comp[12])])
             x, p, res = kalman.update(x, p, h_baro, z, np.array([r_baro]), gate_baro)
             _record(diag, "baro", t_e, res)
-        i = gnss_at.get(float(t_e))
-        if i is not None and fix[i]:
+        i = int(ev_gnss[e])
+        if i >= 0 and fix[i]:
             arm_n = mat_nb @ lever
             dp = np.array(
                 [
@@ -431,30 +430,74 @@ def run_loose(
         out_q.append(q.copy())
         out_sig_p.append(sigma[POS])
         out_sig_v.append(sigma[VEL])
-    t_out = np.array(out_t)
-    keep = np.concatenate([np.diff(t_out) > 0, [True]]) if t_out.size else np.zeros(0, bool)
-    datum = log.gnss.height_datum if gnss_height_offset_m == 0.0 else "ellipsoid"
+    solution = _package(
+        np.array(out_t),
+        np.column_stack([out_lat, out_lon, out_h]),
+        np.array(out_v),
+        np.array(out_q),
+        np.array(out_sig_p),
+        np.array(out_sig_v),
+        log.gnss.height_datum,
+        gnss_height_offset_m,
+        options,
+        infl_p,
+        infl_v,
+        "python",
+    )
+    return LooseResult(solution=solution, diagnostics=diag)
+
+
+def _event_lookups(
+    events: FloatArray, t_b: FloatArray, h_b: FloatArray, t_gnss: FloatArray
+) -> tuple[FloatArray, NDArray[np.int64]]:
+    """Per epoch: the baro height measured then (NaN if none) and the GNSS epoch index (-1)."""
+    ev_baro = np.full(events.size, np.nan)
+    if t_b.size:
+        k = np.clip(np.searchsorted(t_b, events), 0, t_b.size - 1)
+        hit = t_b[k] == events
+        ev_baro[hit] = h_b[k[hit]]
+    k = np.clip(np.searchsorted(t_gnss, events), 0, t_gnss.size - 1)
+    return ev_baro, np.where(t_gnss[k] == events, k, -1).astype(np.int64)
+
+
+def _package(
+    t: FloatArray,
+    geo: FloatArray,
+    velocity_n: FloatArray,
+    quat_nb: FloatArray,
+    sigma_p: FloatArray,
+    sigma_v: FloatArray,
+    gnss_datum: str,
+    gnss_height_offset_m: float,
+    options: LooseOptions,
+    infl_p: float,
+    infl_v: float,
+    engine: str,
+) -> Solution:
+    """The Solution of one run from the per-epoch outputs (one row per distinct time)."""
+    keep = np.concatenate([np.diff(t) > 0, [True]]) if t.size else np.zeros(0, bool)
+    datum = gnss_datum if gnss_height_offset_m == 0.0 else "ellipsoid"
     nav = NavStream(
-        t=t_out[keep],
-        lat=np.array(out_lat)[keep],
-        lon=np.array(out_lon)[keep],
-        height_m=np.array(out_h)[keep],
-        velocity_n=np.array(out_v)[keep],
-        quat_nb=np.array(out_q)[keep],
+        t=t[keep],
+        lat=geo[keep, 0],
+        lon=geo[keep, 1],
+        height_m=geo[keep, 2],
+        velocity_n=velocity_n[keep],
+        quat_nb=quat_nb[keep],
         height_datum=datum,
     )
-    solution = Solution(
+    return Solution(
         scheme=options.label(),
         nav=nav,
-        sigma_position_n=np.array(out_sig_p)[keep],
-        sigma_velocity_n=np.array(out_sig_v)[keep],
+        sigma_position_n=sigma_p[keep],
+        sigma_velocity_n=sigma_v[keep],
         notes={
             "options": repr(options),
             "coloured noise": options.coloured_noise,
             "R inflation (pos, vel)": f"{infl_p:.1f}, {infl_v:.1f}",
+            "engine": engine,
         },
     )
-    return LooseResult(solution=solution, diagnostics=diag)
 
 
 def _run_compiled(
@@ -463,8 +506,8 @@ def _run_compiled(
     p0: FloatArray,
     prm: FloatArray,
     events: FloatArray,
-    t_b: FloatArray,
-    h_b: FloatArray,
+    ev_baro: FloatArray,
+    ev_gnss: NDArray[np.int64],
     n_pos: int,
     use_baro: bool,
     fix: NDArray[np.bool_],
@@ -477,14 +520,6 @@ def _run_compiled(
     from replay.loose_kernel import run
 
     gnss, imu = log.gnss, log.imu
-    m = events.size
-    ev_baro = np.full(m, np.nan)
-    if use_baro and t_b.size:
-        k = np.clip(np.searchsorted(t_b, events), 0, t_b.size - 1)
-        hit = t_b[k] == events
-        ev_baro[hit] = h_b[k[hit]]
-    k = np.clip(np.searchsorted(gnss.t, events), 0, gnss.t.size - 1)
-    ev_gnss = np.where(gnss.t[k] == events, k, -1).astype(np.int64)
     g_vel = np.ascontiguousarray(np.nan_to_num(gnss.velocity_n))
     g_h = np.nan_to_num(gnss.height_m + gnss_height_offset_m)
     (out_t, geo, vel, quat, sig, comp, inn, inn_s, nis, ok, resets) = run(
@@ -536,28 +571,19 @@ def _run_compiled(
             rejected = int((~ok[rows, col]).sum())
             if rejected:
                 diag.rejected[kind] = rejected
-    keep = np.concatenate([np.diff(out_t) > 0, [True]]) if m else np.zeros(0, bool)
-    datum = gnss.height_datum if gnss_height_offset_m == 0.0 else "ellipsoid"
-    nav = NavStream(
-        t=out_t[keep],
-        lat=geo[keep, 0],
-        lon=geo[keep, 1],
-        height_m=geo[keep, 2],
-        velocity_n=vel[keep],
-        quat_nb=quat[keep],
-        height_datum=datum,
-    )
-    solution = Solution(
-        scheme=options.label(),
-        nav=nav,
-        sigma_position_n=sig[keep][:, POS],
-        sigma_velocity_n=sig[keep][:, VEL],
-        notes={
-            "options": repr(options),
-            "coloured noise": options.coloured_noise,
-            "R inflation (pos, vel)": f"{infl_p:.1f}, {infl_v:.1f}",
-            "engine": "compiled",
-        },
+    solution = _package(
+        out_t,
+        geo,
+        vel,
+        quat,
+        sig[:, POS],
+        sig[:, VEL],
+        gnss.height_datum,
+        gnss_height_offset_m,
+        options,
+        infl_p,
+        infl_v,
+        "compiled",
     )
     return LooseResult(solution=solution, diagnostics=diag)
 
