@@ -11,21 +11,14 @@ from __future__ import annotations
 import argparse
 import time
 
+from timing import best
+
 from replay.initial import initial_state
 from replay.separate import SeparateOptions, run_separate
 from replay.specs import load_spec
 from replay.strapdown import mechanize
 from synth.scenario import load_scenario
 from synth.simulate import EXPERIMENTS, SimulationConfig, simulate
-
-
-def _best(fn, repeat: int = 3) -> float:
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
 
 
 def main() -> None:
@@ -41,7 +34,7 @@ def main() -> None:
     start, _ = initial_state(flight, "truth", t0=0.0)
     n = flight.imu.t.size
     mechanize(flight.imu, start)  # compile / load the numba cache
-    seconds = _best(lambda: mechanize(flight.imu, start))
+    seconds = best(lambda: mechanize(flight.imu, start))
     print(f"{args.duration:g} s flight, {n} IMU samples")
     print(
         f"  {'mechanization':34s} {seconds:7.3f} s {n / seconds / 1e6:6.2f} M steps/s "
@@ -52,7 +45,7 @@ def main() -> None:
         SeparateOptions(height_source="baro", restart_hz=0.2),
         SeparateOptions(height_source="gnss", restart_hz=10.0, receiver_kf=True),
     ):
-        seconds = _best(lambda o=options: run_separate(flight, start, spec, o, undulation_m=17.0))
+        seconds = best(lambda o=options: run_separate(flight, start, spec, o, undulation_m=17.0))
         print(
             f"  {options.label():34s} {seconds:7.3f} s {n / seconds / 1e6:6.2f} M steps/s "
             f"{seconds / n * 1e9:6.0f} ns/step"
@@ -88,7 +81,7 @@ def bench_loose(spec, duration: float, smoother_span: float) -> None:
 
         if not store:
             once()  # compile / load the numba cache
-            seconds = _best(once, 2)
+            seconds = best(once, 2)
             print(
                 f"  {f'loose/baro compiled ({span:g} s)':34s} {seconds:7.3f} s "
                 f"{m / seconds / 1e6:6.3f} M steps/s {seconds / m * 1e9:6.0f} ns/step"

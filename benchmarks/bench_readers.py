@@ -20,6 +20,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from timing import best
+
 from replay.formats import ros2_cdr
 from replay.formats.dataflash_bulk import scan_dataflash
 from replay.formats.mavlink_bulk import decode_tlog
@@ -33,16 +35,6 @@ from synth.simulate import SimulationConfig, simulate
 
 REALDATA = Path(__file__).resolve().parents[2] / "shared" / "realdata"
 BASELINE_MESSAGES = 200_000
-
-
-def _best(fn, repeat: int = 3) -> float:
-    """Best wall time of ``repeat`` calls, s (the first call also warms numba's cache)."""
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
 
 
 def _row(label: str, n: int, seconds: float, n_imu: int | None = None) -> None:
@@ -112,12 +104,12 @@ def bench_synthetic(duration: float, folder: Path) -> None:
         _row(
             "read_log (file -> FlightLog, all streams)",
             n_all,
-            _best(lambda p=path: read_log(p)),
+            best(lambda p=path: read_log(p)),
             n_imu,
         )
         scan = (lambda d=data: scan_mcap(d)) if fmt == "mcap" else (lambda d=data: decode_tlog(d))
-        _row("container scan alone", n_all, _best(scan))
-        _row("IMU stream alone (scan + decode)", n_imu, _best(lambda p=path: _imu_only(p)), n_imu)
+        _row("container scan alone", n_all, best(scan))
+        _row("IMU stream alone (scan + decode)", n_imu, best(lambda p=path: _imu_only(p)), n_imu)
         n, seconds = (_mcap_ros2_rate if fmt == "mcap" else _pymavlink_rate)(
             path, BASELINE_MESSAGES
         )
@@ -134,8 +126,8 @@ def bench_dataflash(folder: Path) -> None:
     for path in logs:
         data = path.read_bytes()
         n = scan_dataflash(data).n_messages
-        _row(f"{path.name}: read_log", n, _best(lambda p=path: read_log(p)))
-        _row(f"{path.name}: scan_dataflash", n, _best(lambda d=data: scan_dataflash(d)))
+        _row(f"{path.name}: read_log", n, best(lambda p=path: read_log(p)))
+        _row(f"{path.name}: scan_dataflash", n, best(lambda d=data: scan_dataflash(d)))
         _row(f"{path.name}: pymavlink DFReader loop", *_dfreader_rate(path))
     big = folder / "big.bin"
     base = next(p for p in logs if p.name.startswith("sitl_copter_loiter"))  # ends cleanly
@@ -143,7 +135,7 @@ def bench_dataflash(folder: Path) -> None:
     big.write_bytes(body * 14)
     n = scan_dataflash(big.read_bytes()).n_messages
     print(f"dataflash: {base.name} x 14, {big.stat().st_size / 1e6:.0f} MB")
-    _row("read_log", n, _best(lambda: read_log(big), 2))
+    _row("read_log", n, best(lambda: read_log(big), 2))
     _row("pymavlink DFReader loop", *_dfreader_rate(big))
 
 
