@@ -3,13 +3,14 @@
 Run on purpose (not a test):  python benchmarks/bench_ins.py [--duration 3600]
 A synthetic flight (default 1 h at 400 Hz, VN-100) is simulated once; then the best of three:
 the mechanization alone (numba recursion over the whole flight), and the separate scheme with
-baro height at 10 Hz and 0.2 Hz restarts, with and without the receiver Kalman filter.
+baro height at 10 Hz and 0.2 Hz restarts, with and without the receiver Kalman filter; then
+the loose filter (10 Hz epochs, and an epoch per baro sample), with the smoother's node storage,
+and the RTS backward pass with its storage per hour.
 """
 
 from __future__ import annotations
 
 import argparse
-import time
 
 from timing import best
 
@@ -51,52 +52,52 @@ def main() -> None:
             f"{seconds / n * 1e9:6.0f} ns/step"
         )
 
-    bench_loose(spec, args.duration, min(args.duration, 300.0))
+    bench_loose(spec, flight)
 
 
-def bench_loose(spec, duration: float, smoother_span: float) -> None:
-    """The loose filter (baro 100 Hz, GNSS 10 Hz), compiled, over ``duration`` s; the RTS
-    smoother over ``smoother_span`` s (its node storage runs the Python loop)."""
+def bench_loose(spec, flight) -> None:
+    """The loose filter (baro 100 Hz batched into 10 Hz epochs, GNSS 10 Hz) alone and storing
+    the smoother's nodes, the RTS backward pass with its storage per hour of flight, and the
+    per-sample variant (an epoch at every baro sample) for comparison."""
     import numpy as np
 
     from replay.loose import LooseOptions, run_loose
     from replay.smoother import smooth
     from synth.montecarlo import loose_start
 
-    for span, store in ((duration, False), (smoother_span, True)):
-        flight = simulate(load_scenario("paper"), spec, SimulationConfig(seed=1, duration_s=span))
-        start, init = loose_start(flight, spec, "baro", np.random.default_rng(1))
-        m = flight.imu.t.size
+    start, init = loose_start(flight, spec, "baro", np.random.default_rng(1))
+    m = flight.imu.t.size
+    hours = (flight.imu.t[-1] - flight.imu.t[0]) / 3600.0
 
-        def once(flight=flight, start=start, init=init, store=store):
-            return run_loose(
-                flight,
-                start,
-                spec,
-                init,
-                LooseOptions(height_source="baro"),
-                baro_offset_m=17.0,
-                store_smoother=store,
-            )
-
-        if not store:
-            once()  # compile / load the numba cache
-            seconds = best(once, 2)
-            print(
-                f"  {f'loose/baro compiled ({span:g} s)':34s} {seconds:7.3f} s "
-                f"{m / seconds / 1e6:6.3f} M steps/s {seconds / m * 1e9:6.0f} ns/step"
-            )
-            continue
-        result = once()
-        t0 = time.perf_counter()
-        smooth(result)
-        seconds = time.perf_counter() - t0
-        nodes = len(result.diagnostics.p_plus)
-        print(
-            f"  {f'RTS smoother ({span:g} s)':34s} {seconds:7.3f} s {m / seconds / 1e6:6.3f} M "
-            f"steps/s {seconds / m * 1e9:6.0f} ns/step; {nodes} nodes, "
-            f"{nodes * 3 * 22 * 22 * 8 / 1e6 / span * 3600:.0f} MB per hour of storage"
+    def once(store=False, interval=0.1):
+        return run_loose(
+            flight,
+            start,
+            spec,
+            init,
+            LooseOptions(height_source="baro", update_interval_s=interval),
+            baro_offset_m=17.0,
+            store_smoother=store,
         )
+
+    def line(label, seconds, extra=""):
+        print(
+            f"  {label:34s} {seconds:7.3f} s {m / seconds / 1e6:6.3f} M steps/s "
+            f"{seconds / m * 1e9:6.0f} ns/step{extra}"
+        )
+
+    once()  # compile / load the numba cache
+    line("loose/baro, 10 Hz epochs", best(once, 2))
+    line("loose/baro, epoch per baro sample", best(lambda: once(interval=0.0), 1))
+    result = once(store=True)
+    line("loose/baro, storing smoother nodes", best(lambda: once(store=True), 1))
+    nodes = result.diagnostics.smoother
+    smooth(result)  # compile / load the cache
+    line(
+        "RTS smoother (backward pass)",
+        best(lambda: smooth(result), 2),
+        f"; {nodes.x_plus.shape[0]} nodes, {nodes.nbytes / 1e9 / hours:.2f} GB per hour",
+    )
 
 
 if __name__ == "__main__":

@@ -162,6 +162,18 @@ class NavStream:
         cols |= {"velocity_n": (self.velocity_n, 3), "quat_nb": (self.quat_nb, 4)}
         _check("nav", self.t, cols)
 
+    def rows(self, index: NDArray[np.bool_] | NDArray[np.int64]) -> NavStream:
+        """The rows selected by a boolean mask or an index array, as a NavStream."""
+        return NavStream(
+            t=self.t[index],
+            lat=self.lat[index],
+            lon=self.lon[index],
+            height_m=self.height_m[index],
+            velocity_n=self.velocity_n[index],
+            quat_nb=self.quat_nb[index],
+            height_datum=self.height_datum,
+        )
+
 
 @dataclass(frozen=True)
 class SensorErrorStream:

@@ -1,9 +1,15 @@
 """The loosely coupled INS/GNSS/baro filter: a 22-state error-state Kalman filter, closed loop.
 
-Between measurement epochs the INS (``replay.strapdown``) integrates the IMU samples corrected by
-the current sensor-error estimates; at each epoch the covariance is propagated over the elapsed
-interval (``Phi = I + F dt + (F dt)^2 / 2`` with F from ``replay.error_model`` at the current
-state, ``Qd`` exact per SPEC.md) and the measurements of that epoch update it:
+Between filter epochs the INS (``replay.strapdown``) integrates the IMU samples corrected by
+the current sensor-error estimates. The epochs are the GNSS epochs, and during GNSS outages one
+per ``update_interval_s`` (0.1 s). Each baro sample's innovation is taken against the INS at its
+own time; the samples wait for the next epoch and update it one by one after its covariance
+step (sequential scalar updates, O(n^2) each, with the sample's age on the down-velocity error,
+and each with its own gate). So the 22x22 covariance step runs at 10 Hz, not per baro sample,
+as in PX4 EKF2 and ArduPilot EKF3. ``update_interval_s=0`` makes every baro sample an epoch.
+At each epoch the covariance is propagated over the elapsed interval (``Phi = I + F dt +
+(F dt)^2 / 2`` with F from ``replay.error_model`` at the current state, ``Qd`` exact per
+SPEC.md) and the measurements of that epoch update it:
 
 - baro height: ``y = h_ins - (h_baro - dH_est)``, H = -1 on the down-position error and -1 on
   the baro state (SPEC.md's row, in NED);
@@ -22,7 +28,8 @@ samples: the filter then takes in no more information than the independent sampl
 gates with the uninflated R so that the gate keeps its meaning. ``"white"`` treats them as white
 (inconsistent: for comparison).
 
-Gating: a chi-square test on each measurement vector (``gate_probability``); GNSS rejected for
+Gating: a chi-square test on each GNSS measurement vector and on each baro sample
+(``gate_probability``); GNSS rejected for
 longer than ``glitch_reset_s`` resets the INS position and velocity to the receiver and their
 covariance to its noise, as ArduPilot's GLITCH_RAD does.
 """
@@ -30,7 +37,7 @@ covariance to its noise, as ArduPilot's GLITCH_RAD does.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, fields
 
 import numpy as np
 from numpy.typing import NDArray
@@ -47,10 +54,11 @@ from replay.error_model import (
     N_STATES,
     POS,
     VEL,
-    discrete_noise,
-    transition_matrix,
+    noise_into,
+    transition_into,
 )
-from replay.flightlog import FIX_3D, FlightLog, ImuStream, NavStream
+from replay.flightlog import FIX_3D, FlightLog, GnssStream, ImuStream, NavStream
+from replay.loose_kernel import node_flags
 from replay.rotation import (
     mat_from_quat,
     quat_from_rotvec,
@@ -75,6 +83,7 @@ class LooseOptions:
     gate_probability: float = 0.999
     glitch_reset_s: float = 5.0
     lever_arm_b: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    update_interval_s: float = 0.1
 
     def label(self) -> str:
         return f"loose/{self.height_source}"
@@ -91,35 +100,100 @@ class InitialUncertainty:
     heading_rad: float
 
 
-@dataclass
-class Diagnostics:
-    """Per epoch and per measurement: what the filter did."""
+@dataclass(frozen=True)
+class Innovations:
+    """One measurement kind at the epochs it was offered to the filter.
 
-    t: list[float] = field(default_factory=list)
-    sigma: list[FloatArray] = field(default_factory=list)  # sqrt(diag P) after the epoch, (22,)
-    sensor_errors: list[FloatArray] = field(default_factory=list)  # compensation totals, (13,)
-    innovations: dict[str, list[tuple[float, FloatArray, FloatArray, float, bool]]] = field(
-        default_factory=dict
-    )
-    rejected: dict[str, int] = field(default_factory=dict)
-    resets: int = 0
-    #: for the smoother (``store_smoother=True``): per epoch the update's correction x+, P+
-    #: after the update, P- before it and the Phi that led to it
-    x_plus: list[FloatArray] = field(default_factory=list)
-    p_plus: list[FloatArray] = field(default_factory=list)
-    p_minus: list[FloatArray] = field(default_factory=list)
-    phi: list[FloatArray] = field(default_factory=list)
+    Attributes
+    ----------
+    t : (k,) float64
+        Epoch times, s.
+    innovation, s_diag : (k, m) float64
+        INS-minus-sensor innovation and the diagonal of its covariance ``H P H' + R`` (the
+        filter's R), in the measurement's units (m, m/s).
+    nis : (k,) float64
+        Normalised innovation squared with the gating R.
+    accepted : (k,) bool
+        The gate's decision.
+    """
+
+    t: FloatArray
+    innovation: FloatArray
+    s_diag: FloatArray
+    nis: FloatArray
+    accepted: NDArray[np.bool_]
+
+
+@dataclass(frozen=True)
+class SmootherNodes:
+    """What :func:`replay.smoother.smooth` needs, per filter epoch (``store_smoother=True``).
+
+    ``x_plus`` (n, 22) is the update's correction, ``p_plus`` / ``p_minus`` (n, 22, 22) the
+    covariance after / before the update, ``phi`` (n, 22, 22) the transition that led to
+    ``p_minus``; ``t``, ``geo`` (lat rad, lon rad, height m), ``velocity_n``, ``quat_nb`` and
+    ``sensor_errors`` (n, 13) the filter's state after the epoch, one row per epoch.
+    """
+
+    x_plus: FloatArray
+    p_plus: FloatArray
+    p_minus: FloatArray
+    phi: FloatArray
+    t: FloatArray
+    geo: FloatArray
+    velocity_n: FloatArray
+    quat_nb: FloatArray
+    sensor_errors: FloatArray
+    height_datum: str
+
+    @property
+    def nbytes(self) -> int:
+        return sum(a.nbytes for a in (self.x_plus, self.p_plus, self.p_minus, self.phi))
+
+
+@dataclass(frozen=True)
+class Diagnostics:
+    """Per filter epoch and per measurement: what the filter did (columnar arrays).
+
+    Attributes
+    ----------
+    t : (n,) float64
+        Epoch times, s.
+    sigma : (n, 22) float64
+        sqrt(diag P) after each epoch, in the states' units (error_model's slices).
+    sensor_errors : (n, 13) float64
+        The IMU and baro compensation after each epoch: accel bias, accel drift (m/s^2), gyro
+        bias, gyro drift (rad/s), baro error (m); body FRD.
+    innovations : dict
+        ``"baro"``, ``"gnss_position"``, ``"gnss_velocity"`` -> :class:`Innovations`.
+    rejected : dict
+        Gated-out measurements per kind.
+    resets : int
+        GLITCH_RAD-style resets to the receiver.
+    solution_rows : (n,) bool
+        The epochs that are rows of the solution (all but the earlier of two epochs with no IMU
+        sample between them): ``sigma[solution_rows]`` lines up with ``solution.nav``.
+    smoother : SmootherNodes or None
+        With ``store_smoother=True``.
+    """
+
+    t: FloatArray
+    sigma: FloatArray
+    sensor_errors: FloatArray
+    innovations: dict[str, Innovations]
+    rejected: dict[str, int]
+    resets: int
+    solution_rows: NDArray[np.bool_]
+    smoother: SmootherNodes | None = None
 
     def arrays(
         self, kind: str
     ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, NDArray[np.bool_]]:
         """(t, innovation, S diagonal, NIS, accepted) of one measurement kind."""
-        rows = self.innovations.get(kind, [])
-        if not rows:
+        inn = self.innovations.get(kind)
+        if inn is None:
             empty = np.zeros(0)
             return empty, empty, empty, empty, np.zeros(0, bool)
-        t, y, s, nis, ok = zip(*rows, strict=True)
-        return np.array(t), np.array(y), np.array(s), np.array(nis), np.array(ok)
+        return inn.t, inn.innovation, inn.s_diag, inn.nis, inn.accepted
 
 
 @dataclass(frozen=True)
@@ -130,10 +204,15 @@ class LooseResult:
     diagnostics: Diagnostics
 
 
-def baro_row() -> FloatArray:
-    """H of the baro height innovation ``h_ins - h_baro``: -1 on the down error, -1 on dH."""
+def baro_row(age_s: float = 0.0) -> FloatArray:
+    """H of the baro height innovation ``h_ins - h_baro``: -1 on the down error, -1 on dH.
+
+    For a sample taken ``age_s`` seconds before the epoch it updates, the down error then was
+    ``e_down - age_s e_vdown``: +age_s on the down-velocity error.
+    """
     h = np.zeros((1, N_STATES))
     h[0, POS.start + 2], h[0, BARO.start] = -1.0, -1.0
+    h[0, VEL.start + 2] = age_s
     return h
 
 
@@ -150,10 +229,17 @@ def position_rows(n: int, arm_n: FloatArray | None = None) -> FloatArray:
     return h
 
 
-def velocity_rows() -> FloatArray:
-    """H of the GNSS velocity innovation, INS minus receiver."""
+def velocity_rows(arm_v_n: FloatArray | None = None) -> FloatArray:
+    """H of the GNSS velocity innovation, INS minus receiver.
+
+    With a lever arm the antenna moves at ``v + mat_nb (omega_b x l)`` (``arm_v_n``, m/s; the
+    earth and transport rates, 1e-4 of it, are left out), which moves with the misalignment as
+    ``[arm_v_n x] phi``.
+    """
     h = np.zeros((3, N_STATES))
     h[:, VEL] = np.eye(3)
+    if arm_v_n is not None:
+        h[:, ATT] = skew(np.asarray(arm_v_n, float))
     return h
 
 
@@ -215,97 +301,204 @@ def run_loose(
     baro_offset_m, gnss_height_offset_m : float
         Added to baro altitudes and GNSS heights to put them on the INS's height datum (e.g. the
         geoid undulation for ISA altitudes and MSL GNSS heights).
+    store_smoother : bool
+        Keep what :func:`replay.smoother.smooth` needs at every filter epoch (three 22x22
+        matrices, 11.6 kB an epoch: 0.42 GB per hour at 10 Hz epochs).
     engine : {"compiled", "python"}
         The numba loop (``replay.loose_kernel``) or this module's readable loop; the same
-        equations and, as a test holds, the same results. The smoother's storage runs the
-        Python loop.
-    store_smoother : bool
-        Keep what :func:`replay.smoother.smooth` needs at every epoch (22x22 matrices: about
-        12 kB an epoch).
+        equations and, as a test holds, the same results.
     """
     options = options or LooseOptions()
     spec = sensors
     if log.imu is None or log.gnss is None:
         raise ValueError("the loose filter needs an IMU and GNSS")
     use_baro = options.height_source == "baro"
+    if options.height_source not in ("baro", "gnss"):
+        raise ValueError("height_source must be 'baro' or 'gnss'")
     if use_baro and log.baro is None:
         raise ValueError("height_source 'baro' needs a barometer")
+    if engine not in ("compiled", "python"):
+        raise ValueError("engine must be 'compiled' or 'python'")
     gnss = log.gnss
     fix = (gnss.fix >= FIX_3D) & np.all(np.isfinite(gnss.velocity_n), axis=1)
     g_dt = 1.0 / spec.gnss.rate_hz
     infl_p = _inflation(g_dt, spec.gnss.position_gm.tau_s, options.coloured_noise)
     infl_v = _inflation(g_dt, spec.gnss.velocity_gm.tau_s, options.coloured_noise)
     gs = spec.gnss
-    r_pos = gs.position_sv_sigma_m**2 + gs.position_gm.sigma**2 * infl_p
-    r_pos_gate = gs.position_sigma_m**2
-    r_vel = gs.velocity_sys_sigma_mps**2 + gs.velocity_gm.sigma**2 * infl_v
-    r_vel_gate = gs.velocity_sigma_mps**2
-    r_baro = max(spec.baro.noise_sigma_m, 1e-3) ** 2
     n_pos = 3 if not use_baro else 2
-    gate_pos = chi2.ppf(options.gate_probability, n_pos)
-    gate_vel = chi2.ppf(options.gate_probability, 3)
-    gate_baro = chi2.ppf(options.gate_probability, 1)
-    # event times: baro samples (baro mode) and GNSS epochs after the start
+    prm = FilterParameters(
+        r_pos=gs.position_sv_sigma_m**2 + gs.position_gm.sigma**2 * infl_p,
+        r_pos_gate=gs.position_sigma_m**2,
+        r_vel=gs.velocity_sys_sigma_mps**2 + gs.velocity_gm.sigma**2 * infl_v,
+        r_vel_gate=gs.velocity_sigma_mps**2,
+        r_baro=max(spec.baro.noise_sigma_m, 1e-3) ** 2,
+        gate_pos=float(chi2.ppf(options.gate_probability, n_pos)),
+        gate_vel=float(chi2.ppf(options.gate_probability, 3)),
+        gate_baro=float(chi2.ppf(options.gate_probability, 1)),
+        glitch_s=options.glitch_reset_s,
+        tau_a=spec.imu.accel.drift.tau_s,
+        tau_g=spec.imu.gyro.drift.tau_s,
+        tau_b=spec.baro.dynamic_error.tau_s,
+        n_a=spec.imu.accel.noise_density,
+        n_g=spec.imu.gyro.noise_density,
+        s_a=spec.imu.accel.drift.sigma,
+        s_g=spec.imu.gyro.drift.sigma,
+        s_b=spec.baro.dynamic_error.sigma,
+        f_refresh=F_REFRESH_S,
+    )
+    # events: baro samples (baro mode) and GNSS epochs after the start; the filter epochs
+    # among them: every usable GNSS epoch and at least one per update interval
     t_b, h_b = _baro_heights(log, baro_offset_m) if use_baro else (np.zeros(0), np.zeros(0))
     events = np.union1d(t_b[t_b > start.t], gnss.t[(gnss.t > start.t)])
     events = events[events <= log.imu.t[-1]]
     ev_baro, ev_gnss = _event_lookups(events, t_b, h_b, gnss.t)
-    imu = log.imu
-    tau_a, tau_g = spec.imu.accel.drift.tau_s, spec.imu.gyro.drift.tau_s
-    tau_b = spec.baro.dynamic_error.tau_s
-    p = _initial_covariance(spec, init)
-    if engine not in ("compiled", "python"):
-        raise ValueError("engine must be 'compiled' or 'python'")
-    if engine == "compiled" and not store_smoother:
-        prm = np.array(
-            [
-                r_pos,
-                r_pos_gate,
-                r_vel,
-                r_vel_gate,
-                r_baro,
-                gate_pos,
-                gate_vel,
-                gate_baro,
-                options.glitch_reset_s,
-                tau_a,
-                tau_g,
-                tau_b,
-                spec.imu.accel.noise_density,
-                spec.imu.gyro.noise_density,
-                spec.imu.accel.drift.sigma,
-                spec.imu.gyro.drift.sigma,
-                spec.baro.dynamic_error.sigma,
-                F_REFRESH_S,
-            ]
-        )
-        return _run_compiled(
-            log,
-            start,
-            p,
-            prm,
-            events,
-            ev_baro,
-            ev_gnss,
-            n_pos,
-            use_baro,
-            fix,
-            gnss_height_offset_m,
-            options,
-            infl_p,
-            infl_v,
-        )
+    node = node_flags(events, ev_gnss, fix, float(start.t), float(options.update_interval_s))
+    g_h = np.nan_to_num(gnss.height_m + gnss_height_offset_m)
+    loop = _run_compiled if engine == "compiled" else _run_python
+    raw = loop(
+        log.imu,
+        gnss,
+        fix,
+        g_h,
+        start,
+        _initial_covariance(spec, init),
+        prm,
+        events,
+        node,
+        ev_baro,
+        ev_gnss,
+        n_pos,
+        use_baro,
+        np.asarray(options.lever_arm_b, float),
+        store_smoother,
+    )
+    return _assemble(
+        raw, events[node], n_pos, gnss, gnss_height_offset_m, options, infl_p, infl_v, engine
+    )
+
+
+@dataclass(frozen=True)
+class FilterParameters:
+    """The filter's noise variances (m^2, (m/s)^2), gates (chi-square) and model constants (s,
+    SI noise densities), as both loops take them."""
+
+    r_pos: float
+    r_pos_gate: float
+    r_vel: float
+    r_vel_gate: float
+    r_baro: float
+    gate_pos: float
+    gate_vel: float
+    gate_baro: float
+    glitch_s: float
+    tau_a: float
+    tau_g: float
+    tau_b: float
+    n_a: float
+    n_g: float
+    s_a: float
+    s_g: float
+    s_b: float
+    f_refresh: float
+
+    def array(self) -> FloatArray:
+        """The parameters in declaration order (``replay.loose_kernel.run``'s ``prm``)."""
+        return np.array([getattr(self, f.name) for f in fields(self)], float)
+
+
+def _run_compiled(
+    imu,
+    gnss,
+    fix,
+    g_h,
+    start,
+    p0,
+    prm,
+    events,
+    node,
+    ev_baro,
+    ev_gnss,
+    n_pos,
+    use_baro,
+    lever,
+    store,
+) -> tuple:
+    """``replay.loose_kernel.run`` on the prepared arrays."""
+    from replay.loose_kernel import run
+
+    return run(
+        imu.t,
+        np.ascontiguousarray(imu.gyro_b),
+        np.ascontiguousarray(imu.accel_b),
+        imu.sample_kind == "point",
+        events,
+        node,
+        ev_baro,
+        ev_gnss,
+        np.nan_to_num(gnss.lat),
+        np.nan_to_num(gnss.lon),
+        g_h,
+        np.ascontiguousarray(np.nan_to_num(gnss.velocity_n)),
+        fix,
+        prm.array(),
+        n_pos,
+        use_baro,
+        float(start.t),
+        float(start.lat),
+        float(start.lon),
+        float(start.height_m),
+        np.asarray(start.velocity_n, float).copy(),
+        np.asarray(start.quat_nb, float).copy(),
+        np.ascontiguousarray(p0),
+        lever,
+        store,
+    )
+
+
+def _run_python(
+    imu,
+    gnss,
+    fix,
+    g_h,
+    start,
+    p0,
+    prm,
+    events,
+    node,
+    ev_baro,
+    ev_gnss,
+    n_pos,
+    use_baro,
+    lever,
+    store,
+) -> tuple:
+    """The readable loop: the same equations and outputs as ``replay.loose_kernel.run``."""
+    n_out = int(node.sum())
+    n_st = n_out if store else 0
+    out_t, geo, out_v, out_q = (
+        np.empty(n_out),
+        np.empty((n_out, 3)),
+        np.empty((n_out, 3)),
+        np.empty((n_out, 4)),
+    )
+    out_sig, out_comp = np.empty((n_out, N_STATES)), np.empty((n_out, 13))
+    inn, inn_s = np.full((n_out, 6), np.nan), np.full((n_out, 6), np.nan)  # GNSS pos, vel
+    nis, ok = np.full((n_out, 2), np.nan), np.zeros((n_out, 2), bool)
+    baro: list[tuple[float, float, float, float, bool]] = []  # per sample: t, y, S, NIS, ok
+    pending: list[tuple[float, float]] = []  # baro samples (t, innovation) for the next epoch
+    st_x, st_pp = np.zeros((n_st, N_STATES)), np.empty((n_st, N_STATES, N_STATES))
+    st_pm, st_phi = np.empty_like(st_pp), np.empty_like(st_pp)
     comp = np.zeros(13)  # b_a, d_a, b_g, d_g, baro error
     lat, lon, h = start.lat, start.lon, start.height_m
     v, q = np.array(start.velocity_n, float), np.array(start.quat_nb, float)
+    w_b = np.zeros(3)
     t_cur = t_cov = start.t
     k_cur = int(np.searchsorted(imu.t, start.t, side="right"))
-    diag = Diagnostics()
-    out_t, out_lat, out_lon, out_h, out_v, out_q, out_sig_p, out_sig_v = ([] for _ in range(8))
-    last_gnss_ok = start.t
+    p = p0.copy()
+    last_gnss_ok, resets = start.t, 0
     f_cache: tuple[float, float, FloatArray, FloatArray] | None = None
-    h_baro, h_pos, h_vel = baro_row(), position_rows(n_pos), velocity_rows()
-    lever = np.asarray(options.lever_arm_b, float)
+    h_pos, h_vel = position_rows(n_pos), velocity_rows()
+    o = 0
     for e, t_e in enumerate(events):
         k_end = int(np.searchsorted(imu.t, t_e, side="right"))
         if k_end > k_cur:
@@ -318,54 +511,76 @@ def run_loose(
             traj = mechanize(seg_imu, NavState(t_cur, lat, lon, h, v, q))
             lat, lon, h = traj.lat[-1], traj.lon[-1], traj.height_m[-1]
             v, q = traj.velocity_n[-1].copy(), traj.quat_nb[-1].copy()
-            f_b = accel.mean(axis=0)
+            f_b, w_b = accel.mean(axis=0), gyro.mean(axis=0)
             t_cur = float(traj.t[-1])
             k_cur = k_end
         else:
             f_b = None
+        # the INS at the event time (position by the velocity from the last sample)
+        lead = t_e - t_cur
+        r_m, r_n = earth.radii(lat)
+        lat_e = lat + lead * v[0] / (r_m + h)
+        lon_e = lon + lead * v[1] / ((r_n + h) * math.cos(lat))
+        h_e = h - lead * v[2]
+        if use_baro and not np.isnan(ev_baro[e]):
+            # the sample's innovation against the INS now, with the baro error estimate
+            # decayed to now; the update waits for the next epoch
+            y_i = h_e - (ev_baro[e] - comp[12] * math.exp(-(t_e - t_cov) / prm.tau_b))
+            pending.append((t_e, y_i))
+        if not node[e]:
+            continue
         dt = t_e - t_cov  # the covariance runs from epoch to epoch, the INS sample to sample
         t_cov = t_e
         mat_nb = mat_from_quat(q)
         if f_b is None:
             f_b = mat_nb.T @ np.array([0.0, 0.0, -earth.gravity(lat, h)])
         # covariance over the interval: Phi = I + F dt + (F dt)^2 / 2; F and Qd are rebuilt
-        # every F_REFRESH_S (they change little in that time: a turn moves the attitude by
-        # ~0.015 rad) or when the step changes
+        # every F_REFRESH_S or when the step changes
         if (
             f_cache is None
-            or t_e - f_cache[0] >= F_REFRESH_S - 1e-9
+            or t_e - f_cache[0] >= prm.f_refresh - 1e-9
             or abs(dt - f_cache[1]) > (0.01 * f_cache[1])
         ):
-            f = transition_matrix(lat, h, v, mat_nb, f_b, spec.imu, tau_b)
+            f, qd = np.zeros((N_STATES, N_STATES)), np.zeros((N_STATES, N_STATES))
+            transition_into(lat, h, v, mat_nb, f_b, prm.tau_a, prm.tau_g, prm.tau_b, f)
             fdt = f * dt
             phi = np.eye(N_STATES) + fdt + 0.5 * fdt @ fdt
-            f_cache = (t_e, dt, phi, discrete_noise(spec, mat_nb, dt))
+            noise_into(
+                mat_nb,
+                dt,
+                prm.n_a,
+                prm.n_g,
+                prm.s_a,
+                prm.tau_a,
+                prm.s_g,
+                prm.tau_g,
+                prm.s_b,
+                prm.tau_b,
+                qd,
+            )
+            f_cache = (t_e, dt, phi, qd)
         _, p = kalman.predict(np.zeros(N_STATES), p, f_cache[2], f_cache[3])
-        if store_smoother:
-            diag.p_minus.append(p.copy())
-            diag.phi.append(f_cache[2])
-        comp[3:6] *= math.exp(-dt / tau_a)
-        comp[9:12] *= math.exp(-dt / tau_g)
-        comp[12] *= math.exp(-dt / tau_b)
-        # the INS at the measurement time (position by the velocity from the last sample)
-        lead = t_e - t_cur
-        r_m, r_n = earth.radii(lat)
-        lat_e = lat + lead * v[0] / (r_m + h)
-        lon_e = lon + lead * v[1] / ((r_n + h) * math.cos(lat))
-        h_e = h - lead * v[2]
+        if store:
+            st_pm[o], st_phi[o] = p, f_cache[2]
+        comp[3:6] *= math.exp(-dt / prm.tau_a)
+        comp[9:12] *= math.exp(-dt / prm.tau_g)
+        comp[12] *= math.exp(-dt / prm.tau_b)
         x = np.zeros(N_STATES)
-        if not np.isnan(ev_baro[e]):
-            z = np.array([h_e - (ev_baro[e] - comp[12])])
-            x, p, res = kalman.update(x, p, h_baro, z, np.array([r_baro]), gate_baro)
-            _record(diag, "baro", t_e, res)
+        for t_i, y_i in pending:  # the baro samples since the last epoch, one by one
+            x, p, res = kalman.update(
+                x, p, baro_row(t_e - t_i), np.array([y_i]), np.array([prm.r_baro]), prm.gate_baro
+            )
+            baro.append((t_i, res.innovation[0], res.s_diag[0], res.nis, res.accepted))
+        pending.clear()
         i = int(ev_gnss[e])
         if i >= 0 and fix[i]:
             arm_n = mat_nb @ lever
+            arm_v = mat_nb @ np.cross(w_b, lever)  # the antenna's velocity about the IMU
             dp = np.array(
                 [
                     (lat_e - gnss.lat[i]) * (r_m + h),
                     (lon_e - gnss.lon[i]) * (r_n + h) * math.cos(lat),
-                    -(h_e - (gnss.height_m[i] + gnss_height_offset_m)),
+                    -(h_e - g_h[i]),
                 ]
             )
             dp += arm_n
@@ -374,33 +589,40 @@ def run_loose(
                 p,
                 position_rows(n_pos, arm_n) if lever.any() else h_pos,
                 dp[:n_pos],
-                np.full(n_pos, r_pos),
-                gate_pos,
-                np.full(n_pos, r_pos_gate),
+                np.full(n_pos, prm.r_pos),
+                prm.gate_pos,
+                np.full(n_pos, prm.r_pos_gate),
             )
-            _record(diag, "gnss_position", t_e, res_p)
-            dv = v - gnss.velocity_n[i]
+            inn[o, :n_pos], inn_s[o, :n_pos] = res_p.innovation, res_p.s_diag
+            nis[o, 0], ok[o, 0] = res_p.nis, res_p.accepted
+            dv = v + arm_v - gnss.velocity_n[i]
             x, p, res_v = kalman.update(
-                x, p, h_vel, dv, np.full(3, r_vel), gate_vel, np.full(3, r_vel_gate)
+                x,
+                p,
+                velocity_rows(arm_v) if lever.any() else h_vel,
+                dv,
+                np.full(3, prm.r_vel),
+                prm.gate_vel,
+                np.full(3, prm.r_vel_gate),
             )
-            _record(diag, "gnss_velocity", t_e, res_v)
+            inn[o, 3:6], inn_s[o, 3:6] = res_v.innovation, res_v.s_diag
+            nis[o, 1], ok[o, 1] = res_v.nis, res_v.accepted
             if res_p.accepted or res_v.accepted:
                 last_gnss_ok = t_e
-            elif t_e - last_gnss_ok > options.glitch_reset_s:
+            elif t_e - last_gnss_ok > prm.glitch_s:
                 lat, lon = float(gnss.lat[i]), float(gnss.lon[i])
                 if not use_baro:
-                    h = float(gnss.height_m[i] + gnss_height_offset_m)
+                    h = float(g_h[i])
                 v = gnss.velocity_n[i].astype(float).copy()
                 lat_e, lon_e, h_e = lat, lon, h
                 p[POS, :], p[:, POS] = 0.0, 0.0
                 p[VEL, :], p[:, VEL] = 0.0, 0.0
-                p[POS, POS] = np.eye(3) * r_pos_gate
-                p[VEL, VEL] = np.eye(3) * r_vel_gate
-                diag.resets += 1
+                p[POS, POS] = np.eye(3) * prm.r_pos_gate
+                p[VEL, VEL] = np.eye(3) * prm.r_vel_gate
+                resets += 1
                 last_gnss_ok = t_e
-        if store_smoother:
-            diag.x_plus.append(x.copy())
-            diag.p_plus.append(p.copy())
+        if store:
+            st_x[o], st_pp[o] = x, p
         # closed-loop feedback, then the error state is zero again
         if np.any(x[ATT]):
             q = quat_normalize(quat_multiply(quat_from_rotvec(x[ATT]), q))
@@ -418,33 +640,28 @@ def run_loose(
         lat = lat_e - lead * v[0] / (r_m + h)
         lon = lon_e - lead * v[1] / ((r_n + h) * math.cos(lat))
         h = h_e + lead * v[2]
-        sigma = np.sqrt(np.diag(p))
-        diag.t.append(float(t_e))
-        diag.sigma.append(sigma)
-        diag.sensor_errors.append(comp.copy())
-        out_t.append(t_cur)
-        out_lat.append(lat)
-        out_lon.append(lon)
-        out_h.append(h)
-        out_v.append(v.copy())
-        out_q.append(q.copy())
-        out_sig_p.append(sigma[POS])
-        out_sig_v.append(sigma[VEL])
-    solution = _package(
-        np.array(out_t),
-        np.column_stack([out_lat, out_lon, out_h]),
-        np.array(out_v),
-        np.array(out_q),
-        np.array(out_sig_p),
-        np.array(out_sig_v),
-        log.gnss.height_datum,
-        gnss_height_offset_m,
-        options,
-        infl_p,
-        infl_v,
-        "python",
+        out_t[o], geo[o] = t_cur, (lat, lon, h)
+        out_v[o], out_q[o] = v, q
+        out_sig[o], out_comp[o] = np.sqrt(np.diag(p)), comp
+        o += 1
+    return (
+        out_t,
+        geo,
+        out_v,
+        out_q,
+        out_sig,
+        out_comp,
+        inn,
+        inn_s,
+        nis,
+        ok,
+        resets,
+        *(np.array(c, dtype=bool if k == 4 else float) for k, c in enumerate(_columns(baro, 5))),
+        st_x,
+        st_pp,
+        st_pm,
+        st_phi,
     )
-    return LooseResult(solution=solution, diagnostics=diag)
 
 
 def _event_lookups(
@@ -460,37 +677,79 @@ def _event_lookups(
     return ev_baro, np.where(t_gnss[k] == events, k, -1).astype(np.int64)
 
 
-def _package(
-    t: FloatArray,
-    geo: FloatArray,
-    velocity_n: FloatArray,
-    quat_nb: FloatArray,
-    sigma_p: FloatArray,
-    sigma_v: FloatArray,
-    gnss_datum: str,
+def _columns(rows: list[tuple], k: int) -> list[list]:
+    """The k columns of a list of k-tuples (k empty lists when there are none)."""
+    return [list(c) for c in zip(*rows, strict=True)] if rows else [[] for _ in range(k)]
+
+
+def _assemble(
+    raw: tuple,
+    t_epochs: FloatArray,
+    n_pos: int,
+    gnss: GnssStream,
     gnss_height_offset_m: float,
     options: LooseOptions,
     infl_p: float,
     infl_v: float,
     engine: str,
-) -> Solution:
-    """The Solution of one run from the per-epoch outputs (one row per distinct time)."""
-    keep = np.concatenate([np.diff(t) > 0, [True]]) if t.size else np.zeros(0, bool)
-    datum = gnss_datum if gnss_height_offset_m == 0.0 else "ellipsoid"
+) -> LooseResult:
+    """The Solution and Diagnostics of one run from either loop's per-epoch arrays."""
+    (
+        out_t,
+        geo,
+        vel,
+        quat,
+        sig,
+        comp,
+        inn,
+        inn_s,
+        nis,
+        ok,
+        resets,
+        b_t,
+        b_y,
+        b_s,
+        b_nis,
+        b_ok,
+        st_x,
+        st_pp,
+        st_pm,
+        st_phi,
+    ) = raw
+    innovations, rejected = {}, {}
+    if b_t.size:
+        innovations["baro"] = Innovations(b_t, b_y[:, None], b_s[:, None], b_nis, b_ok)
+        if n_rej := int((~b_ok).sum()):
+            rejected["baro"] = n_rej
+    kinds = (("gnss_position", 0, slice(0, n_pos)), ("gnss_velocity", 1, slice(3, 6)))
+    for kind, col, cols in kinds:
+        rows = np.nonzero(np.isfinite(nis[:, col]))[0]
+        if rows.size:
+            innovations[kind] = Innovations(
+                t_epochs[rows], inn[rows, cols], inn_s[rows, cols], nis[rows, col], ok[rows, col]
+            )
+            if n_rej := int((~ok[rows, col]).sum()):
+                rejected[kind] = n_rej
+    datum = gnss.height_datum if gnss_height_offset_m == 0.0 else "ellipsoid"
+    nodes = None
+    if st_x.shape[0]:
+        nodes = SmootherNodes(st_x, st_pp, st_pm, st_phi, out_t, geo, vel, quat, comp, datum)
+    keep = distinct_times(out_t)
+    diag = Diagnostics(t_epochs, sig, comp, innovations, rejected, int(resets), keep, nodes)
     nav = NavStream(
-        t=t[keep],
+        t=out_t[keep],
         lat=geo[keep, 0],
         lon=geo[keep, 1],
         height_m=geo[keep, 2],
-        velocity_n=velocity_n[keep],
-        quat_nb=quat_nb[keep],
+        velocity_n=vel[keep],
+        quat_nb=quat[keep],
         height_datum=datum,
     )
-    return Solution(
+    solution = Solution(
         scheme=options.label(),
         nav=nav,
-        sigma_position_n=sigma_p[keep],
-        sigma_velocity_n=sigma_v[keep],
+        sigma_position_n=sig[keep][:, POS],
+        sigma_velocity_n=sig[keep][:, VEL],
         notes={
             "options": repr(options),
             "coloured noise": options.coloured_noise,
@@ -498,99 +757,9 @@ def _package(
             "engine": engine,
         },
     )
-
-
-def _run_compiled(
-    log: FlightLog,
-    start: NavState,
-    p0: FloatArray,
-    prm: FloatArray,
-    events: FloatArray,
-    ev_baro: FloatArray,
-    ev_gnss: NDArray[np.int64],
-    n_pos: int,
-    use_baro: bool,
-    fix: NDArray[np.bool_],
-    gnss_height_offset_m: float,
-    options: LooseOptions,
-    infl_p: float,
-    infl_v: float,
-) -> LooseResult:
-    """Prepare the arrays, run ``replay.loose_kernel.run``, and package its outputs."""
-    from replay.loose_kernel import run
-
-    gnss, imu = log.gnss, log.imu
-    g_vel = np.ascontiguousarray(np.nan_to_num(gnss.velocity_n))
-    g_h = np.nan_to_num(gnss.height_m + gnss_height_offset_m)
-    (out_t, geo, vel, quat, sig, comp, inn, inn_s, nis, ok, resets) = run(
-        imu.t,
-        np.ascontiguousarray(imu.gyro_b),
-        np.ascontiguousarray(imu.accel_b),
-        imu.sample_kind == "point",
-        events,
-        ev_baro,
-        ev_gnss,
-        np.nan_to_num(gnss.lat),
-        np.nan_to_num(gnss.lon),
-        g_h,
-        g_vel,
-        fix,
-        prm,
-        n_pos,
-        use_baro,
-        float(start.t),
-        float(start.lat),
-        float(start.lon),
-        float(start.height_m),
-        np.asarray(start.velocity_n, float).copy(),
-        np.asarray(start.quat_nb, float).copy(),
-        np.ascontiguousarray(p0),
-        np.asarray(options.lever_arm_b, float),
-    )
-    diag = Diagnostics(
-        t=events.tolist(), sigma=list(sig), sensor_errors=list(comp), resets=int(resets)
-    )
-    kinds = (
-        ("baro", 0, slice(0, 1)),
-        ("gnss_position", 1, slice(1, 1 + n_pos)),
-        ("gnss_velocity", 2, slice(4, 7)),
-    )
-    for kind, col, cols in kinds:
-        rows = np.nonzero(np.isfinite(nis[:, col]))[0]
-        if rows.size:
-            diag.innovations[kind] = [
-                (
-                    float(events[r]),
-                    inn[r, cols],
-                    inn_s[r, cols],
-                    float(nis[r, col]),
-                    bool(ok[r, col]),
-                )
-                for r in rows
-            ]
-            rejected = int((~ok[rows, col]).sum())
-            if rejected:
-                diag.rejected[kind] = rejected
-    solution = _package(
-        out_t,
-        geo,
-        vel,
-        quat,
-        sig[:, POS],
-        sig[:, VEL],
-        gnss.height_datum,
-        gnss_height_offset_m,
-        options,
-        infl_p,
-        infl_v,
-        "compiled",
-    )
     return LooseResult(solution=solution, diagnostics=diag)
 
 
-def _record(diag: Diagnostics, kind: str, t: float, res: kalman.UpdateResult) -> None:
-    diag.innovations.setdefault(kind, []).append(
-        (t, res.innovation, res.s_diag, res.nis, res.accepted)
-    )
-    if not res.accepted:
-        diag.rejected[kind] = diag.rejected.get(kind, 0) + 1
+def distinct_times(t: FloatArray) -> NDArray[np.bool_]:
+    """Rows to keep so that times increase strictly (the last of equal times), (n,) bool."""
+    return np.concatenate([np.diff(t) > 0, [True]]) if t.size else np.zeros(0, bool)

@@ -66,15 +66,16 @@ def scalar_update(x, p, h, z, r):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _baro_update(x, p, z, r, gate, u):  # pragma: no cover - compiled
-    """The baro row h = -e_down - e_baro, gated, in place without temporaries.
+def _baro_update(x, p, z, r, c_v, gate, u):  # pragma: no cover - compiled
+    """One baro sample's row, gated, in place without temporaries.
 
-    Returns (innovation, s, nis, accepted).
+    h = -e_down - e_baro + c_v e_vdown: a sample taken ``c_v`` seconds before the epoch saw the
+    down error as it was then, ``e_down - c_v e_vdown``. Returns (innovation, s, nis, accepted).
     """
     for i in range(N):
-        u[i] = -p[i, 2] - p[i, 21]  # P h
-    hu = -u[2] - u[21]
-    y = z + x[2] + x[21]  # z - h x
+        u[i] = -p[i, 2] - p[i, 21] + c_v * p[i, 5]  # P h
+    hu = -u[2] - u[21] + c_v * u[5]
+    y = z + x[2] + x[21] - c_v * x[5]  # z - h x
     s = hu + r
     nis = y * y / s
     if nis > gate:
@@ -88,6 +89,21 @@ def _baro_update(x, p, z, r, gate, u):  # pragma: no cover - compiled
             k_j = u[j] / s
             p[i, j] += -u[i] * k_j - k_i * u[j] + s * k_i * k_j  # Joseph, O(n^2)
     return y, s, nis, True
+
+
+@njit(cache=True)
+def node_flags(events, ev_gnss, g_ok, t0, interval):  # pragma: no cover - compiled
+    """Which events are filter epochs: every usable GNSS epoch, and otherwise the first event
+    at least ``interval`` s after the previous epoch (0: every event), and the last event."""
+    m = events.shape[0]
+    flags = np.zeros(m, np.bool_)
+    last = t0
+    for e in range(m):
+        gi = ev_gnss[e]
+        if (gi >= 0 and g_ok[gi]) or events[e] - last >= interval - 1e-6 or e == m - 1:
+            flags[e] = True
+            last = events[e]
+    return flags
 
 
 @njit(cache=True)
@@ -122,6 +138,7 @@ def run(
     accel,
     point,
     events,
+    node,
     ev_baro,
     ev_gnss,
     g_lat,
@@ -140,8 +157,14 @@ def run(
     q0,
     p0,
     lever,
+    store,
 ):  # pragma: no cover
-    """The loosely coupled filter over all epochs; see ``replay.loose.run_loose``."""
+    """The loosely coupled filter over all events; see ``replay.loose.run_loose``.
+
+    ``node`` marks the filter epochs (``node_flags``); the baro samples since the previous epoch
+    update each epoch one by one, after its covariance step.
+    With ``store`` the smoother's nodes (x+, P+, P-, Phi per epoch) are kept.
+    """
     (
         r_pos,
         r_pos_gate,
@@ -182,22 +205,42 @@ def run(
         prm[17],
     )
     m = events.shape[0]
-    out_t = np.empty(m)
-    out_geo = np.empty((m, 3))
-    out_v = np.empty((m, 3))
-    out_q = np.empty((m, 4))
-    out_sig = np.empty((m, N))
-    out_comp = np.empty((m, 13))
-    inn = np.full((m, 7), np.nan)  # baro y, gnss pos y (3), gnss vel y (3)
-    inn_s = np.full((m, 7), np.nan)
-    nis = np.full((m, 3), np.nan)  # baro, position, velocity
-    ok = np.zeros((m, 3), np.bool_)
+    n_out = 0
+    for e in range(m):
+        if node[e]:
+            n_out += 1
+    n_st = n_out if store else 0
+    out_t = np.empty(n_out)
+    out_geo = np.empty((n_out, 3))
+    out_v = np.empty((n_out, 3))
+    out_q = np.empty((n_out, 4))
+    out_sig = np.empty((n_out, N))
+    out_comp = np.empty((n_out, 13))
+    inn = np.full((n_out, 6), np.nan)  # gnss position y (3), gnss velocity y (3)
+    inn_s = np.full((n_out, 6), np.nan)
+    nis = np.full((n_out, 2), np.nan)  # position, velocity
+    ok = np.zeros((n_out, 2), np.bool_)
+    n_bs = 0
+    if use_baro:
+        for e in range(m):
+            if not np.isnan(ev_baro[e]):
+                n_bs += 1
+    b_t = np.empty(n_bs)  # per baro sample: time, innovation, S, NIS, accepted
+    b_y = np.empty(n_bs)
+    b_s = np.full(n_bs, np.nan)
+    b_nis = np.full(n_bs, np.nan)
+    b_ok = np.zeros(n_bs, np.bool_)
+    st_x = np.zeros((n_st, N))
+    st_pp = np.empty((n_st, N, N))
+    st_pm = np.empty((n_st, N, N))
+    st_phi = np.empty((n_st, N, N))
     p = p0.copy()
     p_next = np.empty((N, N))
     u_work = np.empty(N)
     comp = np.zeros(13)
     v = v0.copy()
     q = q0.copy()
+    w_b = np.zeros(3)
     t_cur = t0
     t_cov = t0
     k_cur = np.searchsorted(imu_t, t0, side="right")
@@ -218,6 +261,8 @@ def run(
     has_lever = lever[0] != 0.0 or lever[1] != 0.0 or lever[2] != 0.0
     qa = np.empty(4)
     qb = np.empty(4)
+    b_count, b_first = 0, 0
+    o = 0
     for e in range(m):
         t_e = events[e]
         k_end = np.searchsorted(imu_t, t_e, side="right")
@@ -250,8 +295,26 @@ def run(
             q = o_q[-1].copy()
             for a in range(3):
                 f_b[a] = a_c[:, a].mean()
+                w_b[a] = g_c[:, a].mean()
             t_cur = ts[-1]
             k_cur = k_end
+        # the INS at the event time (position by the velocity from the last sample)
+        lead = t_e - t_cur
+        sl = np.sin(lat)
+        wq = np.sqrt(1.0 - _E2 * sl * sl)
+        r_m = _A * (1.0 - _E2) / wq**3
+        r_n = _A / wq
+        lat_e = lat + lead * v[0] / (r_m + h)
+        lon_e = lon + lead * v[1] / ((r_n + h) * np.cos(lat))
+        h_e = h - lead * v[2]
+        if use_baro and not np.isnan(ev_baro[e]):
+            # the baro sample's innovation against the INS now, with the baro error estimate
+            # decayed to now; the update waits for the next epoch
+            b_t[b_count] = t_e
+            b_y[b_count] = h_e - (ev_baro[e] - comp[12] * np.exp(-(t_e - t_cov) / tau_b))
+            b_count += 1
+        if not node[e]:
+            continue
         dt = t_e - t_cov
         t_cov = t_e
         w, x_, y_, z_ = q[0], q[1], q[2], q[3]
@@ -283,25 +346,19 @@ def run(
         else:
             p = phi @ p @ phi.T + qd  # P = Phi P Phi' + Qd
             p = 0.5 * (p + p.T)
+        if store:
+            st_pm[o] = p
+            st_phi[o] = phi
         da, dg, db = np.exp(-dt / tau_a), np.exp(-dt / tau_g), np.exp(-dt / tau_b)
         for a in range(3):
             comp[3 + a] *= da
             comp[9 + a] *= dg
         comp[12] *= db
-        lead = t_e - t_cur
-        sl = np.sin(lat)
-        wq = np.sqrt(1.0 - _E2 * sl * sl)
-        r_m = _A * (1.0 - _E2) / wq**3
-        r_n = _A / wq
-        lat_e = lat + lead * v[0] / (r_m + h)
-        lon_e = lon + lead * v[1] / ((r_n + h) * np.cos(lat))
-        h_e = h - lead * v[2]
         x = np.zeros(N)
-        if use_baro and not np.isnan(ev_baro[e]):
-            yb, sb, nb, acc = _baro_update(
-                x, p, h_e - (ev_baro[e] - comp[12]), r_baro, gate_baro, u_work
-            )
-            inn[e, 0], inn_s[e, 0], nis[e, 0], ok[e, 0] = yb, sb, nb, acc
+        for j in range(b_first, b_count):  # the baro samples since the last epoch, in order
+            yb, sb, nb, acc = _baro_update(x, p, b_y[j], r_baro, t_e - b_t[j], gate_baro, u_work)
+            b_y[j], b_s[j], b_nis[j], b_ok[j] = yb, sb, nb, acc
+        b_first = b_count
         gi = ev_gnss[e]
         if gi >= 0 and g_ok[gi]:
             arm = c @ lever
@@ -318,23 +375,26 @@ def run(
             h_pos = np.zeros((n_pos, N))
             for i in range(n_pos):
                 h_pos[i, i] = 1.0
+            arm_v = c @ np.cross(w_b, lever)  # the antenna's velocity about the IMU
             if has_lever:
                 sk = np.zeros((3, 3))
                 _skew_into(sk, 0, 0, arm[0], arm[1], arm[2], 1.0)
                 h_pos[:, 6:9] = sk[:n_pos]
+                _skew_into(sk, 0, 0, arm_v[0], arm_v[1], arm_v[2], 1.0)
+                h_vel[:, 6:9] = sk
             n_p, acc_p, yp, sp = _gated_update(
                 x, p, h_pos, dp[:n_pos], np.full(n_pos, r_pos), np.full(n_pos, r_pos_gate), gate_pos
             )
             for i in range(n_pos):
-                inn[e, 1 + i], inn_s[e, 1 + i] = yp[i], sp[i]
-            nis[e, 1], ok[e, 1] = n_p, acc_p
-            dvv = v - g_vel[gi]
+                inn[o, i], inn_s[o, i] = yp[i], sp[i]
+            nis[o, 0], ok[o, 0] = n_p, acc_p
+            dvv = v + arm_v - g_vel[gi]
             n_v, acc_v, yv, svv = _gated_update(
                 x, p, h_vel, dvv, np.full(3, r_vel), np.full(3, r_vel_gate), gate_vel
             )
             for i in range(3):
-                inn[e, 4 + i], inn_s[e, 4 + i] = yv[i], svv[i]
-            nis[e, 2], ok[e, 2] = n_v, acc_v
+                inn[o, 3 + i], inn_s[o, 3 + i] = yv[i], svv[i]
+            nis[o, 1], ok[o, 1] = n_v, acc_v
             if acc_p or acc_v:
                 last_ok = t_e
             elif t_e - last_ok > glitch_s:
@@ -350,6 +410,9 @@ def run(
                     p[3 + i, 3 + i] = r_vel_gate
                 resets += 1
                 last_ok = t_e
+        if store:
+            st_x[o] = x
+            st_pp[o] = p
         if x[6] != 0.0 or x[7] != 0.0 or x[8] != 0.0:
             _qrv(x[6], x[7], x[8], qa)
             _qmul(qa, q, qb)
@@ -376,11 +439,33 @@ def run(
         lat = lat_e - lead * v[0] / (r_m + h)
         lon = lon_e - lead * v[1] / ((r_n + h) * np.cos(lat))
         h = h_e + lead * v[2]
-        out_t[e] = t_cur
-        out_geo[e, 0], out_geo[e, 1], out_geo[e, 2] = lat, lon, h
-        out_v[e] = v
-        out_q[e] = q
+        out_t[o] = t_cur
+        out_geo[o, 0], out_geo[o, 1], out_geo[o, 2] = lat, lon, h
+        out_v[o] = v
+        out_q[o] = q
         for i in range(N):
-            out_sig[e, i] = np.sqrt(p[i, i])
-        out_comp[e] = comp
-    return out_t, out_geo, out_v, out_q, out_sig, out_comp, inn, inn_s, nis, ok, resets
+            out_sig[o, i] = np.sqrt(p[i, i])
+        out_comp[o] = comp
+        o += 1
+    return (
+        out_t,
+        out_geo,
+        out_v,
+        out_q,
+        out_sig,
+        out_comp,
+        inn,
+        inn_s,
+        nis,
+        ok,
+        resets,
+        b_t,
+        b_y,
+        b_s,
+        b_nis,
+        b_ok,
+        st_x,
+        st_pp,
+        st_pm,
+        st_phi,
+    )

@@ -73,6 +73,86 @@ def errors(solution: NavStream, reference: NavStream, max_gap_s: float = 1.0) ->
     )
 
 
+@dataclass(frozen=True)
+class StateErrors:
+    """Errors per axis of a solution against a reference, in the filter's error-state terms.
+
+    Attributes
+    ----------
+    t : (n,) float64
+    position_n : (n, 3) float64
+        Solution minus reference, NED, m.
+    velocity_n : (n, 3) float64
+        Solution minus reference, NED, m/s.
+    misalignment_n : (n, 3) float64
+        Rotation vector phi about the NED axes with ``q_ref = exp(phi) q_solution``: the
+        error state's attitude sign (``replay.error_model.ATT``), rad.
+    """
+
+    t: FloatArray
+    position_n: FloatArray
+    velocity_n: FloatArray
+    misalignment_n: FloatArray
+
+
+def state_errors(solution: NavStream, reference: NavStream, max_gap_s: float = 1.0) -> StateErrors:
+    """Per-axis errors of ``solution`` against ``reference`` on the solution's times."""
+    from replay.rotation import quat_conjugate, quat_multiply, rotvec_from_quat
+
+    if solution.height_datum != reference.height_datum:
+        raise ValueError(
+            f"height datums differ: {solution.height_datum} vs {reference.height_datum}"
+        )
+    t = solution.t
+    geo = interp_columns(
+        t,
+        reference.t,
+        np.column_stack([reference.lat, reference.lon, reference.height_m]),
+        max_gap_s,
+    )
+    r_m, r_n = earth.radii(geo[:, 0])
+    position = np.column_stack(
+        [
+            (solution.lat - geo[:, 0]) * (r_m + geo[:, 2]),
+            (solution.lon - geo[:, 1]) * (r_n + geo[:, 2]) * np.cos(geo[:, 0]),
+            -(solution.height_m - geo[:, 2]),
+        ]
+    )
+    velocity = solution.velocity_n - interp_columns(t, reference.t, reference.velocity_n, max_gap_s)
+    q_ref = interp_quaternions(t, reference.t, reference.quat_nb, max_gap_s)
+    phi = rotvec_from_quat(quat_multiply(q_ref, quat_conjugate(solution.quat_nb)))
+    return StateErrors(t, position, velocity, phi)
+
+
+@dataclass(frozen=True)
+class Consistency:
+    """How errors compare with the filter's own sigmas.
+
+    Attributes
+    ----------
+    nees : float
+        Mean of sum_k (e_k / sigma_k)^2 over the samples (the diagonal NEES; about the number of
+        channels when consistent).
+    within_3sigma : (k,) float64
+        Per channel, the fraction of samples with ``|e| < 3 sigma`` (0.9973 for Gaussian errors).
+    """
+
+    nees: float
+    within_3sigma: FloatArray
+
+
+def consistency(err: FloatArray, sigma: FloatArray) -> Consistency:
+    """NEES and 3-sigma fractions of errors (n, k) against 1-sigma (n, k), over finite rows."""
+    err, sigma = np.atleast_2d(err), np.atleast_2d(sigma)
+    ok = np.all(np.isfinite(err) & np.isfinite(sigma) & (sigma > 0), axis=1)
+    e, s = err[ok], sigma[ok]
+    if not ok.any():
+        return Consistency(float("nan"), np.full(err.shape[1], np.nan))
+    return Consistency(
+        float(np.mean(np.sum((e / s) ** 2, axis=1))), np.mean(np.abs(e) < 3.0 * s, axis=0)
+    )
+
+
 def euler_angle_errors(quat_est: FloatArray, quat_ref: FloatArray) -> FloatArray:
     """Roll, pitch and yaw errors (estimate minus reference, rad, yaw wrapped to +-pi), (n, 3).
 

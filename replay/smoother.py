@@ -10,7 +10,10 @@ the smoothed error about the post-update nominal at epoch k, the RTS recursion b
     Ps_k  = P+_k + C_k (Ps_{k+1} - P-_{k+1}) C_k'
 
 and the smoothed state is the filtered (post-update) state corrected by ``s_k``. The nodes are
-the filter's epochs (``run_loose(..., store_smoother=True)``).
+the filter's epochs (``run_loose(..., store_smoother=True)``): the GNSS epochs, and one per
+``update_interval_s`` in outages, so that the baro samples between them are inside the epochs'
+batched updates and the recursion is exact at 10 Hz rather than a 22x22 step per baro sample.
+The backward pass is compiled (``_rts``).
 """
 
 from __future__ import annotations
@@ -18,12 +21,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
 from replay import earth
-from replay.error_model import ACC_BIAS, ACC_DRIFT, ATT, GYRO_BIAS, GYRO_DRIFT, VEL
+from replay.error_model import ACC_BIAS, ACC_DRIFT, ATT, BARO, GYRO_BIAS, GYRO_DRIFT, N_STATES, VEL
 from replay.flightlog import NavStream
-from replay.loose import LooseResult
+from replay.loose import LooseResult, distinct_times
 from replay.rotation import quat_from_rotvec, quat_multiply, quat_normalize
 
 FloatArray = NDArray[np.float64]
@@ -31,50 +35,64 @@ FloatArray = NDArray[np.float64]
 
 @dataclass(frozen=True)
 class Smoothed:
-    """The smoothed solution at the filter's epochs."""
+    """The smoothed solution at the filter's epochs.
+
+    Attributes
+    ----------
+    nav : NavStream
+        Smoothed position, velocity and attitude.
+    sigma : (n, 22) float64
+        Smoothed 1-sigma of every state (error_model's slices and units).
+    sensor_errors : (n, 13) float64
+        Smoothed accel bias, accel drift (m/s^2), gyro bias, gyro drift (rad/s), baro error (m).
+    """
 
     nav: NavStream
-    sigma: FloatArray  # (n, 22) smoothed 1-sigma of every state
-    sensor_errors: FloatArray  # (n, 13) b_a, d_a, b_g, d_g, baro error, smoothed
+    sigma: FloatArray
+    sensor_errors: FloatArray
+
+
+@njit(cache=True)
+def _rts(x_plus, p_plus, p_minus, phi):  # pragma: no cover - compiled
+    """The backward pass: smoothed errors s (n, 22) and their variances (n, 22)."""
+    n = x_plus.shape[0]
+    s = np.zeros((n, N_STATES))
+    var = np.empty((n, N_STATES))
+    ps = p_plus[n - 1].copy()
+    for i in range(N_STATES):
+        var[n - 1, i] = ps[i, i]
+    for k in range(n - 2, -1, -1):
+        # C' = (P-_{k+1})^-1 Phi_{k+1} P+_k (P- symmetric)
+        ct = np.linalg.solve(p_minus[k + 1], phi[k + 1] @ p_plus[k])
+        c = np.ascontiguousarray(ct.T)
+        s[k] = c @ (s[k + 1] + x_plus[k + 1])
+        ps = p_plus[k] + c @ (ps - p_minus[k + 1]) @ ct
+        ps = 0.5 * (ps + ps.T)
+        for i in range(N_STATES):
+            var[k, i] = ps[i, i]
+    return s, var
 
 
 def smooth(result: LooseResult) -> Smoothed:
     """Backward RTS pass over a filter run made with ``store_smoother=True``."""
-    d = result.diagnostics
-    n = len(d.p_plus)
-    if n == 0 or len(d.p_minus) != n:
+    nodes = result.diagnostics.smoother
+    if nodes is None or nodes.x_plus.shape[0] == 0:
         raise ValueError("the filter run holds no smoother nodes: run it with store_smoother=True")
-    nav = result.solution.nav
-    if nav.t.size != n:
-        raise ValueError("the solution and the smoother nodes differ in length")
-    s = np.zeros((n, 22))
-    ps = np.empty((n, 22, 22))
-    ps[-1] = d.p_plus[-1]
-    for k in range(n - 2, -1, -1):
-        # C_k = P+_k Phi' (P-_{k+1})^-1
-        c = np.linalg.solve(d.p_minus[k + 1].T, (d.p_plus[k] @ d.phi[k + 1].T).T).T
-        s[k] = c @ (s[k + 1] + d.x_plus[k + 1])
-        ps[k] = d.p_plus[k] + c @ (ps[k + 1] - d.p_minus[k + 1]) @ c.T
-    r_m, r_n = earth.radii(nav.lat)
-    lat = nav.lat - s[:, 0] / (r_m + nav.height_m)
-    lon = nav.lon - s[:, 1] / ((r_n + nav.height_m) * np.cos(nav.lat))
-    height = nav.height_m + s[:, 2]
-    velocity = nav.velocity_n - s[:, VEL]
-    quat = quat_normalize(quat_multiply(quat_from_rotvec(s[:, ATT]), nav.quat_nb))
-    sensors = np.array(d.sensor_errors) + np.column_stack(
-        [s[:, ACC_BIAS], s[:, ACC_DRIFT], s[:, GYRO_BIAS], s[:, GYRO_DRIFT], s[:, 21]]
+    s, var = _rts(nodes.x_plus, nodes.p_plus, nodes.p_minus, nodes.phi)
+    lat0, lon0, h0 = nodes.geo[:, 0], nodes.geo[:, 1], nodes.geo[:, 2]
+    r_m, r_n = earth.radii(lat0)
+    quat = quat_normalize(quat_multiply(quat_from_rotvec(s[:, ATT]), nodes.quat_nb))
+    sensors = nodes.sensor_errors + np.column_stack(
+        [s[:, ACC_BIAS], s[:, ACC_DRIFT], s[:, GYRO_BIAS], s[:, GYRO_DRIFT], s[:, BARO]]
     )
-    sigma = np.sqrt(np.maximum(np.diagonal(ps, axis1=1, axis2=2), 0.0))
-    return Smoothed(
-        NavStream(
-            t=nav.t,
-            lat=lat,
-            lon=lon,
-            height_m=height,
-            velocity_n=velocity,
-            quat_nb=quat,
-            height_datum=nav.height_datum,
-        ),
-        sigma,
-        sensors,
+    keep = distinct_times(nodes.t)
+    nav = NavStream(
+        t=nodes.t[keep],
+        lat=(lat0 - s[:, 0] / (r_m + h0))[keep],
+        lon=(lon0 - s[:, 1] / ((r_n + h0) * np.cos(lat0)))[keep],
+        height_m=(h0 + s[:, 2])[keep],
+        velocity_n=(nodes.velocity_n - s[:, VEL])[keep],
+        quat_nb=quat[keep],
+        height_datum=nodes.height_datum,
     )
+    return Smoothed(nav, np.sqrt(np.maximum(var, 0.0))[keep], sensors[keep])

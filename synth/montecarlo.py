@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from replay.initial import initial_state
-from replay.metrics import QUANTITIES, Summary, errors, summarise
+from replay.metrics import QUANTITIES, Summary, consistency, errors, state_errors, summarise
 from replay.separate import SeparateOptions, run_separate
 from replay.specs import SensorSpec, load_spec
 from synth.scenario import load_scenario
@@ -115,6 +115,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("scheme", choices=["separate", "loose"])
     parser.add_argument("--seeds", type=int, default=30)
     parser.add_argument("--first-seed", type=int, default=1)
+    parser.add_argument(
+        "--update-interval",
+        type=float,
+        default=0.1,
+        help="loose: filter epoch interval in GNSS outages, s (0: every baro sample)",
+    )
     args = parser.parse_args(argv)
     spec = load_spec("vn100")
     seeds = range(args.first_seed, args.first_seed + args.seeds)
@@ -123,9 +129,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"loose filter, paper flight, {args.seeds} seeds, vn100 spec; start at the first "
             "fix (position/velocity from it, height from the first baro sample or the fix), "
             "attitude truth + N(0, 0.1 deg tilt, 1 deg heading); R inflated for coloured "
-            "noise; gate 99.9 %"
+            f"noise; gate 99.9 %; epochs every GNSS fix and every {args.update_interval:g} s "
+            "in outages (baro batched between them); statistics on the 10 Hz grid"
         )
-        print(loose_campaign(list(seeds), spec))
+        print(loose_campaign(list(seeds), spec, args.update_interval))
         return 0
     configs = separate_configs()
     results = []
@@ -182,12 +189,24 @@ def loose_start(flight, spec: SensorSpec, height_source: str, rng: np.random.Gen
     return start, init
 
 
-def run_loose_one(seed: int, experiment: int, height_source: str, spec: SensorSpec) -> dict:
-    """One loose-filter run: squared-error sums, predicted variances, NEES, convergence."""
+def on_grid(t: np.ndarray, rate_hz: float = 10.0) -> np.ndarray:
+    """Rows whose time is a multiple of 1 / rate_hz (within 1 us), (n,) bool: statistics on one
+    10 Hz grid whatever the filter's epoch rate."""
+    k = t * rate_hz
+    return np.abs(k - np.round(k)) < 1e-6 * rate_hz
+
+
+def run_loose_one(
+    seed: int,
+    experiment: int,
+    height_source: str,
+    spec: SensorSpec,
+    update_interval_s: float = 0.1,
+) -> dict:
+    """One loose-filter run: squared-error sums, predicted variances, NEES, convergence, on the
+    10 Hz grid (``on_grid``)."""
     from replay.error_model import ACC_BIAS
     from replay.loose import LooseOptions, run_loose
-    from replay.rotation import quat_conjugate, quat_multiply, rotvec_from_quat
-    from replay.timebase import interp_columns, interp_quaternions
 
     flight = simulate(
         load_scenario("paper"), spec, SimulationConfig(seed=seed, outages=EXPERIMENTS[experiment])
@@ -200,36 +219,29 @@ def run_loose_one(seed: int, experiment: int, height_source: str, spec: SensorSp
         start,
         spec,
         init,
-        LooseOptions(height_source=height_source),
+        LooseOptions(height_source=height_source, update_interval_s=update_interval_s),
         baro_offset_m=undulation,
         store_smoother=True,
     )
     from replay.smoother import smooth
 
     smoothed = smooth(result)
-    err_s = errors(smoothed.nav, flight.truth)
+    grid_s = on_grid(smoothed.nav.t)
+    err_s = errors(smoothed.nav.rows(grid_s), flight.truth)
+    sigma_s = smoothed.sigma[grid_s]
     sol, diag = result.solution, result.diagnostics
-    err = errors(sol.nav, flight.truth)
-    q_true = interp_quaternions(sol.nav.t, flight.truth.t, flight.truth.quat_nb)
-    phi = rotvec_from_quat(quat_multiply(q_true, quat_conjugate(sol.nav.quat_nb)))
+    grid = on_grid(sol.nav.t)
+    nav = sol.nav.rows(grid)
+    err = errors(nav, flight.truth)
+    se = state_errors(nav, flight.truth)
+    phi, e_ned = se.misalignment_n, se.position_n
     tilt = np.hypot(phi[:, 0], phi[:, 1])
     heading = np.abs(phi[:, 2])
-    truth_geo = interp_columns(
-        sol.nav.t,
-        flight.truth.t,
-        np.column_stack([flight.truth.lat, flight.truth.lon, flight.truth.height_m]),
-    )
-    from replay import earth
-
-    r_m, r_n = earth.radii(truth_geo[:, 0])
-    e_ned = np.column_stack(
-        [
-            (sol.nav.lat - truth_geo[:, 0]) * r_m,
-            (sol.nav.lon - truth_geo[:, 1]) * r_n * np.cos(truth_geo[:, 0]),
-            -(sol.nav.height_m - truth_geo[:, 2]),
-        ]
-    )
-    sig = sol.sigma_position_n
+    sigma_all = diag.sigma[diag.solution_rows][grid]
+    within = consistency(
+        np.column_stack([se.position_n, se.velocity_n, se.misalignment_n]), sigma_all[:, :9]
+    ).within_3sigma
+    sig = sol.sigma_position_n[grid]
     nees = np.sum((e_ned / sig) ** 2, axis=1)
     out = {
         "sq": {
@@ -248,23 +260,25 @@ def run_loose_one(seed: int, experiment: int, height_source: str, spec: SensorSp
             "horizontal_m": np.sum(err_s.horizontal_m**2),
         },
         "pred_smoothed": {
-            "height_m": np.sum(smoothed.sigma[:, 2] ** 2),
-            "horizontal_m": np.sum(smoothed.sigma[:, 0] ** 2 + smoothed.sigma[:, 1] ** 2),
+            "height_m": np.sum(sigma_s[:, 2] ** 2),
+            "horizontal_m": np.sum(sigma_s[:, 0] ** 2 + sigma_s[:, 1] ** 2),
         },
         "n": int(err.t.size),
+        "n_smoothed": int(err_s.t.size),
         "nees_sum": float(np.sum(nees)),
         "in3sigma_height": float(np.mean(np.abs(e_ned[:, 2]) < 3 * sig[:, 2])),
+        "within_3sigma": within,
         "rejected": dict(diag.rejected),
         "resets": diag.resets,
     }
     # vertical accelerometer bias: converged when the filter's sigma of the body-z bias first
     # drops below half its initial value (a rule on the covariance, not on one realisation)
-    sigma_bz = np.array(diag.sigma)[:, ACC_BIAS][:, 2]
+    sigma_bz = diag.sigma[:, ACC_BIAS][:, 2]
     below = np.nonzero(sigma_bz < 0.5 * spec.imu.accel.bias_sigma)[0]
     out["bz_converged_s"] = float(diag.t[below[0]] - start.t) if below.size else float("nan")
     # ... and on the estimate: the time after which the body-z bias + drift estimate stays within
     # half the initial sigma of the truth for the rest of the flight
-    est = np.array(diag.sensor_errors)
+    est = diag.sensor_errors
     est_z = est[:, 2] + est[:, 5]
     se = flight.sensor_errors
     true_z = np.interp(diag.t, se.t, se.accel_bias_b[:, 2] + se.accel_drift_b[:, 2])
@@ -283,7 +297,7 @@ def run_loose_one(seed: int, experiment: int, height_source: str, spec: SensorSp
     return out
 
 
-def loose_campaign(seeds: Sequence[int], spec: SensorSpec) -> str:
+def loose_campaign(seeds: Sequence[int], spec: SensorSpec, update_interval_s: float = 0.1) -> str:
     """Both experiments and both height sources over the seeds, as a text report."""
     lines = [
         "exp height paper | height m: ens median [5-95 %] pred | horiz m: ens median pred |"
@@ -292,7 +306,8 @@ def loose_campaign(seeds: Sequence[int], spec: SensorSpec) -> str:
     outages = []
     for experiment in (1, 2):
         for hs in ("baro", "gnss"):
-            runs = [run_loose_one(s, experiment, hs, spec) for s in seeds]
+            runs = [run_loose_one(s, experiment, hs, spec, update_interval_s) for s in seeds]
+            n_s = sum(r["n_smoothed"] for r in runs)
             n = np.array([r["n"] for r in runs], float)
 
             def stat(key, runs=runs, n=n):
@@ -313,8 +328,8 @@ def loose_campaign(seeds: Sequence[int], spec: SensorSpec) -> str:
             nees = sum(r["nees_sum"] for r in runs) / n.sum()
             smoothed = {
                 k: (
-                    math.sqrt(sum(r["sq_smoothed"][k] for r in runs) / n.sum()),
-                    math.sqrt(sum(r["pred_smoothed"][k] for r in runs) / n.sum()),
+                    math.sqrt(sum(r["sq_smoothed"][k] for r in runs) / n_s),
+                    math.sqrt(sum(r["pred_smoothed"][k] for r in runs) / n_s),
                 )
                 for k in ("height_m", "horizontal_m")
             }
@@ -352,6 +367,15 @@ def loose_campaign(seeds: Sequence[int], spec: SensorSpec) -> str:
                         for (a, b), q, c in zip(EXPERIMENTS[2], sq, cnt, strict=True)
                     )
                 )
+            within = np.mean([r["within_3sigma"] for r in runs], axis=0)
+            outages.append(
+                f"  exp {experiment}, {hs}: within 3 sigma, position N E D "
+                + " ".join(f"{w:.4f}" for w in within[0:3])
+                + ", velocity N E D "
+                + " ".join(f"{w:.4f}" for w in within[3:6])
+                + ", misalignment N E D "
+                + " ".join(f"{w:.4f}" for w in within[6:9])
+            )
             rejected: dict[str, int] = {}
             for r in runs:
                 for k, c in r["rejected"].items():

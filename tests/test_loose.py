@@ -228,3 +228,84 @@ def test_the_compiled_loop_is_the_python_loop(height, lever):
         np.testing.assert_allclose(
             nb.diagnostics.arrays(kind)[3], py.diagnostics.arrays(kind)[3], rtol=1e-6
         )
+
+
+def test_velocity_lever_arm_row_against_finite_differences():
+    """The antenna moves at v + mat_nb (w x l): with the misalignment as [(C (w x l)) x] phi."""
+    from replay.loose import velocity_rows
+    from replay.rotation import mat_from_euler, skew
+
+    c = mat_from_euler(-0.3, 0.2, 2.1)
+    lever_b, w_b = np.array([0.4, 0.1, -0.25]), np.array([0.3, -0.5, 0.8])
+
+    def antenna_velocity(phi):
+        return (np.eye(3) - skew(phi)) @ c @ np.cross(w_b, lever_b)
+
+    jac = np.column_stack(
+        [(antenna_velocity(1e-6 * e) - antenna_velocity(-1e-6 * e)) / 2e-6 for e in np.eye(3)]
+    )
+    h = velocity_rows(c @ np.cross(w_b, lever_b))
+    np.testing.assert_allclose(h[:, 6:9], jac, atol=1e-9)
+    np.testing.assert_array_equal(h[:, 3:6], np.eye(3))
+
+
+def test_an_earlier_baro_sample_row_sees_the_down_error_as_it_was():
+    """A baro sample taken a s before the epoch it updates saw the down error e_D - a e_vD
+    (the error state's velocity integrated back): its row against finite differences."""
+    from replay.loose import baro_row
+
+    age = 0.07
+
+    def innovation(dx):
+        down_then = dx[2] - age * dx[5]  # e_D(t - a) with d(e_D)/dt = e_vD
+        return -down_then - dx[21]
+
+    jac = np.array([innovation(0.5 * e) - innovation(-0.5 * e) for e in np.eye(22)])
+    np.testing.assert_allclose(baro_row(age)[0], jac, atol=1e-12)
+
+
+def test_batched_epochs_keep_the_per_sample_filters_accuracy():
+    """10 Hz epochs, each taking the baro samples since the last one, use the same information
+    as an epoch per sample: the two filters' heights differ by far less than their error, and
+    their accuracies agree."""
+    flight = simulate(load_scenario("paper"), SPEC, SimulationConfig(seed=18, duration_s=80.0))
+    start, init = loose_start(flight, SPEC, "baro", np.random.default_rng(18))
+    out = {}
+    for interval in (0.0, 0.1):
+        options = LooseOptions(update_interval_s=interval)
+        result = run_loose(flight, start, SPEC, init, options, baro_offset_m=17.0)
+        out[interval] = (result, errors(result.solution.nav, flight.truth))
+    (per_sample, e0), (batched, e1) = out[0.0], out[0.1]
+    assert batched.diagnostics.t.size * 9 < per_sample.diagnostics.t.size  # 10x fewer epochs
+    nav0, nav1 = per_sample.solution.nav, batched.solution.nav
+    diff = np.interp(nav1.t, nav0.t, nav0.height_m) - nav1.height_m
+    rms1 = np.sqrt(np.mean(e1.height_m**2))
+    assert np.sqrt(np.mean(diff**2)) < 0.05 * rms1
+    common = np.isin(e0.t, e1.t)  # the 10 Hz epochs are a subset of the per-sample ones
+    assert common.sum() == e1.t.size
+    assert 0.97 < rms1 / np.sqrt(np.mean(e0.height_m[common] ** 2)) < 1.03
+
+
+def test_the_compiled_rts_pass_is_the_textbook_recursion():
+    from replay.smoother import _rts
+
+    flight = simulate(load_scenario("paper"), SPEC, SimulationConfig(seed=19, duration_s=20.0))
+    start, init = loose_start(flight, SPEC, "baro", np.random.default_rng(19))
+    result = run_loose(flight, start, SPEC, init, baro_offset_m=17.0, store_smoother=True)
+    nodes = result.diagnostics.smoother
+    s, var = _rts(nodes.x_plus, nodes.p_plus, nodes.p_minus, nodes.phi)
+    # textbook RTS with explicit inverses, in the closed-loop form of replay.smoother
+    n = nodes.x_plus.shape[0]
+    s_ref, ps = np.zeros((n, 22)), nodes.p_plus[-1]
+    var_ref = np.empty((n, 22))
+    var_ref[-1] = np.diag(ps)
+    for k in range(n - 2, -1, -1):
+        c = nodes.p_plus[k] @ nodes.phi[k + 1].T @ np.linalg.inv(nodes.p_minus[k + 1])
+        s_ref[k] = c @ (s_ref[k + 1] + nodes.x_plus[k + 1])
+        ps = nodes.p_plus[k] + c @ (ps - nodes.p_minus[k + 1]) @ c.T
+        var_ref[k] = np.diag(ps)
+    np.testing.assert_allclose(s, s_ref, rtol=1e-6, atol=1e-9 * np.abs(s_ref).max())
+    np.testing.assert_allclose(var, var_ref, rtol=1e-6, atol=0)
+    # the storage an hour of flight needs at these epochs, within the 1 GB budget
+    per_hour = nodes.nbytes / (nodes.t[-1] - nodes.t[0]) * 3600.0
+    assert per_hour < 1e9
