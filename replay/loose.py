@@ -43,7 +43,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.stats import chi2
 
-from replay import atmosphere, earth, kalman
+from replay import earth, heights, kalman
 from replay.error_model import (
     ACC_BIAS,
     ACC_DRIFT,
@@ -269,13 +269,8 @@ def _initial_covariance(sensors: SensorSpec, init: InitialUncertainty) -> FloatA
 
 
 def _baro_heights(log: FlightLog, offset_m: float) -> tuple[FloatArray, FloatArray]:
-    baro = log.baro
-    h = (
-        atmosphere.altitude_from_pressure(baro.pressure_pa)
-        if baro.pressure_pa is not None
-        else baro.altitude_m.astype(float)
-    )
-    return baro.t, h + offset_m
+    h, _ = heights.baro_altitudes(log.baro)
+    return log.baro.t, h + offset_m
 
 
 def run_loose(
@@ -321,7 +316,9 @@ def run_loose(
         raise ValueError("engine must be 'compiled' or 'python'")
     gnss = log.gnss
     fix = (gnss.fix >= FIX_3D) & np.all(np.isfinite(gnss.velocity_n), axis=1)
-    g_dt = 1.0 / spec.gnss.rate_hz
+    # the correlation between successive fixes depends on the log's GNSS interval, not the spec's
+    t_fix = gnss.t[fix]
+    g_dt = float(np.median(np.diff(t_fix))) if t_fix.size > 2 else 1.0 / spec.gnss.rate_hz
     infl_p = _inflation(g_dt, spec.gnss.position_gm.tau_s, options.coloured_noise)
     infl_v = _inflation(g_dt, spec.gnss.velocity_gm.tau_s, options.coloured_noise)
     gs = spec.gnss

@@ -30,7 +30,7 @@ from numba import njit
 from numpy.typing import NDArray
 from scipy.signal import lfilter
 
-from replay import atmosphere, earth
+from replay import earth, heights
 from replay.flightlog import FIX_3D, FlightLog, GnssStream, ImuStream
 from replay.solution import Solution
 from replay.specs import GnssSpec, SensorSpec
@@ -200,23 +200,14 @@ def baro_height(
 ) -> tuple[FloatArray, FloatArray, str]:
     """Baro heights on the INS's ellipsoidal datum: times, heights (m), how the datum was set."""
     baro = log.baro
-    if baro.pressure_pa is not None:
-        h = atmosphere.altitude_from_pressure(baro.pressure_pa)
-        datum = "isa_msl"
-    else:
-        h = baro.altitude_m.astype(float)
-        datum = baro.altitude_datum
+    h, datum = heights.baro_altitudes(baro)
     if options.baro_lowpass_hz:
         rate = (baro.t.size - 1) / (baro.t[-1] - baro.t[0])
         h = lowpass(h, rate, options.baro_lowpass_hz)
     if datum == "isa_msl" and undulation_m is not None:
         return baro.t, h + undulation_m, f"ISA altitude + geoid undulation {undulation_m:g} m"
-    gnss = log.gnss
-    fix = (gnss.fix >= FIX_3D) & np.isfinite(gnss_height_ell)
-    first = gnss.t[fix][0]
-    sel = fix & (gnss.t <= first + 10.0)
-    offset = float(np.median(gnss_height_ell[sel] - np.interp(gnss.t[sel], baro.t, h)))
-    return baro.t, h + offset, f"baro altitude + {offset:.2f} m (median offset to GNSS, 10 s)"
+    offset, note = heights.baro_offset(log, h, datum, None, gnss_height_ell)
+    return baro.t, h + offset, note
 
 
 def baro_sigma(sensors: SensorSpec, options: SeparateOptions) -> float:

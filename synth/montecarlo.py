@@ -130,7 +130,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             "fix (position/velocity from it, height from the first baro sample or the fix), "
             "attitude truth + N(0, 0.1 deg tilt, 1 deg heading); R inflated for coloured "
             f"noise; gate 99.9 %; epochs every GNSS fix and every {args.update_interval:g} s "
-            "in outages (baro batched between them); statistics on the 10 Hz grid"
+            "in outages (the baro samples since the last epoch update it one by one); "
+            "statistics on the 10 Hz grid"
         )
         print(loose_campaign(list(seeds), spec, args.update_interval))
         return 0
