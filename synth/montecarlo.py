@@ -228,7 +228,9 @@ def run_loose_one(
 
     smoothed = smooth(result)
     grid_s = on_grid(smoothed.nav.t)
-    err_s = errors(smoothed.nav.rows(grid_s), flight.truth)
+    nav_s = smoothed.nav.rows(grid_s)
+    err_s = errors(nav_s, flight.truth)
+    phi_s = state_errors(nav_s, flight.truth).misalignment_n
     sigma_s = smoothed.sigma[grid_s]
     sol, diag = result.solution, result.diagnostics
     grid = on_grid(sol.nav.t)
@@ -259,6 +261,9 @@ def run_loose_one(
         "sq_smoothed": {
             "height_m": np.sum(err_s.height_m**2),
             "horizontal_m": np.sum(err_s.horizontal_m**2),
+            "velocity_mps": np.sum(err_s.velocity_mps**2),
+            "tilt_deg": np.sum(np.degrees(np.hypot(phi_s[:, 0], phi_s[:, 1])) ** 2),
+            "heading_deg": np.sum(np.degrees(phi_s[:, 2]) ** 2),
         },
         "pred_smoothed": {
             "height_m": np.sum(sigma_s[:, 2] ** 2),
@@ -330,9 +335,11 @@ def loose_campaign(seeds: Sequence[int], spec: SensorSpec, update_interval_s: fl
             smoothed = {
                 k: (
                     math.sqrt(sum(r["sq_smoothed"][k] for r in runs) / n_s),
-                    math.sqrt(sum(r["pred_smoothed"][k] for r in runs) / n_s),
+                    math.sqrt(sum(r["pred_smoothed"][k] for r in runs) / n_s)
+                    if k in ("height_m", "horizontal_m")
+                    else math.nan,
                 )
-                for k in ("height_m", "horizontal_m")
+                for k in ("height_m", "horizontal_m", "velocity_mps", "tilt_deg", "heading_deg")
             }
             in3 = float(np.mean([r["in3sigma_height"] for r in runs]))
             conv_all = np.array([r["bz_converged_s"] for r in runs])
@@ -354,6 +361,8 @@ def loose_campaign(seeds: Sequence[int], spec: SensorSpec, update_interval_s: fl
                 f"  exp {experiment}, {hs}: smoothed height RMS {smoothed['height_m'][0]:.3f} m "
                 f"(predicted {smoothed['height_m'][1]:.3f}), smoothed horizontal RMS "
                 f"{smoothed['horizontal_m'][0]:.2f} m (predicted {smoothed['horizontal_m'][1]:.2f})"
+                f", velocity {smoothed['velocity_mps'][0]:.3f} m/s, tilt "
+                f"{smoothed['tilt_deg'][0]:.3f} deg, heading {smoothed['heading_deg'][0]:.3f} deg"
                 f"; a_z sigma halved in {int(met.sum())}/{len(runs)} runs; a_z estimate within "
                 f"0.5 sigma0 of the truth for good after {settled} s (median; "
                 f"{int(np.isfinite(settled_all).sum())}/{len(runs)} runs settle)"
