@@ -29,9 +29,9 @@ gates with the uninflated R so that the gate keeps its meaning. ``"white"`` trea
 (inconsistent: for comparison).
 
 Gating: a chi-square test on each GNSS measurement vector and on each baro sample
-(``gate_probability``); GNSS rejected for
-longer than ``glitch_reset_s`` resets the INS position and velocity to the receiver and their
-covariance to its noise, as ArduPilot's GLITCH_RAD does.
+(``gate_probability``); GNSS position (or velocity) rejected for longer than ``glitch_reset_s``
+resets the INS position (velocity) to the receiver's and its covariance to the receiver's
+noise, each on its own timer, as ArduPilot's GLITCH_RAD does.
 """
 
 from __future__ import annotations
@@ -130,14 +130,17 @@ class SmootherNodes:
 
     ``x_plus`` (n, 22) is the update's correction, ``p_plus`` / ``p_minus`` (n, 22, 22) the
     covariance after / before the update, ``phi`` (n, 22, 22) the transition that led to
-    ``p_minus``; ``t``, ``geo`` (lat rad, lon rad, height m), ``velocity_n``, ``quat_nb`` and
-    ``sensor_errors`` (n, 13) the filter's state after the epoch, one row per epoch.
+    ``p_minus``, ``reset`` (n,) whether a GLITCH_RAD-style reset happened at the epoch (not a
+    Kalman update: the backward pass restarts there); ``t``, ``geo`` (lat rad, lon rad,
+    height m), ``velocity_n``, ``quat_nb`` and ``sensor_errors`` (n, 13) the filter's state
+    after the epoch, one row per epoch.
     """
 
     x_plus: FloatArray
     p_plus: FloatArray
     p_minus: FloatArray
     phi: FloatArray
+    reset: NDArray[np.bool_]
     t: FloatArray
     geo: FloatArray
     velocity_n: FloatArray
@@ -485,6 +488,7 @@ def _run_python(
     pending: list[tuple[float, float]] = []  # baro samples (t, innovation) for the next epoch
     st_x, st_pp = np.zeros((n_st, N_STATES)), np.empty((n_st, N_STATES, N_STATES))
     st_pm, st_phi = np.empty_like(st_pp), np.empty_like(st_pp)
+    st_r = np.zeros(n_st, bool)  # a reset at the epoch: the smoother must not cross it
     comp = np.zeros(13)  # b_a, d_a, b_g, d_g, baro error
     lat, lon, h = start.lat, start.lon, start.height_m
     v, q = np.array(start.velocity_n, float), np.array(start.quat_nb, float)
@@ -492,7 +496,8 @@ def _run_python(
     t_cur = t_cov = start.t
     k_cur = int(np.searchsorted(imu.t, start.t, side="right"))
     p = p0.copy()
-    last_gnss_ok, resets = start.t, 0
+    last_pos_ok = last_vel_ok = start.t
+    resets = 0
     f_cache: tuple[float, float, FloatArray, FloatArray] | None = None
     h_pos, h_vel = position_rows(n_pos), velocity_rows()
     o = 0
@@ -563,6 +568,7 @@ def _run_python(
         comp[9:12] *= math.exp(-dt / prm.tau_g)
         comp[12] *= math.exp(-dt / prm.tau_b)
         x = np.zeros(N_STATES)
+        reset_here = False
         for t_i, y_i in pending:  # the baro samples since the last epoch, one by one
             x, p, res = kalman.update(
                 x, p, baro_row(t_e - t_i), np.array([y_i]), np.array([prm.r_baro]), prm.gate_baro
@@ -604,22 +610,33 @@ def _run_python(
             )
             inn[o, 3:6], inn_s[o, 3:6] = res_v.innovation, res_v.s_diag
             nis[o, 1], ok[o, 1] = res_v.nis, res_v.accepted
-            if res_p.accepted or res_v.accepted:
-                last_gnss_ok = t_e
-            elif t_e - last_gnss_ok > prm.glitch_s:
-                lat, lon = float(gnss.lat[i]), float(gnss.lon[i])
+            # GLITCH_RAD-style: a kind rejected for longer than glitch_s is reset to the receiver
+            if res_p.accepted:
+                last_pos_ok = t_e
+            elif t_e - last_pos_ok > prm.glitch_s:
+                n_r = 2 if use_baro else 3
+                lat_e = float(gnss.lat[i]) - arm_n[0] / (r_m + h)  # the IMU, not the antenna
+                lon_e = float(gnss.lon[i]) - arm_n[1] / ((r_n + h) * math.cos(lat))
                 if not use_baro:
-                    h = float(g_h[i])
-                v = gnss.velocity_n[i].astype(float).copy()
-                lat_e, lon_e, h_e = lat, lon, h
-                p[POS, :], p[:, POS] = 0.0, 0.0
+                    h_e = float(g_h[i]) + arm_n[2]
+                x[:n_r] = 0.0
+                p[:n_r, :], p[:, :n_r] = 0.0, 0.0
+                p[range(n_r), range(n_r)] = prm.r_pos_gate
+                resets += 1
+                reset_here = True
+                last_pos_ok = t_e
+            if res_v.accepted:
+                last_vel_ok = t_e
+            elif t_e - last_vel_ok > prm.glitch_s:
+                v = gnss.velocity_n[i].astype(float) - arm_v
+                x[VEL] = 0.0
                 p[VEL, :], p[:, VEL] = 0.0, 0.0
-                p[POS, POS] = np.eye(3) * prm.r_pos_gate
                 p[VEL, VEL] = np.eye(3) * prm.r_vel_gate
                 resets += 1
-                last_gnss_ok = t_e
+                reset_here = True
+                last_vel_ok = t_e
         if store:
-            st_x[o], st_pp[o] = x, p
+            st_x[o], st_pp[o], st_r[o] = x, p, reset_here
         # closed-loop feedback, then the error state is zero again
         if np.any(x[ATT]):
             q = quat_normalize(quat_multiply(quat_from_rotvec(x[ATT]), q))
@@ -658,6 +675,7 @@ def _run_python(
         st_pp,
         st_pm,
         st_phi,
+        st_r,
     )
 
 
@@ -712,6 +730,7 @@ def _assemble(
         st_pp,
         st_pm,
         st_phi,
+        st_r,
     ) = raw
     innovations, rejected = {}, {}
     if b_t.size:
@@ -730,7 +749,7 @@ def _assemble(
     datum = gnss.height_datum if gnss_height_offset_m == 0.0 else "ellipsoid"
     nodes = None
     if st_x.shape[0]:
-        nodes = SmootherNodes(st_x, st_pp, st_pm, st_phi, out_t, geo, vel, quat, comp, datum)
+        nodes = SmootherNodes(st_x, st_pp, st_pm, st_phi, st_r, out_t, geo, vel, quat, comp, datum)
     keep = distinct_times(out_t)
     diag = Diagnostics(t_epochs, sig, comp, innovations, rejected, int(resets), keep, nodes)
     nav = NavStream(

@@ -231,6 +231,7 @@ def run(
     b_nis = np.full(n_bs, np.nan)
     b_ok = np.zeros(n_bs, np.bool_)
     st_x = np.zeros((n_st, N))
+    st_r = np.zeros(n_st, np.bool_)  # a reset at the epoch: the smoother must not cross it
     st_pp = np.empty((n_st, N, N))
     st_pm = np.empty((n_st, N, N))
     st_phi = np.empty((n_st, N, N))
@@ -244,7 +245,8 @@ def run(
     t_cur = t0
     t_cov = t0
     k_cur = np.searchsorted(imu_t, t0, side="right")
-    last_ok = t0
+    last_pos_ok = t0
+    last_vel_ok = t0
     resets = 0
     have_f = False
     structured = False
@@ -355,6 +357,7 @@ def run(
             comp[9 + a] *= dg
         comp[12] *= db
         x = np.zeros(N)
+        reset_here = False
         for j in range(b_first, b_count):  # the baro samples since the last epoch, in order
             yb, sb, nb, acc = _baro_update(x, p, b_y[j], r_baro, t_e - b_t[j], gate_baro, u_work)
             b_y[j], b_s[j], b_nis[j], b_ok[j] = yb, sb, nb, acc
@@ -395,23 +398,38 @@ def run(
             for i in range(3):
                 inn[o, 3 + i], inn_s[o, 3 + i] = yv[i], svv[i]
             nis[o, 1], ok[o, 1] = n_v, acc_v
-            if acc_p or acc_v:
-                last_ok = t_e
-            elif t_e - last_ok > glitch_s:
-                lat, lon = g_lat[gi], g_lon[gi]
+            # GLITCH_RAD-style: a kind rejected for longer than glitch_s is reset to the receiver
+            if acc_p:
+                last_pos_ok = t_e
+            elif t_e - last_pos_ok > glitch_s:
+                n_r = 2 if use_baro else 3
+                lat_e = g_lat[gi] - arm[0] / (r_m + h)  # the IMU, not the antenna
+                lon_e = g_lon[gi] - arm[1] / ((r_n + h) * np.cos(lat))
                 if not use_baro:
-                    h = g_h[gi]
-                v = g_vel[gi].copy()
-                lat_e, lon_e, h_e = lat, lon, h
-                p[0:6, :] = 0.0
-                p[:, 0:6] = 0.0
-                for i in range(3):
+                    h_e = g_h[gi] + arm[2]
+                for i in range(n_r):
+                    x[i] = 0.0
+                    p[i, :] = 0.0
+                    p[:, i] = 0.0
                     p[i, i] = r_pos_gate
-                    p[3 + i, 3 + i] = r_vel_gate
                 resets += 1
-                last_ok = t_e
+                reset_here = True
+                last_pos_ok = t_e
+            if acc_v:
+                last_vel_ok = t_e
+            elif t_e - last_vel_ok > glitch_s:
+                for i in range(3, 6):
+                    v[i - 3] = g_vel[gi, i - 3] - arm_v[i - 3]
+                    x[i] = 0.0
+                    p[i, :] = 0.0
+                    p[:, i] = 0.0
+                    p[i, i] = r_vel_gate
+                resets += 1
+                reset_here = True
+                last_vel_ok = t_e
         if store:
             st_x[o] = x
+            st_r[o] = reset_here
             st_pp[o] = p
         if x[6] != 0.0 or x[7] != 0.0 or x[8] != 0.0:
             _qrv(x[6], x[7], x[8], qa)
@@ -468,4 +486,5 @@ def run(
         st_pp,
         st_pm,
         st_phi,
+        st_r,
     )

@@ -53,8 +53,9 @@ class Smoothed:
 
 
 @njit(cache=True)
-def _rts(x_plus, p_plus, p_minus, phi):  # pragma: no cover - compiled
-    """The backward pass: smoothed errors s (n, 22) and their variances (n, 22)."""
+def _rts(x_plus, p_plus, p_minus, phi, reset):  # pragma: no cover - compiled
+    """The backward pass: smoothed errors s (n, 22) and their variances (n, 22). At an epoch
+    with a reset (not a Kalman update) the pass restarts from the filter's estimate before it."""
     n = x_plus.shape[0]
     s = np.zeros((n, N_STATES))
     var = np.empty((n, N_STATES))
@@ -62,6 +63,11 @@ def _rts(x_plus, p_plus, p_minus, phi):  # pragma: no cover - compiled
     for i in range(N_STATES):
         var[n - 1, i] = ps[i, i]
     for k in range(n - 2, -1, -1):
+        if reset[k + 1]:
+            ps = p_plus[k].copy()
+            for i in range(N_STATES):
+                var[k, i] = ps[i, i]
+            continue  # s[k] = 0: the filtered state
         # C' = (P-_{k+1})^-1 Phi_{k+1} P+_k (P- symmetric)
         ct = np.linalg.solve(p_minus[k + 1], phi[k + 1] @ p_plus[k])
         c = np.ascontiguousarray(ct.T)
@@ -78,7 +84,7 @@ def smooth(result: LooseResult) -> Smoothed:
     nodes = result.diagnostics.smoother
     if nodes is None or nodes.x_plus.shape[0] == 0:
         raise ValueError("the filter run holds no smoother nodes: run it with store_smoother=True")
-    s, var = _rts(nodes.x_plus, nodes.p_plus, nodes.p_minus, nodes.phi)
+    s, var = _rts(nodes.x_plus, nodes.p_plus, nodes.p_minus, nodes.phi, nodes.reset)
     lat0, lon0, h0 = nodes.geo[:, 0], nodes.geo[:, 1], nodes.geo[:, 2]
     r_m, r_n = earth.radii(lat0)
     quat = quat_normalize(quat_multiply(quat_from_rotvec(s[:, ATT]), nodes.quat_nb))

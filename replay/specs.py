@@ -362,7 +362,7 @@ def spec_from_toml(text: str, where: str = "<string>") -> SensorSpec:
     return _build(str(doc.get("name", Path(where).stem)), _resolved(doc, where), where)
 
 
-PRESETS = ("vn100", "ideal")
+PRESETS = ("vn100", "ideal", "mems")
 
 
 def load_spec(source: SpecSource) -> SensorSpec:

@@ -293,7 +293,8 @@ def test_the_compiled_rts_pass_is_the_textbook_recursion():
     start, init = loose_start(flight, SPEC, "baro", np.random.default_rng(19))
     result = run_loose(flight, start, SPEC, init, baro_offset_m=17.0, store_smoother=True)
     nodes = result.diagnostics.smoother
-    s, var = _rts(nodes.x_plus, nodes.p_plus, nodes.p_minus, nodes.phi)
+    assert not nodes.reset.any()
+    s, var = _rts(nodes.x_plus, nodes.p_plus, nodes.p_minus, nodes.phi, nodes.reset)
     # textbook RTS with explicit inverses, in the closed-loop form of replay.smoother
     n = nodes.x_plus.shape[0]
     s_ref, ps = np.zeros((n, 22)), nodes.p_plus[-1]
