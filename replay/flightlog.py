@@ -7,7 +7,7 @@ from a scenario; the filters see nothing else. There is no Python object per sam
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from typing import Any, Literal
 
 import numpy as np
@@ -230,3 +230,17 @@ class FlightLog:
     def streams(self) -> dict[str, Any]:
         """The streams present, by name, in :data:`STREAM_NAMES` order."""
         return {n: getattr(self, n) for n in STREAM_NAMES if getattr(self, n) is not None}
+
+    def between(self, t0: float, t1: float) -> FlightLog:
+        """The log cut to ``t0 <= t <= t1`` s (every stream; metadata kept)."""
+        cut: dict[str, Any] = {}
+        for name, stream in self.streams().items():
+            keep = (stream.t >= t0) & (stream.t <= t1)
+            columns = {
+                f.name: getattr(stream, f.name)[keep]
+                for f in fields(stream)
+                if isinstance(getattr(stream, f.name), np.ndarray)
+                and getattr(stream, f.name).shape[:1] == stream.t.shape
+            }
+            cut[name] = replace(stream, **columns)
+        return replace(self, **cut)

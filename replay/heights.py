@@ -40,17 +40,22 @@ def baro_offset(
     datum: str,
     undulation_m: float | None,
     gnss_height_m: FloatArray,
+    target_datum: str,
 ) -> tuple[float, str]:
-    """The offset (m) that puts ``altitudes_m`` (the log's baro samples) on the datum of
-    ``gnss_height_m`` (the GNSS heights as the INS carries them), and how it was found.
+    """The offset (m) that puts ``altitudes_m`` (the log's baro samples) on ``target_datum``
+    ("ellipsoid" or "msl"), the datum of ``gnss_height_m`` (the GNSS heights as the INS carries
+    them), and how it was found.
 
-    ISA altitudes with a known undulation and ellipsoidal GNSS heights: the undulation.
-    Otherwise the median of GNSS height minus baro altitude over the first ``CALIBRATION_S`` of
-    fixes (the baro's own zero, e.g. ArduPilot's arming altitude, is arbitrary).
+    ISA altitudes in a log that states its undulation (a simulation, without weather): the
+    undulation onto the ellipsoid, nothing onto MSL. Otherwise the median of GNSS height minus
+    baro altitude over the first ``CALIBRATION_S`` of fixes (the baro's own zero, e.g.
+    ArduPilot's arming altitude, or the day's sea-level pressure, is not known).
     """
     gnss = log.gnss
-    if datum == "isa_msl" and undulation_m is not None and gnss.height_datum == "ellipsoid":
-        return float(undulation_m), f"ISA altitude + geoid undulation {undulation_m:g} m"
+    if datum == "isa_msl" and undulation_m is not None:
+        if target_datum == "ellipsoid":
+            return float(undulation_m), f"ISA altitude + geoid undulation {undulation_m:g} m"
+        return 0.0, "ISA altitude as MSL"
     fix = (gnss.fix >= FIX_3D) & np.isfinite(gnss_height_m)
     if not fix.any():
         raise ValueError("no GNSS fix with a height to put the baro altitudes on a datum")

@@ -206,7 +206,7 @@ def baro_height(
         h = lowpass(h, rate, options.baro_lowpass_hz)
     if datum == "isa_msl" and undulation_m is not None:
         return baro.t, h + undulation_m, f"ISA altitude + geoid undulation {undulation_m:g} m"
-    offset, note = heights.baro_offset(log, h, datum, None, gnss_height_ell)
+    offset, note = heights.baro_offset(log, h, datum, None, gnss_height_ell, "ellipsoid")
     return baro.t, h + offset, note
 
 
@@ -366,7 +366,8 @@ def _sigmas(
     b = 0.01
     horizontal = (flags & RESET_HORIZONTAL) > 0
     last = np.searchsorted(t_reset[horizontal], t, side="right") - 1
-    tau = np.where(last >= 0, t - t_reset[horizontal][np.maximum(last, 0)], t - t[0])
+    t_h = t_reset[horizontal] if horizontal.any() else np.full(1, t[0])  # no restart: from t0
+    tau = np.where(last >= 0, t - t_h[np.maximum(last, 0)], t - t[0])
     kk = k_fix[horizontal][np.maximum(last, 0)] if horizontal.any() else np.zeros(t.size, int)
     p0 = sig_p_fix[kk] if horizontal.any() else np.full((t.size, 3), 10.0)
     v0 = sig_v_fix[kk] if horizontal.any() else np.full((t.size, 3), 1.0)
@@ -376,7 +377,8 @@ def _sigmas(
     if options.height_source == "baro" and log.baro is not None:
         vertical = (flags & RESET_HEIGHT) > 0
         last_v = np.searchsorted(t_reset[vertical], t, side="right") - 1
-        tau_v = np.where(last_v >= 0, t - t_reset[vertical][np.maximum(last_v, 0)], 0.0)
+        t_v = t_reset[vertical] if vertical.any() else np.full(1, t[0])
+        tau_v = np.where(last_v >= 0, t - t_v[np.maximum(last_v, 0)], 0.0)
         sigma_baro = baro_sigma(sensors, options)
         sig_p[:, 2] = np.sqrt(sigma_baro**2 + (0.5 * b * tau_v**2) ** 2)
     return sig_p, sig_v

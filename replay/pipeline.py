@@ -1,0 +1,471 @@
+"""Replay the integration schemes on one log and judge them against the best reference it holds.
+
+``replay_log(log, config)`` is a pure function of a :class:`FlightLog` and a
+:class:`ReplayConfig` (both picklable, no global state), so that campaigns can spread it over
+processes or a Dask cluster. It
+
+1. picks the reference: the simulation **truth** when the log has it, otherwise the
+   **autopilot's own estimate** (EKF3 / EKF2 / ATTITUDE, as the reader selected it), otherwise the
+   **GNSS fixes** (no attitude, and nothing to compare with in outages);
+2. finds the initial state (``truth``, ``reference`` or ``align``: by default the best the log
+   allows) at the first GNSS fix, with an initial uncertainty that matches how it was found;
+3. puts the baro and GNSS heights on one datum (``replay.heights``);
+4. runs each requested scheme (the loosely coupled filter, optionally with its RTS smoother, and
+   the separate scheme) and computes per-axis errors and their RMS and maximum.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from replay import heights
+from replay.error_model import ATT
+from replay.flightlog import FIX_3D, FlightLog, NavStream
+from replay.initial import InitReport, initial_state
+from replay.loose import Diagnostics, InitialUncertainty, LooseOptions, run_loose
+from replay.metrics import StateErrors, state_errors
+from replay.separate import SeparateOptions, run_separate
+from replay.solution import Solution
+from replay.specs import SensorSpec, load_spec
+
+FloatArray = NDArray[np.float64]
+SCHEMES = ("loose", "separate")
+INIT_METHODS = ("truth", "reference", "align")
+ACCURACY_KEYS = ("horizontal_m", "height_m", "velocity_mps", "attitude_deg")
+#: floors of the initial uncertainty when starting from truth (a filter needs some P)
+_FLOOR = InitialUncertainty(0.01, 0.01, 0.01, 1e-4, 1e-3)
+
+
+class ReplayError(ValueError):
+    """The log cannot be replayed as asked (one line: what is missing or wrong)."""
+
+
+@dataclass(frozen=True)
+class ReplayConfig:
+    """What to run on a log.
+
+    Attributes
+    ----------
+    schemes : tuple of {"loose", "separate"}
+    height_source : {"baro", "gnss"}
+        Both schemes' height aiding.
+    restart_hz : float
+        The separate scheme's restart rate, Hz.
+    receiver_kf : bool
+        The separate scheme's Kalman filter in the receiver path.
+    smooth : bool
+        Also run the RTS smoother after the loose filter.
+    init : {"truth", "reference", "align"} or None
+        None: truth if the log has it, else the autopilot's estimate, else align.
+    spec : SensorSpec
+        The sensor models the schemes believe (Q and R).
+    gate_probability, coloured_noise, update_interval_s, lever_arm_b
+        The loose filter's options (``replay.loose.LooseOptions``).
+    """
+
+    schemes: tuple[str, ...] = SCHEMES
+    height_source: str = "baro"
+    restart_hz: float = 10.0
+    receiver_kf: bool = False
+    smooth: bool = False
+    init: str | None = None
+    spec: SensorSpec = field(default_factory=lambda: load_spec("vn100"))
+    gate_probability: float = 0.999
+    coloured_noise: str = "inflate"
+    update_interval_s: float = 0.1
+    lever_arm_b: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        unknown = [s for s in self.schemes if s not in SCHEMES]
+        if unknown or not self.schemes:
+            raise ValueError(f"schemes must be among {SCHEMES}, got {self.schemes}")
+        if self.height_source not in ("baro", "gnss"):
+            raise ValueError("height_source must be 'baro' or 'gnss'")
+        if self.init is not None and self.init not in INIT_METHODS:
+            raise ValueError(f"init must be one of {INIT_METHODS}")
+        if not self.restart_hz > 0:
+            raise ValueError("restart_hz must be positive")
+
+
+@dataclass(frozen=True)
+class Reference:
+    """What the schemes are judged against: ``kind`` is "truth", "autopilot" or "gnss"."""
+
+    kind: str
+    label: str
+    nav: NavStream
+
+
+@dataclass(frozen=True)
+class Accuracy:
+    """RMS and maximum of ``ACCURACY_KEYS`` (m, m, m/s, deg) over the samples with a reference
+    value (NaN when there is none, e.g. attitude against GNSS)."""
+
+    rms: dict[str, float]
+    max: dict[str, float]
+    samples: int
+
+
+@dataclass(frozen=True)
+class SchemeResult:
+    """One scheme's solution and how good it is.
+
+    Attributes
+    ----------
+    key : str
+        A path-safe name: ``loose``, ``loose_smoothed``, ``separate``.
+    name : str
+        The scheme with its options, e.g. ``loose/baro``, ``separate/baro/10Hz``.
+    solution : Solution
+    sigma_attitude_n : (n, 3) float64 or None
+        1-sigma of the misalignment, rad (the loose filter and smoother).
+    sensor_errors, sigma_sensor_errors : (n, 13) float64 or None
+        Estimated accel bias, accel drift (m/s^2), gyro bias, gyro drift (rad/s), baro error (m)
+        and their 1-sigma.
+    diagnostics : Diagnostics or None
+        The loose filter's innovations, NIS, gating and per-epoch sigmas.
+    errors : StateErrors
+        Against the reference, on the solution's times.
+    accuracy : Accuracy
+    """
+
+    key: str
+    name: str
+    solution: Solution
+    sigma_attitude_n: FloatArray | None
+    sensor_errors: FloatArray | None
+    sigma_sensor_errors: FloatArray | None
+    diagnostics: Diagnostics | None
+    errors: StateErrors
+    accuracy: Accuracy
+
+
+@dataclass(frozen=True)
+class ReplayResult:
+    """Everything one replay of one log produced."""
+
+    log: str
+    reference: Reference
+    init: InitReport
+    start_t: float
+    schemes: dict[str, SchemeResult]
+    gnss_gaps: list[tuple[float, float]]
+    notes: dict[str, str]
+    baro_offset_m: float | None = None
+    gnss_height_offset_m: float = 0.0
+
+
+def choose_reference(log: FlightLog) -> Reference:
+    """Truth, else the autopilot's estimate (with a position), else the GNSS fixes."""
+    if log.truth is not None and log.truth.t.size:
+        return Reference("truth", "simulation truth", log.truth)
+    ref = log.reference
+    if ref is not None and ref.t.size and np.isfinite(ref.lat).any():
+        selected = log.metadata.get("selected", {})
+        source = selected.get("reference", "") if isinstance(selected, dict) else ""
+        label = "autopilot estimate" + (f" ({source})" if source else "")
+        return Reference("autopilot", label, ref)
+    if log.gnss is None:
+        raise ReplayError("no reference at all: no truth, no autopilot estimate and no GNSS")
+    g = log.gnss
+    fix = g.fix >= FIX_3D
+    nav = NavStream(
+        t=g.t[fix],
+        lat=g.lat[fix],
+        lon=g.lon[fix],
+        height_m=g.height_m[fix],
+        velocity_n=g.velocity_n[fix],
+        quat_nb=np.full((int(fix.sum()), 4), np.nan),
+        height_datum=g.height_datum,
+    )
+    return Reference("gnss", "GNSS fixes (no attitude; outages not compared)", nav)
+
+
+def choose_init(log: FlightLog, requested: str | None) -> str:
+    """The initialisation method: the requested one, or the best the log allows."""
+    if requested is not None:
+        return requested
+    if log.truth is not None:
+        return "truth"
+    ref = log.reference
+    if (
+        ref is not None
+        and np.isfinite(ref.quat_nb).all(axis=1).any()
+        and np.isfinite(ref.lat).any()
+        and np.isfinite(ref.velocity_n).all(axis=1).any()
+    ):
+        return "reference"
+    return "align"
+
+
+def gnss_gaps(log: FlightLog, min_gap_s: float = 1.0) -> list[tuple[float, float]]:
+    """Spans without a usable GNSS fix longer than ``min_gap_s`` (outages and no-fix periods),
+    including one before the first fix, as (start, end) seconds."""
+    g = log.gnss
+    if g is None:
+        return []
+    t_fix = g.t[g.fix >= FIX_3D]
+    if t_fix.size == 0:
+        return [(float(g.t[0]), float(g.t[-1]))] if g.t.size else []
+    nominal = float(np.median(np.diff(t_fix))) if t_fix.size > 2 else 1.0
+    limit = max(min_gap_s, 3.0 * nominal)
+    k = np.nonzero(np.diff(t_fix) > limit)[0]
+    gaps = [(float(t_fix[i]), float(t_fix[i + 1])) for i in k]
+    t_start = min(float(g.t[0]), float(log.imu.t[0]) if log.imu is not None else np.inf)
+    if t_fix[0] - t_start > limit:
+        gaps.insert(0, (t_start, float(t_fix[0])))
+    return gaps
+
+
+def imu_segments(log: FlightLog, min_gap_s: float = 1.0) -> list[tuple[float, float]]:
+    """Stretches of continuous IMU data, split where samples stop for longer than
+    ``max(min_gap_s, 20 x the median interval)`` (e.g. logging paused while disarmed)."""
+    t = log.imu.t
+    if t.size < 2:
+        return []
+    limit = max(min_gap_s, 20.0 * float(np.median(np.diff(t))))
+    cuts = np.nonzero(np.diff(t) > limit)[0]
+    starts = np.concatenate([[0], cuts + 1])
+    ends = np.concatenate([cuts, [t.size - 1]])
+    return [(float(t[a]), float(t[b])) for a, b in zip(starts, ends, strict=True)]
+
+
+def replay_span(log: FlightLog) -> tuple[float, float, str]:
+    """The IMU stretch to replay: the whole log, or at IMU gaps the stretch with the most time
+    under GNSS fix (strapdown integration cannot bridge a gap in the IMU data)."""
+    segments = imu_segments(log)
+    if len(segments) <= 1:
+        return (*segments[0], "") if segments else (0.0, 0.0, "")
+    g = log.gnss
+    t_fix = g.t[g.fix >= FIX_3D] if g is not None else np.zeros(0)
+
+    def fixed_time(span: tuple[float, float]) -> float:
+        inside = t_fix[(t_fix >= span[0]) & (t_fix <= span[1])]
+        return float(inside[-1] - inside[0]) if inside.size > 1 else 0.0
+
+    best = max(segments, key=fixed_time)
+    gaps = ", ".join(f"{a[1]:.1f}-{b[0]:.1f} s" for a, b in itertools.pairwise(segments))
+    return (
+        best[0],
+        best[1],
+        f"IMU data stops at {gaps}: replayed {best[0]:.1f}-{best[1]:.1f} s, the longest stretch "
+        "under GNSS fix",
+    )
+
+
+def accuracy(err: StateErrors) -> Accuracy:
+    """RMS and maximum of horizontal position, height, velocity and attitude errors."""
+    values = {
+        "horizontal_m": np.hypot(err.position_n[:, 0], err.position_n[:, 1]),
+        "height_m": np.abs(err.position_n[:, 2]),
+        "velocity_mps": np.linalg.norm(err.velocity_n, axis=1),
+        "attitude_deg": np.degrees(np.linalg.norm(err.misalignment_n, axis=1)),
+    }
+    rms, mx = {}, {}
+    for key, x in values.items():
+        x = x[np.isfinite(x)]
+        rms[key] = float(np.sqrt(np.mean(x**2))) if x.size else math.nan
+        mx[key] = float(np.max(x)) if x.size else math.nan
+    return Accuracy(rms, mx, int(np.isfinite(values["horizontal_m"]).sum()))
+
+
+def _on_datum(nav: NavStream, datum: str, undulation_m: float | None) -> NavStream | None:
+    """``nav`` with heights on ``datum`` (None when the undulation to convert is unknown)."""
+    if nav.height_datum == datum:
+        return nav
+    if undulation_m is None:
+        return None
+    sign = 1.0 if datum == "ellipsoid" else -1.0  # MSL -> ellipsoid adds the undulation
+    return NavStream(
+        t=nav.t,
+        lat=nav.lat,
+        lon=nav.lon,
+        height_m=nav.height_m + sign * undulation_m,
+        velocity_n=nav.velocity_n,
+        quat_nb=nav.quat_nb,
+        height_datum=datum,
+    )
+
+
+def _errors(nav: NavStream, reference: Reference, undulation_m: float | None) -> StateErrors:
+    """Errors against the reference; heights NaN when the datums cannot be reconciled."""
+    ref = _on_datum(reference.nav, nav.height_datum, undulation_m)
+    if ref is None:
+        ref = NavStream(
+            t=reference.nav.t,
+            lat=reference.nav.lat,
+            lon=reference.nav.lon,
+            height_m=np.full(reference.nav.t.size, np.nan),
+            velocity_n=reference.nav.velocity_n,
+            quat_nb=reference.nav.quat_nb,
+            height_datum=nav.height_datum,
+        )
+    return state_errors(nav, ref)
+
+
+def _uncertainty(
+    report: InitReport, config: ReplayConfig, height_source: str
+) -> InitialUncertainty:
+    """The filter's initial 1-sigma, matching how the start was found."""
+    spec = config.spec
+    if height_source == "baro" and report.method == "align":
+        sigma_h = math.hypot(spec.baro.noise_sigma_m, spec.baro.dynamic_error.sigma)
+    else:
+        sigma_h = report.sigma_position_m
+    return InitialUncertainty(
+        max(report.sigma_position_m, _FLOOR.position_ne_m),
+        max(sigma_h, _FLOOR.height_m),
+        max(report.sigma_velocity_mps, _FLOOR.velocity_mps),
+        max(report.sigma_tilt_rad, _FLOOR.tilt_rad),
+        max(report.sigma_heading_rad, _FLOOR.heading_rad),
+    )
+
+
+def _start(log: FlightLog, requested: str | None, undulation_m: float) -> tuple:
+    """(NavState, InitReport): the requested method, or by default the best that works here
+    (truth, then the autopilot's estimate, then align: e.g. an estimate that starts late)."""
+    if requested is not None:
+        methods = [requested]
+    else:
+        first = choose_init(log, None)
+        methods = list(INIT_METHODS[INIT_METHODS.index(first) :])
+    failures = []
+    for method in methods:
+        try:
+            return initial_state(log, method, undulation_m=undulation_m)
+        except ValueError as exc:
+            failures.append(f"{method}: {exc}")
+    raise ReplayError("no initial state: " + "; ".join(failures))
+
+
+def replay_log(log: FlightLog, config: ReplayConfig | None = None, name: str = "") -> ReplayResult:
+    """Run the configured schemes on ``log`` and judge them against its reference.
+
+    Raises
+    ------
+    ReplayError
+        The log lacks what the configuration needs (a stream, a fix, a reference for the init).
+    """
+    config = config or ReplayConfig()
+    if log.imu is None or log.gnss is None or not np.any(log.gnss.fix >= FIX_3D):
+        raise ReplayError("replaying needs an IMU and at least one GNSS fix")
+    height_source = config.height_source
+    notes: dict[str, str] = {}
+    t0, t1, span_note = replay_span(log)
+    if span_note:
+        notes["replayed span"] = span_note
+        log = log.between(t0, t1)
+        if not np.any(log.gnss.fix >= FIX_3D):
+            raise ReplayError(f"no GNSS fix in the replayed span {t0:.1f}-{t1:.1f} s")
+    if height_source == "baro" and log.baro is None:
+        raise ReplayError("--height baro: the log has no barometer (use --height gnss)")
+    reference = choose_reference(log)
+    undulation = heights.gnss_undulation(log)
+    gnss = log.gnss
+    # the INS's datum: ellipsoidal when the GNSS is, or when the undulation converts it
+    ins_ellipsoid = gnss.height_datum == "ellipsoid" or undulation is not None
+    gnss_offset = undulation if gnss.height_datum == "msl" and undulation is not None else 0.0
+    start, report = _start(log, config.init, undulation if ins_ellipsoid and undulation else 0.0)
+    baro_offset = None
+    if log.baro is not None:
+        h_baro, datum = heights.baro_altitudes(log.baro)
+        g_height = gnss.height_m + gnss_offset
+        baro_offset, notes["baro datum"] = heights.baro_offset(
+            log, h_baro, datum, undulation, g_height, "ellipsoid" if ins_ellipsoid else "msl"
+        )
+    schemes: dict[str, SchemeResult] = {}
+    if "loose" in config.schemes:
+        schemes.update(
+            _run_loose(log, start, report, config, reference, undulation, gnss_offset, baro_offset)
+        )
+    if "separate" in config.schemes:
+        options = SeparateOptions(
+            height_source=height_source,
+            restart_hz=config.restart_hz,
+            receiver_kf=config.receiver_kf,
+        )
+        sol = run_separate(log, start, config.spec, options, undulation_m=undulation)
+        err = _errors(sol.nav, reference, undulation)
+        schemes["separate"] = SchemeResult(
+            "separate", sol.scheme, sol, None, None, None, None, err, accuracy(err)
+        )
+    notes["height datum"] = "ellipsoid" if ins_ellipsoid else "MSL (the GNSS's; undulation unknown)"
+    notes["spec"] = config.spec.name
+    return ReplayResult(
+        log=name or str(log.metadata.get("source", "")),
+        reference=reference,
+        init=report,
+        start_t=float(start.t),
+        schemes=schemes,
+        gnss_gaps=gnss_gaps(log),
+        notes=notes,
+        baro_offset_m=baro_offset,
+        gnss_height_offset_m=gnss_offset,
+    )
+
+
+def _run_loose(log, start, report, config, reference, undulation, gnss_offset, baro_offset):
+    """The loose filter (and its smoother): {key: SchemeResult}."""
+    from replay.smoother import smooth
+
+    height_source = config.height_source
+    options = LooseOptions(
+        height_source=height_source,
+        coloured_noise=config.coloured_noise,
+        gate_probability=config.gate_probability,
+        update_interval_s=config.update_interval_s,
+        lever_arm_b=config.lever_arm_b,
+    )
+    result = run_loose(
+        log,
+        start,
+        config.spec,
+        _uncertainty(report, config, height_source),
+        options,
+        baro_offset_m=baro_offset or 0.0,
+        gnss_height_offset_m=gnss_offset,
+        store_smoother=config.smooth,
+    )
+    sol, diag = result.solution, result.diagnostics
+    rows = diag.solution_rows
+    err = _errors(sol.nav, reference, undulation)
+    out = {
+        "loose": SchemeResult(
+            "loose",
+            sol.scheme,
+            sol,
+            diag.sigma[rows][:, ATT],
+            diag.sensor_errors[rows],
+            diag.sigma[rows][:, 9:22],
+            diag,
+            err,
+            accuracy(err),
+        )
+    }
+    if config.smooth:
+        sm = smooth(result)
+        ssol = Solution(
+            scheme=sol.scheme + "/smoothed",
+            nav=sm.nav,
+            sigma_position_n=sm.sigma[:, 0:3],
+            sigma_velocity_n=sm.sigma[:, 3:6],
+            notes=dict(sol.notes, smoother="RTS over the filter's epochs"),
+        )
+        serr = _errors(sm.nav, reference, undulation)
+        out["loose_smoothed"] = SchemeResult(
+            "loose_smoothed",
+            ssol.scheme,
+            ssol,
+            sm.sigma[:, ATT],
+            sm.sensor_errors,
+            sm.sigma[:, 9:22],
+            None,
+            serr,
+            accuracy(serr),
+        )
+    return out
