@@ -1,50 +1,98 @@
-"""``insreplay``: inspect flight logs (``--info``); replaying the schemes comes in later issues.
+"""``insreplay``: replay the integration schemes on flight logs, or describe them (``--info``).
 
-Exit codes: 0 success; 2 usage error (or replay requested: not built yet); 3 a log is unreadable
-or holds nothing usable. With several logs each is processed even when another fails.
+A thin layer: reading is ``replay.logs``, the replay ``replay.pipeline``, the table and JSON
+``replay.report``, the recording ``replay.recording`` and the exports ``replay.export``.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import sys
 import warnings
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
 from replay.formats.common import LogFormatError, ReadOptions
 
-EXIT_OK, EXIT_USAGE, EXIT_INPUT = 0, 2, 3
+EXIT_OK, EXIT_USAGE, EXIT_INPUT, EXIT_REPLAY, EXIT_OUTPUT = 0, 2, 3, 4, 5
+EPILOG = """\
+defaults: both schemes; baro height when the log has a barometer, else GNSS; the initial state
+from truth when the log has it, else from the autopilot's estimate, else aligned from the data;
+the sensor spec the log names (insreplay's own logs: vn100), else 'mems' (a consumer-MEMS
+flight controller). Accuracy is against truth when the log has it, else against the autopilot's
+estimate, else against GNSS; the table says which.
+
+exit codes: 0 all logs done; 2 usage error; 3 a log is unreadable or unusable; 4 a replay
+failed; 5 an output could not be written. With several logs each is processed even when
+another fails, and the exit code is the worst of them.
+"""
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser."""
     p = argparse.ArgumentParser(
         prog="insreplay",
-        description="Read MCAP, MAVLink tlog and DataFlash .bin flight logs; --info reports "
-        "what a log holds (streams, counts, rates, gaps, clock, firmware) and whether it can "
-        "be replayed.",
+        description="Replay the separate and the loosely coupled INS/GNSS/baro integration on "
+        "MCAP, MAVLink tlog and DataFlash .bin flight logs, report their accuracy, and write "
+        "rerun recordings and tables of the solutions. --info describes a log instead.",
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("logs", nargs="+", type=Path, metavar="LOG")
-    p.add_argument("--info", action="store_true", help="describe the log(s)")
-    p.add_argument(
-        "--json", action="store_true", help="with --info: one JSON object per log, one per line"
+    run = p.add_argument_group("replay")
+    run.add_argument(
+        "--scheme", choices=["loose", "separate", "both"], default="both", help="default: both"
     )
-    p.add_argument(
-        "--force",
-        action="store_true",
-        help="accept an IMU below 20 Hz (telemetry rates) as replayable",
+    run.add_argument(
+        "--height", choices=["baro", "gnss"], help="height aiding (default: see below)"
     )
-    p.add_argument("--imu-instance", type=int, default=0, help="IMU instance (default: 0)")
-    p.add_argument("--baro-instance", type=int, default=0, help="barometer instance (default: 0)")
-    p.add_argument("--gnss-instance", type=int, default=0, help="GNSS instance (default: 0)")
-    p.add_argument(
-        "--ekf-core", type=int, default=0, help="EKF core for the reference estimate (default: 0)"
+    run.add_argument(
+        "--restart-hz", type=float, default=10.0, help="separate scheme restart rate (10 Hz)"
     )
-    p.add_argument(
+    run.add_argument(
+        "--receiver-kf", action="store_true", help="separate: Kalman filter in the receiver path"
+    )
+    run.add_argument("--smooth", action="store_true", help="also run the RTS smoother (loose)")
+    run.add_argument("--init", choices=["truth", "reference", "align"], help="initial state")
+    run.add_argument("--spec", metavar="NAME|FILE.toml", help="vn100, mems, ideal or a TOML file")
+    run.add_argument(
+        "--gate", type=float, default=0.999, help="loose: chi-square gate probability (0.999)"
+    )
+    run.add_argument(
+        "--update-interval",
+        type=float,
+        default=0.1,
+        metavar="S",
+        help="loose: epoch interval in GNSS outages, s (0.1; 0: every baro sample)",
+    )
+    run.add_argument(
+        "--lever-arm",
+        type=float,
+        nargs=3,
+        default=(0.0, 0.0, 0.0),
+        metavar=("X", "Y", "Z"),
+        help="loose: IMU to GNSS antenna, body FRD, m",
+    )
+    out = p.add_argument_group("output")
+    out.add_argument("-o", "--output", type=Path, metavar="OUT.rrd", help="rerun recording")
+    out.add_argument(
+        "--export", type=Path, metavar="OUT.parquet|OUT.csv", help="solution time series"
+    )
+    out.add_argument("--json", action="store_true", help="one JSON object per log, one per line")
+    out.add_argument("--info", action="store_true", help="describe the log(s), do not replay")
+    inp = p.add_argument_group("input")
+    inp.add_argument(
+        "--force", action="store_true", help="accept an IMU below 20 Hz (telemetry rates)"
+    )
+    inp.add_argument("--imu-instance", type=int, default=0, help="IMU instance (default: 0)")
+    inp.add_argument("--baro-instance", type=int, default=0, help="barometer instance (0)")
+    inp.add_argument("--gnss-instance", type=int, default=0, help="GNSS instance (default: 0)")
+    inp.add_argument("--ekf-core", type=int, default=0, help="EKF core of the reference (0)")
+    inp.add_argument(
         "--topic",
         action="append",
         default=[],
@@ -82,6 +130,38 @@ def _jsonable(value: Any) -> Any:
     return value
 
 
+def _error(path: Path, message: str) -> None:
+    print(f"insreplay: error: {path}: {message}", file=sys.stderr)
+
+
+class _Failed(Exception):
+    """One log failed: its exit code and the one-line message (file and place included)."""
+
+    def __init__(self, code: int, message: str) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+class _Warnings:
+    """Collects warnings and prints each distinct one once per log."""
+
+    def __init__(self, path: Path) -> None:
+        self.path, self.seen = path, set()
+
+    def say(self, message: str) -> None:
+        if message not in self.seen:
+            self.seen.add(message)
+            print(f"insreplay: warning: {self.path}: {message}", file=sys.stderr)
+
+    @contextlib.contextmanager
+    def catching(self) -> Iterator[None]:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            yield
+        for w in caught:
+            self.say(str(w.message))
+
+
 def info_one(path: Path, options: ReadOptions, force: bool, as_json: bool) -> int:
     """Print the description of one log; returns its exit code."""
     from replay.logs import describe, format_info, read_log
@@ -108,31 +188,172 @@ def info_one(path: Path, options: ReadOptions, force: bool, as_json: bool) -> in
     return EXIT_OK
 
 
+def _output_path(base: Path | None, log: Path, several: bool, suffix: str) -> Path | None:
+    """Where one log's output goes: ``base`` itself for one log; for several, a file per log
+    inside ``base`` when it is a directory, else ``<base stem>_<log stem><suffix>``."""
+    if base is None:
+        return None
+    if base.is_dir():
+        return base / f"{log.stem}{suffix}"
+    if not several:
+        return base
+    return base.with_name(f"{base.stem}_{log.stem}{base.suffix or suffix}")
+
+
+def _config(args: argparse.Namespace, log: Any):
+    """The ReplayConfig for one log from the arguments (defaults depend on the log)."""
+    from replay.pipeline import ReplayConfig
+    from replay.specs import PRESETS, load_spec
+
+    spec_name = args.spec
+    if spec_name is None:
+        named = str(log.metadata.get("spec", ""))
+        spec_name = named if named in PRESETS else "mems"
+    height = args.height or ("baro" if log.baro is not None else "gnss")
+    schemes = ("loose", "separate") if args.scheme == "both" else (args.scheme,)
+    return ReplayConfig(
+        schemes=schemes,
+        height_source=height,
+        restart_hz=args.restart_hz,
+        receiver_kf=args.receiver_kf,
+        smooth=args.smooth,
+        init=args.init,
+        spec=load_spec(spec_name),
+        gate_probability=args.gate,
+        update_interval_s=args.update_interval,
+        lever_arm_b=tuple(args.lever_arm),
+    )
+
+
+def replay_one(
+    path: Path, args: argparse.Namespace, options: ReadOptions, several: bool
+) -> tuple[int, dict[str, Any] | None]:
+    """Read, replay and report one log; returns (exit code, JSON summary or None).
+
+    Raises
+    ------
+    _Failed
+        The log could not be read or replayed.
+    """
+    from tqdm import tqdm
+
+    from replay.logs import read_log, usability
+    from replay.specs import SpecError
+
+    say = _Warnings(path)
+    stages = 2 + bool(args.output) + bool(args.export)
+    bar = tqdm(
+        total=stages,
+        desc=path.name,
+        unit="stage",
+        file=sys.stderr,
+        disable=not sys.stderr.isatty(),
+        leave=False,
+    )
+    with bar:
+        bar.set_postfix_str("reading")
+        try:
+            with say.catching():
+                log = read_log(path, options)
+        except LogFormatError as exc:
+            raise _Failed(EXIT_INPUT, str(exc)) from None
+        use = usability(log, args.force)
+        for text in use.warnings:
+            say.say(text)
+        if not use.replayable:
+            raise _Failed(EXIT_INPUT, f"{path}: cannot be replayed: " + "; ".join(use.problems))
+        bar.update()
+        try:
+            config = _config(args, log)
+        except (SpecError, ValueError) as exc:
+            raise _Failed(EXIT_USAGE, f"{path}: {exc}") from None
+        bar.set_postfix_str("filtering" + (" and smoothing" if config.smooth else ""))
+        from replay.pipeline import ReplayError, replay_log
+
+        try:
+            with say.catching():
+                result = replay_log(log, config, name=str(path))
+        except ReplayError as exc:
+            raise _Failed(EXIT_INPUT, f"{path}: {exc}") from None
+        bar.update()
+        code = EXIT_OK
+        rrd = _output_path(args.output, path, several, ".rrd")
+        if rrd is not None:
+            bar.set_postfix_str("writing the recording")
+            code = max(code, _write(path, rrd, lambda: _recording(result, log, path, config, rrd)))
+            bar.update()
+        table = _output_path(args.export, path, several, ".parquet")
+        if table is not None:
+            from replay.export import write_export
+
+            bar.set_postfix_str("writing the export")
+            code = max(code, _write(path, table, lambda: write_export(result, table)))
+            bar.update()
+    from replay.report import format_table, summary
+
+    if args.json:
+        return code, summary(result)
+    print(format_table(result))
+    if rrd is not None and code == EXIT_OK:
+        print(f"  recording: {rrd}  (open it with: rerun {rrd})")
+    if table is not None and code == EXIT_OK:
+        print(f"  export: {table}")
+    return code, None
+
+
+def _recording(result: Any, log: Any, path: Path, config: Any, rrd: Path) -> None:
+    from replay.recording import recording_id, write_recording
+
+    write_recording(result, log, rrd, recording_id(path, repr(config)))
+
+
+def _write(path: Path, target: Path, write: Any) -> int:
+    """Run one output writer; a failure is reported and leaves no partial file."""
+    try:
+        write()
+    except (OSError, ValueError) as exc:
+        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+        _error(path, f"cannot write {target}: {reason}")
+        return EXIT_OUTPUT
+    return EXIT_OK
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the exit code."""
     parser = build_parser()
     args = parser.parse_args(argv)
     options = _options(args, parser)
-    if not args.info:
-        print(
-            "insreplay: replaying the integration schemes is not built yet; "
-            "use --info to inspect a log",
-            file=sys.stderr,
-        )
-        return EXIT_USAGE
+    if args.info and (args.output or args.export):
+        parser.error("--info describes logs; it writes no recording or export")
+    if args.export is not None and not args.export.is_dir():
+        from replay.export import export_format
+
+        try:
+            export_format(args.export)
+        except ValueError as exc:
+            parser.error(str(exc))
+    if not args.update_interval >= 0 or not args.restart_hz > 0 or not 0 < args.gate < 1:
+        parser.error("--update-interval must be >= 0, --restart-hz > 0 and 0 < --gate < 1")
+    several = len(args.logs) > 1
     codes = []
     for path in args.logs:
         try:
-            codes.append(info_one(path, options, args.force, args.json))
+            if args.info:
+                codes.append(info_one(path, options, args.force, args.json))
+                continue
+            code, obj = replay_one(path, args, options, several)
+        except _Failed as exc:
+            print(f"insreplay: error: {exc}", file=sys.stderr)
+            code, obj = exc.code, {"log": str(path), "error": str(exc), "exit_code": exc.code}
         except Exception as exc:  # one bad log must not stop the others; no traceback by default
             if args.debug:
                 raise
-            print(
-                f"insreplay: error: {path}: unexpected failure while reading: "
-                f"{type(exc).__name__}: {exc} (rerun with --debug)",
-                file=sys.stderr,
-            )
-            codes.append(EXIT_INPUT)
+            message = f"replay failed: {type(exc).__name__}: {exc} (rerun with --debug)"
+            _error(path, message)
+            code, obj = EXIT_REPLAY, {"log": str(path), "error": message, "exit_code": EXIT_REPLAY}
+        codes.append(code)
+        if args.json:
+            print(json.dumps(_jsonable(obj)), flush=True)
     return max(codes, default=EXIT_OK)
 
 

@@ -61,5 +61,6 @@ def test_exit_codes(tmp_path, capsys):
     with pytest.raises(SystemExit) as usage:
         main(["--info"])
     assert usage.value.code == 2
-    assert main([SAMPLE]) == 2  # replay itself is not built yet, and says so
-    assert "not built yet" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as usage:
+        main(["--info", SAMPLE, "-o", str(tmp_path / "x.rrd")])  # --info writes nothing
+    assert usage.value.code == 2

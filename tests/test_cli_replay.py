@@ -1,0 +1,196 @@
+"""insreplay end to end: the table, the JSON, exit codes, the recording and the exports."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.compute as pc
+import pytest
+
+from replay.cli import main
+from replay.logs import read_log
+from replay.pipeline import ReplayConfig, replay_log
+from replay.recording import recording_id
+from replay.specs import load_spec
+
+SAMPLE = "sample_logs/paper_exp2.mcap"
+
+
+@pytest.fixture(scope="module")
+def replayed(tmp_path_factory):
+    """One CLI run on the sample log writing a recording and a Parquet export, with its JSON."""
+    out = tmp_path_factory.mktemp("replay")
+    rrd, table = out / "exp2.rrd", out / "exp2.parquet"
+    args = [SAMPLE, "--smooth", "-o", str(rrd), "--export", str(table), "--json"]
+    return args, rrd, table, out
+
+
+def _run(capsys, args):
+    code = main(args)
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+def test_table_on_the_sample_log(capsys):
+    code, out, err = _run(capsys, [SAMPLE])
+    assert code == 0, err
+    assert "compared against: simulation truth  [truth]" in out
+    assert "loose/baro " in out and "separate/baro/10Hz" in out
+    assert "GNSS gaps (s): 21.9-55.0" in out  # the experiment's outages are reported
+    row = next(line for line in out.splitlines() if line.strip().startswith("loose/baro "))
+    height_rms = float(row.split("|")[2].split()[0])
+    assert height_rms < 0.6  # the 50-seed ensemble is 0.38 m; one run well under 0.6 m
+
+
+def test_json_recording_and_export(replayed, capsys):
+    args, rrd, table, _ = replayed
+    code, out, err = _run(capsys, args)
+    assert code == 0, err
+    lines = out.strip().splitlines()
+    assert len(lines) == 1
+    obj = json.loads(lines[0])
+    assert obj["log"] == SAMPLE and obj["reference_kind"] == "truth"
+    assert set(obj["schemes"]) == {"loose", "loose_smoothed", "separate"}
+    for scheme in obj["schemes"].values():
+        assert set(scheme["rms"]) == {"horizontal_m", "height_m", "velocity_mps", "attitude_deg"}
+        assert all(v is not None and v >= 0 for v in scheme["rms"].values())
+        assert all(scheme["max"][k] >= scheme["rms"][k] for k in scheme["rms"])
+    loose, smoothed = obj["schemes"]["loose"], obj["schemes"]["loose_smoothed"]
+    assert smoothed["rms"]["horizontal_m"] < loose["rms"]["horizontal_m"]
+    assert 1.0 <= loose["consistency"]["position_nees"] <= 6.0  # 3 channels: about 3
+
+    # the recording: entities, one series against the solution, the id from the log
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(str(rrd))
+    paths = set(reader.store().schema().entity_paths())
+    for entity in (
+        "/loose/error/height",
+        "/loose/error/height/plus3sigma",
+        "/separate/error/north",
+        "/loose_smoothed/error/height",
+        "/loose/sensor/accel_bias/z",
+        "/truth/sensor/accel_bias/z",
+        "/loose/nis/gnss_position",
+        "/height/baro",
+        "/map/gnss",
+        "/events",
+    ):
+        assert entity in paths, entity
+    assert [str(i) for i in reader.store().schema().index_columns()] == ["Index(timeline:time)"]
+    log = read_log(SAMPLE)
+    config = ReplayConfig(spec=load_spec("vn100"), smooth=True)
+    assert reader.recordings()[0].recording_id == recording_id(SAMPLE, repr(config))
+    assert len(reader.blueprints()) == 1
+    result = replay_log(log, config, name=SAMPLE)
+    t_ns, values = _scalars(rrd, "/loose/error/height")
+    loose = result.schemes["loose"]
+    expected = -loose.errors.position_n[:, 2]
+    np.testing.assert_array_equal(t_ns, np.round(loose.errors.t * 1e9).astype(np.int64))
+    np.testing.assert_allclose(values, expected, rtol=0, atol=1e-12)
+
+    # the Parquet export: columns with units, values of the solution
+    frame = pd.read_parquet(table)
+    assert set(frame["scheme"]) == {"loose/baro", "loose/baro/smoothed", "separate/baro/10Hz"}
+    part = frame[frame["scheme"] == "loose/baro"]
+    np.testing.assert_allclose(part["height_m"], loose.solution.nav.height_m)
+    np.testing.assert_allclose(part["velocity_n_mps"], loose.solution.nav.velocity_n[:, 0])
+    np.testing.assert_allclose(part["sigma_down_m"], loose.solution.sigma_position_n[:, 2])
+    assert {"accel_bias_z_mps2", "sigma_gyro_bias_x_radps", "error_north_m"} <= set(frame)
+
+
+def _scalars(path, entity):
+    """(time ns, values) of one Scalars entity of a recording, time-sorted."""
+    from rerun.chunk import RrdReader
+
+    ts, vals = [], []
+    for chunk in RrdReader(str(path)).stream().filter(content=entity, components="Scalars:scalars"):
+        if chunk.is_static:
+            continue
+        batch = chunk.to_record_batch()
+        ts.append(batch.column("time").cast(pa.int64()).to_numpy())
+        vals.append(pc.list_flatten(batch.column("Scalars:scalars")).to_numpy(zero_copy_only=False))
+    t, v = np.concatenate(ts), np.concatenate(vals)
+    order = np.argsort(t, kind="stable")
+    return t[order], v[order]
+
+
+def test_rerun_accepts_the_recording(replayed, capsys, tmp_path):
+    args, rrd, _, _ = replayed
+    if not rrd.exists():
+        assert main(args) == 0
+        capsys.readouterr()
+    rerun = shutil.which("rerun")
+    if rerun is None:
+        pytest.skip("the rerun command (from rerun-sdk) is not on PATH")
+    env = dict(os.environ, HOME=str(tmp_path))  # the CLI writes its analytics settings there
+    done = subprocess.run(
+        [rerun, "rrd", "verify", str(rrd)], capture_output=True, text=True, env=env, timeout=120
+    )
+    assert done.returncode == 0, done.stderr
+
+
+def test_csv_export_and_a_failed_output_leaves_nothing(tmp_path, capsys):
+    csv = tmp_path / "out.csv"
+    code, _, err = _run(capsys, [SAMPLE, "--scheme", "separate", "--export", str(csv)])
+    assert code == 0, err
+    frame = pd.read_csv(csv)
+    assert set(frame["scheme"]) == {"separate/baro/10Hz"} and "height_m" in frame
+    # an output that cannot be written: exit 5, one line, no partial file anywhere
+    target = tmp_path / "no_such_dir" / "x.rrd"
+    code, _, err = _run(capsys, [SAMPLE, "--scheme", "loose", "-o", str(target)])
+    assert code == 5 and "cannot write" in err and "Traceback" not in err
+    assert not target.parent.exists()
+    assert [p.name for p in tmp_path.iterdir()] == ["out.csv"]
+
+
+def test_exit_codes(tmp_path, capsys):
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"\x89MCAP0\r\n" + b"\x00" * 100)
+    code, out, err = _run(capsys, [str(tmp_path / "missing.bin")])
+    assert code == 3 and "missing.bin: cannot read" in err and "Traceback" not in err
+    code, _, err = _run(capsys, [str(junk)])
+    assert code == 3 and "junk.mcap" in err and "Traceback" not in err
+    with pytest.raises(SystemExit) as usage:
+        main([SAMPLE, "--scheme", "kalman"])
+    assert usage.value.code == 2
+    with pytest.raises(SystemExit) as usage:
+        main([SAMPLE, "--export", str(tmp_path / "out.xlsx")])
+    assert usage.value.code == 2
+    # several logs: each processed, one JSON line each, the exit code says one failed
+    code, out, _ = _run(capsys, ["--json", "--scheme", "separate", str(junk), SAMPLE])
+    assert code == 3
+    first, second = (json.loads(line) for line in out.strip().splitlines())
+    assert first["exit_code"] == 3 and "junk.mcap" in first["error"]
+    assert second["reference_kind"] == "truth"
+
+
+def test_real_logs(realdata, capsys, tmp_path):
+    logs = {
+        "sitl_copter_loiter.BIN": "truth",
+        "plane40_box_pilot.BIN": "autopilot",
+        "copter313_2014-10-18_20-04-24.bin": "gnss",
+    }
+    rrd = tmp_path / "real"
+    rrd.mkdir()
+    code, out, err = _run(
+        capsys, ["--json", "-o", str(rrd), *(str(realdata / name) for name in logs)]
+    )
+    assert code == 0, err
+    objs = [json.loads(line) for line in out.strip().splitlines()]
+    for obj, (name, kind) in zip(objs, logs.items(), strict=True):
+        assert obj["log"].endswith(name) and obj["reference_kind"] == kind
+        assert (rrd / f"{name.rsplit('.', 1)[0]}.rrd").is_file()
+    loiter = objs[0]["schemes"]["loose"]["rms"]
+    assert loiter["horizontal_m"] < 1.0 and loiter["height_m"] < 1.0  # SITL: near-perfect GNSS
+    # against GNSS there is no attitude to compare
+    assert objs[2]["schemes"]["loose"]["rms"]["attitude_deg"] is None
+    # a telemetry-rate tlog is refused with the reason
+    code, _, err = _run(capsys, [str(realdata / "sitl_quadplane_vtol.tlog")])
+    assert code == 3 and "too slow for strapdown" in err
