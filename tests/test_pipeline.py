@@ -1,0 +1,125 @@
+"""The replay pipeline's choices: reference, spans, GNSS gaps, height datums, fallbacks."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from replay import atmosphere, heights
+from replay.flightlog import BaroStream
+from replay.pipeline import (
+    ReplayConfig,
+    ReplayError,
+    choose_reference,
+    gnss_gaps,
+    imu_segments,
+    replay_log,
+    replay_span,
+)
+from replay.specs import load_spec
+from synth.scenario import load_scenario
+from synth.simulate import SimulationConfig, simulate
+
+SPEC = load_spec("vn100")
+
+
+@pytest.fixture(scope="module")
+def flight():
+    return simulate(
+        load_scenario("paper"),
+        SPEC,
+        SimulationConfig(seed=21, duration_s=60.0, outages=((20.0, 30.0),)),
+    )
+
+
+def test_between_cuts_every_stream(flight):
+    cut = flight.between(10.0, 20.0)
+    for name, stream in cut.streams().items():
+        assert stream.t.min() >= 10.0 and stream.t.max() <= 20.0, name
+    assert cut.imu.gyro_b.shape == (cut.imu.t.size, 3)
+    assert cut.gnss.fix.size == cut.gnss.t.size
+    assert cut.metadata == flight.metadata
+
+
+def test_gnss_gaps_are_the_outages(flight):
+    gaps = gnss_gaps(flight)
+    assert len(gaps) == 1
+    a, b = gaps[0]
+    assert a == pytest.approx(19.9, abs=0.11) and b == pytest.approx(30.0, abs=0.11)
+
+
+def test_an_imu_gap_splits_the_replay(flight):
+    keep = (flight.imu.t < 15.0) | (flight.imu.t > 18.0)
+    imu = dataclasses.replace(
+        flight.imu,
+        t=flight.imu.t[keep],
+        gyro_b=flight.imu.gyro_b[keep],
+        accel_b=flight.imu.accel_b[keep],
+    )
+    gapped = dataclasses.replace(flight, imu=imu)
+    segments = imu_segments(gapped)
+    assert len(segments) == 2 and segments[0][1] < 15.0 and segments[1][0] > 18.0
+    t0, t1, note = replay_span(gapped)
+    assert t0 > 18.0 and t1 == pytest.approx(60.0) and "IMU data stops" in note
+    result = replay_log(gapped, ReplayConfig(schemes=("loose",)))
+    assert result.start_t > 18.0 and "replayed span" in result.notes
+    assert result.schemes["loose"].accuracy.rms["height_m"] < 1.0
+    assert replay_span(flight)[2] == ""  # no gap, nothing said
+
+
+def test_reference_order(flight):
+    assert choose_reference(flight).kind == "truth"
+    ref = flight.truth
+    as_autopilot = dataclasses.replace(flight, truth=None, sensor_errors=None, reference=ref)
+    assert choose_reference(as_autopilot).kind == "autopilot"
+    bare = dataclasses.replace(flight, truth=None, sensor_errors=None)
+    r = choose_reference(bare)
+    assert r.kind == "gnss" and np.isnan(r.nav.quat_nb).all()
+
+
+def test_relative_baro_altitudes_are_put_on_the_gnss_datum(flight):
+    """A baro zeroed at arming (as ArduPilot's BARO.Alt) is offset by its median difference to
+    the GNSS heights; ISA altitudes with a stated undulation take the undulation."""
+    isa = atmosphere.altitude_from_pressure(flight.baro.pressure_pa)
+    und = heights.gnss_undulation(flight)
+    assert und == pytest.approx(17.0)
+    offset, _ = heights.baro_offset(flight, isa, "isa_msl", und, flight.gnss.height_m, "ellipsoid")
+    assert offset == und
+    relative = BaroStream(t=flight.baro.t, altitude_m=isa - isa[0], altitude_datum="arming")
+    log = dataclasses.replace(flight, baro=relative)
+    offset, note = heights.baro_offset(
+        log, relative.altitude_m, "arming", und, flight.gnss.height_m, "ellipsoid"
+    )
+    # the true offset is the first ISA altitude + undulation; 10 s of GNSS fixes with their
+    # 10 m Gauss-Markov height error (tau = 1 s) pin it to a few metres
+    assert abs(offset - (isa[0] + und)) < 8.0 and "median offset to GNSS" in note
+
+
+def test_no_baro_no_fix_and_a_missing_reference_are_clear_errors(flight):
+    no_baro = dataclasses.replace(flight, baro=None)
+    with pytest.raises(ReplayError, match="no barometer"):
+        replay_log(no_baro, ReplayConfig(height_source="baro"))
+    gnss_height = replay_log(no_baro, ReplayConfig(height_source="gnss", schemes=("loose",)))
+    assert gnss_height.schemes["loose"].name == "loose/gnss"
+    no_fix = dataclasses.replace(
+        flight, gnss=dataclasses.replace(flight.gnss, fix=np.zeros_like(flight.gnss.fix))
+    )
+    with pytest.raises(ReplayError, match="GNSS fix"):
+        replay_log(no_fix)
+    bare = dataclasses.replace(flight, truth=None, sensor_errors=None)
+    with pytest.raises(ReplayError, match="truth"):
+        replay_log(bare, ReplayConfig(init="truth"))
+    # asked for nothing in particular, it falls back to an alignment and says so
+    result = replay_log(bare, ReplayConfig(schemes=("separate",)))
+    assert result.init.method == "align" and result.reference.kind == "gnss"
+
+
+def test_the_config_refuses_nonsense():
+    with pytest.raises(ValueError):
+        ReplayConfig(schemes=("kalman",))
+    with pytest.raises(ValueError):
+        ReplayConfig(height_source="lidar")
+    with pytest.raises(ValueError):
+        ReplayConfig(restart_hz=0.0)
