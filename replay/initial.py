@@ -138,12 +138,13 @@ def _align(log: FlightLog, t0: float, undulation_m: float) -> tuple[NavState, In
     v = gnss.velocity_n[fix][k]
     v = np.where(np.isfinite(v), v, 0.0)
     speed = float(np.hypot(v[0], v[1]))
-    if log.reference is not None and np.isfinite(log.reference.quat_nb).all():
-        yaw = float(
-            euler_from_quat(
-                interp_quaternions(np.array([t0]), log.reference.t, log.reference.quat_nb)[0]
-            )[2]
-        )
+    q_ref = (
+        interp_quaternions(np.array([t0]), log.reference.t, log.reference.quat_nb)[0]
+        if log.reference is not None
+        else np.full(4, np.nan)
+    )
+    if np.isfinite(q_ref).all():
+        yaw = float(euler_from_quat(q_ref)[2])
         heading_note, sigma_heading = "heading from the reference", math.radians(3.0)
     elif speed > COURSE_MIN_SPEED_MPS:
         yaw = math.atan2(v[1], v[0])

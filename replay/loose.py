@@ -31,7 +31,8 @@ gates with the uninflated R so that the gate keeps its meaning. ``"white"`` trea
 Gating: a chi-square test on each GNSS measurement vector and on each baro sample
 (``gate_probability``); GNSS position (or velocity) rejected for longer than ``glitch_reset_s``
 resets the INS position (velocity) to the receiver's and its covariance to the receiver's
-noise, each on its own timer, as ArduPilot's GLITCH_RAD does.
+noise, each on its own timer, as ArduPilot's GLITCH_RAD does; baro rejected that long resets
+the INS height to the baro's (ArduPilot's height timeout).
 """
 
 from __future__ import annotations
@@ -496,7 +497,7 @@ def _run_python(
     t_cur = t_cov = start.t
     k_cur = int(np.searchsorted(imu.t, start.t, side="right"))
     p = p0.copy()
-    last_pos_ok = last_vel_ok = start.t
+    last_pos_ok = last_vel_ok = last_baro_ok = start.t
     resets = 0
     f_cache: tuple[float, float, FloatArray, FloatArray] | None = None
     h_pos, h_vel = position_rows(n_pos), velocity_rows()
@@ -574,6 +575,16 @@ def _run_python(
                 x, p, baro_row(t_e - t_i), np.array([y_i]), np.array([prm.r_baro]), prm.gate_baro
             )
             baro.append((t_i, res.innovation[0], res.s_diag[0], res.nis, res.accepted))
+            if res.accepted:
+                last_baro_ok = t_i
+            elif t_i - last_baro_ok > prm.glitch_s:
+                # baro rejected for too long: the INS height is wrong, not the baro; reset it
+                x[2] -= res.innovation[0]  # the innovation of this sample becomes zero
+                p[2, :], p[:, 2] = 0.0, 0.0
+                p[2, 2] = prm.r_baro
+                resets += 1
+                reset_here = True
+                last_baro_ok = t_i
         pending.clear()
         i = int(ev_gnss[e])
         if i >= 0 and fix[i]:

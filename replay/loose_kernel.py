@@ -247,6 +247,7 @@ def run(
     k_cur = np.searchsorted(imu_t, t0, side="right")
     last_pos_ok = t0
     last_vel_ok = t0
+    last_baro_ok = t0
     resets = 0
     have_f = False
     structured = False
@@ -361,6 +362,17 @@ def run(
         for j in range(b_first, b_count):  # the baro samples since the last epoch, in order
             yb, sb, nb, acc = _baro_update(x, p, b_y[j], r_baro, t_e - b_t[j], gate_baro, u_work)
             b_y[j], b_s[j], b_nis[j], b_ok[j] = yb, sb, nb, acc
+            if acc:
+                last_baro_ok = b_t[j]
+            elif b_t[j] - last_baro_ok > glitch_s:
+                # baro rejected for too long: the INS height is wrong, not the baro; reset it
+                x[2] -= yb  # the innovation of this sample becomes zero
+                p[2, :] = 0.0
+                p[:, 2] = 0.0
+                p[2, 2] = r_baro
+                resets += 1
+                reset_here = True
+                last_baro_ok = b_t[j]
         b_first = b_count
         gi = ev_gnss[e]
         if gi >= 0 and g_ok[gi]:

@@ -16,6 +16,7 @@ processes or a Dask cluster. It
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 from dataclasses import dataclass, field
@@ -356,9 +357,17 @@ def replay_log(log: FlightLog, config: ReplayConfig | None = None, name: str = "
         raise ReplayError("replaying needs an IMU and at least one GNSS fix")
     height_source = config.height_source
     notes: dict[str, str] = {}
+    latency = log.gnss.latency_s
+    if latency:  # the receiver's fixes are valid that long before they were logged
+        log = dataclasses.replace(
+            log, gnss=dataclasses.replace(log.gnss, t=log.gnss.t - latency, latency_s=0.0)
+        )
+        notes["gnss latency"] = f"fixes taken as valid {latency:g} s before they were logged"
     t0, t1, span_note = replay_span(log)
     if span_note:
         notes["replayed span"] = span_note
+    first_fix = log.gnss.t[log.gnss.fix >= FIX_3D][0]
+    if span_note or first_fix < t0:  # nothing to integrate before the IMU starts
         log = log.between(t0, t1)
         if not np.any(log.gnss.fix >= FIX_3D):
             raise ReplayError(f"no GNSS fix in the replayed span {t0:.1f}-{t1:.1f} s")

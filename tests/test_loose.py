@@ -310,3 +310,33 @@ def test_the_compiled_rts_pass_is_the_textbook_recursion():
     # the storage an hour of flight needs at these epochs, within the 1 GB budget
     per_hour = nodes.nbytes / (nodes.t[-1] - nodes.t[0]) * 3600.0
     assert per_hour < 1e9
+
+
+def test_a_baro_step_is_rejected_then_reset_to():
+    """A baro that steps by 100 m (10 sigma: a new datum) is first gated out, then, rejected for
+    longer than glitch_reset_s, the INS height is reset to it and its samples are accepted."""
+
+    def step(flight: FlightLog) -> FlightLog:
+        p = flight.baro.pressure_pa.copy()
+        from replay import atmosphere
+
+        h = atmosphere.altitude_from_pressure(p)
+        h[flight.baro.t > 20.0] += 100.0
+        baro = type(flight.baro)(t=flight.baro.t, pressure_pa=atmosphere.pressure_from_altitude(h))
+        return FlightLog(
+            imu=flight.imu,
+            baro=baro,
+            gnss=flight.gnss,
+            truth=flight.truth,
+            sensor_errors=flight.sensor_errors,
+            metadata=flight.metadata,
+        )
+
+    _, result, err = _run(22, duration=40.0, edit=step)
+    t, _, _, _, accepted = result.diagnostics.arrays("baro")
+    assert result.diagnostics.resets >= 1
+    after = t > 20.0
+    assert not accepted[after & (t < 21.0)].any()  # the step is gated out first...
+    assert accepted[after & (t > 27.0)].mean() > 0.99  # ...and followed after the reset
+    late = err.t > 27.0
+    np.testing.assert_allclose(err.height_m[late], 100.0, atol=3.0)  # on the baro's new datum

@@ -123,3 +123,20 @@ def test_the_config_refuses_nonsense():
         ReplayConfig(height_source="lidar")
     with pytest.raises(ValueError):
         ReplayConfig(restart_hz=0.0)
+
+
+def test_gnss_latency_is_taken_out(flight):
+    """Fixes logged 0.2 s after they were valid (ArduPilot's GPS_DELAY): stated, the replay
+    matches the undelayed log; ignored, it is worse."""
+    late = dataclasses.replace(flight.gnss, t=flight.gnss.t + 0.2, latency_s=0.2)
+    delayed = dataclasses.replace(flight, gnss=late)
+    config = ReplayConfig(schemes=("loose",))
+    base = replay_log(flight, config).schemes["loose"].accuracy.rms
+    stated = replay_log(delayed, config)
+    assert "gnss latency" in stated.notes
+    rms = stated.schemes["loose"].accuracy.rms
+    assert rms["horizontal_m"] == pytest.approx(base["horizontal_m"], rel=0.05)
+    ignored = replay_log(
+        dataclasses.replace(delayed, gnss=dataclasses.replace(late, latency_s=None)), config
+    ).schemes["loose"]
+    assert ignored.accuracy.rms["horizontal_m"] > 1.3 * rms["horizontal_m"]
