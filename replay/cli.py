@@ -23,8 +23,9 @@ EPILOG = """\
 defaults: both schemes; baro height when the log has a barometer, else GNSS; the initial state
 from truth when the log has it, else from the autopilot's estimate, else aligned from the data;
 the sensor spec the log names (insreplay's own logs: vn100), else 'mems' (a consumer-MEMS
-flight controller). Accuracy is against truth when the log has it, else against the autopilot's
-estimate, else against GNSS; the table says which.
+flight controller) with its IMU noise raised to what the log's samples show. Accuracy is
+against truth when the log has it, else against the autopilot's estimate, else against GNSS;
+the table says which.
 
 exit codes: 0 all logs done; 2 usage error; 3 a log is unreadable or unusable; 4 a replay
 failed; 5 an output could not be written. With several logs each is processed even when
@@ -59,6 +60,11 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--smooth", action="store_true", help="also run the RTS smoother (loose)")
     run.add_argument("--init", choices=["truth", "reference", "align"], help="initial state")
     run.add_argument("--spec", metavar="NAME|FILE.toml", help="vn100, mems, ideal or a TOML file")
+    run.add_argument(
+        "--imu-noise",
+        choices=["spec", "log"],
+        help="IMU white noise: the spec's, or raised to what the log's samples show",
+    )
     run.add_argument(
         "--gate", type=float, default=0.999, help="loose: chi-square gate probability (0.999)"
     )
@@ -206,9 +212,10 @@ def _config(args: argparse.Namespace, log: Any):
     from replay.specs import PRESETS, load_spec
 
     spec_name = args.spec
+    named = str(log.metadata.get("spec", ""))
     if spec_name is None:
-        named = str(log.metadata.get("spec", ""))
         spec_name = named if named in PRESETS else "mems"
+    imu_noise = args.imu_noise or ("spec" if named in PRESETS else "log")
     height = args.height or ("baro" if log.baro is not None else "gnss")
     schemes = ("loose", "separate") if args.scheme == "both" else (args.scheme,)
     return ReplayConfig(
@@ -222,6 +229,7 @@ def _config(args: argparse.Namespace, log: Any):
         gate_probability=args.gate,
         update_interval_s=args.update_interval,
         lever_arm_b=tuple(args.lever_arm),
+        imu_noise=imu_noise,
     )
 
 

@@ -67,6 +67,9 @@ class ReplayConfig:
         The sensor models the schemes believe (Q and R).
     gate_probability, coloured_noise, update_interval_s, lever_arm_b
         The loose filter's options (``replay.loose.LooseOptions``).
+    imu_noise : {"spec", "log"}
+        The IMU white noise the filter believes: the spec's, or raised to what the log's samples
+        show (``replay.imu_noise``; for logged flight-controller IMUs with vibration).
     """
 
     schemes: tuple[str, ...] = SCHEMES
@@ -80,6 +83,7 @@ class ReplayConfig:
     coloured_noise: str = "inflate"
     update_interval_s: float = 0.1
     lever_arm_b: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    imu_noise: str = "spec"
 
     def __post_init__(self) -> None:
         unknown = [s for s in self.schemes if s not in SCHEMES]
@@ -91,6 +95,8 @@ class ReplayConfig:
             raise ValueError(f"init must be one of {INIT_METHODS}")
         if not self.restart_hz > 0:
             raise ValueError("restart_hz must be positive")
+        if self.imu_noise not in ("spec", "log"):
+            raise ValueError("imu_noise must be 'spec' or 'log'")
 
 
 @dataclass(frozen=True)
@@ -357,6 +363,11 @@ def replay_log(log: FlightLog, config: ReplayConfig | None = None, name: str = "
         raise ReplayError("replaying needs an IMU and at least one GNSS fix")
     height_source = config.height_source
     notes: dict[str, str] = {}
+    if config.imu_noise == "log":
+        from replay.imu_noise import estimate_imu_noise, with_log_noise
+
+        spec, notes["imu noise"] = with_log_noise(config.spec, estimate_imu_noise(log.imu))
+        config = dataclasses.replace(config, spec=spec)
     latency = log.gnss.latency_s
     if latency:  # the receiver's fixes are valid that long before they were logged
         log = dataclasses.replace(
