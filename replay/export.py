@@ -32,12 +32,11 @@ _SENSORS = [
 
 
 def scheme_frame(s: SchemeResult) -> pd.DataFrame:
-    """One scheme's solution as a DataFrame (columns in the module docstring)."""
+    """One scheme's solution as a DataFrame (the module docstring's columns but ``scheme``)."""
     nav = s.solution.nav
     n = nav.t.size
     roll, pitch, yaw = euler_from_quat(nav.quat_nb)
     cols: dict[str, np.ndarray] = {
-        "scheme": np.full(n, s.name, dtype=object),
         "time_s": nav.t,
         "lat_deg": np.degrees(nav.lat),
         "lon_deg": np.degrees(nav.lon),
@@ -72,8 +71,13 @@ def scheme_frame(s: SchemeResult) -> pd.DataFrame:
 
 
 def solution_frame(result: ReplayResult) -> pd.DataFrame:
-    """All schemes of one replay, stacked."""
-    return pd.concat([scheme_frame(s) for s in result.schemes.values()], ignore_index=True)
+    """All schemes of one replay, stacked, with a categorical ``scheme`` column first."""
+    parts = [scheme_frame(s) for s in result.schemes.values()]
+    names = [s.name for s in result.schemes.values()]
+    codes = np.concatenate([np.full(len(f), i, np.int8) for i, f in enumerate(parts)])
+    frame = pd.concat(parts, ignore_index=True)
+    frame.insert(0, "scheme", pd.Categorical.from_codes(codes, categories=names))
+    return frame
 
 
 def export_format(path: str | os.PathLike[str]) -> str:

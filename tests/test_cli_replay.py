@@ -134,6 +134,18 @@ def test_rerun_accepts_the_recording(replayed, capsys, tmp_path):
         [rerun, "rrd", "verify", str(rrd)], capture_output=True, text=True, env=env, timeout=120
     )
     assert done.returncode == 0, done.stderr
+    # deterministic: the same replay again holds the same content (no wall clock in it)
+    again = tmp_path / "again.rrd"
+    assert main([*args[:-5], "-o", str(again)]) == 0
+    capsys.readouterr()
+    same = subprocess.run(
+        [rerun, "rrd", "compare", str(rrd), str(again)],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+    )
+    assert same.returncode == 0, same.stdout + same.stderr
 
 
 def test_csv_export_and_a_failed_output_leaves_nothing(tmp_path, capsys):
