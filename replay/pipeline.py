@@ -33,6 +33,7 @@ from replay.metrics import StateErrors, state_errors
 from replay.separate import SeparateOptions, run_separate
 from replay.solution import Solution
 from replay.specs import SensorSpec, load_spec
+from replay.strapdown import NavState
 
 FloatArray = NDArray[np.float64]
 SCHEMES = ("loose", "separate")
@@ -333,7 +334,9 @@ def _uncertainty(
     )
 
 
-def _start(log: FlightLog, requested: str | None, undulation_m: float) -> tuple:
+def _start(
+    log: FlightLog, requested: str | None, undulation_m: float
+) -> tuple[NavState, InitReport]:
     """(NavState, InitReport): the requested method, or by default the best that works here
     (truth, then the autopilot's estimate, then align: e.g. an estimate that starts late)."""
     if requested is not None:
@@ -429,7 +432,16 @@ def replay_log(log: FlightLog, config: ReplayConfig | None = None, name: str = "
     )
 
 
-def _run_loose(log, start, report, config, reference, undulation, gnss_offset, baro_offset):
+def _run_loose(
+    log: FlightLog,
+    start: NavState,
+    report: InitReport,
+    config: ReplayConfig,
+    reference: Reference,
+    undulation: float | None,
+    gnss_offset: float,
+    baro_offset: float | None,
+) -> dict[str, SchemeResult]:
     """The loose filter (and its smoother): {key: SchemeResult}."""
     from replay.smoother import smooth
 

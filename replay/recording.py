@@ -33,6 +33,7 @@ import hashlib
 import os
 import uuid
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -78,7 +79,7 @@ def _duration(t: FloatArray) -> NDArray[np.timedelta64]:
 class _Writer:
     """send_columns helpers bound to one recording."""
 
-    def __init__(self, rec) -> None:  # rec: rerun.RecordingStream
+    def __init__(self, rec: Any) -> None:  # a rerun.RecordingStream
         import rerun as rr
 
         self.rr = rr
@@ -268,7 +269,7 @@ _SENSOR_GROUPS = (
 )
 
 
-def _sensors(w: _Writer, key: str, s: SchemeResult, log: FlightLog) -> None:
+def _sensors(w: _Writer, key: str, s: SchemeResult) -> None:
     if s.sensor_errors is None:
         return
     t = s.solution.nav.t
@@ -389,7 +390,7 @@ def _map_zoom(result: ReplayResult) -> float:
     return float(np.clip(np.log2(metres_per_px_at_zoom0 * 200.0 / span_m), 1.0, 19.0))
 
 
-def blueprint(result: ReplayResult):
+def blueprint(result: ReplayResult) -> Any:  # rerun.blueprint.Blueprint
     """The layout: an overview (map, heights, errors), per-scheme error grids, the sensor
     estimates, the innovations, and the 3D tracks."""
     import rerun as rr
@@ -503,7 +504,7 @@ def write_recording(
             _heights(w, result, log)
             for key, s in result.schemes.items():
                 _errors(w, key, s)
-                _sensors(w, key, s, log)
+                _sensors(w, key, s)
                 _innovations(w, key, s)
             _sensor_truth(w, log)
             _events(w, result, log)
