@@ -316,15 +316,12 @@ def _errors(nav: NavStream, reference: Reference, undulation_m: float | None) ->
     return state_errors(nav, ref)
 
 
-def _uncertainty(
-    report: InitReport, config: ReplayConfig, height_source: str
-) -> InitialUncertainty:
-    """The filter's initial 1-sigma, matching how the start was found."""
-    spec = config.spec
-    if height_source == "baro" and report.method == "align":
-        sigma_h = math.hypot(spec.baro.noise_sigma_m, spec.baro.dynamic_error.sigma)
-    else:
-        sigma_h = report.sigma_position_m
+def _uncertainty(report: InitReport, config: ReplayConfig) -> InitialUncertainty:
+    """The filter's initial 1-sigma, matching how the start was found (an aligned start takes
+    its height from the GNSS fix: at least the spec's GNSS position sigma)."""
+    sigma_h = report.sigma_position_m
+    if report.method == "align":
+        sigma_h = max(sigma_h, config.spec.gnss.position_sigma_m)
     return InitialUncertainty(
         max(report.sigma_position_m, _FLOOR.position_ne_m),
         max(sigma_h, _FLOOR.height_m),
@@ -457,7 +454,7 @@ def _run_loose(
         log,
         start,
         config.spec,
-        _uncertainty(report, config, height_source),
+        _uncertainty(report, config),
         options,
         baro_offset_m=baro_offset or 0.0,
         gnss_height_offset_m=gnss_offset,
