@@ -265,6 +265,11 @@ def replay_one(
                 log = read_log(path, options)
         except LogFormatError as exc:
             raise _Failed(EXIT_INPUT, str(exc)) from None
+        skipped = log.metadata.get("skipped") or {}
+        if skipped:
+            from replay.formats.common import describe_skipped
+
+            say.say(f"skipped records: {describe_skipped(skipped)}")
         use = usability(log, args.force)
         for text in use.warnings:
             say.say(text)

@@ -363,6 +363,11 @@ def replay_log(log: FlightLog, config: ReplayConfig | None = None, name: str = "
         raise ReplayError("replaying needs an IMU and at least one GNSS fix")
     height_source = config.height_source
     notes: dict[str, str] = {}
+    skipped = log.metadata.get("skipped") or {}
+    if skipped:
+        from replay.formats.common import describe_skipped
+
+        notes["skipped records"] = describe_skipped(skipped)
     if config.imu_noise == "log":
         from replay.imu_noise import estimate_imu_noise, with_log_noise
 

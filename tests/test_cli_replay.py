@@ -206,3 +206,17 @@ def test_real_logs(realdata, capsys, tmp_path):
     # a telemetry-rate tlog is refused with the reason
     code, _, err = _run(capsys, [str(realdata / "sitl_quadplane_vtol.tlog")])
     assert code == 3 and "too slow for strapdown" in err
+
+
+def test_a_truncated_log_is_replayed_and_says_so(tmp_path, capsys):
+    """Cut at 60 %: the log keeps its metadata (written first), the replay runs on what is
+    there with the log's own spec, and the loss is reported once."""
+    cut = tmp_path / "cut.mcap"
+    data = open(SAMPLE, "rb").read()
+    cut.write_bytes(data[: int(0.6 * len(data))])
+    code, out, err = _run(capsys, [str(cut), "--scheme", "loose"])
+    assert code == 0, err
+    assert "spec: vn100" in out and "skipped records: file: 1 truncated at the end" in out
+    assert err.count("truncated at the end") == 1
+    row = next(line for line in out.splitlines() if line.strip().startswith("loose/baro "))
+    assert float(row.split("|")[2].split()[0]) < 0.6  # height RMS as on the whole log

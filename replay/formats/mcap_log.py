@@ -333,11 +333,12 @@ def write_mcap(
                     topic=tp.topic, message_encoding="cdr", schema_id=schema_ids[tp.msg_type]
                 )
             )
+        # the metadata first: a file cut short keeps its spec, seed and geoid undulation
+        writer.add_metadata("insreplay", {k: str(v) for k, v in log.metadata.items()})
         add = writer.add_message
         for i, w, r in zip(order.tolist(), which[order].tolist(), row[order].tolist(), strict=True):
             stamp = int(stamps[i])
             add(channels[w], log_time=stamp, data=datas[w][r], publish_time=stamp)
-        writer.add_metadata("insreplay", {k: str(v) for k, v in log.metadata.items()})
         writer.finish()
     return int(stamps.size)
 
