@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -407,6 +408,36 @@ class FilterParameters:
         return np.array([getattr(self, f.name) for f in fields(self)], float)
 
 
+class _Raw(NamedTuple):
+    """What both loops return, in ``replay.loose_kernel.run``'s order: per epoch the state
+    after it (time, lat/lon/height, velocity, quaternion, sigmas, compensation), the GNSS
+    innovations (position 3, velocity 3), their S, NIS and gate decisions, the GLITCH resets,
+    per baro sample (time, innovation, S, NIS, accepted), and the smoother's nodes (empty
+    unless stored)."""
+
+    t: FloatArray
+    geo: FloatArray
+    velocity_n: FloatArray
+    quat_nb: FloatArray
+    sigma: FloatArray
+    sensor_errors: FloatArray
+    innovation: FloatArray
+    s_diag: FloatArray
+    nis: FloatArray
+    accepted: NDArray[np.bool_]
+    resets: int
+    baro_t: FloatArray
+    baro_innovation: FloatArray
+    baro_s: FloatArray
+    baro_nis: FloatArray
+    baro_accepted: NDArray[np.bool_]
+    x_plus: FloatArray
+    p_plus: FloatArray
+    p_minus: FloatArray
+    phi: FloatArray
+    reset: NDArray[np.bool_]
+
+
 def _run_compiled(
     imu,
     gnss,
@@ -423,11 +454,11 @@ def _run_compiled(
     use_baro,
     lever,
     store,
-) -> tuple:
+) -> _Raw:
     """``replay.loose_kernel.run`` on the prepared arrays."""
     from replay.loose_kernel import run
 
-    return run(
+    raw = run(
         imu.t,
         np.ascontiguousarray(imu.gyro_b),
         np.ascontiguousarray(imu.accel_b),
@@ -454,6 +485,7 @@ def _run_compiled(
         lever,
         store,
     )
+    return _Raw(*raw)
 
 
 def _run_python(
@@ -472,7 +504,7 @@ def _run_python(
     use_baro,
     lever,
     store,
-) -> tuple:
+) -> _Raw:
     """The readable loop: the same equations and outputs as ``replay.loose_kernel.run``."""
     n_out = int(node.sum())
     n_st = n_out if store else 0
@@ -669,7 +701,7 @@ def _run_python(
         out_v[o], out_q[o] = v, q
         out_sig[o], out_comp[o] = np.sqrt(np.diag(p)), comp
         o += 1
-    return (
+    return _Raw(
         out_t,
         geo,
         out_v,
@@ -709,7 +741,7 @@ def _columns(rows: list[tuple], k: int) -> list[list]:
 
 
 def _assemble(
-    raw: tuple,
+    raw: _Raw,
     t_epochs: FloatArray,
     n_pos: int,
     gnss: GnssStream,
@@ -720,63 +752,65 @@ def _assemble(
     engine: str,
 ) -> LooseResult:
     """The Solution and Diagnostics of one run from either loop's per-epoch arrays."""
-    (
-        out_t,
-        geo,
-        vel,
-        quat,
-        sig,
-        comp,
-        inn,
-        inn_s,
-        nis,
-        ok,
-        resets,
-        b_t,
-        b_y,
-        b_s,
-        b_nis,
-        b_ok,
-        st_x,
-        st_pp,
-        st_pm,
-        st_phi,
-        st_r,
-    ) = raw
     innovations, rejected = {}, {}
-    if b_t.size:
-        innovations["baro"] = Innovations(b_t, b_y[:, None], b_s[:, None], b_nis, b_ok)
-        if n_rej := int((~b_ok).sum()):
+    if raw.baro_t.size:
+        innovations["baro"] = Innovations(
+            raw.baro_t,
+            raw.baro_innovation[:, None],
+            raw.baro_s[:, None],
+            raw.baro_nis,
+            raw.baro_accepted,
+        )
+        if n_rej := int((~raw.baro_accepted).sum()):
             rejected["baro"] = n_rej
     kinds = (("gnss_position", 0, slice(0, n_pos)), ("gnss_velocity", 1, slice(3, 6)))
     for kind, col, cols in kinds:
-        rows = np.nonzero(np.isfinite(nis[:, col]))[0]
+        rows = np.nonzero(np.isfinite(raw.nis[:, col]))[0]
         if rows.size:
+            ok = raw.accepted[rows, col]
             innovations[kind] = Innovations(
-                t_epochs[rows], inn[rows, cols], inn_s[rows, cols], nis[rows, col], ok[rows, col]
+                t_epochs[rows],
+                raw.innovation[rows, cols],
+                raw.s_diag[rows, cols],
+                raw.nis[rows, col],
+                ok,
             )
-            if n_rej := int((~ok[rows, col]).sum()):
+            if n_rej := int((~ok).sum()):
                 rejected[kind] = n_rej
     datum = gnss.height_datum if gnss_height_offset_m == 0.0 else "ellipsoid"
     nodes = None
-    if st_x.shape[0]:
-        nodes = SmootherNodes(st_x, st_pp, st_pm, st_phi, st_r, out_t, geo, vel, quat, comp, datum)
-    keep = distinct_times(out_t)
-    diag = Diagnostics(t_epochs, sig, comp, innovations, rejected, int(resets), keep, nodes)
+    if raw.x_plus.shape[0]:
+        nodes = SmootherNodes(
+            raw.x_plus,
+            raw.p_plus,
+            raw.p_minus,
+            raw.phi,
+            raw.reset,
+            raw.t,
+            raw.geo,
+            raw.velocity_n,
+            raw.quat_nb,
+            raw.sensor_errors,
+            datum,
+        )
+    keep = distinct_times(raw.t)
+    diag = Diagnostics(
+        t_epochs, raw.sigma, raw.sensor_errors, innovations, rejected, int(raw.resets), keep, nodes
+    )
     nav = NavStream(
-        t=out_t[keep],
-        lat=geo[keep, 0],
-        lon=geo[keep, 1],
-        height_m=geo[keep, 2],
-        velocity_n=vel[keep],
-        quat_nb=quat[keep],
+        t=raw.t[keep],
+        lat=raw.geo[keep, 0],
+        lon=raw.geo[keep, 1],
+        height_m=raw.geo[keep, 2],
+        velocity_n=raw.velocity_n[keep],
+        quat_nb=raw.quat_nb[keep],
         height_datum=datum,
     )
     solution = Solution(
         scheme=options.label(),
         nav=nav,
-        sigma_position_n=sig[keep][:, POS],
-        sigma_velocity_n=sig[keep][:, VEL],
+        sigma_position_n=raw.sigma[keep][:, POS],
+        sigma_velocity_n=raw.sigma[keep][:, VEL],
         notes={
             "options": repr(options),
             "coloured noise": options.coloured_noise,
