@@ -46,30 +46,18 @@ class Errors:
 
 def errors(solution: NavStream, reference: NavStream, max_gap_s: float = 1.0) -> Errors:
     """Errors of ``solution`` against ``reference`` (same height datum) on the solution's times."""
-    if solution.height_datum != reference.height_datum:
-        raise ValueError(
-            f"height datums differ: {solution.height_datum} vs {reference.height_datum}"
-        )
-    t = solution.t
-    geo = interp_columns(
-        t,
-        reference.t,
-        np.column_stack([reference.lat, reference.lon, reference.height_m]),
-        max_gap_s,
-    )
-    r_m, r_n = earth.radii(geo[:, 0])
-    dn = (solution.lat - geo[:, 0]) * (r_m + geo[:, 2])
-    de = (solution.lon - geo[:, 1]) * (r_n + geo[:, 2]) * np.cos(geo[:, 0])
-    v = interp_columns(t, reference.t, reference.velocity_n, max_gap_s)
-    q = interp_quaternions(t, reference.t, reference.quat_nb, max_gap_s)
-    dot = np.abs(np.sum(q * solution.quat_nb, axis=1))
-    angle = np.degrees(2.0 * np.arccos(np.clip(dot, 0.0, 1.0)))
+    return scalar_errors(state_errors(solution, reference, max_gap_s))
+
+
+def scalar_errors(e: StateErrors) -> Errors:
+    """The per-axis errors summed up: horizontal distance, height (up), speed of the velocity
+    difference, and the attitude error's rotation angle (deg)."""
     return Errors(
-        t=t,
-        horizontal_m=np.hypot(dn, de),
-        height_m=solution.height_m - geo[:, 2],
-        velocity_mps=np.linalg.norm(solution.velocity_n - v, axis=1),
-        attitude_deg=angle,
+        t=e.t,
+        horizontal_m=np.hypot(e.position_n[:, 0], e.position_n[:, 1]),
+        height_m=-e.position_n[:, 2],
+        velocity_mps=np.linalg.norm(e.velocity_n, axis=1),
+        attitude_deg=np.degrees(np.linalg.norm(e.misalignment_n, axis=1)),
     )
 
 

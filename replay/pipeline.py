@@ -29,7 +29,7 @@ from replay.error_model import ATT
 from replay.flightlog import FIX_3D, FlightLog, NavStream
 from replay.initial import InitReport, initial_state
 from replay.loose import Diagnostics, InitialUncertainty, LooseOptions, run_loose
-from replay.metrics import StateErrors, state_errors
+from replay.metrics import StateErrors, scalar_errors, state_errors
 from replay.separate import SeparateOptions, run_separate
 from replay.solution import Solution
 from replay.specs import SensorSpec, load_spec
@@ -268,12 +268,8 @@ def replay_span(log: FlightLog) -> tuple[float, float, str]:
 
 def accuracy(err: StateErrors) -> Accuracy:
     """RMS and maximum of horizontal position, height, velocity and attitude errors."""
-    values = {
-        "horizontal_m": np.hypot(err.position_n[:, 0], err.position_n[:, 1]),
-        "height_m": np.abs(err.position_n[:, 2]),
-        "velocity_mps": np.linalg.norm(err.velocity_n, axis=1),
-        "attitude_deg": np.degrees(np.linalg.norm(err.misalignment_n, axis=1)),
-    }
+    e = scalar_errors(err)
+    values = {key: np.abs(getattr(e, key)) for key in ACCURACY_KEYS}
     rms, mx = {}, {}
     for key, x in values.items():
         x = x[np.isfinite(x)]

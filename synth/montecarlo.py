@@ -20,7 +20,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from replay.initial import initial_state
-from replay.metrics import QUANTITIES, Summary, consistency, errors, state_errors, summarise
+from replay.metrics import (
+    QUANTITIES,
+    Summary,
+    consistency,
+    errors,
+    scalar_errors,
+    state_errors,
+    summarise,
+)
 from replay.separate import SeparateOptions, run_separate
 from replay.specs import SensorSpec, load_spec
 from synth.scenario import load_scenario
@@ -228,15 +236,14 @@ def run_loose_one(
 
     smoothed = smooth(result)
     grid_s = on_grid(smoothed.nav.t)
-    nav_s = smoothed.nav.rows(grid_s)
-    err_s = errors(nav_s, flight.truth)
-    phi_s = state_errors(nav_s, flight.truth).misalignment_n
+    se_s = state_errors(smoothed.nav.rows(grid_s), flight.truth)
+    err_s, phi_s = scalar_errors(se_s), se_s.misalignment_n
     sigma_s = smoothed.sigma[grid_s]
     sol, diag = result.solution, result.diagnostics
     grid = on_grid(sol.nav.t)
     nav = sol.nav.rows(grid)
-    err = errors(nav, flight.truth)
     se = state_errors(nav, flight.truth)
+    err = scalar_errors(se)
     phi, e_ned = se.misalignment_n, se.position_n
     tilt = np.hypot(phi[:, 0], phi[:, 1])
     heading = np.abs(phi[:, 2])
