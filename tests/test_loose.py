@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
 
-from replay import earth
-from replay.flightlog import FlightLog, GnssStream
+from replay import atmosphere, earth
+from replay.flightlog import FlightLog
 from replay.loose import LooseOptions, run_loose
 from replay.metrics import errors
 from replay.specs import load_spec
@@ -60,27 +61,7 @@ def test_a_100_m_gnss_spike_is_rejected():
         lat = g.lat.copy()
         k = int(np.searchsorted(g.t, 30.0))
         lat[k] += 100.0 / earth.radii(lat[k])[0]
-        spiked = GnssStream(
-            t=g.t,
-            lat=lat,
-            lon=g.lon,
-            height_m=g.height_m,
-            velocity_n=g.velocity_n,
-            fix=g.fix,
-            h_acc_m=g.h_acc_m,
-            v_acc_m=g.v_acc_m,
-            speed_acc_mps=g.speed_acc_mps,
-            height_datum=g.height_datum,
-            latency_s=g.latency_s,
-        )
-        return FlightLog(
-            imu=flight.imu,
-            baro=flight.baro,
-            gnss=spiked,
-            truth=flight.truth,
-            sensor_errors=flight.sensor_errors,
-            metadata=flight.metadata,
-        )
+        return dataclasses.replace(flight, gnss=dataclasses.replace(g, lat=lat))
 
     _, result, err = _run(13, duration=40.0, edit=spike)
     t, _, _, nis, accepted = result.diagnostics.arrays("gnss_position")
@@ -317,20 +298,10 @@ def test_a_baro_step_is_rejected_then_reset_to():
     longer than glitch_reset_s, the INS height is reset to it and its samples are accepted."""
 
     def step(flight: FlightLog) -> FlightLog:
-        p = flight.baro.pressure_pa.copy()
-        from replay import atmosphere
-
-        h = atmosphere.altitude_from_pressure(p)
+        h = atmosphere.altitude_from_pressure(flight.baro.pressure_pa)
         h[flight.baro.t > 20.0] += 100.0
-        baro = type(flight.baro)(t=flight.baro.t, pressure_pa=atmosphere.pressure_from_altitude(h))
-        return FlightLog(
-            imu=flight.imu,
-            baro=baro,
-            gnss=flight.gnss,
-            truth=flight.truth,
-            sensor_errors=flight.sensor_errors,
-            metadata=flight.metadata,
-        )
+        baro = dataclasses.replace(flight.baro, pressure_pa=atmosphere.pressure_from_altitude(h))
+        return dataclasses.replace(flight, baro=baro)
 
     _, result, err = _run(22, duration=40.0, edit=step)
     t, _, _, _, accepted = result.diagnostics.arrays("baro")
