@@ -16,26 +16,20 @@ import tempfile
 import time
 from pathlib import Path
 
+from timing import paper_flight
+
 from replay.export import write_export
 from replay.formats.tlog import write_tlog
 from replay.logs import read_log
 from replay.pipeline import ReplayConfig, replay_log
 from replay.recording import recording_id, write_recording
-from replay.specs import load_spec
-from synth.scenario import load_scenario
-from synth.simulate import EXPERIMENTS, SimulationConfig, simulate
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=3600.0)
     args = parser.parse_args()
-    spec = load_spec("vn100")
-    flight = simulate(
-        load_scenario("paper"),
-        spec,
-        SimulationConfig(seed=1, duration_s=args.duration, outages=EXPERIMENTS[2]),
-    )
+    spec, flight = paper_flight(args.duration)
     config = ReplayConfig(spec=spec, smooth=True)
     with tempfile.TemporaryDirectory() as tmp:
         log_path = Path(tmp) / "flight.tlog"

@@ -12,26 +12,18 @@ from __future__ import annotations
 
 import argparse
 
-from timing import best
+from timing import best, paper_flight
 
 from replay.initial import initial_state
 from replay.separate import SeparateOptions, run_separate
-from replay.specs import load_spec
 from replay.strapdown import mechanize
-from synth.scenario import load_scenario
-from synth.simulate import EXPERIMENTS, SimulationConfig, simulate
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=3600.0)
     args = parser.parse_args()
-    spec = load_spec("vn100")
-    flight = simulate(
-        load_scenario("paper"),
-        spec,
-        SimulationConfig(seed=1, duration_s=args.duration, outages=EXPERIMENTS[2]),
-    )
+    spec, flight = paper_flight(args.duration)
     start, _ = initial_state(flight, "truth", t0=0.0)
     n = flight.imu.t.size
     mechanize(flight.imu, start)  # compile / load the numba cache

@@ -14,3 +14,15 @@ def best(fn: Callable[[], object], repeat: int = 3) -> float:
         fn()
         times.append(time.perf_counter() - t0)
     return min(times)
+
+
+def paper_flight(duration_s: float):
+    """The benchmarks' flight: the paper scenario flown for ``duration_s`` (VN-100, seed 1,
+    experiment 2's outages); returns (spec, FlightLog)."""
+    from replay.specs import load_spec
+    from synth.scenario import load_scenario
+    from synth.simulate import EXPERIMENTS, SimulationConfig, simulate
+
+    spec = load_spec("vn100")
+    config = SimulationConfig(seed=1, duration_s=duration_s, outages=EXPERIMENTS[2])
+    return spec, simulate(load_scenario("paper"), spec, config)
