@@ -6,6 +6,8 @@ import json
 import os
 import shutil
 import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -121,14 +123,45 @@ def _scalars(path, entity):
     return t[order], v[order]
 
 
+def _rerun_command() -> str:
+    """The ``rerun`` executable of this interpreter's environment, else the one on PATH.
+
+    rerun-sdk is a dependency, so the command must exist: a missing one fails the test rather
+    than skipping it (a venv's ``bin`` is often not on PATH when its python runs pytest).
+    """
+    beside = Path(sys.executable).parent / "rerun"
+    if beside.is_file() and os.access(beside, os.X_OK):
+        return str(beside)
+    found = shutil.which("rerun")
+    if found is None:
+        pytest.fail(f"no rerun command beside {sys.executable} nor on PATH (rerun-sdk installs it)")
+    return found
+
+
+def _compare(rerun: str, first: Path, second: Path, home: Path) -> subprocess.CompletedProcess:
+    """``rerun rrd compare --unordered``: the same content, whatever the order of the chunks.
+
+    Chunk order and ids depend on how the SDK batched the data, so a plain compare of two runs of
+    the same replay fails now and then. ``--unordered`` matches chunks by content. The diff of two
+    different recordings can run to hundreds of MB, so only the end of stderr is kept.
+    """
+    env = dict(os.environ, HOME=str(home))  # the CLI writes its analytics settings there
+    return subprocess.run(
+        [rerun, "rrd", "compare", "--unordered", str(first), str(second)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+        timeout=300,
+    )
+
+
 def test_rerun_accepts_the_recording(replayed, capsys, tmp_path):
     args, rrd, _, _ = replayed
     if not rrd.exists():
         assert main(args) == 0
         capsys.readouterr()
-    rerun = shutil.which("rerun")
-    if rerun is None:
-        pytest.skip("the rerun command (from rerun-sdk) is not on PATH")
+    rerun = _rerun_command()
     env = dict(os.environ, HOME=str(tmp_path))  # the CLI writes its analytics settings there
     done = subprocess.run(
         [rerun, "rrd", "verify", str(rrd)], capture_output=True, text=True, env=env, timeout=120
@@ -138,14 +171,26 @@ def test_rerun_accepts_the_recording(replayed, capsys, tmp_path):
     again = tmp_path / "again.rrd"
     assert main([*args[:-5], "-o", str(again)]) == 0
     capsys.readouterr()
-    same = subprocess.run(
-        [rerun, "rrd", "compare", str(rrd), str(again)],
-        capture_output=True,
-        text=True,
-        env=env,
-        timeout=120,
-    )
-    assert same.returncode == 0, same.stdout + same.stderr
+    same = _compare(rerun, rrd, again, tmp_path)
+    assert same.returncode == 0, same.stderr[-4000:]
+
+
+def test_rerun_compare_tells_different_replays_apart(tmp_path, capsys):
+    """The comparison above can fail: another setting on the same log gives other content.
+
+    A 30 s flight keeps it short: the diff of two full sample-log recordings takes 15-20 s.
+    """
+    from synth.cli import main as synth_main
+
+    log = tmp_path / "short.mcap"
+    assert synth_main(["-o", str(log), "--experiment", "2", "--duration", "30", "-q"]) == 0
+    baro, gnss = tmp_path / "baro.rrd", tmp_path / "gnss.rrd"
+    for height, out in (("baro", baro), ("gnss", gnss)):
+        assert main([str(log), "--scheme", "loose", "--height", height, "-o", str(out)]) == 0
+    capsys.readouterr()
+    differ = _compare(_rerun_command(), baro, gnss, tmp_path)
+    assert differ.returncode != 0
+    assert "could not be matched" in differ.stderr  # told apart by content, not a crash
 
 
 def test_csv_export_and_a_failed_output_leaves_nothing(tmp_path, capsys):
