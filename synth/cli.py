@@ -1,4 +1,4 @@
-"""``inssynth``: write a simulated VN-100 flight with truth as MCAP or MAVLink tlog.
+"""``inssynth``: write a simulated flight (VN-100 sensors by default) with truth as MCAP or tlog.
 
 Exit codes: 0 written; 2 bad arguments, scenario or spec; 3 the output cannot be written.
 """
@@ -19,14 +19,21 @@ from synth.simulate import EXPERIMENTS, SimulationConfig, format_outages, parse_
 
 EXIT_OK, EXIT_USAGE, EXIT_OUTPUT = 0, 2, 3
 WRITERS = {".mcap": "mcap", ".tlog": "tlog"}
+#: what each preset spec is, for ``--help``
+SPEC_LABELS = {
+    "vn100": "the paper's VN-100, the default",
+    "ideal": "noise-free, for checking algorithms",
+    "mems": "a consumer-MEMS flight controller",
+}
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser (exposed for the docs and the tests)."""
     p = argparse.ArgumentParser(
         prog="inssynth",
-        description="Simulate IMU (400 Hz), baro (100 Hz) and GNSS (10 Hz) of a flight, with "
-        "truth, and write it as MCAP (ROS 2 messages) or a MAVLink 2 tlog.",
+        description="Simulate the IMU, baro and GNSS of a flight, with truth, at the rates of the "
+        "sensor spec (vn100: 400, 100 and 10 Hz), and write it as MCAP (ROS 2 messages) or a "
+        "MAVLink 2 tlog.",
         epilog="Example: inssynth -o paper_exp2.mcap --experiment 2 --seed 1",
     )
     p.add_argument(
@@ -60,7 +67,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--spec",
         dest="spec",
         default="vn100",
-        help=f"sensor spec: {' | '.join(PRESETS)} (noise-free) | FILE.toml (default: vn100)",
+        help="sensor spec: "
+        + "; ".join(f"{name} ({SPEC_LABELS[name]})" for name in PRESETS)
+        + "; or a spec TOML file",
     )
     p.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
     p.add_argument(

@@ -10,6 +10,7 @@ import pytest
 
 from replay.formats import mcap_log
 from replay.formats.mcap_log import read_mcap
+from replay.specs import PRESETS, load_spec
 from synth.cli import main
 
 
@@ -46,6 +47,22 @@ def test_console_script_runs(tmp_path):
     )
     assert done.returncode == 0, done.stderr
     assert out.stat().st_size > 100_000 and "1-2 s" in done.stdout
+
+
+def test_help_calls_only_the_noise_free_spec_noise_free(capsys):
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    text = " ".join(capsys.readouterr().out.split())  # argparse wraps the help
+    for name in PRESETS:
+        spec = load_spec(name)
+        rate = spec.imu.rate_hz
+        noise_free = (
+            spec.imu.gyro.noise_sigma(rate) == 0
+            and spec.imu.accel.noise_sigma(rate) == 0
+            and spec.baro.noise_sigma_m == 0
+        )
+        assert (f"{name} (noise-free" in text) == noise_free, name
+    assert "ideal (noise-free" in text
 
 
 BAD_ARGUMENTS = pytest.mark.parametrize(
