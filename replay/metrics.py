@@ -1,4 +1,4 @@
-"""Accuracy against a reference: error time series and the statistics SPEC.md's Table 1 names.
+"""Accuracy against a reference: error time series and the statistics of the paper's Table 1.
 
 For one run: per-sample errors of horizontal position (m), height (m), velocity (m/s, norm of the
 NED difference) and attitude (deg, angle of the rotation between the two attitudes), on the

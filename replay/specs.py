@@ -6,7 +6,7 @@ and its unit, ``<quantity>_<unit>``: ``bias_sigma_degph = 10``, ``noise_density_
 ``drift_tau_s = 100``. Every quantity is converted to SI exactly once, here. A file may start from a
 preset with ``base = "vn100"`` (the default) or ``base = "ideal"`` and override single quantities.
 
-Error models (paper eqs. 1-5, ``../shared/paper/SPEC.md``)::
+Error models (paper eqs. 1-5, ``docs/paper.md``)::
 
     gyro_meas  = omega + bias + drift_gm + white     (per body axis)
     accel_meas = f     + bias + drift_gm + white
@@ -122,7 +122,7 @@ class BaroSpec:
 class GnssSpec:
     """GNSS receiver position and velocity errors, per NED axis.
 
-    ``position_sv_mode`` reads SPEC.md's satellite-segment error either as drawn anew each epoch
+    ``position_sv_mode`` reads the paper's satellite-segment error either as drawn anew each epoch
     (``"epoch"``, the default) or as one random constant per run (``"run"``).
     """
 

@@ -1,6 +1,6 @@
 """Monte Carlo campaigns of the paper flight: simulate seeds, run schemes, summarise accuracy.
 
-``python -m synth.montecarlo separate --seeds 30`` reproduces SPEC.md's Table 1 set-up for the
+``python -m synth.montecarlo separate --seeds 30`` reproduces the paper's Table 1 set-up for the
 separate scheme: both experiments, GNSS or baro height, restart 10 or 0.2 Hz, with and without
 the receiver Kalman filter; it prints ensemble RMS, median per-run RMS and its 5-95 % range of
 height, horizontal position and velocity, beside the paper's single-run heights.
@@ -34,7 +34,7 @@ from replay.specs import SensorSpec, load_spec
 from synth.scenario import load_scenario
 from synth.simulate import EXPERIMENTS, SimulationConfig, simulate
 
-#: SPEC.md Table 1, height error RMS (m), separate scheme: (height source, restart Hz) -> m
+#: the paper's Table 1, height error RMS (m), separate scheme: (height source, restart Hz) -> m
 PAPER_SEPARATE = {
     ("gnss", 10.0): 0.73,
     ("gnss", 0.2): 2.9,
@@ -159,7 +159,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 # --- the loosely coupled filter ---------------------------------------------------------------
 
-#: SPEC.md Table 1, loose scheme height error RMS (m)
+#: the paper's Table 1 (docs/paper.md), loose scheme height error RMS (m)
 PAPER_LOOSE = {"gnss": 0.6, "baro": 0.57}
 TILT_SIGMA_RAD = math.radians(0.1)
 HEADING_SIGMA_RAD = math.radians(1.0)

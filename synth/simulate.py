@@ -30,7 +30,7 @@ from synth.trajectory import Truth, motion, truth_on_grid
 
 FloatArray = NDArray[np.float64]
 
-#: experiment number -> GNSS outage windows [start, end) in s (SPEC.md, experiments 1 and 2)
+#: experiment number -> GNSS outage windows [start, end) in s (docs/paper.md, experiments 1 and 2)
 EXPERIMENTS: dict[int, tuple[tuple[float, float], ...]] = {
     1: (),
     2: ((22.0, 55.0), (64.0, 95.0), (100.0, 120.0), (135.0, 145.0)),

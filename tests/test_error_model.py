@@ -128,7 +128,7 @@ def test_transition_matrix_against_finite_differences(case):
 
 
 def test_paper_eq8_is_a_subset():
-    """Spot checks of the blocks SPEC.md's eq. 8 names, in their simplest setting."""
+    """Spot checks of the blocks of the paper's eq. 8 (docs/paper.md), in their simplest setting."""
     c = np.eye(3)
     f = transition_matrix(0.8, 0.0, np.zeros(3), c, np.array([0, 0, -9.8]), SPEC.imu, 3.0)
     np.testing.assert_array_equal(f[POS, VEL], np.eye(3))

@@ -1,4 +1,4 @@
-"""Scenarios: smooth profiles, the paper flight as SPEC.md describes it, TOML errors, durations."""
+"""Scenarios: smooth profiles, the paper flight of docs/paper.md, TOML errors, durations."""
 
 import numpy as np
 import pytest

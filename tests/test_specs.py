@@ -1,4 +1,4 @@
-"""Sensor specs: the VN-100 preset as SPEC.md states it, unit conversions, bad files."""
+"""Sensor specs: the VN-100 preset as docs/paper.md states it, unit conversions, bad files."""
 
 import math
 
