@@ -9,6 +9,7 @@ otherwise.
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 # WGS-84 defining constants (NIMA TR8350.2)
@@ -26,6 +27,14 @@ M_RATIO = RATE**2 * A**2 * B / GM  #: omega^2 a^2 b / GM
 FloatArray = NDArray[np.float64]
 
 
+@njit(cache=True)
+def radii_jit(lat):  # pragma: no cover - compiled
+    """:func:`radii` for numba code (a float or an array of latitudes, rad)."""
+    s2 = np.sin(lat) ** 2
+    w = np.sqrt(1.0 - E2 * s2)
+    return A * (1.0 - E2) / w**3, A / w
+
+
 def radii(lat: ArrayLike) -> tuple[FloatArray, FloatArray]:
     """Meridian and prime-vertical radii of curvature.
 
@@ -40,9 +49,16 @@ def radii(lat: ArrayLike) -> tuple[FloatArray, FloatArray]:
         ``R_M = a (1 - e^2) / (1 - e^2 sin^2 lat)^1.5`` and
         ``R_N = a / sqrt(1 - e^2 sin^2 lat)``, m.
     """
+    return radii_jit.py_func(np.asarray(lat, dtype=float))
+
+
+@njit(cache=True)
+def gravity_jit(lat, height_ell):  # pragma: no cover - compiled
+    """:func:`gravity` for numba code (floats or arrays)."""
     s2 = np.sin(lat) ** 2
-    w = np.sqrt(1.0 - E2 * s2)
-    return A * (1.0 - E2) / w**3, A / w
+    g0 = GAMMA_E * (1.0 + GAMMA_K * s2) / np.sqrt(1.0 - E2 * s2)
+    h = height_ell
+    return g0 * (1.0 - 2.0 / A * (1.0 + F + M_RATIO - 2.0 * F * s2) * h + 3.0 * h * h / (A * A))
 
 
 def gravity(lat: ArrayLike, height_ell: ArrayLike) -> FloatArray:
@@ -62,10 +78,7 @@ def gravity(lat: ArrayLike, height_ell: ArrayLike) -> FloatArray:
         northward component of the normal field above the ellipsoid (< 1e-8 g at UAV heights)
         is neglected, here and in the mechanization alike.
     """
-    s2 = np.sin(lat) ** 2
-    h = np.asarray(height_ell, dtype=float)
-    gamma0 = GAMMA_E * (1.0 + GAMMA_K * s2) / np.sqrt(1.0 - E2 * s2)
-    return gamma0 * (1.0 - 2.0 / A * (1.0 + F + M_RATIO - 2.0 * F * s2) * h + 3.0 * h**2 / A**2)
+    return gravity_jit.py_func(np.asarray(lat, dtype=float), np.asarray(height_ell, dtype=float))
 
 
 def gravity_n(lat: ArrayLike, height_ell: ArrayLike) -> FloatArray:

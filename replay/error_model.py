@@ -34,19 +34,32 @@ from numpy.typing import NDArray
 
 from replay import earth
 from replay.specs import ImuSpec, SensorSpec
-from replay.strapdown import _gravity
 
 FloatArray = NDArray[np.float64]
 
-POS = slice(0, 3)
-VEL = slice(3, 6)
-ATT = slice(6, 9)
-ACC_BIAS = slice(9, 12)
-ACC_DRIFT = slice(12, 15)
-GYRO_BIAS = slice(15, 18)
-GYRO_DRIFT = slice(18, 21)
-BARO = slice(21, 22)
+# state offsets: integers (compile-time constants inside numba) and the named slices
+POS0, VEL0, ATT0 = 0, 3, 6
+ACC_BIAS0, ACC_DRIFT0, GYRO_BIAS0, GYRO_DRIFT0, BARO0 = 9, 12, 15, 18, 21
 N_STATES = 22
+POS = slice(POS0, POS0 + 3)
+VEL = slice(VEL0, VEL0 + 3)
+ATT = slice(ATT0, ATT0 + 3)
+ACC_BIAS = slice(ACC_BIAS0, ACC_BIAS0 + 3)
+ACC_DRIFT = slice(ACC_DRIFT0, ACC_DRIFT0 + 3)
+GYRO_BIAS = slice(GYRO_BIAS0, GYRO_BIAS0 + 3)
+GYRO_DRIFT = slice(GYRO_DRIFT0, GYRO_DRIFT0 + 3)
+BARO = slice(BARO0, BARO0 + 1)
+#: the navigation error states (dense rows of Phi) and the sensor-error states after them
+N_NAV = ATT0 + 3
+SENSORS = slice(N_NAV, N_STATES)
+N_SENSORS = N_STATES - N_NAV
+#: the sensor-error columns (13: the filter's IMU and baro compensation, the smoother's and the
+#: export's sensor estimates), as slices into ``x[SENSORS]``, in the states' order
+SE_ACC_BIAS = slice(ACC_BIAS0 - N_NAV, ACC_BIAS0 - N_NAV + 3)
+SE_ACC_DRIFT = slice(ACC_DRIFT0 - N_NAV, ACC_DRIFT0 - N_NAV + 3)
+SE_GYRO_BIAS = slice(GYRO_BIAS0 - N_NAV, GYRO_BIAS0 - N_NAV + 3)
+SE_GYRO_DRIFT = slice(GYRO_DRIFT0 - N_NAV, GYRO_DRIFT0 - N_NAV + 3)
+SE_BARO = BARO0 - N_NAV
 #: state names, in order, for reports and exports
 NAMES = (
     *(f"pos_{a}_m" for a in "ned"),
@@ -82,22 +95,22 @@ def transition_into(lat, h, v, c, f_b, tau_a, tau_g, tau_b, f):  # pragma: no co
     vn, ve, vd = v[0], v[1], v[2]
     s, co = np.sin(lat), np.cos(lat)
     w2 = 1.0 - _E2 * s * s
-    r_m = _A * (1.0 - _E2) / w2**1.5
-    r_n = _A / np.sqrt(w2)
+    r_m, r_n = earth.radii_jit(lat)
     dr_m = 3.0 * _A * (1.0 - _E2) * _E2 * s * co / w2**2.5
     dr_n = _A * _E2 * s * co / w2**1.5
     rmh, rnh = r_m + h, r_n + h
     t = s / co
     lat_dot = vn / rmh
     h_dot = -vd
-    f[0, 3] = 1.0
-    f[0, 0] = h_dot / rmh
-    f[0, 2] = vn / rmh
-    f[1, 4] = 1.0
-    f[1, 0] = ve * (t - dr_n / rnh) / rmh
-    f[1, 1] = (dr_n * lat_dot + h_dot) / rnh - t * lat_dot
-    f[1, 2] = ve / rnh
-    f[2, 5] = 1.0
+    pn, pe, pd = POS0, POS0 + 1, POS0 + 2
+    f[pn, VEL0] = 1.0
+    f[pn, pn] = h_dot / rmh
+    f[pn, pd] = vn / rmh
+    f[pe, VEL0 + 1] = 1.0
+    f[pe, pn] = ve * (t - dr_n / rnh) / rmh
+    f[pe, pe] = (dr_n * lat_dot + h_dot) / rnh - t * lat_dot
+    f[pe, pd] = ve / rnh
+    f[pd, VEL0 + 2] = 1.0
     w_ie = np.array([_W * co, 0.0, -_W * s])
     w_en = np.array([ve / rnh, -vn / rmh, -ve * t / rnh])
     dwie_dlat = np.array([-_W * s, 0.0, -_W * co])
@@ -119,28 +132,30 @@ def transition_into(lat, h, v, c, f_b, tau_a, tau_g, tau_b, f):  # pragma: no co
     sv = np.zeros((3, 3))
     _skew_into(sv, 0, 0, vn, ve, vd, 1.0)
     f_n = c @ f_b
-    _skew_into(f, 3, 6, f_n[0], f_n[1], f_n[2], 1.0)
+    _skew_into(f, VEL0, ATT0, f_n[0], f_n[1], f_n[2], 1.0)
     wc = 2.0 * w_ie + w_en
-    _skew_into(f, 3, 3, wc[0], wc[1], wc[2], -1.0)
-    f[3:6, 3:6] += sv @ dwen_dv
-    f[3:6, 0:3] = sv @ (2.0 * dwie_dp + dwen_dp)
+    _skew_into(f, VEL0, VEL0, wc[0], wc[1], wc[2], -1.0)
+    f[VEL0 : VEL0 + 3, VEL0 : VEL0 + 3] += sv @ dwen_dv
+    f[VEL0 : VEL0 + 3, POS0 : POS0 + 3] = sv @ (2.0 * dwie_dp + dwen_dp)
     eps_lat, eps_h = 1e-7, 1e-2
-    dg_dlat = (_gravity(lat + eps_lat, h) - _gravity(lat - eps_lat, h)) / (2 * eps_lat)
-    dg_dh = (_gravity(lat, h + eps_h) - _gravity(lat, h - eps_h)) / (2 * eps_h)
-    f[5, 0] += dg_dlat / rmh
-    f[5, 2] += -dg_dh
-    f[3:6, 9:12] = c
-    f[3:6, 12:15] = c
+    gravity = earth.gravity_jit
+    dg_dlat = (gravity(lat + eps_lat, h) - gravity(lat - eps_lat, h)) / (2 * eps_lat)
+    dg_dh = (gravity(lat, h + eps_h) - gravity(lat, h - eps_h)) / (2 * eps_h)
+    f[VEL0 + 2, pn] += dg_dlat / rmh
+    f[VEL0 + 2, pd] += -dg_dh
+    vel, att = slice(VEL0, VEL0 + 3), slice(ATT0, ATT0 + 3)
+    f[vel, ACC_BIAS0 : ACC_BIAS0 + 3] = c
+    f[vel, ACC_DRIFT0 : ACC_DRIFT0 + 3] = c
     wi = w_ie + w_en
-    _skew_into(f, 6, 6, wi[0], wi[1], wi[2], -1.0)
-    f[6:9, 0:3] = dwie_dp + dwen_dp
-    f[6:9, 3:6] = dwen_dv
-    f[6:9, 15:18] = -c
-    f[6:9, 18:21] = -c
+    _skew_into(f, ATT0, ATT0, wi[0], wi[1], wi[2], -1.0)
+    f[att, POS0 : POS0 + 3] = dwie_dp + dwen_dp
+    f[att, vel] = dwen_dv
+    f[att, GYRO_BIAS0 : GYRO_BIAS0 + 3] = -c
+    f[att, GYRO_DRIFT0 : GYRO_DRIFT0 + 3] = -c
     for i in range(3):
-        f[12 + i, 12 + i] = -1.0 / tau_a
-        f[18 + i, 18 + i] = -1.0 / tau_g
-    f[21, 21] = -1.0 / tau_b
+        f[ACC_DRIFT0 + i, ACC_DRIFT0 + i] = -1.0 / tau_a
+        f[GYRO_DRIFT0 + i, GYRO_DRIFT0 + i] = -1.0 / tau_g
+    f[BARO0, BARO0] = -1.0 / tau_b
 
 
 @njit(cache=True)
@@ -153,12 +168,12 @@ def noise_into(c, dt, n_a, n_g, s_a, tau_a, s_g, tau_g, s_b, tau_b, q):  # pragm
     """
     q[:, :] = 0.0
     qa, qg = n_a * n_a * dt, n_g * n_g * dt
-    q[3:6, 3:6] = qa * (c @ c.T)
-    q[6:9, 6:9] = qg * (c @ c.T)
+    q[VEL0 : VEL0 + 3, VEL0 : VEL0 + 3] = qa * (c @ c.T)
+    q[ATT0 : ATT0 + 3, ATT0 : ATT0 + 3] = qg * (c @ c.T)
     for i in range(3):
-        q[12 + i, 12 + i] = s_a * s_a * (1.0 - np.exp(-2.0 * dt / tau_a))
-        q[18 + i, 18 + i] = s_g * s_g * (1.0 - np.exp(-2.0 * dt / tau_g))
-    q[21, 21] = s_b * s_b * (1.0 - np.exp(-2.0 * dt / tau_b))
+        q[ACC_DRIFT0 + i, ACC_DRIFT0 + i] = s_a * s_a * (1.0 - np.exp(-2.0 * dt / tau_a))
+        q[GYRO_DRIFT0 + i, GYRO_DRIFT0 + i] = s_g * s_g * (1.0 - np.exp(-2.0 * dt / tau_g))
+    q[BARO0, BARO0] = s_b * s_b * (1.0 - np.exp(-2.0 * dt / tau_b))
 
 
 def transition_matrix(

@@ -1,9 +1,20 @@
-"""A Kalman filter core that knows nothing of navigation.
+"""The Kalman filter core: it knows nothing of navigation.
 
-``predict`` propagates state and covariance; ``update`` applies a vector measurement with a
-diagonal R as sequential scalar updates in Joseph form (O(n^2) each), after a chi-square gate on
-the whole measurement. Every update returns its innovation, innovation covariance and normalised
-innovation squared (NIS) for diagnostics.
+The compiled functions (``predict_into``, ``gated_update``) are what the filter loops call; the
+Python functions ``predict`` and ``update`` wrap them for tests and for any other use.
+
+Measurement rows are sparse: row i of H is ``nnz[i]`` index/value pairs ``(idx[i, j],
+val[i, j])``, so that a measurement that sees three of 22 states costs O(n^2), not O(n^3).
+
+- Gate: the normalised innovation squared ``y' (H P H' + R_gate)^-1 y`` of the whole vector
+  against a chi-square quantile, with the gate's own R (the sensor's per-sample noise: it keeps
+  its meaning when the update's R is inflated for coloured noise).
+- Update: sequential scalar updates (R diagonal), each in the product form of Joseph's update,
+  ``P = (I - k h') P (I - k h')' + r k k'``. The product form is kept because it stays symmetric
+  and positive semi-definite under rounding whatever the gain (the short form ``(I - k h') P``
+  does not), and with a sparse h it costs O(n^2) like the short form. A UD or square-root
+  filter would guard better still against ill-conditioning, but the 22-state filter in float64
+  with an epoch every 0.1 s is far from that limit; ``check_covariance`` watches for it.
 """
 
 from __future__ import annotations
@@ -11,18 +22,186 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
+MAX_ROWS = 3  #: rows of one measurement vector
+MAX_NNZ = 6  #: non-zeros of one measurement row
+
+#: check_covariance's verdicts
+COV_OK, COV_NOT_FINITE, COV_NOT_POSITIVE = 0, 1, 2
+
+
+@njit(cache=True)
+def predict_into(p, phi, qd, n_dense, out):  # pragma: no cover - compiled
+    """``out = Phi P Phi' + Qd``, symmetrised (P, Phi, Qd, out: (n, n)).
+
+    Rows ``n_dense`` and after of Phi must be diagonal (states that only decay, as Gauss-Markov
+    states do): only the first ``n_dense`` rows are multiplied out in full. ``n_dense = n``
+    makes no assumption.
+    """
+    n = p.shape[0]
+    m = np.empty((n, n))  # Phi P
+    for i in range(n_dense):
+        for j in range(n):
+            acc = 0.0
+            for k in range(n):
+                acc += phi[i, k] * p[k, j]
+            m[i, j] = acc
+    for i in range(n_dense, n):
+        d = phi[i, i]
+        for j in range(n):
+            m[i, j] = d * p[i, j]
+    for i in range(n):
+        for j in range(n_dense):
+            acc = 0.0
+            for k in range(n):
+                acc += m[i, k] * phi[j, k]
+            out[i, j] = acc
+        for j in range(n_dense, n):
+            out[i, j] = m[i, j] * phi[j, j]
+    for i in range(n):
+        for j in range(i + 1, n):
+            s = 0.5 * (out[i, j] + out[j, i]) + 0.5 * (qd[i, j] + qd[j, i])
+            out[i, j] = s
+            out[j, i] = s
+        out[i, i] += qd[i, i]
+
+
+@njit(cache=True)
+def diagonal_below(phi, n_dense):  # pragma: no cover - compiled
+    """True when rows ``n_dense`` and after of ``phi`` are diagonal (``predict_into``'s need)."""
+    n = phi.shape[0]
+    for i in range(n_dense, n):
+        for j in range(n):
+            if j != i and phi[i, j] != 0.0:
+                return False
+    return True
+
+
+@njit(cache=True)
+def _row_dot(idx, val, nnz, v):  # pragma: no cover - compiled
+    """``h . v`` for one sparse row."""
+    acc = 0.0
+    for j in range(nnz):
+        acc += val[j] * v[idx[j]]
+    return acc
+
+
+@njit(cache=True)
+def scalar_update(x, p, idx, val, nnz, z, r, u):  # pragma: no cover - compiled
+    """One scalar measurement ``z = h' x + v``, ``v ~ N(0, r)``, in place (Joseph product form).
+
+    ``u`` (n,) is workspace. Returns the innovation ``z - h' x`` and its variance ``h' P h + r``.
+    """
+    n = x.shape[0]
+    for i in range(n):  # u = P h
+        acc = 0.0
+        for j in range(nnz):
+            acc += p[i, idx[j]] * val[j]
+        u[i] = acc
+    hu = _row_dot(idx, val, nnz, u)
+    s = hu + r
+    y = z - _row_dot(idx, val, nnz, x)
+    for i in range(n):  # x = x + k y, k = P h / s
+        x[i] += u[i] / s * y
+    # A = (I - k h') P = P - k u'; then P = A (I - k h')' + r k k' = A - (A h) k' + r k k',
+    # with A h = u - k (h' u)
+    for i in range(n):
+        k_i = u[i] / s
+        b_i = u[i] - k_i * hu
+        for j in range(n):
+            k_j = u[j] / s
+            p[i, j] = p[i, j] - k_i * u[j] - b_i * k_j + r * k_i * k_j
+    for i in range(n):
+        for j in range(i + 1, n):
+            a = 0.5 * (p[i, j] + p[j, i])
+            p[i, j] = a
+            p[j, i] = a
+    return y, s
+
+
+@njit(cache=True)
+def gated_update(x, p, idx, val, nnz, m, z, r, r_gate, gate, y_out, s_out, u):  # pragma: no cover
+    """A measurement vector of ``m`` rows: the chi-square gate, then sequential scalar updates.
+
+    Parameters
+    ----------
+    x, p : (n,), (n, n)
+        State and covariance, updated in place when the gate accepts.
+    idx, val, nnz : (MAX_ROWS, MAX_NNZ) int64, (MAX_ROWS, MAX_NNZ) float64, (MAX_ROWS,) int64
+        The sparse rows of H.
+    z, r, r_gate : (MAX_ROWS,)
+        Measurements, the update's noise variances and the gate's.
+    gate : float
+        Chi-square quantile for ``m`` degrees of freedom (``inf``: no gate).
+    y_out, s_out : (MAX_ROWS,)
+        Out: the innovation ``z - H x`` before the update and the diagonal of ``H P H' + R``.
+    u : (n,)
+        Workspace.
+
+    Returns
+    -------
+    nis : float
+        ``y' (H P H' + R_gate)^-1 y``.
+    accepted : bool
+    """
+    s_gate = np.empty((m, m))
+    y = np.empty(m)
+    for i in range(m):
+        y[i] = z[i] - _row_dot(idx[i], val[i], nnz[i], x)
+        y_out[i] = y[i]
+    for a in range(m):
+        for b in range(m):
+            acc = 0.0
+            for ja in range(nnz[a]):
+                for jb in range(nnz[b]):
+                    acc += val[a, ja] * p[idx[a, ja], idx[b, jb]] * val[b, jb]
+            s_gate[a, b] = acc
+        s_out[a] = s_gate[a, a] + r[a]
+        s_gate[a, a] += r_gate[a]
+    if m == 1:
+        nis = y[0] * y[0] / s_gate[0, 0]
+    else:
+        nis = y @ np.linalg.solve(s_gate, y)
+    if nis > gate:
+        return nis, False
+    for i in range(m):
+        scalar_update(x, p, idx[i], val[i], nnz[i], z[i], r[i], u)
+    return nis, True
+
+
+@njit(cache=True)
+def check_covariance(p):  # pragma: no cover - compiled
+    """(verdict, state): ``COV_OK``, or the first state whose variance is not finite
+    (``COV_NOT_FINITE``) or not positive (``COV_NOT_POSITIVE``)."""
+    for i in range(p.shape[0]):
+        d = p[i, i]
+        if not np.isfinite(d):
+            return COV_NOT_FINITE, i
+        if d <= 0.0:
+            return COV_NOT_POSITIVE, i
+    for i in range(p.shape[0]):
+        for j in range(p.shape[0]):
+            if not np.isfinite(p[i, j]):
+                return COV_NOT_FINITE, i
+    return COV_OK, -1
 
 
 def predict(
     x: FloatArray, p: FloatArray, phi: FloatArray, qd: FloatArray
 ) -> tuple[FloatArray, FloatArray]:
-    """``x = Phi x``, ``P = Phi P Phi' + Qd`` (symmetrised)."""
-    x = phi @ x  # x = Phi x
-    p = phi @ p @ phi.T + qd  # P = Phi P Phi' + G Q G'
-    return x, 0.5 * (p + p.T)
+    """``x = Phi x``, ``P = Phi P Phi' + Qd`` (symmetrised); (n,), (n, n)."""
+    out = np.empty_like(p, dtype=float)
+    predict_into(
+        np.ascontiguousarray(p, float),
+        np.ascontiguousarray(phi, float),
+        np.ascontiguousarray(qd, float),
+        p.shape[0],
+        out,
+    )
+    return phi @ x, out
 
 
 @dataclass(frozen=True)
@@ -45,6 +224,20 @@ class UpdateResult:
     s_diag: FloatArray
     nis: float
     accepted: bool
+
+
+def sparse_rows(h: FloatArray) -> tuple[NDArray[np.int64], FloatArray, NDArray[np.int64]]:
+    """A dense H (m, n) as ``gated_update``'s (idx, val, nnz) rows, at least
+    (MAX_ROWS, MAX_NNZ) wide."""
+    m = h.shape[0]
+    width = max(MAX_NNZ, int(np.count_nonzero(h, axis=1).max(initial=0)))
+    idx = np.zeros((max(m, MAX_ROWS), width), np.int64)
+    val = np.zeros((max(m, MAX_ROWS), width))
+    nnz = np.zeros(max(m, MAX_ROWS), np.int64)
+    for i in range(m):
+        cols = np.nonzero(h[i])[0]
+        idx[i, : cols.size], val[i, : cols.size], nnz[i] = cols, h[i, cols], cols.size
+    return idx, val, nnz
 
 
 def update(
@@ -70,60 +263,22 @@ def update(
     gate : float, optional
         Reject when the NIS exceeds this (chi-square quantile for m degrees of freedom).
     r_gate_diag : (m,), optional
-        Noise variances for the gate (default ``r_diag``): gating on the sensor's own noise keeps
-        it meaningful when R is inflated.
+        Noise variances for the gate (default ``r_diag``).
+
+    Returns
+    -------
+    x, p : the updated copies (the inputs themselves when the gate rejects); and an
+    :class:`UpdateResult`.
     """
-    if h.shape[0] == 1:
-        return _update_one(
-            x,
-            p,
-            h[0],
-            float(z[0]),
-            float(r_diag[0]),
-            gate,
-            None if r_gate_diag is None else float(r_gate_diag[0]),
-        )
-    y = z - h @ x
-    hp = h @ p
-    s_full = hp @ h.T
-    r_g = r_diag if r_gate_diag is None else r_gate_diag
-    s_gate = s_full + np.diag(r_g)
-    nis = float(y @ np.linalg.solve(s_gate, y))
-    s_diag = np.diag(s_full) + r_diag
-    if gate is not None and nis > gate:
-        return x, p, UpdateResult(y, s_diag, nis, False)
-    x, p = x.copy(), p.copy()
-    for i in range(h.shape[0]):
-        hi = h[i]
-        u = p @ hi  # P h
-        s = float(hi @ u) + r_diag[i]  # h' P h + r
-        k = u / s  # K = P h / s
-        x = x + k * (z[i] - hi @ x)
-        # Joseph form, O(n^2): P = (I - K h') P (I - K h')' + r K K'
-        p = p - np.outer(u, k) - np.outer(k, u) + s * np.outer(k, k)
-        p = 0.5 * (p + p.T)
-    return x, p, UpdateResult(y, s_diag, nis, True)
-
-
-def _update_one(
-    x: FloatArray,
-    p: FloatArray,
-    h: FloatArray,
-    z: float,
-    r: float,
-    gate: float | None,
-    r_gate: float | None,
-) -> tuple[FloatArray, FloatArray, UpdateResult]:
-    """A scalar measurement: the same update without matrix solves."""
-    u = p @ h  # P h
-    hu = float(h @ u)
-    y = z - float(h @ x)
-    s = hu + r
-    nis = y * y / (hu + (r if r_gate is None else r_gate))
-    result = UpdateResult(np.array([y]), np.array([s]), nis, gate is None or nis <= gate)
-    if not result.accepted:
-        return x, p, result
-    k = u / s  # K = P h / s
-    # Joseph form, O(n^2): P = (I - K h') P (I - K h')' + r K K'
-    p = p - np.outer(u, k) - np.outer(k, u) + s * np.outer(k, k)
-    return x + k * y, 0.5 * (p + p.T), result
+    m = h.shape[0]
+    idx, val, nnz = sparse_rows(np.asarray(h, float))
+    pad = np.zeros(idx.shape[0])
+    zz, rr, rg = pad.copy(), pad.copy(), pad.copy()
+    zz[:m], rr[:m] = z, r_diag
+    rg[:m] = r_diag if r_gate_diag is None else r_gate_diag
+    x1, p1 = np.array(x, float), np.array(p, float)
+    y, s = pad.copy(), pad.copy()
+    g = np.inf if gate is None else gate
+    nis, ok = gated_update(x1, p1, idx, val, nnz, m, zz, rr, rg, g, y, s, np.empty(x1.size))
+    result = UpdateResult(y[:m].copy(), s[:m].copy(), float(nis), bool(ok))
+    return (x1, p1, result) if ok else (x, p, result)

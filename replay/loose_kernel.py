@@ -1,10 +1,12 @@
-"""The loosely coupled filter's recursion compiled with numba (the same equations as
-``replay.loose``, which stays the readable reference; a test holds the two to one result).
+"""The loosely coupled filter's one loop, compiled with numba (see ``replay.loose``).
 
-Everything per IMU sample and per epoch runs inside one compiled loop on preallocated arrays:
-the mechanization of the samples up to each epoch (``replay.strapdown._mechanize``), the
-covariance step (F and Qd rebuilt every 0.1 s), the gated sequential scalar updates and the
-closed-loop feedback.
+Everything per IMU sample and per epoch runs inside ``run`` on preallocated arrays: the
+mechanization of the samples up to each epoch (``replay.strapdown._mechanize``), the covariance
+step (F and Qd rebuilt every ``f_refresh`` s, ``replay.kalman.predict_into``), the epoch's
+measurements (``replay.measurements.model``) through ``replay.kalman.gated_update``, the
+GLITCH_RAD-style resets, and the closed-loop feedback. It is checked against independent
+anchors (``tests/test_loose.py``): a noise-free flight against its truth, the Kalman core
+against batch least squares, the Monte Carlo NEES.
 """
 
 from __future__ import annotations
@@ -12,83 +14,59 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from replay import earth
-from replay.error_model import N_STATES, _skew_into, noise_into, transition_into
-from replay.strapdown import _gravity, _mechanize, _qmul, _qrv
+from replay import earth, kalman, rotation
+from replay.error_model import (
+    ACC_BIAS0,
+    ACC_DRIFT0,
+    ATT0,
+    GYRO_BIAS0,
+    GYRO_DRIFT0,
+    N_NAV,
+    N_SENSORS,
+    N_STATES,
+    POS0,
+    SE_BARO,
+    VEL0,
+    noise_into,
+    transition_into,
+)
+from replay.measurements import (
+    BARO_HEIGHT,
+    GNSS_POSITION,
+    GNSS_VELOCITY,
+    MEAS_SIZE,
+    NAV_H,
+    NAV_LAT,
+    NAV_LON,
+    NAV_M_PER_RAD_LAT,
+    NAV_M_PER_RAD_LON,
+    NAV_SIZE,
+    NAV_V,
+    NAV_W,
+    model,
+)
+from replay.strapdown import _mechanize
 
-_A, _E2, _W = earth.A, earth.E2, earth.RATE
 N = N_STATES
-
-
-@njit(cache=True)
-def propagate(p, phi, qd, out):  # pragma: no cover - compiled
-    """``out = Phi P Phi' + Qd`` using Phi's structure: rows 9..21 (biases, Gauss-Markov
-    drifts, baro error) are diagonal, so only the 9 navigation rows are dense."""
-    m = np.empty((N, N))  # Phi P
-    for i in range(9):
-        for j in range(N):
-            acc = 0.0
-            for k in range(N):
-                acc += phi[i, k] * p[k, j]
-            m[i, j] = acc
-    for i in range(9, N):
-        d = phi[i, i]
-        for j in range(N):
-            m[i, j] = d * p[i, j]
-    for i in range(N):
-        for j in range(9):
-            acc = 0.0
-            for k in range(N):
-                acc += m[i, k] * phi[j, k]
-            out[i, j] = acc
-        for j in range(9, N):
-            out[i, j] = m[i, j] * phi[j, j]
-    for i in range(N):
-        for j in range(i + 1, N):
-            s = 0.5 * (out[i, j] + out[j, i]) + 0.5 * (qd[i, j] + qd[j, i])
-            out[i, j] = s
-            out[j, i] = s
-        out[i, i] += qd[i, i]
-
-
-@njit(cache=True)
-def scalar_update(x, p, h, z, r):  # pragma: no cover - compiled
-    """One scalar Joseph update in place; returns (innovation, s)."""
-    u = p @ h
-    s = h @ u + r
-    y = z - h @ x
-    k = u / s
-    x += k * y
-    for i in range(N):
-        for j in range(N):
-            p[i, j] += -u[i] * k[j] - k[i] * u[j] + s * k[i] * k[j]
-    return y, s
-
-
-@njit(cache=True)
-def _baro_update(x, p, z, r, c_v, gate, u):  # pragma: no cover - compiled
-    """One baro sample's row, gated, in place without temporaries.
-
-    h = -e_down - e_baro + c_v e_vdown: a sample taken ``c_v`` seconds before the epoch saw the
-    down error as it was then, ``e_down - c_v e_vdown``. Returns (innovation, s, nis, accepted).
-    """
-    for i in range(N):
-        u[i] = -p[i, 2] - p[i, 21] + c_v * p[i, 5]  # P h
-    hu = -u[2] - u[21] + c_v * u[5]
-    y = z + x[2] + x[21] - c_v * x[5]  # z - h x
-    s = hu + r
-    nis = y * y / s
-    if nis > gate:
-        return y, s, nis, False
-    for i in range(N):
-        k_i = u[i] / s
-        x[i] += k_i * y
-    for i in range(N):
-        k_i = u[i] / s
-        for j in range(N):
-            k_j = u[j] / s
-            p[i, j] += -u[i] * k_j - k_i * u[j] + s * k_i * k_j  # Joseph, O(n^2)
-    return y, s, nis, True
+#: the process and reset parameters ``run`` takes as one array, in this order
+PROCESS_FIELDS = (
+    "glitch_s",
+    "tau_a",
+    "tau_g",
+    "tau_b",
+    "n_a",
+    "n_g",
+    "s_a",
+    "s_g",
+    "s_b",
+    "f_refresh",
+)
+P_GLITCH, P_TAU_A, P_TAU_G, P_TAU_B, P_N_A, P_N_G, P_S_A, P_S_G, P_S_B, P_F_REFRESH = range(10)
+#: ``run``'s status: (code, time s, state index)
+OK = 0
+# the sensor-error offsets in the compensation vector ``comp`` (= x[N_NAV:] fed back)
+_AB, _AD = ACC_BIAS0 - N_NAV, ACC_DRIFT0 - N_NAV
+_GB, _GD = GYRO_BIAS0 - N_NAV, GYRO_DRIFT0 - N_NAV
 
 
 @njit(cache=True)
@@ -107,28 +85,31 @@ def node_flags(events, ev_gnss, g_ok, t0, interval):  # pragma: no cover - compi
 
 
 @njit(cache=True)
-def _gated_update(x, p, hm, z, r_upd, r_gate, gate):  # pragma: no cover - compiled
-    """Vector measurement: NIS with the gate's R, then sequential scalar updates (in place).
+def _zero_state(x, p, i, variance):  # pragma: no cover - compiled
+    """A reset of state ``i``: no error left, its covariance row and column cleared."""
+    x[i] = 0.0
+    for j in range(N):
+        p[i, j] = 0.0
+        p[j, i] = 0.0
+    p[i, i] = variance
 
-    Returns (nis, accepted, innovation (m,), s_diag (m,)).
-    """
-    m = hm.shape[0]
-    y = z - hm @ x
-    s_full = hm @ p @ hm.T
-    s_gate = s_full.copy()
-    s_diag = np.empty(m)
-    for i in range(m):
-        s_gate[i, i] += r_gate[i]
-        s_diag[i] = s_full[i, i] + r_upd[i]
-    if m == 1:  # a scalar: no linear solve
-        nis = y[0] * y[0] / s_gate[0, 0]
-    else:
-        nis = y @ np.linalg.solve(s_gate, y)
-    if nis > gate:
-        return nis, False, y, s_diag
-    for i in range(m):
-        scalar_update(x, p, hm[i].copy(), z[i], r_upd[i])
-    return nis, True, y, s_diag
+
+@njit(cache=True)
+def _increments(ts, t_prev, g_c, a_c, point, dth, dvl):  # pragma: no cover - compiled
+    """Angle and velocity increments of one stretch of samples (interval averages, or point
+    samples by the trapezoid)."""
+    prev_t = t_prev
+    for j in range(ts.shape[0]):
+        dt_j = ts[j] - prev_t
+        jp = j - 1 if j > 0 else 0
+        for a in range(3):
+            if point:
+                dth[j, a] = 0.5 * (g_c[j, a] + g_c[jp, a]) * dt_j
+                dvl[j, a] = 0.5 * (a_c[j, a] + a_c[jp, a]) * dt_j
+            else:
+                dth[j, a] = g_c[j, a] * dt_j
+                dvl[j, a] = a_c[j, a] * dt_j
+        prev_t = ts[j]
 
 
 @njit(cache=True)
@@ -146,6 +127,9 @@ def run(
     g_h,
     g_vel,
     g_ok,
+    r_tab,
+    r_gate_tab,
+    gate_tab,
     prm,
     n_pos,
     use_baro,
@@ -162,48 +146,14 @@ def run(
     """The loosely coupled filter over all events; see ``replay.loose.run_loose``.
 
     ``node`` marks the filter epochs (``node_flags``); the baro samples since the previous epoch
-    update each epoch one by one, after its covariance step.
-    With ``store`` the smoother's nodes (x+, P+, P-, Phi per epoch) are kept.
+    update each epoch one by one, after its covariance step, then the GNSS position and velocity.
+    ``r_tab``, ``r_gate_tab``, ``gate_tab`` are ``replay.measurements.model``'s per-kind
+    tables, ``prm`` the ``PROCESS_FIELDS``. With ``store`` the smoother's nodes (x+, P+, P-, Phi
+    per epoch) are kept. The last output, ``status`` (3,), is ``(OK, nan, -1)`` or a
+    ``replay.kalman.check_covariance`` verdict with the epoch time and the state, at which the
+    loop stopped.
     """
-    (
-        r_pos,
-        r_pos_gate,
-        r_vel,
-        r_vel_gate,
-        r_baro,
-        gate_pos,
-        gate_vel,
-        gate_baro,
-        glitch_s,
-        tau_a,
-        tau_g,
-        tau_b,
-        n_a,
-        n_g,
-        s_a,
-        s_g,
-        s_b,
-        f_refresh,
-    ) = (
-        prm[0],
-        prm[1],
-        prm[2],
-        prm[3],
-        prm[4],
-        prm[5],
-        prm[6],
-        prm[7],
-        prm[8],
-        prm[9],
-        prm[10],
-        prm[11],
-        prm[12],
-        prm[13],
-        prm[14],
-        prm[15],
-        prm[16],
-        prm[17],
-    )
+    glitch_s, tau_a, tau_g, tau_b = prm[P_GLITCH], prm[P_TAU_A], prm[P_TAU_G], prm[P_TAU_B]
     m = events.shape[0]
     n_out = 0
     for e in range(m):
@@ -215,7 +165,7 @@ def run(
     out_v = np.empty((n_out, 3))
     out_q = np.empty((n_out, 4))
     out_sig = np.empty((n_out, N))
-    out_comp = np.empty((n_out, 13))
+    out_comp = np.empty((n_out, N_SENSORS))
     inn = np.full((n_out, 6), np.nan)  # gnss position y (3), gnss velocity y (3)
     inn_s = np.full((n_out, 6), np.nan)
     nis = np.full((n_out, 2), np.nan)  # position, velocity
@@ -235,19 +185,19 @@ def run(
     st_pp = np.empty((n_st, N, N))
     st_pm = np.empty((n_st, N, N))
     st_phi = np.empty((n_st, N, N))
+    status = np.array([OK, np.nan, -1.0])
     p = p0.copy()
     p_next = np.empty((N, N))
     u_work = np.empty(N)
-    comp = np.zeros(13)
+    comp = np.zeros(N_SENSORS)  # the IMU and baro compensation: x[N_NAV:] fed back
     v = v0.copy()
     q = q0.copy()
     w_b = np.zeros(3)
+    c = np.empty((3, 3))
     t_cur = t0
     t_cov = t0
     k_cur = np.searchsorted(imu_t, t0, side="right")
-    last_pos_ok = t0
-    last_vel_ok = t0
-    last_baro_ok = t0
+    last_ok = np.full(3, t0)  # per kind: the last accepted measurement, s
     resets = 0
     have_f = False
     structured = False
@@ -258,12 +208,18 @@ def run(
     eye = np.eye(N)
     no_idx = np.zeros(0, np.int64)
     no_val = np.zeros((0, 6))
-    h_vel = np.zeros((3, N))
-    for i in range(3):
-        h_vel[i, 3 + i] = 1.0
-    has_lever = lever[0] != 0.0 or lever[1] != 0.0 or lever[2] != 0.0
     qa = np.empty(4)
     qb = np.empty(4)
+    nav = np.zeros(NAV_SIZE)
+    meas = np.zeros(MEAS_SIZE)
+    idx = np.zeros((kalman.MAX_ROWS, kalman.MAX_NNZ), np.int64)
+    val = np.zeros((kalman.MAX_ROWS, kalman.MAX_NNZ))
+    nnz = np.zeros(kalman.MAX_ROWS, np.int64)
+    z = np.zeros(kalman.MAX_ROWS)
+    r = np.zeros(kalman.MAX_ROWS)
+    r_gate = np.zeros(kalman.MAX_ROWS)
+    y_out = np.zeros(kalman.MAX_ROWS)
+    s_out = np.zeros(kalman.MAX_ROWS)
     b_count, b_first = 0, 0
     o = 0
     for e in range(m):
@@ -274,22 +230,11 @@ def run(
         if have_seg:
             ns = k_end - k_cur
             ts = imu_t[k_cur:k_end]
-            a_c = accel[k_cur:k_end] - (comp[0:3] + comp[3:6])
-            g_c = gyro[k_cur:k_end] - (comp[6:9] + comp[9:12])
+            a_c = accel[k_cur:k_end] - (comp[_AB : _AB + 3] + comp[_AD : _AD + 3])
+            g_c = gyro[k_cur:k_end] - (comp[_GB : _GB + 3] + comp[_GD : _GD + 3])
             dth = np.empty((ns, 3))
             dvl = np.empty((ns, 3))
-            prev_t = t_cur
-            for j in range(ns):
-                dt_j = ts[j] - prev_t
-                jp = j - 1 if j > 0 else 0
-                for a in range(3):
-                    if point:
-                        dth[j, a] = 0.5 * (g_c[j, a] + g_c[jp, a]) * dt_j
-                        dvl[j, a] = 0.5 * (a_c[j, a] + a_c[jp, a]) * dt_j
-                    else:
-                        dth[j, a] = g_c[j, a] * dt_j
-                        dvl[j, a] = a_c[j, a] * dt_j
-                prev_t = ts[j]
+            _increments(ts, t_cur, g_c, a_c, point, dth, dvl)
             o_lat, o_lon, o_h, o_v, o_q = _mechanize(
                 t_cur, ts, dth, dvl, lat, lon, h, v.copy(), q.copy(), no_idx, no_val, no_idx
             )
@@ -297,155 +242,151 @@ def run(
             v = o_v[-1].copy()
             q = o_q[-1].copy()
             for a in range(3):
-                f_b[a] = a_c[:, a].mean()
-                w_b[a] = g_c[:, a].mean()
+                f_b[a] = a_c[:, a].mean()  # for F: the mean over the stretch
+                w_b[a] = g_c[ns - 1, a]  # for the lever arm: the rate at the epoch
             t_cur = ts[-1]
             k_cur = k_end
         # the INS at the event time (position by the velocity from the last sample)
         lead = t_e - t_cur
-        sl = np.sin(lat)
-        wq = np.sqrt(1.0 - _E2 * sl * sl)
-        r_m = _A * (1.0 - _E2) / wq**3
-        r_n = _A / wq
-        lat_e = lat + lead * v[0] / (r_m + h)
-        lon_e = lon + lead * v[1] / ((r_n + h) * np.cos(lat))
+        r_m, r_n = earth.radii_jit(lat)
+        per_lat, per_lon = r_m + h, (r_n + h) * np.cos(lat)
+        lat_e = lat + lead * v[0] / per_lat
+        lon_e = lon + lead * v[1] / per_lon
         h_e = h - lead * v[2]
         if use_baro and not np.isnan(ev_baro[e]):
-            # the baro sample's innovation against the INS now, with the baro error estimate
+            # the baro sample's observation against the INS now, with the baro error estimate
             # decayed to now; the update waits for the next epoch
             b_t[b_count] = t_e
-            b_y[b_count] = h_e - (ev_baro[e] - comp[12] * np.exp(-(t_e - t_cov) / tau_b))
+            b_y[b_count] = h_e - (ev_baro[e] - comp[SE_BARO] * np.exp(-(t_e - t_cov) / tau_b))
             b_count += 1
         if not node[e]:
             continue
         dt = t_e - t_cov
         t_cov = t_e
-        w, x_, y_, z_ = q[0], q[1], q[2], q[3]
-        c = np.array(
-            [
-                [1 - 2 * (y_ * y_ + z_ * z_), 2 * (x_ * y_ - w * z_), 2 * (x_ * z_ + w * y_)],
-                [2 * (x_ * y_ + w * z_), 1 - 2 * (x_ * x_ + z_ * z_), 2 * (y_ * z_ - w * x_)],
-                [2 * (x_ * z_ - w * y_), 2 * (y_ * z_ + w * x_), 1 - 2 * (x_ * x_ + y_ * y_)],
-            ]
-        )
+        rotation.mat_from_quat_into(q, c)
         if not have_seg:
-            g_here = _gravity(lat, h)
+            g_here = earth.gravity_jit(lat, h)
             for a in range(3):
                 f_b[a] = -c[2, a] * g_here
-        if (not have_f) or t_e - t_f >= f_refresh - 1e-9 or abs(dt - dt_f) > 0.01 * dt_f:
+        if (not have_f) or t_e - t_f >= prm[P_F_REFRESH] - 1e-9 or abs(dt - dt_f) > 0.01 * dt_f:
             transition_into(lat, h, v, c, f_b, tau_a, tau_g, tau_b, f)
             fdt = f * dt
             phi = eye + fdt + 0.5 * fdt @ fdt
-            noise_into(c, dt, n_a, n_g, s_a, tau_a, s_g, tau_g, s_b, tau_b, qd)
+            noise_into(
+                c,
+                dt,
+                prm[P_N_A],
+                prm[P_N_G],
+                prm[P_S_A],
+                tau_a,
+                prm[P_S_G],
+                tau_g,
+                prm[P_S_B],
+                tau_b,
+                qd,
+            )
             have_f, t_f, dt_f = True, t_e, dt
-            structured = True  # the sensor-state rows of Phi are diagonal (checked)
-            for i in range(9, N):
-                for j in range(N):
-                    if j != i and phi[i, j] != 0.0:
-                        structured = False
-        if structured:
-            propagate(p, phi, qd, p_next)  # P = Phi P Phi' + Qd
-            p, p_next = p_next, p
-        else:
-            p = phi @ p @ phi.T + qd  # P = Phi P Phi' + Qd
-            p = 0.5 * (p + p.T)
+            structured = kalman.diagonal_below(phi, N_NAV)
+        # P = Phi P Phi' + Qd
+        kalman.predict_into(p, phi, qd, N_NAV if structured else N, p_next)
+        p, p_next = p_next, p
         if store:
             st_pm[o] = p
             st_phi[o] = phi
         da, dg, db = np.exp(-dt / tau_a), np.exp(-dt / tau_g), np.exp(-dt / tau_b)
         for a in range(3):
-            comp[3 + a] *= da
-            comp[9 + a] *= dg
-        comp[12] *= db
+            comp[_AD + a] *= da
+            comp[_GD + a] *= dg
+        comp[SE_BARO] *= db
         x = np.zeros(N)
         reset_here = False
+        nav[NAV_LAT], nav[NAV_LON], nav[NAV_H] = lat_e, lon_e, h_e
+        for a in range(3):
+            nav[NAV_V + a] = v[a]
+            nav[NAV_W + a] = w_b[a]
+        nav[NAV_M_PER_RAD_LAT], nav[NAV_M_PER_RAD_LON] = per_lat, per_lon
         for j in range(b_first, b_count):  # the baro samples since the last epoch, in order
-            yb, sb, nb, acc = _baro_update(x, p, b_y[j], r_baro, t_e - b_t[j], gate_baro, u_work)
-            b_y[j], b_s[j], b_nis[j], b_ok[j] = yb, sb, nb, acc
+            meas[0], meas[1] = b_y[j], t_e - b_t[j]
+            k, gate = model(
+                BARO_HEIGHT, nav, c, meas, lever, n_pos, r_tab, r_gate_tab, gate_tab,
+                idx, val, nnz, z, r, r_gate,
+            )  # fmt: skip
+            n_b, acc = kalman.gated_update(
+                x, p, idx, val, nnz, k, z, r, r_gate, gate, y_out, s_out, u_work
+            )
+            b_y[j], b_s[j], b_nis[j], b_ok[j] = y_out[0], s_out[0], n_b, acc
             if acc:
-                last_baro_ok = b_t[j]
-            elif b_t[j] - last_baro_ok > glitch_s:
+                last_ok[BARO_HEIGHT] = b_t[j]
+            elif b_t[j] - last_ok[BARO_HEIGHT] > glitch_s:
                 # baro rejected for too long: the INS height is wrong, not the baro; reset it
-                x[2] -= yb  # the innovation of this sample becomes zero
-                p[2, :] = 0.0
-                p[:, 2] = 0.0
-                p[2, 2] = r_baro
+                x_down = x[POS0 + 2] - y_out[0]  # the innovation of this sample becomes zero
+                _zero_state(x, p, POS0 + 2, r_tab[BARO_HEIGHT])
+                x[POS0 + 2] = x_down
                 resets += 1
                 reset_here = True
-                last_baro_ok = b_t[j]
+                last_ok[BARO_HEIGHT] = b_t[j]
         b_first = b_count
         gi = ev_gnss[e]
         if gi >= 0 and g_ok[gi]:
             arm = c @ lever
-            dp = (
-                np.array(
-                    [
-                        (lat_e - g_lat[gi]) * (r_m + h),
-                        (lon_e - g_lon[gi]) * (r_n + h) * np.cos(lat),
-                        -(h_e - g_h[gi]),
-                    ]
-                )
-                + arm
-            )
-            h_pos = np.zeros((n_pos, N))
-            for i in range(n_pos):
-                h_pos[i, i] = 1.0
             arm_v = c @ np.cross(w_b, lever)  # the antenna's velocity about the IMU
-            if has_lever:
-                sk = np.zeros((3, 3))
-                _skew_into(sk, 0, 0, arm[0], arm[1], arm[2], 1.0)
-                h_pos[:, 6:9] = sk[:n_pos]
-                _skew_into(sk, 0, 0, arm_v[0], arm_v[1], arm_v[2], 1.0)
-                h_vel[:, 6:9] = sk
-            n_p, acc_p, yp, sp = _gated_update(
-                x, p, h_pos, dp[:n_pos], np.full(n_pos, r_pos), np.full(n_pos, r_pos_gate), gate_pos
+            meas[0], meas[1], meas[2] = g_lat[gi], g_lon[gi], g_h[gi]
+            k, gate = model(
+                GNSS_POSITION, nav, c, meas, lever, n_pos, r_tab, r_gate_tab, gate_tab,
+                idx, val, nnz, z, r, r_gate,
+            )  # fmt: skip
+            n_p, acc_p = kalman.gated_update(
+                x, p, idx, val, nnz, k, z, r, r_gate, gate, y_out, s_out, u_work
             )
-            for i in range(n_pos):
-                inn[o, i], inn_s[o, i] = yp[i], sp[i]
+            for i in range(k):
+                inn[o, i], inn_s[o, i] = y_out[i], s_out[i]
             nis[o, 0], ok[o, 0] = n_p, acc_p
-            dvv = v + arm_v - g_vel[gi]
-            n_v, acc_v, yv, svv = _gated_update(
-                x, p, h_vel, dvv, np.full(3, r_vel), np.full(3, r_vel_gate), gate_vel
+            for i in range(3):
+                meas[i] = g_vel[gi, i]
+            k, gate = model(
+                GNSS_VELOCITY, nav, c, meas, lever, n_pos, r_tab, r_gate_tab, gate_tab,
+                idx, val, nnz, z, r, r_gate,
+            )  # fmt: skip
+            n_v, acc_v = kalman.gated_update(
+                x, p, idx, val, nnz, k, z, r, r_gate, gate, y_out, s_out, u_work
             )
             for i in range(3):
-                inn[o, 3 + i], inn_s[o, 3 + i] = yv[i], svv[i]
+                inn[o, 3 + i], inn_s[o, 3 + i] = y_out[i], s_out[i]
             nis[o, 1], ok[o, 1] = n_v, acc_v
             # GLITCH_RAD-style: a kind rejected for longer than glitch_s is reset to the receiver
             if acc_p:
-                last_pos_ok = t_e
-            elif t_e - last_pos_ok > glitch_s:
-                n_r = 2 if use_baro else 3
-                lat_e = g_lat[gi] - arm[0] / (r_m + h)  # the IMU, not the antenna
-                lon_e = g_lon[gi] - arm[1] / ((r_n + h) * np.cos(lat))
+                last_ok[GNSS_POSITION] = t_e
+            elif t_e - last_ok[GNSS_POSITION] > glitch_s:
+                lat_e = g_lat[gi] - arm[0] / per_lat  # the IMU, not the antenna
+                lon_e = g_lon[gi] - arm[1] / per_lon
                 if not use_baro:
                     h_e = g_h[gi] + arm[2]
-                for i in range(n_r):
-                    x[i] = 0.0
-                    p[i, :] = 0.0
-                    p[:, i] = 0.0
-                    p[i, i] = r_pos_gate
+                for i in range(2 if use_baro else 3):
+                    _zero_state(x, p, POS0 + i, r_gate_tab[GNSS_POSITION])
                 resets += 1
                 reset_here = True
-                last_pos_ok = t_e
+                last_ok[GNSS_POSITION] = t_e
             if acc_v:
-                last_vel_ok = t_e
-            elif t_e - last_vel_ok > glitch_s:
-                for i in range(3, 6):
-                    v[i - 3] = g_vel[gi, i - 3] - arm_v[i - 3]
-                    x[i] = 0.0
-                    p[i, :] = 0.0
-                    p[:, i] = 0.0
-                    p[i, i] = r_vel_gate
+                last_ok[GNSS_VELOCITY] = t_e
+            elif t_e - last_ok[GNSS_VELOCITY] > glitch_s:
+                for i in range(3):
+                    v[i] = g_vel[gi, i] - arm_v[i]
+                    _zero_state(x, p, VEL0 + i, r_gate_tab[GNSS_VELOCITY])
                 resets += 1
                 reset_here = True
-                last_vel_ok = t_e
+                last_ok[GNSS_VELOCITY] = t_e
+        verdict, state = kalman.check_covariance(p)
+        if verdict != kalman.COV_OK:
+            status[0], status[1], status[2] = verdict, t_e, state
+            break
         if store:
             st_x[o] = x
             st_r[o] = reset_here
             st_pp[o] = p
-        if x[6] != 0.0 or x[7] != 0.0 or x[8] != 0.0:
-            _qrv(x[6], x[7], x[8], qa)
-            _qmul(qa, q, qb)
+        # closed-loop feedback, then the error state is zero again
+        if x[ATT0] != 0.0 or x[ATT0 + 1] != 0.0 or x[ATT0 + 2] != 0.0:
+            rotation.quat_from_rotvec_into(x[ATT0], x[ATT0 + 1], x[ATT0 + 2], qa)
+            rotation.quat_multiply_into(qa, q, qb)
             nq = np.sqrt(qb[0] ** 2 + qb[1] ** 2 + qb[2] ** 2 + qb[3] ** 2)
             sign = -1.0 if qb[0] < 0.0 else 1.0
             for i in range(4):
@@ -456,17 +397,15 @@ def run(
                 anyx = True
                 break
         if anyx:
-            lat_e -= x[0] / (r_m + h)
-            lon_e -= x[1] / ((r_n + h) * np.cos(lat))
-            h_e += x[2]
+            lat_e -= x[POS0] / per_lat
+            lon_e -= x[POS0 + 1] / per_lon
+            h_e += x[POS0 + 2]
             for a in range(3):
-                v[a] -= x[3 + a]
-                comp[a] += x[9 + a]
-                comp[3 + a] += x[12 + a]
-                comp[6 + a] += x[15 + a]
-                comp[9 + a] += x[18 + a]
-            comp[12] += x[21]
-        lat = lat_e - lead * v[0] / (r_m + h)
+                v[a] -= x[VEL0 + a]
+            for i in range(N_SENSORS):
+                comp[i] += x[N_NAV + i]
+        # carry the corrected state back to the last IMU sample time
+        lat = lat_e - lead * v[0] / per_lat
         lon = lon_e - lead * v[1] / ((r_n + h) * np.cos(lat))
         h = h_e + lead * v[2]
         out_t[o] = t_cur
@@ -499,4 +438,5 @@ def run(
         st_pm,
         st_phi,
         st_r,
+        status,
     )

@@ -8,6 +8,7 @@ vectors. Vectorised over leading dimensions.
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 FloatArray = NDArray[np.float64]
@@ -23,20 +24,35 @@ def skew(v: ArrayLike) -> FloatArray:
     return out
 
 
+@njit(cache=True)
+def quat_multiply_into(p, q, out):  # pragma: no cover - compiled
+    """Hamilton product ``p * q`` of two (4,) quaternions into ``out`` (4,)."""
+    out[0] = p[0] * q[0] - p[1] * q[1] - p[2] * q[2] - p[3] * q[3]
+    out[1] = p[0] * q[1] + p[1] * q[0] + p[2] * q[3] - p[3] * q[2]
+    out[2] = p[0] * q[2] - p[1] * q[3] + p[2] * q[0] + p[3] * q[1]
+    out[3] = p[0] * q[3] + p[1] * q[2] - p[2] * q[1] + p[3] * q[0]
+
+
+@njit(cache=True)
+def _rows_multiply(p, q, out):  # pragma: no cover - compiled
+    for i in range(out.shape[0]):
+        quat_multiply_into(p[i], q[i], out[i])
+
+
+def _rows(a: ArrayLike, width: int) -> tuple[FloatArray, tuple[int, ...]]:
+    """``a`` (..., width) as a contiguous (n, width) array, and the leading shape."""
+    a = np.asarray(a, dtype=float)
+    return np.ascontiguousarray(a.reshape(-1, width)), a.shape[:-1]
+
+
 def quat_multiply(q: ArrayLike, r: ArrayLike) -> FloatArray:
-    """Hamilton product ``q * r``, shape ``(..., 4)``."""
-    q, r = np.asarray(q, dtype=float), np.asarray(r, dtype=float)
-    w0, x0, y0, z0 = np.moveaxis(q, -1, 0)
-    w1, x1, y1, z1 = np.moveaxis(r, -1, 0)
-    return np.stack(
-        [
-            w0 * w1 - x0 * x1 - y0 * y1 - z0 * z1,
-            w0 * x1 + x0 * w1 + y0 * z1 - z0 * y1,
-            w0 * y1 - x0 * z1 + y0 * w1 + z0 * x1,
-            w0 * z1 + x0 * y1 - y0 * x1 + z0 * w1,
-        ],
-        axis=-1,
-    )
+    """Hamilton product ``q * r``, shape ``(..., 4)`` (broadcasting)."""
+    q, r = np.broadcast_arrays(np.asarray(q, dtype=float), np.asarray(r, dtype=float))
+    q2, shape = _rows(q, 4)
+    r2, _ = _rows(r, 4)
+    out = np.empty_like(q2)
+    _rows_multiply(q2, r2, out)
+    return out.reshape(*shape, 4)
 
 
 def quat_conjugate(q: ArrayLike) -> FloatArray:
@@ -53,15 +69,29 @@ def quat_normalize(q: ArrayLike) -> FloatArray:
     return np.where(q[..., :1] < 0.0, -q, q)
 
 
+@njit(cache=True)
+def quat_from_rotvec_into(x, y, z, out):  # pragma: no cover - compiled
+    """Quaternion of the rotation vector ``(x, y, z)`` (rad) into ``out`` (4,)."""
+    a = np.sqrt(x * x + y * y + z * z)
+    k = 0.5 - a * a / 48.0 if a < 1e-6 else np.sin(0.5 * a) / a  # sin(a/2)/a, Taylor near 0
+    out[0] = np.cos(0.5 * a)
+    out[1] = k * x
+    out[2] = k * y
+    out[3] = k * z
+
+
+@njit(cache=True)
+def _rows_from_rotvec(rv, out):  # pragma: no cover - compiled
+    for i in range(out.shape[0]):
+        quat_from_rotvec_into(rv[i, 0], rv[i, 1], rv[i, 2], out[i])
+
+
 def quat_from_rotvec(rv: ArrayLike) -> FloatArray:
     """Quaternion of a rotation vector (rad, shape ``(..., 3)``), shape ``(..., 4)``."""
-    rv = np.asarray(rv, dtype=float)
-    angle = np.linalg.norm(rv, axis=-1, keepdims=True)
-    half = 0.5 * angle
-    # sin(x/2)/x, with its Taylor series near zero
-    small = angle < 1e-6
-    k = np.where(small, 0.5 - angle**2 / 48.0, np.sin(half) / np.where(small, 1.0, angle))
-    return np.concatenate([np.cos(half), k * rv], axis=-1)
+    rv2, shape = _rows(rv, 3)
+    out = np.empty((rv2.shape[0], 4))
+    _rows_from_rotvec(rv2, out)
+    return out.reshape(*shape, 4)
 
 
 def rotvec_from_quat(q: ArrayLike) -> FloatArray:
@@ -74,20 +104,33 @@ def rotvec_from_quat(q: ArrayLike) -> FloatArray:
     return k * q[..., 1:]
 
 
+@njit(cache=True)
+def mat_from_quat_into(q, out):  # pragma: no cover - compiled
+    """Rotation matrix of a unit (4,) quaternion into ``out`` (3, 3)."""
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    out[0, 0] = 1 - 2 * (y * y + z * z)
+    out[0, 1] = 2 * (x * y - w * z)
+    out[0, 2] = 2 * (x * z + w * y)
+    out[1, 0] = 2 * (x * y + w * z)
+    out[1, 1] = 1 - 2 * (x * x + z * z)
+    out[1, 2] = 2 * (y * z - w * x)
+    out[2, 0] = 2 * (x * z - w * y)
+    out[2, 1] = 2 * (y * z + w * x)
+    out[2, 2] = 1 - 2 * (x * x + y * y)
+
+
+@njit(cache=True)
+def _rows_mat(q, out):  # pragma: no cover - compiled
+    for i in range(out.shape[0]):
+        mat_from_quat_into(q[i], out[i])
+
+
 def mat_from_quat(q: ArrayLike) -> FloatArray:
     """Rotation matrix of a unit quaternion, shape ``(..., 3, 3)``."""
-    w, x, y, z = np.moveaxis(np.asarray(q, dtype=float), -1, 0)
-    out = np.empty((*w.shape, 3, 3))
-    out[..., 0, 0] = 1 - 2 * (y * y + z * z)
-    out[..., 0, 1] = 2 * (x * y - w * z)
-    out[..., 0, 2] = 2 * (x * z + w * y)
-    out[..., 1, 0] = 2 * (x * y + w * z)
-    out[..., 1, 1] = 1 - 2 * (x * x + z * z)
-    out[..., 1, 2] = 2 * (y * z - w * x)
-    out[..., 2, 0] = 2 * (x * z - w * y)
-    out[..., 2, 1] = 2 * (y * z + w * x)
-    out[..., 2, 2] = 1 - 2 * (x * x + y * y)
-    return out
+    q2, shape = _rows(q, 4)
+    out = np.empty((q2.shape[0], 3, 3))
+    _rows_mat(q2, out)
+    return out.reshape(*shape, 3, 3)
 
 
 def quat_from_euler(roll: ArrayLike, pitch: ArrayLike, yaw: ArrayLike) -> FloatArray:
@@ -119,11 +162,6 @@ def euler_from_quat(q: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray]:
 def mat_from_euler(roll: ArrayLike, pitch: ArrayLike, yaw: ArrayLike) -> FloatArray:
     """``mat_nb = Rz(yaw) Ry(pitch) Rx(roll)``, shape ``(..., 3, 3)``."""
     return mat_from_quat(quat_from_euler(roll, pitch, yaw))
-
-
-def rotate(q: ArrayLike, v: ArrayLike) -> FloatArray:
-    """Rotate vectors ``v`` (frame b) by ``q = quat_ab`` into frame a, shape ``(..., 3)``."""
-    return np.einsum("...ij,...j->...i", mat_from_quat(q), v)
 
 
 # Fixed axis changes used at the edges (ROS REP-103): both are their own inverse.

@@ -29,6 +29,7 @@ from numpy.typing import NDArray
 
 from replay import earth
 from replay.flightlog import ImuStream, NavStream
+from replay.rotation import mat_from_quat_into, quat_from_rotvec_into, quat_multiply_into
 
 FloatArray = NDArray[np.float64]
 
@@ -36,8 +37,7 @@ FloatArray = NDArray[np.float64]
 RESET_HORIZONTAL, RESET_HEIGHT, RESET_VELOCITY = 1, 2, 4
 _REGULAR = 0.1  # relative interval mismatch up to which the two-sample corrections apply
 
-_A, _E2, _W = earth.A, earth.E2, earth.RATE
-_GE, _GK, _F, _M = earth.GAMMA_E, earth.GAMMA_K, earth.F, earth.M_RATIO
+_W = earth.RATE
 
 
 @dataclass(frozen=True)
@@ -101,38 +101,6 @@ def increments(imu: ImuStream, t0: float) -> tuple[FloatArray, FloatArray, Float
 
 
 @njit(cache=True)
-def _radii(lat):  # pragma: no cover - compiled
-    s2 = np.sin(lat) ** 2
-    w = np.sqrt(1.0 - _E2 * s2)
-    return _A * (1.0 - _E2) / w**3, _A / w
-
-
-@njit(cache=True)
-def _gravity(lat, h):  # pragma: no cover - compiled
-    s2 = np.sin(lat) ** 2
-    g0 = _GE * (1.0 + _GK * s2) / np.sqrt(1.0 - _E2 * s2)
-    return g0 * (1.0 - 2.0 / _A * (1.0 + _F + _M - 2.0 * _F * s2) * h + 3.0 * h * h / (_A * _A))
-
-
-@njit(cache=True)
-def _qmul(p, q, out):  # pragma: no cover - compiled
-    out[0] = p[0] * q[0] - p[1] * q[1] - p[2] * q[2] - p[3] * q[3]
-    out[1] = p[0] * q[1] + p[1] * q[0] + p[2] * q[3] - p[3] * q[2]
-    out[2] = p[0] * q[2] - p[1] * q[3] + p[2] * q[0] + p[3] * q[1]
-    out[3] = p[0] * q[3] + p[1] * q[2] - p[2] * q[1] + p[3] * q[0]
-
-
-@njit(cache=True)
-def _qrv(x, y, z, out):  # pragma: no cover - compiled
-    a = np.sqrt(x * x + y * y + z * z)
-    k = 0.5 - a * a / 48.0 if a < 1e-8 else np.sin(0.5 * a) / a
-    out[0] = np.cos(0.5 * a)
-    out[1] = k * x
-    out[2] = k * y
-    out[3] = k * z
-
-
-@njit(cache=True)
 def _mechanize(t0, t, dth, dv, lat, lon, h, v0, q0, r_idx, r_val, r_flag):  # pragma: no cover
     n = t.shape[0]
     out_lat = np.empty(n)
@@ -144,6 +112,7 @@ def _mechanize(t0, t, dth, dv, lat, lon, h, v0, q0, r_idx, r_val, r_flag):  # pr
     v_prev = v0.copy()
     q = q0.copy()
     q_tmp = np.empty(4)
+    c = np.empty((3, 3))
     q_a = np.empty(4)
     q_b = np.empty(4)
     t_prev = t0
@@ -171,10 +140,10 @@ def _mechanize(t0, t, dth, dv, lat, lon, h, v0, q0, r_idx, r_val, r_flag):  # pr
         vmn = 1.5 * v[0] - 0.5 * v_prev[0]
         vme = 1.5 * v[1] - 0.5 * v_prev[1]
         vmd = 1.5 * v[2] - 0.5 * v_prev[2]
-        rm, rn = _radii(lat)
+        rm, rn = earth.radii_jit(lat)
         lat_m = lat + 0.5 * dt * vmn / (rm + h)
         h_m = h - 0.5 * dt * vmd
-        rm, rn = _radii(lat_m)
+        rm, rn = earth.radii_jit(lat_m)
         sl, cl = np.sin(lat_m), np.cos(lat_m)
         wie_n, wie_d = _W * cl, -_W * sl
         wen_n = vme / (rn + h_m)
@@ -182,16 +151,16 @@ def _mechanize(t0, t, dth, dv, lat, lon, h, v0, q0, r_idx, r_val, r_flag):  # pr
         wen_d = -vme * sl / cl / (rn + h_m)
         zx, zy, zz = (wie_n + wen_n) * dt, wen_e * dt, (wie_d + wen_d) * dt
         # specific-force increment in n: (I - [zeta x] / 2) mat_nb u
-        w, x, y, z = q[0], q[1], q[2], q[3]
-        fn = (1 - 2 * (y * y + z * z)) * ux + 2 * (x * y - w * z) * uy + 2 * (x * z + w * y) * uz
-        fe = 2 * (x * y + w * z) * ux + (1 - 2 * (x * x + z * z)) * uy + 2 * (y * z - w * x) * uz
-        fd = 2 * (x * z - w * y) * ux + 2 * (y * z + w * x) * uy + (1 - 2 * (x * x + y * y)) * uz
+        mat_from_quat_into(q, c)
+        fn = c[0, 0] * ux + c[0, 1] * uy + c[0, 2] * uz
+        fe = c[1, 0] * ux + c[1, 1] * uy + c[1, 2] * uz
+        fd = c[2, 0] * ux + c[2, 1] * uy + c[2, 2] * uz
         fn2 = fn - 0.5 * (zy * fd - zz * fe)
         fe2 = fe - 0.5 * (zz * fn - zx * fd)
         fd2 = fd - 0.5 * (zx * fe - zy * fn)
         # Coriolis and gravity at mid-interval
         cn, ce, cd = 2 * wie_n + wen_n, wen_e, 2 * wie_d + wen_d
-        g = _gravity(lat_m, h_m)
+        g = earth.gravity_jit(lat_m, h_m)
         vn = v[0] + fn2 - (ce * vmd - cd * vme) * dt
         ve = v[1] + fe2 - (cd * vmn - cn * vmd) * dt
         vd = v[2] + fd2 - (cn * vme - ce * vmn) * dt + g * dt
@@ -202,10 +171,10 @@ def _mechanize(t0, t, dth, dv, lat, lon, h, v0, q0, r_idx, r_val, r_flag):  # pr
         lat = lat_new
         h = h - dt * ad
         # attitude
-        _qrv(-zx, -zy, -zz, q_a)
-        _qrv(px, py, pz, q_b)
-        _qmul(q_a, q, q_tmp)
-        _qmul(q_tmp, q_b, q)
+        quat_from_rotvec_into(-zx, -zy, -zz, q_a)
+        quat_from_rotvec_into(px, py, pz, q_b)
+        quat_multiply_into(q_a, q, q_tmp)
+        quat_multiply_into(q_tmp, q_b, q)
         norm = np.sqrt(q[0] ** 2 + q[1] ** 2 + q[2] ** 2 + q[3] ** 2)
         for i in range(4):
             q[i] /= norm

@@ -5,8 +5,7 @@ from __future__ import annotations
 import json
 
 import pytest
-
-from golden_figures import CASES, compare, case_path, figures, golden_file
+from golden_figures import CASES, case_path, compare, figures, golden_file
 
 
 @pytest.mark.parametrize("case", CASES)

@@ -71,3 +71,56 @@ def test_euler_angle_errors_from_quaternions():
     est = quat_from_euler(np.array([0.1 + 1e-3]), np.array([-0.2 - 2e-3]), np.array([-3.1]))
     err = euler_angle_errors(est, ref)[0]
     np.testing.assert_allclose(err, [1e-3, -2e-3, 2 * np.pi - 6.2], atol=1e-9)  # yaw wrapped
+
+
+def test_the_filter_equals_batch_least_squares_on_a_linear_gaussian_problem():
+    """A constant 4-state vector seen through random sparse rows: the sequential gated filter
+    (no process noise) ends at the batch weighted least-squares solution with the prior as
+    pseudo-measurements, and its P at the inverse information matrix."""
+    rng = np.random.default_rng(53)
+    n, k = 4, 60
+    x_true = rng.normal(size=n)
+    p0 = np.diag(rng.uniform(1.0, 4.0, n))
+    x0 = x_true + rng.normal(size=n) * np.sqrt(np.diag(p0))
+    x, p = x0.copy(), p0.copy()
+    rows, zs, rs = [], [], []
+    for _ in range(k):
+        m = int(rng.integers(1, 4))
+        h = np.zeros((m, n))
+        for i in range(m):
+            cols = rng.choice(n, size=2, replace=False)
+            h[i, cols] = rng.normal(size=2)
+        r = rng.uniform(0.1, 1.0, m)
+        z = h @ x_true + rng.normal(size=m) * np.sqrt(r)
+        x, p = kalman.predict(x, p, np.eye(n), np.zeros((n, n)))
+        x, p, res = kalman.update(x, p, h, z, r, gate=chi2.ppf(1 - 1e-12, m))
+        assert res.accepted
+        rows.append(h), zs.append(z), rs.append(r)
+    h_all, z_all, r_all = np.vstack(rows), np.concatenate(zs), np.concatenate(rs)
+    info = np.linalg.inv(p0) + h_all.T @ (h_all / r_all[:, None])
+    x_ls = np.linalg.solve(info, np.linalg.inv(p0) @ x0 + h_all.T @ (z_all / r_all))
+    np.testing.assert_allclose(x, x_ls, atol=1e-10)
+    np.testing.assert_allclose(p, np.linalg.inv(info), atol=1e-12)
+
+
+def test_predict_uses_the_decaying_rows_only_when_told():
+    rng = np.random.default_rng(54)
+    n = 6
+    p = _random_pd(rng, n)
+    phi = np.eye(n) + 0.1 * rng.normal(size=(n, n))
+    phi[3:, :] = 0.0
+    phi[3:, 3:] = np.diag(rng.uniform(0.5, 1.0, 3))
+    qd = np.diag(rng.uniform(0.0, 0.1, n))
+    assert kalman.diagonal_below(phi, 3) and not kalman.diagonal_below(phi, 2)
+    out = np.empty((n, n))
+    kalman.predict_into(p, phi, qd, 3, out)
+    np.testing.assert_allclose(out, phi @ p @ phi.T + qd, atol=1e-12)
+
+
+def test_check_covariance_names_the_first_bad_state():
+    p = np.eye(4)
+    assert kalman.check_covariance(p) == (kalman.COV_OK, -1)
+    p[2, 2] = -1e-3
+    assert kalman.check_covariance(p) == (kalman.COV_NOT_POSITIVE, 2)
+    p[2, 2], p[1, 3] = 1.0, np.nan
+    assert kalman.check_covariance(p) == (kalman.COV_NOT_FINITE, 1)

@@ -10,7 +10,7 @@ import pytest
 
 from replay import atmosphere, earth
 from replay.flightlog import FlightLog
-from replay.loose import LooseOptions, run_loose
+from replay.loose import InitialUncertainty, LooseOptions, run_loose
 from replay.metrics import errors
 from replay.specs import load_spec
 from synth.montecarlo import loose_start
@@ -106,7 +106,7 @@ def _state_error(lat, lon, h, v, lat_i, lon_i, h_i, v_i):
 def test_measurement_rows_against_finite_differences():
     """The filter's H rows are the Jacobians of its innovations with respect to the errors."""
     from replay.error_model import N_STATES
-    from replay.loose import baro_row, position_rows, velocity_rows
+    from replay.measurements import baro_row, position_rows, velocity_rows
 
     lat, lon, h, v = math.radians(50.0), 0.2, 100.0, np.array([12.0, -3.0, 1.0])
     r_m, r_n = earth.radii(lat)
@@ -150,7 +150,7 @@ def test_the_smoother_beats_the_filter_and_stays_consistent():
 
 def test_lever_arm_row_against_finite_differences():
     """The antenna at p + mat_nb l: its position moves with the misalignment as [(C l) x] phi."""
-    from replay.loose import position_rows
+    from replay.measurements import position_rows
     from replay.rotation import mat_from_euler, skew
 
     c = mat_from_euler(0.2, -0.1, 1.3)
@@ -160,7 +160,7 @@ def test_lever_arm_row_against_finite_differences():
         return (np.eye(3) - skew(phi)) @ c @ lever_b  # the INS attitude (I - [phi x]) C
 
     jac = np.column_stack([(antenna(1e-6 * e) - antenna(-1e-6 * e)) / 2e-6 for e in np.eye(3)])
-    h = position_rows(3, c @ lever_b)
+    h = position_rows(3, mat_nb=c, lever_b=lever_b)
     np.testing.assert_allclose(h[:, 6:9], jac, atol=1e-9)
     np.testing.assert_array_equal(h[:, 0:3], np.eye(3))
 
@@ -184,36 +184,72 @@ def test_a_mistuned_filter_shows_in_its_nis():
 @pytest.mark.parametrize(
     ("height", "lever"), [("baro", (0.0, 0.0, 0.0)), ("gnss", (0.3, -0.1, -0.2))]
 )
-def test_the_compiled_loop_is_the_python_loop(height, lever):
-    """replay.loose_kernel runs the same equations: the same solution, gates and sigmas."""
+def test_a_noise_free_flight_stays_on_its_truth(height, lever):
+    """Noise-free sensors (``ideal``) and an exact start: every measurement agrees with the INS,
+    so the filter must stay on the truth through manoeuvres and an outage (the strapdown's own
+    error, tens of micrometres here, is all that is left)."""
+    ideal = load_spec("ideal")
     flight = simulate(
         load_scenario("paper"),
-        SPEC,
+        ideal,
         SimulationConfig(seed=17, duration_s=40.0, outages=((20.0, 26.0),)),
     )
-    start, init = loose_start(flight, SPEC, height, np.random.default_rng(17))
+    undulation = float(flight.metadata["geoid_undulation_m"])
+    if any(lever):  # the receiver reports the antenna, lever_b ahead of the IMU
+        flight = _antenna_fixes(flight, np.asarray(lever))
+    from replay.initial import initial_state
+
+    start, _ = initial_state(flight, "truth", t0=float(flight.gnss.t[1]))
+    init = InitialUncertainty(0.01, 0.01, 0.01, 1e-4, 1e-3)
     options = LooseOptions(height_source=height, lever_arm_b=lever)
-    py = run_loose(flight, start, SPEC, init, options, baro_offset_m=17.0, engine="python")
-    nb = run_loose(flight, start, SPEC, init, options, baro_offset_m=17.0, engine="compiled")
-    a, b = py.solution.nav, nb.solution.nav
-    np.testing.assert_array_equal(a.t, b.t)
-    np.testing.assert_allclose(b.lat, a.lat, rtol=0, atol=1e-13)
-    np.testing.assert_allclose(b.height_m, a.height_m, rtol=0, atol=1e-9)
-    np.testing.assert_allclose(b.velocity_n, a.velocity_n, rtol=0, atol=1e-9)
-    np.testing.assert_allclose(b.quat_nb, a.quat_nb, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(
-        nb.solution.sigma_position_n, py.solution.sigma_position_n, rtol=1e-9
+    result = run_loose(flight, start, ideal, init, options, baro_offset_m=undulation)
+    err = errors(result.solution.nav, flight.truth)
+    assert "R floored" in result.solution.notes  # the ideal spec has no noise to build R from
+    # achieved: 1.6e-5 m, 5e-6 m, 2.3e-6 m/s, 5.6e-6 deg at most
+    assert np.max(err.horizontal_m) < 5e-5 and np.max(np.abs(err.height_m)) < 2e-5
+    assert np.max(err.velocity_mps) < 1e-5 and np.max(err.attitude_deg) < 2e-5
+    assert not result.diagnostics.rejected and result.diagnostics.resets == 0
+
+
+def _antenna_fixes(flight: FlightLog, lever_b: np.ndarray) -> FlightLog:
+    """The flight with GNSS positions and velocities moved to an antenna at ``lever_b``."""
+    from replay.rotation import mat_from_quat
+    from replay.timebase import interp_columns, interp_quaternions
+
+    g, truth = flight.gnss, flight.truth
+    q = interp_quaternions(g.t, truth.t, truth.quat_nb)
+    arm_n = np.einsum("kij,j->ki", mat_from_quat(q), lever_b)
+    r_m, r_n = earth.radii(g.lat)
+    gyro = interp_columns(g.t, flight.imu.t, flight.imu.gyro_b)
+    arm_v = np.einsum("kij,kj->ki", mat_from_quat(q), np.cross(gyro, lever_b))
+    moved = dataclasses.replace(
+        g,
+        lat=g.lat + arm_n[:, 0] / (r_m + g.height_m),
+        lon=g.lon + arm_n[:, 1] / ((r_n + g.height_m) * np.cos(g.lat)),
+        height_m=g.height_m - arm_n[:, 2],
+        velocity_n=g.velocity_n + arm_v,
     )
-    assert nb.diagnostics.rejected == py.diagnostics.rejected
-    for kind in ("gnss_position", "gnss_velocity"):
-        np.testing.assert_allclose(
-            nb.diagnostics.arrays(kind)[3], py.diagnostics.arrays(kind)[3], rtol=1e-6
-        )
+    return dataclasses.replace(flight, gnss=moved)
+
+
+def test_position_nees_over_seeds_is_that_of_three_dof():
+    """A small Monte Carlo: the filter's position errors against its own covariance. NEES of
+    N, E, D errors has mean 3 for a consistent filter; coloured GNSS noise and the finite
+    seeds leave it between 2 and 4.5 (the 50-seed campaign gives 2.6-2.9)."""
+    nees = []
+    for seed in (21, 22, 23, 24):
+        flight, result, _ = _run(seed, duration=60.0)
+        from replay.metrics import state_errors
+
+        se = state_errors(result.solution.nav, flight.truth)
+        sig = result.solution.sigma_position_n
+        nees.append(np.mean(np.sum((se.position_n / sig) ** 2, axis=1)))
+    assert 2.0 < np.mean(nees) < 4.5, nees
 
 
 def test_velocity_lever_arm_row_against_finite_differences():
     """The antenna moves at v + mat_nb (w x l): with the misalignment as [(C (w x l)) x] phi."""
-    from replay.loose import velocity_rows
+    from replay.measurements import velocity_rows
     from replay.rotation import mat_from_euler, skew
 
     c = mat_from_euler(-0.3, 0.2, 2.1)
@@ -225,7 +261,7 @@ def test_velocity_lever_arm_row_against_finite_differences():
     jac = np.column_stack(
         [(antenna_velocity(1e-6 * e) - antenna_velocity(-1e-6 * e)) / 2e-6 for e in np.eye(3)]
     )
-    h = velocity_rows(c @ np.cross(w_b, lever_b))
+    h = velocity_rows(mat_nb=c, lever_b=lever_b, w_b=w_b)
     np.testing.assert_allclose(h[:, 6:9], jac, atol=1e-9)
     np.testing.assert_array_equal(h[:, 3:6], np.eye(3))
 
@@ -233,7 +269,7 @@ def test_velocity_lever_arm_row_against_finite_differences():
 def test_an_earlier_baro_sample_row_sees_the_down_error_as_it_was():
     """A baro sample taken a s before the epoch it updates saw the down error e_D - a e_vD
     (the error state's velocity integrated back): its row against finite differences."""
-    from replay.loose import baro_row
+    from replay.measurements import baro_row
 
     age = 0.07
 

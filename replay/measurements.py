@@ -1,0 +1,216 @@
+"""The loosely coupled filter's measurement models, one compiled ``model`` for every kind.
+
+A kind is an integer code (usable inside numba). ``model(kind, nav, mat_nb, meas, ...)`` writes
+the observation ``z`` (INS minus sensor, so that the innovation is ``z - H x``), the rows of H as
+index/value pairs (``replay.kalman``'s sparse rows), the update's and the gate's R, and returns
+the number of rows and the gate's chi-square quantile. The filter loop runs each epoch's
+scheduled measurements through ``replay.kalman.gated_update`` and knows no kind's rows: adding a
+kind is a model here, its stream and a test.
+
+Kinds (errors INS minus true, ``replay.error_model``'s states):
+
+- ``BARO_HEIGHT``: ``z = h_ins - (h_baro - dH_est)``, taken against the INS at the sample's own
+  time and applied at the next epoch, ``age`` seconds later; H = -1 on the down-position
+  error, -1 on the baro error, and ``+age`` on the down-velocity error (the down error then was
+  ``e_down - age e_vdown``). SPEC.md's row, in NED.
+- ``GNSS_POSITION``: north, east (and down when GNSS gives the height), INS antenna minus
+  receiver. With a lever arm ``l`` the antenna is at ``p + mat_nb l``, which moves with the
+  misalignment as ``[(mat_nb l) x] phi``.
+- ``GNSS_VELOCITY``: NED, INS antenna minus receiver; the antenna moves at ``v + mat_nb (w_b x
+  l)`` (the Earth and transport rates, 1e-4 of it, are left out), which moves with the
+  misalignment as ``[(mat_nb (w_b x l)) x] phi``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+from numpy.typing import NDArray
+
+from replay import kalman
+from replay.error_model import ATT0, BARO0, N_STATES, POS0, VEL0
+
+FloatArray = NDArray[np.float64]
+
+BARO_HEIGHT, GNSS_POSITION, GNSS_VELOCITY = 0, 1, 2
+N_KINDS = 3
+KIND_NAMES = ("baro", "gnss_position", "gnss_velocity")
+
+# what a model sees of the INS at the epoch: ``nav`` (NAV_SIZE,)
+NAV_LAT, NAV_LON, NAV_H = 0, 1, 2  #: rad, rad, m: the INS at the measurement time
+NAV_V = 3  #: NED velocity, 3 values, m/s
+NAV_W = 6  #: body rate (compensated, the last IMU sample's), 3 values, rad/s
+NAV_M_PER_RAD_LAT = 9  #: (R_M + h), m per radian of latitude
+NAV_M_PER_RAD_LON = 10  #: (R_N + h) cos lat, m per radian of longitude
+NAV_SIZE = 11
+# a measurement's values: ``meas`` (MEAS_SIZE,)
+MEAS_SIZE = 3  #: baro (z, age, -); GNSS position (lat, lon, height); GNSS velocity (N, E, D)
+
+
+@njit(cache=True)
+def _skew_rows(idx, val, nnz, a, n_rows):  # pragma: no cover - compiled
+    """Append ``[a x]`` (rows 0..n_rows-1) on the misalignment states to the sparse rows."""
+    for i in range(n_rows):
+        for j in range(3):
+            if i == j:
+                continue
+            if i == 0:
+                v = -a[2] if j == 1 else a[1]
+            elif i == 1:
+                v = a[2] if j == 0 else -a[0]
+            else:
+                v = -a[1] if j == 0 else a[0]
+            idx[i, nnz[i]] = ATT0 + j
+            val[i, nnz[i]] = v
+            nnz[i] += 1
+
+
+@njit(cache=True)
+def model(
+    kind,
+    nav,
+    mat_nb,
+    meas,
+    lever_b,
+    n_pos,
+    r_tab,
+    r_gate_tab,
+    gate_tab,
+    idx,
+    val,
+    nnz,
+    z,
+    r,
+    r_gate,
+):  # pragma: no cover
+    """One measurement of ``kind`` (module docstring) into the sparse rows and z, R, R_gate.
+
+    Parameters
+    ----------
+    kind : int
+        ``BARO_HEIGHT``, ``GNSS_POSITION`` or ``GNSS_VELOCITY``.
+    nav : (NAV_SIZE,) float64
+        The INS at the measurement time (``NAV_*``).
+    mat_nb : (3, 3) float64
+    meas : (MEAS_SIZE,) float64
+        The measurement's values (``MEAS_SIZE``).
+    lever_b : (3,) float64
+        IMU-to-antenna lever arm, body FRD, m (zeros: none).
+    n_pos : int
+        GNSS position rows: 2 (north, east) or 3 (and down).
+    r_tab, r_gate_tab, gate_tab : (N_KINDS,) float64
+        Per kind: the update's noise variance, the gate's, the gate's chi-square quantile for
+        the kind's rows.
+    idx, val, nnz, z, r, r_gate
+        Out: the rows (``replay.kalman.gated_update``'s layout), the observation and the
+        variances.
+
+    Returns
+    -------
+    int
+        The number of rows.
+    float
+        The gate.
+    """
+    for i in range(idx.shape[0]):
+        nnz[i] = 0
+    has_lever = lever_b[0] != 0.0 or lever_b[1] != 0.0 or lever_b[2] != 0.0
+    if kind == BARO_HEIGHT:
+        idx[0, 0], val[0, 0] = POS0 + 2, -1.0
+        idx[0, 1], val[0, 1] = BARO0, -1.0
+        idx[0, 2], val[0, 2] = VEL0 + 2, meas[1]
+        nnz[0] = 3
+        z[0] = meas[0]
+        m = 1
+    elif kind == GNSS_POSITION:
+        arm = mat_nb @ lever_b
+        z[0] = (nav[NAV_LAT] - meas[0]) * nav[NAV_M_PER_RAD_LAT] + arm[0]
+        z[1] = (nav[NAV_LON] - meas[1]) * nav[NAV_M_PER_RAD_LON] + arm[1]
+        z[2] = -(nav[NAV_H] - meas[2]) + arm[2]
+        m = n_pos
+        for i in range(m):
+            idx[i, 0], val[i, 0], nnz[i] = POS0 + i, 1.0, 1
+        if has_lever:
+            _skew_rows(idx, val, nnz, arm, m)
+    else:  # GNSS_VELOCITY
+        w = nav[NAV_W : NAV_W + 3]
+        arm_v = mat_nb @ np.cross(w, lever_b)
+        for i in range(3):
+            z[i] = nav[NAV_V + i] + arm_v[i] - meas[i]
+            idx[i, 0], val[i, 0], nnz[i] = VEL0 + i, 1.0, 1
+        m = 3
+        if has_lever:
+            _skew_rows(idx, val, nnz, arm_v, 3)
+    for i in range(m):
+        r[i] = r_tab[kind]
+        r_gate[i] = r_gate_tab[kind]
+    return m, gate_tab[kind]
+
+
+def dense_rows(
+    kind: int,
+    meas: FloatArray | None = None,
+    mat_nb: FloatArray | None = None,
+    lever_b: FloatArray | None = None,
+    w_b: FloatArray | None = None,
+    n_pos: int = 3,
+) -> FloatArray:
+    """H of one measurement as a dense (m, 22) matrix (for tests and reports).
+
+    ``meas`` as ``model`` takes it (for the baro: ``(z, age)``); ``mat_nb`` (identity),
+    ``lever_b`` (none) and ``w_b`` (zero) as the INS has them.
+    """
+    nav = np.zeros(NAV_SIZE)
+    nav[NAV_M_PER_RAD_LAT] = nav[NAV_M_PER_RAD_LON] = 1.0
+    if w_b is not None:
+        nav[NAV_W : NAV_W + 3] = w_b
+    mv = np.zeros(MEAS_SIZE)
+    if meas is not None:
+        mv[: len(meas)] = meas
+    idx = np.zeros((kalman.MAX_ROWS, kalman.MAX_NNZ), np.int64)
+    val = np.zeros((kalman.MAX_ROWS, kalman.MAX_NNZ))
+    nnz = np.zeros(kalman.MAX_ROWS, np.int64)
+    z, r, rg = (np.zeros(kalman.MAX_ROWS) for _ in range(3))
+    m, _ = model(
+        kind,
+        nav,
+        np.eye(3) if mat_nb is None else np.ascontiguousarray(mat_nb, float),
+        mv,
+        np.zeros(3) if lever_b is None else np.asarray(lever_b, float),
+        n_pos,
+        np.ones(N_KINDS),
+        np.ones(N_KINDS),
+        np.full(N_KINDS, np.inf),
+        idx,
+        val,
+        nnz,
+        z,
+        r,
+        rg,
+    )
+    h = np.zeros((m, N_STATES))
+    for i in range(m):
+        for j in range(nnz[i]):
+            h[i, idx[i, j]] += val[i, j]
+    return h
+
+
+def baro_row(age_s: float = 0.0) -> FloatArray:
+    """H (1, 22) of a baro sample taken ``age_s`` seconds before the epoch it updates."""
+    return dense_rows(BARO_HEIGHT, np.array([0.0, age_s]))
+
+
+def position_rows(
+    n: int, mat_nb: FloatArray | None = None, lever_b: FloatArray | None = None
+) -> FloatArray:
+    """H (n, 22) of the GNSS position (north, east[, down])."""
+    return dense_rows(GNSS_POSITION, mat_nb=mat_nb, lever_b=lever_b, n_pos=n)
+
+
+def velocity_rows(
+    mat_nb: FloatArray | None = None,
+    lever_b: FloatArray | None = None,
+    w_b: FloatArray | None = None,
+) -> FloatArray:
+    """H (3, 22) of the GNSS velocity."""
+    return dense_rows(GNSS_VELOCITY, mat_nb=mat_nb, lever_b=lever_b, w_b=w_b)
