@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from replay.error_model import N_SENSORS
 from replay.formats.atomic import atomic_path
 from replay.pipeline import ReplayResult, SchemeResult
 from replay.rotation import euler_from_quat
@@ -56,8 +57,12 @@ def scheme_frame(s: SchemeResult) -> pd.DataFrame:
     att = np.degrees(s.sigma_attitude_n) if s.sigma_attitude_n is not None else nan3
     for i, axis in enumerate("ned"):
         cols[f"sigma_attitude_{axis}_deg"] = att[:, i]
-    est = s.sensor_errors if s.sensor_errors is not None else np.full((n, 13), np.nan)
-    sig = s.sigma_sensor_errors if s.sigma_sensor_errors is not None else np.full((n, 13), np.nan)
+    est = s.sensor_errors if s.sensor_errors is not None else np.full((n, N_SENSORS), np.nan)
+    sig = (
+        s.sigma_sensor_errors
+        if s.sigma_sensor_errors is not None
+        else np.full((n, N_SENSORS), np.nan)
+    )
     for i, name in enumerate(_SENSORS):
         cols[name] = est[:, i]
         cols[f"sigma_{name}"] = sig[:, i]

@@ -25,7 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from replay import heights
-from replay.error_model import ATT
+from replay.error_model import ATT, POS, SENSORS, VEL
 from replay.flightlog import FIX_3D, FlightLog, NavStream
 from replay.initial import InitReport, initial_state
 from replay.loose import Diagnostics, InitialUncertainty, LooseOptions, run_loose
@@ -471,7 +471,7 @@ def _run_loose(
             sol,
             diag.sigma[rows][:, ATT],
             diag.sensor_errors[rows],
-            diag.sigma[rows][:, 9:22],
+            diag.sigma[rows][:, SENSORS],
             diag,
             err,
             accuracy(err),
@@ -482,9 +482,13 @@ def _run_loose(
         ssol = Solution(
             scheme=sol.scheme + "/smoothed",
             nav=sm.nav,
-            sigma_position_n=sm.sigma[:, 0:3],
-            sigma_velocity_n=sm.sigma[:, 3:6],
-            notes=dict(sol.notes, smoother="RTS over the filter's epochs"),
+            sigma_position_n=sm.sigma[:, POS],
+            sigma_velocity_n=sm.sigma[:, VEL],
+            notes=dict(
+                sol.notes,
+                smoother="RTS over the filter's epochs",
+                **({"negative variances": sm.negative_variances} if sm.negative_variances else {}),
+            ),
         )
         serr = _errors(sm.nav, reference, undulation)
         out["loose_smoothed"] = SchemeResult(
@@ -493,7 +497,7 @@ def _run_loose(
             ssol,
             sm.sigma[:, ATT],
             sm.sensor_errors,
-            sm.sigma[:, 9:22],
+            sm.sigma[:, SENSORS],
             None,
             serr,
             accuracy(serr),

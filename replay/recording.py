@@ -39,6 +39,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from replay import earth, heights
+from replay.error_model import SE_ACC_BIAS, SE_ACC_DRIFT, SE_BARO, SE_GYRO_BIAS, SE_GYRO_DRIFT
 from replay.flightlog import FIX_3D, FlightLog, NavStream
 from replay.formats.atomic import atomic_path
 from replay.pipeline import ReplayResult, SchemeResult
@@ -260,12 +261,12 @@ def _errors(w: _Writer, key: str, s: SchemeResult) -> None:
         )
 
 
-#: (group, slice into the 13 sensor error columns, scale to the plotted unit, unit)
+#: (group, slice into the sensor error columns, scale to the plotted unit, unit)
 _SENSOR_GROUPS = (
-    ("accel_bias", slice(0, 3), 1.0, "m/s²"),
-    ("accel_drift", slice(3, 6), 1.0, "m/s²"),
-    ("gyro_bias", slice(6, 9), DEG_PER_H, "deg/h"),
-    ("gyro_drift", slice(9, 12), DEG_PER_H, "deg/h"),
+    ("accel_bias", SE_ACC_BIAS, 1.0, "m/s²"),
+    ("accel_drift", SE_ACC_DRIFT, 1.0, "m/s²"),
+    ("gyro_bias", SE_GYRO_BIAS, DEG_PER_H, "deg/h"),
+    ("gyro_drift", SE_GYRO_DRIFT, DEG_PER_H, "deg/h"),
 )
 
 
@@ -287,8 +288,8 @@ def _sensors(w: _Writer, key: str, s: SchemeResult) -> None:
     w.bounded(
         f"/{key}/sensor/baro_error",
         t,
-        s.sensor_errors[:, 12],
-        s.sigma_sensor_errors[:, 12],
+        s.sensor_errors[:, SE_BARO],
+        s.sigma_sensor_errors[:, SE_BARO],
         "baro error m",
         COLORS["baro"],
     )

@@ -25,7 +25,7 @@ from numba import njit
 from numpy.typing import NDArray
 
 from replay import earth
-from replay.error_model import ACC_BIAS, ACC_DRIFT, ATT, BARO, GYRO_BIAS, GYRO_DRIFT, N_STATES, VEL
+from replay.error_model import ATT, N_STATES, NAMES, POS0, SENSORS, VEL
 from replay.flightlog import NavStream
 from replay.loose import LooseResult, distinct_times
 from replay.rotation import quat_from_rotvec, quat_multiply, quat_normalize
@@ -45,11 +45,14 @@ class Smoothed:
         Smoothed 1-sigma of every state (error_model's slices and units).
     sensor_errors : (n, 13) float64
         Smoothed accel bias, accel drift (m/s^2), gyro bias, gyro drift (rad/s), baro error (m).
+    negative_variances : str
+        Empty, or where the backward pass gave negative variances (their sigma is NaN).
     """
 
     nav: NavStream
     sigma: FloatArray
     sensor_errors: FloatArray
+    negative_variances: str = ""
 
 
 @njit(cache=True)
@@ -88,17 +91,24 @@ def smooth(result: LooseResult) -> Smoothed:
     lat0, lon0, h0 = nodes.geo[:, 0], nodes.geo[:, 1], nodes.geo[:, 2]
     r_m, r_n = earth.radii(lat0)
     quat = quat_normalize(quat_multiply(quat_from_rotvec(s[:, ATT]), nodes.quat_nb))
-    sensors = nodes.sensor_errors + np.column_stack(
-        [s[:, ACC_BIAS], s[:, ACC_DRIFT], s[:, GYRO_BIAS], s[:, GYRO_DRIFT], s[:, BARO]]
-    )
+    sensors = nodes.sensor_errors + s[:, SENSORS]
     keep = distinct_times(nodes.t)
     nav = NavStream(
         t=nodes.t[keep],
-        lat=(lat0 - s[:, 0] / (r_m + h0))[keep],
-        lon=(lon0 - s[:, 1] / ((r_n + h0) * np.cos(lat0)))[keep],
-        height_m=(h0 + s[:, 2])[keep],
+        lat=(lat0 - s[:, POS0] / (r_m + h0))[keep],
+        lon=(lon0 - s[:, POS0 + 1] / ((r_n + h0) * np.cos(lat0)))[keep],
+        height_m=(h0 + s[:, POS0 + 2])[keep],
         velocity_n=(nodes.velocity_n - s[:, VEL])[keep],
         quat_nb=quat[keep],
         height_datum=nodes.height_datum,
     )
-    return Smoothed(nav, np.sqrt(np.maximum(var, 0.0))[keep], sensors[keep])
+    negative = var < 0.0
+    note = ""
+    if negative.any():  # the backward pass lost positive definiteness there: say so, clip nothing
+        k, i = np.argwhere(negative)[0]
+        note = (
+            f"{int(negative.sum())} negative smoothed variances (sigma left NaN there), the "
+            f"first of {NAMES[i]} at t = {nodes.t[k]:.3f} s ({var[k, i]:.3g})"
+        )
+    sigma = np.sqrt(np.where(negative, np.nan, var))
+    return Smoothed(nav, sigma[keep], sensors[keep], note)
