@@ -24,7 +24,7 @@ def main() -> None:
     parser.add_argument("--duration", type=float, default=3600.0)
     args = parser.parse_args()
     spec, flight = paper_flight(args.duration)
-    start, _ = initial_state(flight, "truth", t0=0.0)
+    start, _ = initial_state(flight, "exact", t0=0.0)
     n = flight.imu.t.size
     mechanize(flight.imu, start)  # compile / load the numba cache
     seconds = best(lambda: mechanize(flight.imu, start))

@@ -20,12 +20,15 @@ from replay.formats.common import LogFormatError, ReadOptions
 
 EXIT_OK, EXIT_USAGE, EXIT_INPUT, EXIT_REPLAY, EXIT_OUTPUT = 0, 2, 3, 4, 5
 EPILOG = """\
-defaults: both schemes; baro height when the log has a barometer, else GNSS; the initial state
-from truth when the log has it, else from the autopilot's estimate, else aligned from the data;
-the sensor spec the log names (insreplay's own logs: vn100), else 'mems' (a consumer-MEMS
-flight controller) with its IMU noise raised to what the log's samples show. Accuracy is
-against truth when the log has it, else against the autopilot's estimate, else against GNSS;
-the table says which.
+defaults: both schemes; baro height when the log has a barometer, else GNSS; on a log with
+truth the start a real system has (position and velocity from the first fix, height from the
+baro or the fix, attitude = truth + a seeded 0.1 deg tilt / 1 deg heading draw), else the
+autopilot's estimate, else an alignment from the data; the sensor spec the log names
+(insreplay's own logs: vn100), else 'mems' (a consumer-MEMS flight controller) with its IMU
+noise raised to what the log's samples show; the separate scheme as the paper has it (no height
+restart in GNSS outages). Accuracy is against truth when the log has it, else against the
+autopilot's estimate, else against GNSS, the table says which; every scheme is judged on one
+10 Hz grid.
 
 exit codes: 0 all logs done; 2 usage error; 3 a log is unreadable or unusable; 4 a replay
 failed; 5 an output could not be written. With several logs each is processed even when
@@ -58,7 +61,19 @@ def build_parser() -> argparse.ArgumentParser:
         "--receiver-kf", action="store_true", help="separate: Kalman filter in the receiver path"
     )
     run.add_argument("--smooth", action="store_true", help="also run the RTS smoother (loose)")
-    run.add_argument("--init", choices=["truth", "reference", "align"], help="initial state")
+    run.add_argument(
+        "--full-rate",
+        action="store_true",
+        help="keep the separate scheme's solution at every IMU sample in the recording and the "
+        "export (default: the 10 Hz grid every scheme is judged on)",
+    )
+    run.add_argument(
+        "--init",
+        choices=["truth", "exact", "reference", "align"],
+        help="initial state (default: truth on a log with truth, as a real system starts: "
+        "position and velocity from the first fix, attitude truth + a 0.1/1 deg draw; else "
+        "reference, else align; exact, the true state itself, is for debugging)",
+    )
     run.add_argument("--spec", metavar="NAME|FILE.toml", help="vn100, mems, ideal or a TOML file")
     run.add_argument(
         "--imu-noise",
@@ -207,29 +222,23 @@ def _output_path(base: Path | None, log: Path, several: bool, suffix: str) -> Pa
 
 
 def _config(args: argparse.Namespace, log: Any):
-    """The ReplayConfig for one log from the arguments (defaults depend on the log)."""
+    """The ReplayConfig for one log: ``ReplayConfig.for_log`` with what the user gave."""
     from replay.pipeline import ReplayConfig
-    from replay.specs import PRESETS, load_spec
 
-    spec_name = args.spec
-    named = str(log.metadata.get("spec", ""))
-    if spec_name is None:
-        spec_name = named if named in PRESETS else "mems"
-    imu_noise = args.imu_noise or ("spec" if named in PRESETS else "log")
-    height = args.height or ("baro" if log.baro is not None else "gnss")
-    schemes = ("loose", "separate") if args.scheme == "both" else (args.scheme,)
-    return ReplayConfig(
-        schemes=schemes,
-        height_source=height,
+    return ReplayConfig.for_log(
+        log,
+        spec=args.spec,
+        schemes=("loose", "separate") if args.scheme == "both" else (args.scheme,),
+        height_source=args.height,
         restart_hz=args.restart_hz,
         receiver_kf=args.receiver_kf,
         smooth=args.smooth,
         init=args.init,
-        spec=load_spec(spec_name),
         gate_probability=args.gate,
         update_interval_s=args.update_interval,
         lever_arm_b=tuple(args.lever_arm),
-        imu_noise=imu_noise,
+        imu_noise=args.imu_noise,
+        full_rate=args.full_rate,
     )
 
 

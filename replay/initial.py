@@ -1,5 +1,13 @@
 """Initial navigation state: from truth, from the autopilot's estimate, or aligned from the data.
 
+``truth`` (on a simulated or SITL log) starts as a real system would and as the Monte Carlo
+does (``start_from_truth``): position and velocity from the first GNSS fix, height from the
+baro (on the baro height source) or the fix, and the attitude from the truth perturbed by a draw
+of the initial attitude uncertainty (``TILT_SIGMA_RAD``, ``HEADING_SIGMA_RAD``), with that
+uncertainty. The draw comes from a stream seeded by the log's own seed (its metadata), else by a
+hash of its content, so that the same log always starts the same. ``exact`` takes the true state
+itself, with no uncertainty: for debugging only, since no receiver knows its start exactly.
+
 ``align`` levels from the accelerometers over a still period at the start (roll and pitch from
 the mean specific force) and takes the heading from the reference, else the magnetometer
 (no declination applied: stated), else the GNSS course once moving faster than 3 m/s (wings
@@ -9,13 +17,16 @@ unaccelerated flight, and the report says so. Position and velocity come from th
 
 from __future__ import annotations
 
+import hashlib
 import math
 from dataclasses import dataclass
 
 import numpy as np
 
-from replay.flightlog import FIX_3D, FlightLog, NavStream
-from replay.rotation import euler_from_quat, quat_from_euler
+from replay import atmosphere
+from replay.flightlog import FIX_3D, FlightLog, NavStream, usable_epochs
+from replay.rotation import euler_from_quat, quat_from_euler, quat_from_rotvec, quat_multiply
+from replay.specs import SensorSpec
 from replay.strapdown import NavState
 from replay.timebase import interp_columns, interp_quaternions
 
@@ -24,6 +35,10 @@ STILL_GYRO_RADPS = 0.02  # ... and |w| below this, for STILL_MIN_S: a still peri
 STILL_MIN_S = 2.0
 STILL_SPEED_MPS = 0.5  # and the GNSS speed below this
 COURSE_MIN_SPEED_MPS = 3.0
+#: the attitude uncertainty of a start from truth (what an alignment on the ground achieves)
+TILT_SIGMA_RAD = math.radians(0.1)
+HEADING_SIGMA_RAD = math.radians(1.0)
+METHODS = ("truth", "exact", "reference", "align")
 
 
 @dataclass(frozen=True)
@@ -36,6 +51,16 @@ class InitReport:
     sigma_velocity_mps: float
     sigma_tilt_rad: float
     sigma_heading_rad: float
+    sigma_height_m: float | None = None  #: when it differs from the horizontal sigma
+
+    @property
+    def label(self) -> str:
+        """The method as the table and the JSON show it."""
+        return (
+            "exact (debugging: the true start, which no real system has)"
+            if (self.method == "exact")
+            else self.method
+        )
 
 
 def ellipsoidal(nav: NavStream, undulation_m: float) -> np.ndarray:
@@ -81,13 +106,14 @@ def still_period(log: FlightLog) -> tuple[float, float] | None:
 
 
 def initial_state(
-    log: FlightLog, method: str = "truth", t0: float | None = None, undulation_m: float = 0.0
+    log: FlightLog, method: str = "exact", t0: float | None = None, undulation_m: float = 0.0
 ) -> tuple[NavState, InitReport]:
     """The state to start the INS from, at ``t0`` (default: the first GNSS fix).
 
     Parameters
     ----------
-    method : {"truth", "reference", "align"}
+    method : {"exact", "reference", "align"}
+        (``truth`` needs the spec and the height source: :func:`start_from_truth`.)
     undulation_m : float
         Geoid undulation to turn MSL heights into ellipsoidal ones.
     """
@@ -96,12 +122,12 @@ def initial_state(
     fix = log.gnss.fix >= FIX_3D
     t_fix = float(log.gnss.t[fix][0])
     t0 = t_fix if t0 is None else t0
-    if method in ("truth", "reference"):
-        nav = log.truth if method == "truth" else log.reference
+    if method in ("exact", "reference"):
+        nav = log.truth if method == "exact" else log.reference
         if nav is None:
             raise ValueError(f"the log has no {method} to start from")
         state = _from_nav(nav, t0, undulation_m)
-        exact = method == "truth"
+        exact = method == "exact"
         report = InitReport(
             method,
             f"state of the log's {method} at {t0:.3f} s",
@@ -112,7 +138,7 @@ def initial_state(
         )
         return state, report
     if method != "align":
-        raise ValueError(f"unknown initialisation {method!r}: truth, reference or align")
+        raise ValueError(f"unknown initialisation {method!r}: exact, reference or align")
     return _align(log, t0, undulation_m)
 
 
@@ -170,5 +196,81 @@ def _align(log: FlightLog, t0: float, undulation_m: float) -> tuple[NavState, In
         0.3,
         sigma_tilt,
         sigma_heading,
+    )
+    return state, report
+
+
+def start_rng(log: FlightLog) -> np.random.Generator:
+    """The stream of a start's random draw: seeded by the log's seed and experiment (its
+    metadata, as the synthesizer writes them), else by a hash of its IMU and GNSS data."""
+    meta = log.metadata
+    if str(meta.get("seed", "")).lstrip("-").isdigit():
+        experiment = str(meta.get("experiment", "0"))
+        return np.random.default_rng(
+            [int(meta["seed"]), int(experiment) if experiment.isdigit() else 0, 7]
+        )
+    digest = hashlib.sha256()
+    for stream, names in ((log.imu, ("t", "gyro_b", "accel_b")), (log.gnss, ("t", "lat", "lon"))):
+        if stream is not None:
+            for name in names:
+                digest.update(np.ascontiguousarray(getattr(stream, name)).tobytes())
+    return np.random.default_rng(int.from_bytes(digest.digest()[:8], "little"))
+
+
+def start_from_truth(
+    log: FlightLog,
+    spec: SensorSpec,
+    height_source: str,
+    rng: np.random.Generator,
+    undulation_m: float = 0.0,
+    baro_offset_m: float = 0.0,
+) -> tuple[NavState, InitReport]:
+    """The honest start on a log with truth (module docstring), at the first usable GNSS fix.
+
+    Parameters
+    ----------
+    spec : SensorSpec
+        The sensors the schemes believe: their GNSS and baro sigmas are the start's.
+    height_source : {"baro", "gnss"}
+    rng : numpy.random.Generator
+        The attitude draw's stream (:func:`start_rng`).
+    undulation_m : float
+        Added to MSL GNSS heights (the INS's datum is the ellipsoid), m.
+    baro_offset_m : float
+        Added to the ISA baro altitude to put it on the INS's datum, m.
+    """
+    if log.truth is None:
+        raise ValueError("the log has no truth to start from")
+    g = log.gnss
+    usable = usable_epochs(g)
+    if not usable.any():
+        raise ValueError("no GNSS fix to start from")
+    i = int(np.argmax(usable))
+    t0 = float(g.t[i])
+    truth_state = _from_nav(log.truth, t0, undulation_m)
+    h_fix = float(g.height_m[i]) + (undulation_m if g.height_datum == "msl" else 0.0)
+    if height_source == "baro":
+        if log.baro is None:
+            raise ValueError("height from the baro, but the log has no barometer")
+        k = min(int(np.searchsorted(log.baro.t, t0)), log.baro.t.size - 1)
+        h0 = float(atmosphere.altitude_from_pressure(log.baro.pressure_pa[k])) + baro_offset_m
+        sigma_h = math.hypot(spec.baro.noise_sigma_m, spec.baro.dynamic_error.sigma)
+        height_note = "height from the baro"
+    else:
+        h0, sigma_h = h_fix, spec.gnss.position_sigma_m
+        height_note = "height from the fix"
+    phi = rng.normal(0.0, [TILT_SIGMA_RAD, TILT_SIGMA_RAD, HEADING_SIGMA_RAD])
+    q0 = quat_multiply(quat_from_rotvec(phi), truth_state.quat_nb)
+    state = NavState(t0, float(g.lat[i]), float(g.lon[i]), h0, g.velocity_n[i].copy(), q0)
+    report = InitReport(
+        "truth",
+        f"position and velocity from the first fix at {t0:.3f} s, {height_note}; attitude = "
+        f"truth + a draw of N(0, {math.degrees(TILT_SIGMA_RAD):g} deg tilt, "
+        f"{math.degrees(HEADING_SIGMA_RAD):g} deg heading)",
+        spec.gnss.position_sigma_m,
+        spec.gnss.velocity_sigma_mps,
+        TILT_SIGMA_RAD,
+        HEADING_SIGMA_RAD,
+        sigma_h,
     )
     return state, report

@@ -10,6 +10,7 @@ solution's times, with the reference interpolated onto them. Over runs:
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -176,3 +177,23 @@ def summarise(per_run_sq_sums: Sequence[float], per_run_counts: Sequence[int]) -
         p95_rms=float(np.percentile(per_run, 95)),
         runs=int(s.size),
     )
+
+
+def grid_rows(t: FloatArray, rate_hz: float = 10.0) -> NDArray[np.bool_]:
+    """The rows judged on the grid ``k / rate_hz``, (n,) bool.
+
+    For each grid time inside the span of ``t`` (s, increasing), the last row at or before it
+    (within 1 us), when that row is less than half a grid step earlier. A solution sampled on
+    the grid keeps exactly its grid rows; a faster one is thinned to one row per grid time; a
+    slower one keeps all its rows (each judged once).
+    """
+    rows = np.zeros(t.size, bool)
+    if t.size == 0:
+        return rows
+    tol = 1e-6
+    k = np.arange(math.ceil(t[0] * rate_hz - tol), math.floor(t[-1] * rate_hz + tol) + 1)
+    g = k / rate_hz
+    i = np.searchsorted(t, g + tol, side="right") - 1
+    ok = (i >= 0) & (g - t[np.maximum(i, 0)] < 0.5 / rate_hz)
+    rows[i[ok]] = True
+    return rows

@@ -7,11 +7,14 @@ processes or a Dask cluster. It
 1. picks the reference: the simulation **truth** when the log has it, otherwise the
    **autopilot's own estimate** (EKF3 / EKF2 / ATTITUDE, as the reader selected it), otherwise the
    **GNSS fixes** (no attitude, and nothing to compare with in outages);
-2. finds the initial state (``truth``, ``reference`` or ``align``: by default the best the log
-   allows) at the first GNSS fix, with an initial uncertainty that matches how it was found;
+2. finds the initial state at the first GNSS fix (``replay.initial``: ``truth``, as a real
+   system would start, on a log with truth; else ``reference``, else ``align``; ``exact`` only on
+   request, for debugging), with an initial uncertainty that matches how it was found;
 3. puts the baro and GNSS heights on one datum (``replay.heights``);
 4. runs each requested scheme (the loosely coupled filter, optionally with its RTS smoother, and
-   the separate scheme) and computes per-axis errors and their RMS and maximum.
+   the separate scheme) and judges each on one 10 Hz grid (``JUDGING_RATE_HZ``,
+   ``replay.metrics.grid_rows``): per-axis errors and their RMS and maximum. The solutions are
+   kept on that grid too, unless ``full_rate`` (the separate scheme at every IMU sample).
 """
 
 from __future__ import annotations
@@ -26,25 +29,23 @@ from numpy.typing import NDArray
 
 from replay import heights
 from replay.error_model import ATT, POS, SENSORS, VEL
-from replay.flightlog import FIX_3D, FlightLog, NavStream
-from replay.initial import InitReport, initial_state
+from replay.errors import ReplayError
+from replay.flightlog import FIX_3D, FlightLog, NavStream, usable_epochs
+from replay.initial import METHODS as INIT_METHODS
+from replay.initial import InitReport, initial_state, start_from_truth, start_rng
 from replay.loose import Diagnostics, InitialUncertainty, LooseOptions, run_loose
-from replay.metrics import StateErrors, scalar_errors, state_errors
+from replay.metrics import StateErrors, grid_rows, scalar_errors, state_errors
 from replay.separate import SeparateOptions, run_separate
 from replay.solution import Solution
-from replay.specs import SensorSpec, load_spec
+from replay.specs import PRESETS, SensorSpec, SpecSource, load_spec
 from replay.strapdown import NavState
 
 FloatArray = NDArray[np.float64]
 SCHEMES = ("loose", "separate")
-INIT_METHODS = ("truth", "reference", "align")
+JUDGING_RATE_HZ = 10.0  #: every scheme is judged on one grid at this rate
 ACCURACY_KEYS = ("horizontal_m", "height_m", "velocity_mps", "attitude_deg")
 #: floors of the initial uncertainty when starting from truth (a filter needs some P)
 _FLOOR = InitialUncertainty(0.01, 0.01, 0.01, 1e-4, 1e-3)
-
-
-class ReplayError(ValueError):
-    """The log cannot be replayed as asked (one line: what is missing or wrong)."""
 
 
 @dataclass(frozen=True)
@@ -62,8 +63,9 @@ class ReplayConfig:
         The separate scheme's Kalman filter in the receiver path.
     smooth : bool
         Also run the RTS smoother after the loose filter.
-    init : {"truth", "reference", "align"} or None
-        None: truth if the log has it, else the autopilot's estimate, else align.
+    init : {"truth", "exact", "reference", "align"} or None
+        None: truth if the log has it (a start as a real system's, ``replay.initial``), else
+        the autopilot's estimate, else align. ``exact`` (the true state) is for debugging.
     spec : SensorSpec
         The sensor models the schemes believe (Q and R).
     gate_probability, coloured_noise, update_interval_s, lever_arm_b
@@ -71,6 +73,8 @@ class ReplayConfig:
     imu_noise : {"spec", "log"}
         The IMU white noise the filter believes: the spec's, or raised to what the log's samples
         show (``replay.imu_noise``; for logged flight-controller IMUs with vibration).
+    full_rate : bool
+        Keep the separate scheme's solution at every IMU sample (default: the judging grid).
     """
 
     schemes: tuple[str, ...] = SCHEMES
@@ -85,6 +89,28 @@ class ReplayConfig:
     update_interval_s: float = 0.1
     lever_arm_b: tuple[float, float, float] = (0.0, 0.0, 0.0)
     imu_noise: str = "spec"
+    full_rate: bool = False
+
+    @classmethod
+    def for_log(
+        cls, log: FlightLog, spec: SpecSource | SensorSpec | None = None, **overrides: object
+    ) -> ReplayConfig:
+        """Every default the ``insreplay`` command uses, for this log, with ``overrides``.
+
+        - ``spec``: the one the log names (a synthesized log), else ``mems`` (a flight
+          controller's); a name, a TOML path or a SensorSpec;
+        - ``imu_noise``: ``spec`` when the log names its spec, else ``log`` (the measured noise);
+        - ``height_source``: ``baro`` when the log has a barometer, else ``gnss``.
+
+        Overrides given as None are left at the default.
+        """
+        given = {k: v for k, v in overrides.items() if v is not None}
+        named = str(log.metadata.get("spec", ""))
+        if spec is None:
+            spec = named if named in PRESETS else "mems"
+        given.setdefault("imu_noise", "spec" if named in PRESETS else "log")
+        given.setdefault("height_source", "baro" if log.baro is not None else "gnss")
+        return cls(spec=spec if isinstance(spec, SensorSpec) else load_spec(spec), **given)
 
     def __post_init__(self) -> None:
         unknown = [s for s in self.schemes if s not in SCHEMES]
@@ -140,6 +166,9 @@ class SchemeResult:
     errors : StateErrors
         Against the reference, on the solution's times.
     accuracy : Accuracy
+        On the judging grid's rows.
+    judged : (n,) bool
+        The solution's rows on the judging grid (all of them unless ``full_rate``).
     """
 
     key: str
@@ -151,6 +180,7 @@ class SchemeResult:
     diagnostics: Diagnostics | None
     errors: StateErrors
     accuracy: Accuracy
+    judged: NDArray[np.bool_]
 
 
 @dataclass(frozen=True)
@@ -181,7 +211,7 @@ def choose_reference(log: FlightLog) -> Reference:
     if log.gnss is None:
         raise ReplayError("no reference at all: no truth, no autopilot estimate and no GNSS")
     g = log.gnss
-    fix = g.fix >= FIX_3D
+    fix = usable_epochs(g)
     nav = NavStream(
         t=g.t[fix],
         lat=g.lat[fix],
@@ -198,7 +228,7 @@ def choose_init(log: FlightLog, requested: str | None) -> str:
     """The initialisation method: the requested one, or the best the log allows."""
     if requested is not None:
         return requested
-    if log.truth is not None:
+    if log.truth is not None and log.truth.t.size:
         return "truth"
     ref = log.reference
     if (
@@ -266,10 +296,13 @@ def replay_span(log: FlightLog) -> tuple[float, float, str]:
     )
 
 
-def accuracy(err: StateErrors) -> Accuracy:
-    """RMS and maximum of horizontal position, height, velocity and attitude errors."""
+def accuracy(err: StateErrors, rows: NDArray[np.bool_] | None = None) -> Accuracy:
+    """RMS and maximum of horizontal position, height, velocity and attitude errors (over
+    ``rows``, default all)."""
     e = scalar_errors(err)
     values = {key: np.abs(getattr(e, key)) for key in ACCURACY_KEYS}
+    if rows is not None:
+        values = {key: x[rows] for key, x in values.items()}
     rms, mx = {}, {}
     for key, x in values.items():
         x = x[np.isfinite(x)]
@@ -315,7 +348,7 @@ def _errors(nav: NavStream, reference: Reference, undulation_m: float | None) ->
 def _uncertainty(report: InitReport, config: ReplayConfig) -> InitialUncertainty:
     """The filter's initial 1-sigma, matching how the start was found (an aligned start takes
     its height from the GNSS fix: at least the spec's GNSS position sigma)."""
-    sigma_h = report.sigma_position_m
+    sigma_h = report.sigma_position_m if report.sigma_height_m is None else report.sigma_height_m
     if report.method == "align":
         sigma_h = max(sigma_h, config.spec.gnss.position_sigma_m)
     return InitialUncertainty(
@@ -328,18 +361,28 @@ def _uncertainty(report: InitReport, config: ReplayConfig) -> InitialUncertainty
 
 
 def _start(
-    log: FlightLog, requested: str | None, undulation_m: float
+    log: FlightLog, config: ReplayConfig, undulation_m: float, baro_offset_m: float
 ) -> tuple[NavState, InitReport]:
     """(NavState, InitReport): the requested method, or by default the best that works here
-    (truth, then the autopilot's estimate, then align: e.g. an estimate that starts late)."""
-    if requested is not None:
-        methods = [requested]
+    (truth, then the autopilot's estimate, then align: e.g. an estimate that starts late;
+    ``exact`` is never a fallback)."""
+    if config.init is not None:
+        methods = [config.init]
     else:
         first = choose_init(log, None)
-        methods = list(INIT_METHODS[INIT_METHODS.index(first) :])
+        methods = [m for m in INIT_METHODS[INIT_METHODS.index(first) :] if m != "exact"]
     failures = []
     for method in methods:
         try:
+            if method == "truth":
+                return start_from_truth(
+                    log,
+                    config.spec,
+                    config.height_source,
+                    start_rng(log),
+                    undulation_m=undulation_m,
+                    baro_offset_m=baro_offset_m,
+                )
             return initial_state(log, method, undulation_m=undulation_m)
         except ValueError as exc:
             failures.append(f"{method}: {exc}")
@@ -391,7 +434,6 @@ def replay_log(log: FlightLog, config: ReplayConfig | None = None, name: str = "
     # the INS's datum: ellipsoidal when the GNSS is, or when the undulation converts it
     ins_ellipsoid = gnss.height_datum == "ellipsoid" or undulation is not None
     gnss_offset = undulation if gnss.height_datum == "msl" and undulation is not None else 0.0
-    start, report = _start(log, config.init, undulation if ins_ellipsoid and undulation else 0.0)
     baro_offset = None
     if log.baro is not None:
         h_baro, datum = heights.baro_altitudes(log.baro)
@@ -399,6 +441,9 @@ def replay_log(log: FlightLog, config: ReplayConfig | None = None, name: str = "
         baro_offset, notes["baro datum"] = heights.baro_offset(
             log, h_baro, datum, undulation, g_height, "ellipsoid" if ins_ellipsoid else "msl"
         )
+    start, report = _start(
+        log, config, undulation if ins_ellipsoid and undulation else 0.0, baro_offset or 0.0
+    )
     schemes: dict[str, SchemeResult] = {}
     if "loose" in config.schemes:
         schemes.update(
@@ -411,10 +456,14 @@ def replay_log(log: FlightLog, config: ReplayConfig | None = None, name: str = "
             receiver_kf=config.receiver_kf,
         )
         sol = run_separate(log, start, config.spec, options, undulation_m=undulation)
-        err = _errors(sol.nav, reference, undulation)
-        schemes["separate"] = SchemeResult(
-            "separate", sol.scheme, sol, None, None, None, None, err, accuracy(err)
+        schemes["separate"] = _judged(
+            "separate", sol, None, None, None, None, reference, undulation, config.full_rate
         )
+    notes["judged on"] = (
+        f"a {JUDGING_RATE_HZ:g} Hz grid: every scheme at its solution row at or just before "
+        f"each {1 / JUDGING_RATE_HZ:g} s"
+        + ("; solutions kept at full rate" if config.full_rate else "")
+    )
     notes["height datum"] = "ellipsoid" if ins_ellipsoid else "MSL (the GNSS's; undulation unknown)"
     notes["spec"] = config.spec.name
     return ReplayResult(
@@ -463,18 +512,17 @@ def _run_loose(
     )
     sol, diag = result.solution, result.diagnostics
     rows = diag.solution_rows
-    err = _errors(sol.nav, reference, undulation)
     out = {
-        "loose": SchemeResult(
+        "loose": _judged(
             "loose",
-            sol.scheme,
             sol,
             diag.sigma[rows][:, ATT],
             diag.sensor_errors[rows],
             diag.sigma[rows][:, SENSORS],
             diag,
-            err,
-            accuracy(err),
+            reference,
+            undulation,
+            config.full_rate,
         )
     }
     if config.smooth:
@@ -490,16 +538,50 @@ def _run_loose(
                 **({"negative variances": sm.negative_variances} if sm.negative_variances else {}),
             ),
         )
-        serr = _errors(sm.nav, reference, undulation)
-        out["loose_smoothed"] = SchemeResult(
+        out["loose_smoothed"] = _judged(
             "loose_smoothed",
-            ssol.scheme,
             ssol,
             sm.sigma[:, ATT],
             sm.sensor_errors,
             sm.sigma[:, SENSORS],
             None,
-            serr,
-            accuracy(serr),
+            reference,
+            undulation,
+            config.full_rate,
         )
     return out
+
+
+def _judged(
+    key: str,
+    sol: Solution,
+    sigma_attitude: FloatArray | None,
+    sensors: FloatArray | None,
+    sigma_sensors: FloatArray | None,
+    diag: Diagnostics | None,
+    reference: Reference,
+    undulation: float | None,
+    full_rate: bool,
+) -> SchemeResult:
+    """One scheme's result judged on the grid (``JUDGING_RATE_HZ``); its rows are the grid's
+    unless ``full_rate``."""
+    rows = grid_rows(sol.nav.t, JUDGING_RATE_HZ)
+    if not full_rate:
+        sol = sol.rows(rows)
+        sigma_attitude, sensors, sigma_sensors = (
+            None if a is None else a[rows] for a in (sigma_attitude, sensors, sigma_sensors)
+        )
+        rows = np.ones(sol.nav.t.size, bool)
+    err = _errors(sol.nav, reference, undulation)
+    return SchemeResult(
+        key,
+        sol.scheme,
+        sol,
+        sigma_attitude,
+        sensors,
+        sigma_sensors,
+        diag,
+        err,
+        accuracy(err, rows),
+        rows,
+    )

@@ -40,7 +40,9 @@ def summary(result: ReplayResult) -> dict[str, Any]:
             entry["rejected"] = dict(s.diagnostics.rejected)
             entry["resets"] = s.diagnostics.resets
         if result.reference.kind == "truth" and s.solution.sigma_position_n is not None:
-            c = consistency(s.errors.position_n, s.solution.sigma_position_n)
+            c = consistency(
+                s.errors.position_n[s.judged], s.solution.sigma_position_n[s.judged]
+            )
             entry["consistency"] = {
                 "position_nees": _finite(c.nees),
                 "position_within_3sigma": [_finite(float(w)) for w in c.within_3sigma],
@@ -50,7 +52,12 @@ def summary(result: ReplayResult) -> dict[str, Any]:
         "log": result.log,
         "reference_kind": result.reference.kind,
         "reference": result.reference.label,
-        "init": {"method": result.init.method, "note": result.init.note, "t_s": result.start_t},
+        "init": {
+            "method": result.init.method,
+            "label": result.init.label,
+            "note": result.init.note,
+            "t_s": result.start_t,
+        },
         "gnss_gaps_s": [[round(a, 3), round(b, 3)] for a, b in result.gnss_gaps],
         "notes": dict(result.notes),
         "schemes": schemes,
@@ -67,7 +74,7 @@ def format_table(result: ReplayResult) -> str:
     lines = [
         f"{result.log}",
         f"  compared against: {ref.label}  [{ref.kind}]",
-        f"  start: {result.start_t:.3f} s, {result.init.method}: {result.init.note}",
+        f"  start: {result.start_t:.3f} s, {result.init.label}: {result.init.note}",
     ]
     if result.gnss_gaps:
         gaps = ", ".join(f"{a:.1f}-{b:.1f}" for a, b in result.gnss_gaps)

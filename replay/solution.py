@@ -19,8 +19,10 @@ class Solution:
     Attributes
     ----------
     nav : NavStream
-        At the IMU times; heights above the ellipsoid, or MSL when the log's GNSS heights are
-        MSL and the geoid undulation is not known (``nav.height_datum`` says which).
+        At the scheme's own output times (the loose filter's epochs, the separate scheme's IMU
+        samples; the pipeline keeps the judging grid's rows unless asked for the full rate);
+        heights above the ellipsoid, or MSL when the log's GNSS heights are MSL and the geoid
+        undulation is not known (``nav.height_datum`` says which).
     sigma_position_n, sigma_velocity_n : (n, 3) float64
         The scheme's own 1-sigma per NED axis (m, m/s).
     notes : dict
@@ -32,3 +34,13 @@ class Solution:
     sigma_position_n: FloatArray
     sigma_velocity_n: FloatArray
     notes: dict[str, str] = field(default_factory=dict)
+
+    def rows(self, index: NDArray[np.bool_] | NDArray[np.int64]) -> Solution:
+        """The same solution at a subset of its rows."""
+        return Solution(
+            self.scheme,
+            self.nav.rows(index),
+            self.sigma_position_n[index],
+            self.sigma_velocity_n[index],
+            dict(self.notes),
+        )

@@ -3,7 +3,11 @@
 ``python -m synth.montecarlo separate --seeds 30`` reproduces the paper's Table 1 set-up for the
 separate scheme: both experiments, GNSS or baro height, restart 10 or 0.2 Hz, with and without
 the receiver Kalman filter; it prints ensemble RMS, median per-run RMS and its 5-95 % range of
-height, horizontal position and velocity, beside the paper's single-run heights.
+height, horizontal position and velocity, beside the paper's single-run heights, and the
+consistency of the scheme's own sigma (position NEES, fraction within 3 sigma per NED axis).
+As in the paper the INS is not restarted while GNSS is out; ``--baro-in-outages`` restarts the
+height from the baro there too (``SeparateOptions.baro_during_outage``), and the header says
+which.
 
 Each run is a pure function of (seed, experiment, options) returning sums of squared errors, so
 a campaign can later be spread with Dask (``run_one`` pickles; no global state).
@@ -18,13 +22,13 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import NDArray
 
 from replay.initial import initial_state
 from replay.metrics import (
     QUANTITIES,
     Summary,
     consistency,
-    errors,
     scalar_errors,
     state_errors,
     summarise,
@@ -33,6 +37,8 @@ from replay.separate import SeparateOptions, run_separate
 from replay.specs import SensorSpec, load_spec
 from synth.scenario import load_scenario
 from synth.simulate import EXPERIMENTS, SimulationConfig, simulate
+
+FloatArray = NDArray[np.float64]
 
 #: the paper's Table 1, height error RMS (m), separate scheme: (height source, restart Hz) -> m
 PAPER_SEPARATE = {
@@ -45,13 +51,18 @@ PAPER_SEPARATE = {
 
 @dataclass(frozen=True)
 class RunResult:
-    """Sums of squared errors and sample counts of one run, per quantity."""
+    """Sums of squared errors and sample counts of one run, per quantity; the position
+    errors normalised by the scheme's sigma: the sum of their squares over the three axes (NEES)
+    and the count within 3 sigma per NED axis, over ``n_normalised`` samples."""
 
     seed: int
     experiment: int
     scheme: str
     sq_sums: dict[str, float]
     counts: dict[str, int]
+    nees_sum: float = 0.0
+    in3: tuple[int, int, int] = (0, 0, 0)
+    n_normalised: int = 0
 
 
 def run_separate_configs(
@@ -62,28 +73,51 @@ def run_separate_configs(
         load_scenario("paper"), spec, SimulationConfig(seed=seed, outages=EXPERIMENTS[experiment])
     )
     undulation = float(flight.metadata["geoid_undulation_m"])
-    start, _ = initial_state(flight, "truth", t0=float(flight.truth.t[0]))
+    start, _ = initial_state(flight, "exact", t0=float(flight.truth.t[0]))
     out = []
     for options in configs:
         sol = run_separate(flight, start, spec, options, undulation_m=undulation)
-        err = errors(sol.nav, flight.truth)
+        se = state_errors(sol.nav, flight.truth)
+        err = scalar_errors(se)
         sq, n = {}, {}
         for q in QUANTITIES:
             x = getattr(err, q)
             x = x[np.isfinite(x)]
             sq[q], n[q] = float(np.sum(x**2)), int(x.size)
-        out.append(RunResult(seed, experiment, options.label(), sq, n))
+        z = se.position_n / sol.sigma_position_n
+        z = z[np.all(np.isfinite(z), axis=1)]
+        in3 = tuple(int(c) for c in np.sum(np.abs(z) < 3.0, axis=0))
+        out.append(
+            RunResult(seed, experiment, options.label(), sq, n, float(np.sum(z**2)), in3, len(z))
+        )
     return out
 
 
-def separate_configs() -> list[SeparateOptions]:
-    """Table 1's four configurations, without and with the receiver filter."""
+def separate_configs(baro_in_outages: bool = False) -> list[SeparateOptions]:
+    """Table 1's four configurations, without and with the receiver filter; the height is
+    restarted from the baro in GNSS outages only with ``baro_in_outages`` (not the paper's)."""
     return [
-        SeparateOptions(height_source=h, restart_hz=hz, receiver_kf=kf)
+        SeparateOptions(
+            height_source=h, restart_hz=hz, receiver_kf=kf, baro_during_outage=baro_in_outages
+        )
         for h in ("gnss", "baro")
         for hz in (10.0, 0.2)
         for kf in (False, True)
     ]
+
+
+def consistency_of_runs(results: Sequence[RunResult]) -> dict[tuple[int, str], FloatArray]:
+    """Per (experiment, scheme): ``[NEES, in3 N, in3 E, in3 D]`` pooled over the runs'
+    samples (NEES of the 3 position axes: 3 when the sigma is right)."""
+    groups: dict[tuple[int, str], list[RunResult]] = {}
+    for r in results:
+        groups.setdefault((r.experiment, r.scheme), []).append(r)
+    out = {}
+    for key, runs in groups.items():
+        n = max(sum(r.n_normalised for r in runs), 1)
+        in3 = np.sum([r.in3 for r in runs], axis=0) / n
+        out[key] = np.concatenate([[sum(r.nees_sum for r in runs) / n], in3])
+    return out
 
 
 def summarise_runs(results: Sequence[RunResult]) -> dict[tuple[int, str], dict[str, Summary]]:
@@ -100,21 +134,31 @@ def summarise_runs(results: Sequence[RunResult]) -> dict[tuple[int, str], dict[s
     }
 
 
-def format_table(table: dict[tuple[int, str], dict[str, Summary]]) -> str:
-    """The campaign as a text table (ensemble RMS, median per-run RMS [5-95 %])."""
+def format_table(
+    table: dict[tuple[int, str], dict[str, Summary]],
+    nees: dict[tuple[int, str], FloatArray] | None = None,
+) -> str:
+    """The campaign as a text table (ensemble RMS, median per-run RMS [5-95 %]; with ``nees``
+    (:func:`consistency_of_runs`) the position NEES and the fractions within 3 sigma N E D)."""
+    width = max([26] + [len(scheme) for _, scheme in table])
     lines = [
-        "exp  scheme                      paper h | height m: ensemble  median [5-95 %]"
+        f"exp  {'scheme':{width}s}  paper h | height m: ensemble  median [5-95 %]"
         "      | horizontal m: ensemble median | velocity m/s: ensemble median"
+        + (" | pos NEES | in 3 sigma N E D" if nees is not None else "")
     ]
     for (exp, scheme), s in sorted(table.items()):
         parts = scheme.split("/")
         paper = PAPER_SEPARATE.get((parts[1], float(parts[2].removesuffix("Hz"))))
         h, p, v = s["height_m"], s["horizontal_m"], s["velocity_mps"]
-        lines.append(
-            f"{exp:3d}  {scheme:26s} {paper if paper is not None else float('nan'):6.2f} | "
+        line = (
+            f"{exp:3d}  {scheme:{width}s} {paper if paper is not None else float('nan'):6.2f} | "
             f"{h.ensemble_rms:8.2f} {h.median_rms:7.2f} [{h.p05_rms:5.2f}-{h.p95_rms:5.2f}] | "
             f"{p.ensemble_rms:8.2f} {p.median_rms:7.2f} | {v.ensemble_rms:8.3f} {v.median_rms:7.3f}"
         )
+        if nees is not None:
+            c = nees[(exp, scheme)]
+            line += f" | {c[0]:8.2f} | {c[1]:.4f} {c[2]:.4f} {c[3]:.4f}"
+        lines.append(line)
     return "\n".join(lines)
 
 
@@ -128,6 +172,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         type=float,
         default=0.1,
         help="loose: filter epoch interval in GNSS outages, s (0: every baro sample)",
+    )
+    parser.add_argument(
+        "--baro-in-outages",
+        action="store_true",
+        help="separate: restart the height from the baro in GNSS outages too (not the paper's)",
     )
     args = parser.parse_args(argv)
     spec = load_spec("vn100")
@@ -143,17 +192,25 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
         print(loose_campaign(list(seeds), spec, args.update_interval))
         return 0
-    configs = separate_configs()
+    configs = separate_configs(args.baro_in_outages)
     results = []
     for seed in range(args.first_seed, args.first_seed + args.seeds):
         for experiment in (1, 2):
             results.extend(run_separate_configs(seed, experiment, configs, spec))
+    in_outages = (
+        "baro height restarts in GNSS outages too (--baro-in-outages; not the paper's)"
+        if args.baro_in_outages
+        else "no restart in GNSS outages (as the paper; --baro-in-outages restarts the baro "
+        "height there)"
+    )
     print(
         f"separate scheme, paper flight, {args.seeds} seeds ({args.first_seed}.."
-        f"{args.first_seed + args.seeds - 1}), vn100 spec, initial state from truth, "
-        f"baro low-pass {configs[0].baro_lowpass_hz} Hz"
+        f"{args.first_seed + args.seeds - 1}), vn100 spec, initial state exact (the truth's), "
+        f"baro low-pass {configs[0].baro_lowpass_hz} Hz; {in_outages}; statistics at every "
+        "IMU sample; sigma: a free INS since the last restart from the spec "
+        "(replay.separate.free_ins_sigma)"
     )
-    print(format_table(summarise_runs(results)))
+    print(format_table(summarise_runs(results), consistency_of_runs(results)))
     return 0
 
 
@@ -161,48 +218,26 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 #: the paper's Table 1 (docs/paper.md), loose scheme height error RMS (m)
 PAPER_LOOSE = {"gnss": 0.6, "baro": 0.57}
-TILT_SIGMA_RAD = math.radians(0.1)
-HEADING_SIGMA_RAD = math.radians(1.0)
 
 
 def loose_start(flight, spec: SensorSpec, height_source: str, rng: np.random.Generator):
-    """The issue's set-up: at the first GNSS fix, position and velocity from it, height from the
-    first baro sample (baro mode) or the fix, attitude = truth + an error drawn from the initial
-    covariance; returns (start, InitialUncertainty)."""
-    from replay import atmosphere
+    """The start ``insreplay`` takes on a log with truth (``replay.initial.start_from_truth``),
+    with a given draw stream; returns (start, InitialUncertainty)."""
+    from replay.initial import start_from_truth
     from replay.loose import InitialUncertainty
-    from replay.rotation import quat_from_rotvec, quat_multiply
-    from replay.strapdown import NavState
 
-    g = flight.gnss
-    i = int(np.argmax(g.fix >= 3))
-    t0 = float(g.t[i])
-    truth_state, _ = initial_state(flight, "truth", t0=t0)
     undulation = float(flight.metadata["geoid_undulation_m"])
-    if height_source == "baro":
-        k = int(np.searchsorted(flight.baro.t, t0))
-        h0 = float(atmosphere.altitude_from_pressure(flight.baro.pressure_pa[k])) + undulation
-        sigma_h = math.hypot(spec.baro.noise_sigma_m, spec.baro.dynamic_error.sigma)
-    else:
-        h0, sigma_h = float(g.height_m[i]), spec.gnss.position_sigma_m
-    phi = rng.normal(0.0, [TILT_SIGMA_RAD, TILT_SIGMA_RAD, HEADING_SIGMA_RAD])
-    q0 = quat_multiply(quat_from_rotvec(phi), truth_state.quat_nb)
-    start = NavState(t0, float(g.lat[i]), float(g.lon[i]), h0, g.velocity_n[i].copy(), q0)
+    start, report = start_from_truth(
+        flight, spec, height_source, rng, undulation_m=0.0, baro_offset_m=undulation
+    )
     init = InitialUncertainty(
-        spec.gnss.position_sigma_m,
-        sigma_h,
-        spec.gnss.velocity_sigma_mps,
-        TILT_SIGMA_RAD,
-        HEADING_SIGMA_RAD,
+        report.sigma_position_m,
+        report.sigma_height_m,
+        report.sigma_velocity_mps,
+        report.sigma_tilt_rad,
+        report.sigma_heading_rad,
     )
     return start, init
-
-
-def on_grid(t: np.ndarray, rate_hz: float = 10.0) -> np.ndarray:
-    """Rows whose time is a multiple of 1 / rate_hz (within 1 us), (n,) bool: statistics on one
-    10 Hz grid whatever the filter's epoch rate."""
-    k = t * rate_hz
-    return np.abs(k - np.round(k)) < 1e-6 * rate_hz
 
 
 def run_loose_one(
@@ -212,46 +247,42 @@ def run_loose_one(
     spec: SensorSpec,
     update_interval_s: float = 0.1,
 ) -> dict:
-    """One loose-filter run: squared-error sums, predicted variances, NEES, convergence, on the
-    10 Hz grid (``on_grid``)."""
+    """One loose-filter run, as ``insreplay`` makes it (``replay.pipeline.replay_log`` with the
+    command's defaults: the same start, datum and judging grid): squared-error sums, predicted
+    variances, NEES, convergence."""
     from replay.error_model import ACC_BIAS
-    from replay.loose import LooseOptions, run_loose
+    from replay.pipeline import ReplayConfig, replay_log
 
     flight = simulate(
-        load_scenario("paper"), spec, SimulationConfig(seed=seed, outages=EXPERIMENTS[experiment])
-    )
-    undulation = float(flight.metadata["geoid_undulation_m"])
-    rng = np.random.default_rng([seed, experiment, 7])
-    start, init = loose_start(flight, spec, height_source, rng)
-    result = run_loose(
-        flight,
-        start,
+        load_scenario("paper"),
         spec,
-        init,
-        LooseOptions(height_source=height_source, update_interval_s=update_interval_s),
-        baro_offset_m=undulation,
-        store_smoother=True,
+        SimulationConfig(seed=seed, outages=EXPERIMENTS[experiment], experiment=experiment),
     )
-    from replay.smoother import smooth
-
-    smoothed = smooth(result)
-    grid_s = on_grid(smoothed.nav.t)
-    se_s = state_errors(smoothed.nav.rows(grid_s), flight.truth)
+    config = ReplayConfig.for_log(
+        flight,
+        spec=spec,
+        schemes=("loose",),
+        smooth=True,
+        height_source=height_source,
+        update_interval_s=update_interval_s,
+    )
+    replayed = replay_log(flight, config)
+    start_t = replayed.start_t
+    smoothed = replayed.schemes["loose_smoothed"]
+    se_s = smoothed.errors
     err_s, phi_s = scalar_errors(se_s), se_s.misalignment_n
-    sigma_s = smoothed.sigma[grid_s]
-    sol, diag = result.solution, result.diagnostics
-    grid = on_grid(sol.nav.t)
-    nav = sol.nav.rows(grid)
-    se = state_errors(nav, flight.truth)
+    sigma_s = smoothed.solution.sigma_position_n
+    loose = replayed.schemes["loose"]
+    sol, diag, se = loose.solution, loose.diagnostics, loose.errors
     err = scalar_errors(se)
     phi, e_ned = se.misalignment_n, se.position_n
     tilt = np.hypot(phi[:, 0], phi[:, 1])
     heading = np.abs(phi[:, 2])
-    sigma_all = diag.sigma[diag.solution_rows][grid]
     within = consistency(
-        np.column_stack([se.position_n, se.velocity_n, se.misalignment_n]), sigma_all[:, :9]
+        np.column_stack([se.position_n, se.velocity_n, se.misalignment_n]),
+        np.column_stack([sol.sigma_position_n, sol.sigma_velocity_n, loose.sigma_attitude_n]),
     ).within_3sigma
-    sig = sol.sigma_position_n[grid]
+    sig = sol.sigma_position_n
     nees = np.sum((e_ned / sig) ** 2, axis=1)
     out = {
         "sq": {
@@ -283,12 +314,13 @@ def run_loose_one(
         "within_3sigma": within,
         "rejected": dict(diag.rejected),
         "resets": diag.resets,
+        "rms": dict(loose.accuracy.rms),
     }
     # vertical accelerometer bias: converged when the filter's sigma of the body-z bias first
     # drops below half its initial value (a rule on the covariance, not on one realisation)
     sigma_bz = diag.sigma[:, ACC_BIAS][:, 2]
     below = np.nonzero(sigma_bz < 0.5 * spec.imu.accel.bias_sigma)[0]
-    out["bz_converged_s"] = float(diag.t[below[0]] - start.t) if below.size else float("nan")
+    out["bz_converged_s"] = float(diag.t[below[0]] - start_t) if below.size else float("nan")
     # ... and on the estimate: the time after which the body-z bias + drift estimate stays within
     # half the initial sigma of the truth for the rest of the flight
     est = diag.sensor_errors
@@ -299,7 +331,7 @@ def run_loose_one(
     if outside.size == 0:
         out["bz_settled_s"] = 0.0
     elif outside[-1] + 1 < len(diag.t):
-        out["bz_settled_s"] = float(diag.t[outside[-1] + 1] - start.t)
+        out["bz_settled_s"] = float(diag.t[outside[-1] + 1] - start_t)
     else:
         out["bz_settled_s"] = float("nan")
     # height error through each outage (experiment 2)

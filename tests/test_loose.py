@@ -199,7 +199,7 @@ def test_a_noise_free_flight_stays_on_its_truth(height, lever):
         flight = _antenna_fixes(flight, np.asarray(lever))
     from replay.initial import initial_state
 
-    start, _ = initial_state(flight, "truth", t0=float(flight.gnss.t[1]))
+    start, _ = initial_state(flight, "exact", t0=float(flight.gnss.t[1]))
     init = InitialUncertainty(0.01, 0.01, 0.01, 1e-4, 1e-3)
     options = LooseOptions(height_source=height, lever_arm_b=lever)
     result = run_loose(flight, start, ideal, init, options, baro_offset_m=undulation)

@@ -130,7 +130,9 @@ def test_gnss_latency_is_taken_out(flight):
     matches the undelayed log; ignored, it is worse."""
     late = dataclasses.replace(flight.gnss, t=flight.gnss.t + 0.2, latency_s=0.2)
     delayed = dataclasses.replace(flight, gnss=late)
-    config = ReplayConfig(schemes=("loose",))
+    # the exact start isolates the latency: from the honest start the first fixes' own
+    # noise dominates the horizontal RMS of so short a flight
+    config = ReplayConfig(schemes=("loose",), init="exact")
     base = replay_log(flight, config).schemes["loose"].accuracy.rms
     stated = replay_log(delayed, config)
     assert "gnss latency" in stated.notes
