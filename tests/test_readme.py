@@ -218,25 +218,55 @@ def test_readme_block_runs(block: Block, workdir: Path, monkeypatch: pytest.Monk
 
 
 #: the command whose figures the README says its separate-scheme snippet reproduces
-SEPARATE_CLAIM = "insreplay sample_logs/paper_exp2.mcap --scheme separate --init truth"
+SEPARATE_CLAIM = "insreplay sample_logs/paper_exp2.mcap --scheme separate --init exact"
+#: ... and its run_loose snippet
+LOOSE_CLAIM = "insreplay sample_logs/paper_exp2.mcap --scheme loose"
 
 
 def test_the_separate_snippet_gives_the_figures_the_readme_says(
     workdir: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
     """The README says which CLI row its run_separate snippet reproduces: hold it to that."""
+
+    _hold_snippet_to_claim(
+        "run_separate(", "solution", "separate", SEPARATE_CLAIM, workdir, monkeypatch, capsys
+    )
+
+
+def test_the_loose_snippet_gives_the_figures_the_readme_says(
+    workdir: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The README says its run_loose snippet starts as insreplay does: hold it to that row."""
+    _hold_snippet_to_claim(
+        "run_loose(", "result", "loose", LOOSE_CLAIM, workdir, monkeypatch, capsys
+    )
+
+
+def _hold_snippet_to_claim(
+    call: str,
+    name: str,
+    scheme: str,
+    claim: str,
+    workdir: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """The snippet calling ``call`` leaves ``name`` whose solution, judged on the grid as the
+    README's snippet judges it, gives the RMS of ``scheme`` in ``claim``'s JSON to 1e-9."""
     import json
 
     from replay.cli import main
-    from replay.metrics import errors
+    from replay.metrics import errors, grid_rows
 
-    assert f"`{SEPARATE_CLAIM}`" in " ".join(README.read_text(encoding="utf-8").split())
-    (block,) = [b for b in BLOCKS if b.lang == "python" and "run_separate(" in b.text]
+    assert f"`{claim}`" in " ".join(README.read_text(encoding="utf-8").split())
+    (block,) = [b for b in BLOCKS if b.lang == "python" and call in b.text]
     namespace = _run_python(block, workdir, monkeypatch)
-    mine = errors(namespace["solution"].nav, namespace["log"].truth).rms()
+    found = namespace[name]
+    nav = (found.solution if hasattr(found, "solution") else found).nav
+    mine = errors(nav.rows(grid_rows(nav.t)), namespace["log"].truth).rms()
     capsys.readouterr()
-    assert main([*SEPARATE_CLAIM.split()[1:], "--json"]) == 0
-    cli = json.loads(capsys.readouterr().out)["schemes"]["separate"]["rms"]
+    assert main([*claim.split()[1:], "--json"]) == 0
+    cli = json.loads(capsys.readouterr().out)["schemes"][scheme]["rms"]
     for key, value in cli.items():
         assert mine[key] == pytest.approx(value, rel=1e-9), key
 
