@@ -107,16 +107,14 @@ def scalar_update(x, p, idx, val, nnz, z, r, u):  # pragma: no cover - compiled
     for i in range(n):  # x = x + k y, k = P h / s
         x[i] += u[i] / s * y
     # A = (I - k h') P = P - k u'; then P = A (I - k h')' + r k k' = A - (A h) k' + r k k',
-    # with A h = u - k (h' u)
+    # with A h = u - k (h' u). The result is symmetric term by term: the upper triangle is
+    # computed and mirrored (P stays exactly symmetric, at half the work)
     for i in range(n):
         k_i = u[i] / s
         b_i = u[i] - k_i * hu
-        for j in range(n):
+        for j in range(i, n):
             k_j = u[j] / s
-            p[i, j] = p[i, j] - k_i * u[j] - b_i * k_j + r * k_i * k_j
-    for i in range(n):
-        for j in range(i + 1, n):
-            a = 0.5 * (p[i, j] + p[j, i])
+            a = p[i, j] - k_i * u[j] - b_i * k_j + r * k_i * k_j
             p[i, j] = a
             p[j, i] = a
     return y, s

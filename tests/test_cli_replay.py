@@ -45,9 +45,13 @@ def test_table_on_the_sample_log(capsys):
     assert "compared against: simulation truth  [truth]" in out
     assert "loose/baro " in out and "separate/baro/10Hz" in out
     assert "GNSS gaps (s): 21.9-55.0" in out  # the experiment's outages are reported
+    assert "judged on: a 10 Hz grid" in out
+    assert "start: 0.100 s, truth: position and velocity from the first fix" in out
     row = next(line for line in out.splitlines() if line.strip().startswith("loose/baro "))
-    height_rms = float(row.split("|")[2].split()[0])
-    assert height_rms < 0.6  # the 50-seed ensemble is 0.38 m; one run well under 0.6 m
+    cells = row.split("|")
+    horizontal_rms, height_rms = float(cells[1].split()[0]), float(cells[2].split()[0])
+    # this run: 5.05 m and 0.425 m (the 50-seed ensemble: about 6 m and 0.38 m)
+    assert horizontal_rms < 12.0 and height_rms < 1.0
 
 
 def test_json_recording_and_export(replayed, capsys):

@@ -42,11 +42,12 @@ def test_noise_free_paper_flight_from_the_mcap(tmp_path):
         out, tr.lat[-1], tr.lon[-1], tr.height_m[-1], tr.velocity_n[-1]
     )
     assert out.t[-1] == tr.t[-1] == 150.0
-    assert math.hypot(horizontal, vertical) < 0.05 and speed < 5e-3
+    # achieved: 0.37 mm and 4.5 um/s after 150 s, 8 um in latitude along the way
+    assert math.hypot(horizontal, vertical) < 1.2e-3 and speed < 1.5e-5
     # all along the flight, not only at the end
     k = np.searchsorted(out.t, tr.t[1:])
     r_m = earth.radii(tr.lat[1:])[0]
-    assert np.max(np.abs(out.lat[k] - tr.lat[1:]) * r_m) < 0.05
+    assert np.max(np.abs(out.lat[k] - tr.lat[1:]) * r_m) < 3e-5
 
 
 def _stationary(lat: float, h: float, yaw: float, seconds: float, rate: float = 400.0):
