@@ -239,3 +239,38 @@ def discrete_noise(sensors: SensorSpec, mat_nb: FloatArray, dt: float) -> FloatA
         q,
     )
     return q
+
+
+def position_error_n(
+    lat: FloatArray,
+    lon: FloatArray,
+    h: FloatArray,
+    lat_ref: FloatArray,
+    lon_ref: FloatArray,
+    h_ref: FloatArray,
+) -> FloatArray:
+    """The position error state (``POS``) of a position against a reference, (n, 3) m NED:
+    ``((lat - lat_r)(R_M + h_r), (lon - lon_r)(R_N + h_r) cos lat_r, -(h - h_r))`` with the
+    radii at the reference (rad, rad, m in; the filter's own definition, first order in the
+    error)."""
+    r_m, r_n = earth.radii(lat_ref)
+    return np.column_stack(
+        [
+            (lat - lat_ref) * (r_m + h_ref),
+            (lon - lon_ref) * (r_n + h_ref) * np.cos(lat_ref),
+            -(h - h_ref),
+        ]
+    )
+
+
+def remove_position_error(
+    lat: FloatArray, lon: FloatArray, h: FloatArray, error_n: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """The position that has ``error_n`` (n, 3) m NED less than (lat, lon, h): the inverse of
+    :func:`position_error_n` about the erroneous position (the filter's feedback)."""
+    r_m, r_n = earth.radii(lat)
+    return (
+        lat - error_n[:, 0] / (r_m + h),
+        lon - error_n[:, 1] / ((r_n + h) * np.cos(lat)),
+        h + error_n[:, 2],
+    )

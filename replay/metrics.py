@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from replay import earth
+from replay.error_model import position_error_n
 from replay.flightlog import NavStream
 from replay.timebase import interp_columns, interp_quaternions
 
@@ -99,13 +99,8 @@ def state_errors(solution: NavStream, reference: NavStream, max_gap_s: float = 1
         np.column_stack([reference.lat, reference.lon, reference.height_m]),
         max_gap_s,
     )
-    r_m, r_n = earth.radii(geo[:, 0])
-    position = np.column_stack(
-        [
-            (solution.lat - geo[:, 0]) * (r_m + geo[:, 2]),
-            (solution.lon - geo[:, 1]) * (r_n + geo[:, 2]) * np.cos(geo[:, 0]),
-            -(solution.height_m - geo[:, 2]),
-        ]
+    position = position_error_n(
+        solution.lat, solution.lon, solution.height_m, geo[:, 0], geo[:, 1], geo[:, 2]
     )
     velocity = solution.velocity_n - interp_columns(t, reference.t, reference.velocity_n, max_gap_s)
     q_ref = interp_quaternions(t, reference.t, reference.quat_nb, max_gap_s)

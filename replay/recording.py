@@ -141,14 +141,7 @@ class _Writer:
 
 def _local_ned(nav: NavStream, origin: tuple[float, float, float]) -> FloatArray:
     """Positions (n, 3) in metres north, east, down of ``origin`` (lat, lon rad, height m)."""
-    r_m, r_n = earth.radii(origin[0])
-    return np.column_stack(
-        [
-            (nav.lat - origin[0]) * (r_m + origin[2]),
-            (nav.lon - origin[1]) * (r_n + origin[2]) * np.cos(origin[0]),
-            -(nav.height_m - origin[2]),
-        ]
-    )
+    return earth.geodetic_to_ned(nav.lat, nav.lon, nav.height_m, origin)
 
 
 def _tracks(w: _Writer, result: ReplayResult, log: FlightLog) -> None:

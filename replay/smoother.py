@@ -24,8 +24,15 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
-from replay import earth
-from replay.error_model import ATT, N_STATES, NAMES, POS0, SENSORS, VEL
+from replay.error_model import (
+    ATT,
+    N_STATES,
+    NAMES,
+    POS0,
+    SENSORS,
+    VEL,
+    remove_position_error,
+)
 from replay.flightlog import NavStream
 from replay.loose import LooseResult, distinct_times
 from replay.rotation import quat_from_rotvec, quat_multiply, quat_normalize
@@ -88,16 +95,17 @@ def smooth(result: LooseResult) -> Smoothed:
     if nodes is None or nodes.x_plus.shape[0] == 0:
         raise ValueError("the filter run holds no smoother nodes: run it with store_smoother=True")
     s, var = _rts(nodes.x_plus, nodes.p_plus, nodes.p_minus, nodes.phi, nodes.reset)
-    lat0, lon0, h0 = nodes.geo[:, 0], nodes.geo[:, 1], nodes.geo[:, 2]
-    r_m, r_n = earth.radii(lat0)
+    lat, lon, h = remove_position_error(
+        nodes.geo[:, 0], nodes.geo[:, 1], nodes.geo[:, 2], s[:, POS0 : POS0 + 3]
+    )
     quat = quat_normalize(quat_multiply(quat_from_rotvec(s[:, ATT]), nodes.quat_nb))
     sensors = nodes.sensor_errors + s[:, SENSORS]
     keep = distinct_times(nodes.t)
     nav = NavStream(
         t=nodes.t[keep],
-        lat=(lat0 - s[:, POS0] / (r_m + h0))[keep],
-        lon=(lon0 - s[:, POS0 + 1] / ((r_n + h0) * np.cos(lat0)))[keep],
-        height_m=(h0 + s[:, POS0 + 2])[keep],
+        lat=lat[keep],
+        lon=lon[keep],
+        height_m=h[keep],
         velocity_n=(nodes.velocity_n - s[:, VEL])[keep],
         quat_nb=quat[keep],
         height_datum=nodes.height_datum,
