@@ -1,4 +1,4 @@
-"""The separate integration scheme (SPEC.md): the INS runs alone and is restarted.
+"""The separate integration scheme (docs/paper.md): the INS runs alone and is restarted.
 
 At every restart epoch (``restart_hz``) with a GNSS fix, the INS position (horizontal) and
 velocity are replaced by the receiver's, and its height by the barometer's or the receiver's
@@ -14,7 +14,13 @@ and through GNSS outages the INS integrates freely. Each of the paper's refineme
   NED axis with the GNSS error model (position and velocity Gauss-Markov errors as states,
   white satellite-segment error, constant-acceleration-noise vehicle model);
 - ``baro_lowpass_hz``: first-order low-pass filter on the barometric height;
-- ``baro_during_outage``: whether baro height still resets the vertical channel without a fix.
+- ``baro_during_outage``: whether baro height still resets the vertical channel without a fix
+  (default off: the paper restarts nothing while GNSS is out; the label names it when on).
+
+The scheme's 1-sigma (:func:`free_ins_sigma`) is that of a free INS since its last restart,
+derived from the sensor spec: at a restart the position and velocity sigmas are the receiver's
+and the height's the baro's (:func:`baro_height_sigma`) or the receiver's; they grow with the
+accelerometer's errors and, through the tilt that the restarts never correct, the gyro's.
 
 The baro altitude (ISA, MSL) is put on the INS's ellipsoidal datum with the geoid undulation when
 the log states it, else by its median offset to the GNSS height over the first 10 s of fix.
@@ -31,9 +37,9 @@ from numpy.typing import NDArray
 from scipy.signal import lfilter
 
 from replay import earth, heights
-from replay.flightlog import FIX_3D, FlightLog, GnssStream, ImuStream
+from replay.flightlog import FIX_3D, FlightLog, GnssStream, ImuStream, NavStream
 from replay.solution import Solution
-from replay.specs import GnssSpec, SensorSpec
+from replay.specs import GnssSpec, ImuSpec, InertialSensorSpec, SensorSpec
 from replay.strapdown import (
     RESET_HEIGHT,
     RESET_HORIZONTAL,
@@ -60,13 +66,17 @@ class SeparateOptions:
     receiver_kf: bool = False
     receiver_accel_psd: float = 1.0  # (m/s^2)^2/Hz: how fast the vehicle can change velocity
     baro_lowpass_hz: float | None = 0.3
-    baro_during_outage: bool = True
+    baro_during_outage: bool = False
 
     def label(self) -> str:
-        """A short name: ``separate/baro/10Hz/kf``."""
+        """A short name: ``separate/baro/10Hz``, ``separate/gnss/0.2Hz/kf``,
+        ``separate/baro/10Hz/baro-in-outages`` (baro height restarts in GNSS outages, off by
+        default as in the paper; it has no effect with GNSS height and is then not named)."""
         parts = ["separate", self.height_source, f"{self.restart_hz:g}Hz"]
         if self.receiver_kf:
             parts.append("kf")
+        if self.baro_during_outage and self.height_source == "baro":
+            parts.append("baro-in-outages")
         return "/".join(parts)
 
 
@@ -220,6 +230,50 @@ def baro_sigma(sensors: SensorSpec, options: SeparateOptions) -> float:
     return math.hypot(b.dynamic_error.sigma, white)
 
 
+def baro_height_sigma(
+    t: FloatArray,
+    velocity_down: FloatArray,
+    t_baro0: float,
+    sensors: SensorSpec,
+    options: SeparateOptions,
+) -> FloatArray:
+    """1-sigma of the scheme's baro height at the times ``t``, m, (n,).
+
+    Three terms in quadrature:
+
+    - :func:`baro_sigma`, the filtered baro's steady-state sigma;
+    - the low-pass's start: :func:`lowpass` starts at the first sample, whose white noise
+      ``sigma_w`` then decays as ``exp(-(t - t_baro0) / tau_f)``, ``tau_f = 1 / (2 pi f_c)``:
+      variance ``(sigma_w^2 - sigma_w,filtered^2) exp(-2 (t - t_baro0) / tau_f)``;
+    - the low-pass's lag: ``y' = (x - y) / tau_f`` leaves the error ``e = y - x`` with
+      ``e' = -e / tau_f - x'``, so ``e = -tau_f LP(x')``: the low-passed climb rate times
+      ``tau_f`` (0.53 s at 0.3 Hz: 1 m at a 2 m/s climb), the climb rate being ``-v_D`` of the
+      restarted INS.
+
+    Parameters
+    ----------
+    t : (n,) float64
+        Times, s, increasing (the INS samples).
+    velocity_down : (n,) float64
+        The INS's down velocity there, m/s.
+    t_baro0 : float
+        Time of the first baro sample, where the low-pass starts, s.
+    sensors : SensorSpec
+    options : SeparateOptions
+    """
+    steady = baro_sigma(sensors, options)
+    f_c = options.baro_lowpass_hz
+    if not f_c or t.size < 2:
+        return np.full(t.size, steady)
+    tau_f = 1.0 / (2.0 * math.pi * f_c)
+    white = sensors.baro.noise_sigma_m
+    kept = min(1.0, math.pi * f_c / sensors.baro.rate_hz)  # of the white variance, as baro_sigma
+    start = white**2 * (1.0 - kept) * np.exp(-2.0 * np.maximum(t - t_baro0, 0.0) / tau_f)
+    rate = (t.size - 1) / (t[-1] - t[0])
+    lag = tau_f * lowpass(np.asarray(velocity_down, float), rate, f_c)
+    return np.sqrt(steady**2 + start + lag**2)
+
+
 def _imu_prepared(
     imu: ImuStream, options: SeparateOptions, log: FlightLog
 ) -> tuple[ImuStream, str]:
@@ -263,6 +317,7 @@ def run_separate(
     sensors: SensorSpec,
     options: SeparateOptions | None = None,
     undulation_m: float | None = None,
+    start_sigma: StartSigma | None = None,
 ) -> Solution:
     """Run the separate scheme on a log from ``start``.
 
@@ -273,9 +328,21 @@ def run_separate(
     start : NavState
         Initial state (ellipsoidal height), e.g. from :func:`replay.initial.initial_state`.
     sensors : SensorSpec
-        Error models: the receiver filter's GNSS model, the sigmas at a restart.
+        Error models: the receiver filter's GNSS model, the sigmas at a restart and the IMU's
+        errors that make them grow (:func:`free_ins_sigma`).
+    options : SeparateOptions, optional
+        Default ``SeparateOptions()``: baro height, 10 Hz, no height restart in GNSS outages.
     undulation_m : float, optional
         Geoid undulation of the site (MSL -> ellipsoid); None: calibrate against GNSS.
+    start_sigma : StartSigma, optional
+        1-sigma of ``start``'s errors; default ``StartSigma()``: position and velocity as a fix,
+        the height as the height source, the attitude exact.
+
+    Returns
+    -------
+    Solution
+        At the IMU samples after ``start.t``, with ``sigma_position_n`` and ``sigma_velocity_n``
+        (n, 3) from :func:`free_ins_sigma`.
     """
     options = options or SeparateOptions()
     spec = sensors.gnss
@@ -338,47 +405,302 @@ def run_separate(
     notes["restarts"] = f"{int(fresh.sum())} with GNSS of {t_restart.size} epochs"
     notes["baro during outages"] = str(options.baro_during_outage)
     nav = replace(mechanize(imu, start, resets), height_datum=datum)
-    sig_p, sig_v = _sigmas(
-        nav.t, t_imu[idx[keep]], flags[keep], k[keep], sig_p_fix, sig_v_fix, options, log, sensors
+    s0 = start_sigma or StartSigma()
+    pv = (flags & RESET_HORIZONTAL) > 0
+    hh = (flags & RESET_HEIGHT) > 0
+    if options.height_source == "baro":
+        assert log.baro is not None
+        s_baro = baro_height_sigma(nav.t, nav.velocity_n[:, 2], log.baro.t[0], sensors, options)
+        sigma_h0, sigma_h = float(s_baro[0]), s_baro[idx[hh]]
+    else:
+        sigma_h0, sigma_h = spec.position_sigma_m, sig_p_fix[k[hh], 2]
+    p0 = np.full((1, 2), _or(s0.position_m, spec.position_sigma_m))
+    v0 = np.full((1, 3), _or(s0.velocity_mps, spec.velocity_sigma_mps))
+    sigma = free_ins_sigma(
+        nav,
+        sensors.imu,
+        float(start.t),
+        np.asarray(start.velocity_n, float),
+        np.concatenate([[start.t], t_imu[idx[pv]]]),
+        np.vstack([p0, sig_p_fix[k[pv], :2]]),
+        np.vstack([v0, sig_v_fix[k[pv]]]),
+        np.concatenate([[start.t], t_imu[idx[hh]]]),
+        np.concatenate([[_or(s0.height_m, sigma_h0)], sigma_h]),
+        s0.tilt_rad,
+        s0.heading_rad,
+    )
+    notes["sigma"] = (
+        "free INS since the last restart, from the spec's IMU errors (replay.separate."
+        f"free_ins_sigma); start attitude 1-sigma tilt {math.degrees(s0.tilt_rad):g} deg, "
+        f"heading {math.degrees(s0.heading_rad):g} deg"
+        + (" (taken as exact)" if s0.tilt_rad == 0.0 and s0.heading_rad == 0.0 else "")
     )
     return Solution(
-        scheme=options.label(), nav=nav, sigma_position_n=sig_p, sigma_velocity_n=sig_v, notes=notes
+        scheme=options.label(),
+        nav=nav,
+        sigma_position_n=sigma.position_n,
+        sigma_velocity_n=sigma.velocity_n,
+        notes=notes,
     )
 
 
-def _sigmas(
-    t: FloatArray,
-    t_reset: FloatArray,
-    flags: NDArray[np.int64],
-    k_fix: NDArray[np.int64],
-    sig_p_fix: FloatArray,
-    sig_v_fix: FloatArray,
-    options: SeparateOptions,
-    log: FlightLog,
-    sensors: SensorSpec,
-) -> tuple[FloatArray, FloatArray]:
-    """First-order sigma of the free INS since the last restart.
+def _or(value: float | None, default: float) -> float:
+    return default if value is None else float(value)
 
-    ``sigma_p(tau)^2 = sigma_p0^2 + (sigma_v0 tau)^2 + (b tau^2 / 2)^2`` with ``b`` = 0.01 m/s^2
-    (tilt and accelerometer errors of a MEMS INS), and ``sigma_v(tau)^2 = sigma_v0^2 +
-    (b tau)^2``. Before the first restart the GNSS sigma is used from the start.
+
+# --- the scheme's sigma: a free INS since its last restart ------------------------------------
+
+
+@dataclass(frozen=True)
+class StartSigma:
+    """1-sigma per axis of the start state's errors: the sigma model before the first restart.
+
+    Attributes
+    ----------
+    position_m, velocity_mps : float, optional
+        Horizontal position (m) and velocity (m/s) per axis; None: the receiver's
+        (``spec.gnss.position_sigma_m``, ``velocity_sigma_mps``).
+    height_m : float, optional
+        m; None: the baro's (:func:`baro_sigma`, baro height) or the receiver's (GNSS height).
+    tilt_rad, heading_rad : float
+        Attitude error per horizontal axis and about the vertical, rad. 0 (the default): the
+        start attitude is taken as exact, e.g. a start from truth. The attitude is never reset,
+        so this sigma is carried through the whole flight.
     """
-    b = 0.01
-    horizontal = (flags & RESET_HORIZONTAL) > 0
-    last = np.searchsorted(t_reset[horizontal], t, side="right") - 1
-    t_h = t_reset[horizontal] if horizontal.any() else np.full(1, t[0])  # no restart: from t0
-    tau = np.where(last >= 0, t - t_h[np.maximum(last, 0)], t - t[0])
-    kk = k_fix[horizontal][np.maximum(last, 0)] if horizontal.any() else np.zeros(t.size, int)
-    p0 = sig_p_fix[kk] if horizontal.any() else np.full((t.size, 3), 10.0)
-    v0 = sig_v_fix[kk] if horizontal.any() else np.full((t.size, 3), 1.0)
-    tau = tau[:, None]
-    sig_p = np.sqrt(p0**2 + (v0 * tau) ** 2 + (0.5 * b * tau**2) ** 2)
-    sig_v = np.sqrt(v0**2 + (b * tau) ** 2)
-    if options.height_source == "baro" and log.baro is not None:
-        vertical = (flags & RESET_HEIGHT) > 0
-        last_v = np.searchsorted(t_reset[vertical], t, side="right") - 1
-        t_v = t_reset[vertical] if vertical.any() else np.full(1, t[0])
-        tau_v = np.where(last_v >= 0, t - t_v[np.maximum(last_v, 0)], 0.0)
-        sigma_baro = baro_sigma(sensors, options)
-        sig_p[:, 2] = np.sqrt(sigma_baro**2 + (0.5 * b * tau_v**2) ** 2)
-    return sig_p, sig_v
+
+    position_m: float | None = None
+    height_m: float | None = None
+    velocity_mps: float | None = None
+    tilt_rad: float = 0.0
+    heading_rad: float = 0.0
+
+
+@dataclass(frozen=True)
+class FreeInsSigma:
+    """The separate scheme's 1-sigma at its samples (:func:`free_ins_sigma`).
+
+    Attributes
+    ----------
+    position_n, velocity_n : (n, 3) float64
+        NED, m and m/s.
+    tilt, heading : (n,) float64
+        Attitude error per horizontal axis and about the vertical, rad.
+    """
+
+    position_n: FloatArray
+    velocity_n: FloatArray
+    tilt: FloatArray
+    heading: FloatArray
+
+
+def gm_integral_variance(tau: FloatArray, sigma: float, tau_c: float, order: int) -> FloatArray:
+    """Variance of a stationary Gauss-Markov process integrated ``order`` (1 or 2) times.
+
+    With ``x = tau / tau_c`` and the process ``sigma`` (unit u), exactly::
+
+        order 1: Var int_0^tau d     = 2 sigma^2 tau_c^2 (x - 1 + e^-x)                 (u s)^2
+        order 2: Var int_0^tau int d = sigma^2 tau_c^4 (2x^3/3 - x^2 + 2 - 2(1+x) e^-x)  (u s^2)^2
+
+    which tend to ``(sigma tau)^2`` and ``(sigma tau^2 / 2)^2``, a random constant, for
+    ``tau << tau_c``. For ``x < 1e-2`` the order-2 form is summed as its series (the closed form
+    cancels there).
+
+    Parameters
+    ----------
+    tau : (n,) float64
+        Integration time, s (>= 0).
+    sigma, tau_c : float
+        The process's stationary sigma and correlation time (s).
+    order : {1, 2}
+    """
+    x = np.asarray(tau, dtype=float) / tau_c
+    if order == 1:
+        return 2.0 * sigma**2 * tau_c**2 * (x + np.expm1(-x))
+    if order != 2:
+        raise ValueError("order must be 1 or 2")
+    with np.errstate(over="ignore"):
+        closed = 2 * x**3 / 3 - x**2 + 2 - 2 * (1 + x) * np.exp(-x)
+    series = x**4 / 4 - x**5 / 15 + x**6 / 72 - x**7 / 420
+    return sigma**2 * tau_c**4 * np.where(x < 1e-2, series, closed)
+
+
+def gyro_attitude_variance(t: FloatArray, gyro: InertialSensorSpec) -> FloatArray:
+    """Variance of the attitude error per axis after ``t`` s of free integration, rad^2, (n,).
+
+    ``(b_g t)^2 + 2 s_g^2 c_g^2 (t / c_g - 1 + e^(-t / c_g)) + N_g^2 t``: the gyro's bias
+    ``b_g``, its Gauss-Markov drift ``(s_g, c_g)`` integrated (:func:`gm_integral_variance`) and
+    its angle random walk ``N_g`` (rad/s/sqrt(Hz)). Each body axis alike, so the same on every
+    navigation axis whatever the attitude (bias held in the navigation frame: an upper bound
+    when the vehicle turns).
+
+    Parameters
+    ----------
+    t : (n,) float64
+        Time since the attitude was last known, s.
+    gyro : InertialSensorSpec
+    """
+    t = np.asarray(t, dtype=float)
+    return (
+        (gyro.bias_sigma * t) ** 2
+        + gm_integral_variance(t, gyro.drift.sigma, gyro.drift.tau_s, 1)
+        + gyro.noise_density**2 * t
+    )
+
+
+def free_ins_sigma(
+    nav: NavStream,
+    imu: ImuSpec,
+    t0: float,
+    v0: FloatArray,
+    t_pv: FloatArray,
+    sigma_ne: FloatArray,
+    sigma_v: FloatArray,
+    t_h: FloatArray,
+    sigma_h: FloatArray,
+    tilt0: float = 0.0,
+    heading0: float = 0.0,
+) -> FreeInsSigma:
+    """1-sigma of a free inertial solution restarted at given times, from the IMU's spec.
+
+    The error growth is the free INS's over the flight's minutes (Schuler and Earth-rate
+    coupling, about 84 min and 24 h, left out), per axis with ``T`` the time since the start
+    and ``tau`` the time since the channel's last restart at ``T_r = T - tau``:
+
+    *Attitude* (never reset) integrates the gyro errors from the start: bias ``b_g``, Gauss-
+    Markov drift ``(s_g, c_g)`` and angle random walk ``N_g``::
+
+        V_psi(T) = psi0^2 + (b_g T)^2 + 2 s_g^2 c_g^2 (T/c_g - 1 + e^(-T/c_g)) + N_g^2 T
+
+    (``psi0`` = ``tilt0`` for the tilt, ``heading0`` for the heading). Over a restart window
+    the tilt is ``psi(T_r) + w tau'`` with the rate ``w`` = bias + drift at ``T_r``, of variance
+    ``V_w = b_g^2 + s_g^2`` and covariance ``C(T_r) = b_g^2 T_r + s_g^2 c_g (1 - e^(-T_r/c_g))``
+    with ``psi(T_r)``, plus the random walk since ``T_r``. The drift is held at its value at the
+    restart through the window (it decorrelates over ``c_g``, 100 s on the VN-100): that bounds
+    its effect from above.
+
+    *Horizontal velocity* restarts at the receiver's ``sigma_v0`` and adds the accelerometer
+    bias ``b_a``, its drift ``(s_a, c_a)``, its velocity random walk ``N_a`` and gravity acting
+    through the tilt::
+
+        sigma_v^2 = sigma_v0^2 + (b_a tau)^2 + G1_a(tau) + N_a^2 tau
+                    + g^2 [V_psi(T_r) tau^2 + C(T_r) tau^3 + V_w tau^4 / 4 + N_g^2 tau^3 / 3]
+                    + V_head(T) dv_perp^2
+
+    ``G1_a``: :func:`gm_integral_variance` of order 1. The last term is the heading error
+    acting on the horizontal specific force, whose integral since the restart is the velocity
+    change ``dv`` (for north, ``dv_east``; for east, ``dv_north``), with the heading held at its
+    sigma at ``T``.
+
+    *Horizontal position* restarts at the receiver's ``sigma_p0`` and is the integral::
+
+        sigma_p^2 = sigma_p0^2 + (sigma_v0 tau)^2 + (b_a tau^2 / 2)^2 + G2_a(tau) + N_a^2 tau^3 / 3
+                    + g^2 [V_psi(T_r) tau^4 / 4 + C(T_r) tau^5 / 6 + V_w tau^6 / 36
+                           + N_g^2 tau^5 / 20]
+                    + V_head(T) dp_perp^2,    dp = int_{T_r}^{T} (v - v(T_r)) dt
+
+    *Vertical*: the velocity as the horizontal one without the gravity term, the tilt acting on
+    the horizontal specific force instead (``V_psi(T) |dv_horizontal|^2``); the height, when it
+    restarted with the velocity, as the horizontal position without the gravity term (with
+    ``V_psi(T) |dp_horizontal|^2``). When the height restarts alone (baro height in GNSS
+    outages), ``sigma_h^2 = sigma_h0^2 + (sigma_vD(T) tau_h)^2``: the integral of a velocity
+    error whose sigma grows, bounded by its sigma now.
+
+    Each triad's axes are alike, so a body-axis error has the same variance on every NED
+    axis whatever the attitude. A bias is held constant in the navigation frame: turns that
+    rotate it there make the true growth smaller, never larger.
+
+    Parameters
+    ----------
+    nav : NavStream
+        The restarted INS, (n,) samples after ``t0``.
+    imu : ImuSpec
+        The IMU's error model.
+    t0 : float
+        Start time of the integration, s.
+    v0 : (3,) float64
+        Start velocity, NED m/s.
+    t_pv : (m,) float64
+        Restarts of horizontal position and velocity, s, increasing; the first is ``t0``.
+    sigma_ne, sigma_v : (m, 2), (m, 3) float64
+        Their 1-sigma at each restart (m, m/s).
+    t_h : (k,) float64
+        Restarts of the height, s, increasing; the first is ``t0``. Each velocity restart is
+        one of them.
+    sigma_h : (k,) float64
+        The height's 1-sigma at each, m.
+    tilt0, heading0 : float
+        The start attitude's 1-sigma, rad.
+
+    Returns
+    -------
+    FreeInsSigma
+    """
+    t = nav.t
+    acc, gyr = imu.accel, imu.gyro
+    g = earth.gravity(nav.lat, nav.height_m)[:, None]
+    # the INS velocity and its integral from t0, with the start state as row 0
+    t_ext = np.concatenate([[t0], t])
+    v_ext = np.vstack([np.asarray(v0, float)[None, :], nav.velocity_n])
+    c_ext = np.vstack(
+        [np.zeros((1, 3)), np.cumsum(0.5 * (v_ext[1:] + v_ext[:-1]) * np.diff(t_ext)[:, None], 0)]
+    )
+
+    def accel_terms(tau: FloatArray) -> tuple[FloatArray, FloatArray]:  # velocity, position
+        d = acc.drift
+        var_v = (
+            (acc.bias_sigma * tau) ** 2
+            + gm_integral_variance(tau, d.sigma, d.tau_s, 1)
+            + acc.noise_density**2 * tau
+        )
+        var_p = (
+            (0.5 * acc.bias_sigma * tau**2) ** 2
+            + gm_integral_variance(tau, d.sigma, d.tau_s, 2)
+            + acc.noise_density**2 * tau**3 / 3
+        )
+        return var_v, var_p
+
+    big_t = t - t0
+    v_gyro = gyro_attitude_variance(big_t, gyr)
+    v_tilt, v_head = tilt0**2 + v_gyro, heading0**2 + v_gyro
+    # horizontal position and velocity, and the vertical velocity, since their restart
+    i = np.searchsorted(t_pv, t, side="right") - 1
+    r = np.searchsorted(t_ext, t_pv[i])  # the restart's row in t_ext
+    tau = t - t_pv[i]
+    t_r = t_pv[i] - t0
+    dv = nav.velocity_n - v_ext[r]
+    dp = c_ext[1:] - c_ext[r] - v_ext[r] * tau[:, None]
+    acc_v, acc_p = accel_terms(tau)
+    d = gyr.drift
+    v_rate = gyr.bias_sigma**2 + d.sigma**2
+    cov = gyr.bias_sigma**2 * t_r - d.sigma**2 * d.tau_s * np.expm1(-t_r / d.tau_s)
+    v_r = tilt0**2 + gyro_attitude_variance(t_r, gyr)
+    n_g2 = gyr.noise_density**2
+    tilt_v = v_r * tau**2 + cov * tau**3 + v_rate * tau**4 / 4 + n_g2 * tau**3 / 3
+    tilt_p = v_r * tau**4 / 4 + cov * tau**5 / 6 + v_rate * tau**6 / 36 + n_g2 * tau**5 / 20
+    s0v = sigma_v[i]
+    var_v = s0v**2 + acc_v[:, None]
+    var_v[:, :2] += g**2 * tilt_v[:, None] + v_head[:, None] * dv[:, 1::-1] ** 2
+    var_v[:, 2] += v_tilt * (dv[:, 0] ** 2 + dv[:, 1] ** 2)
+    var_p = np.empty((t.size, 3))
+    var_p[:, :2] = (
+        sigma_ne[i] ** 2
+        + (s0v[:, :2] * tau[:, None]) ** 2
+        + acc_p[:, None]
+        + g**2 * tilt_p[:, None]
+        + v_head[:, None] * dp[:, 1::-1] ** 2
+    )
+    # height: with the velocity (exact as above), or alone since (bounded)
+    j = np.searchsorted(t_h, t, side="right") - 1
+    tau_h = t - t_h[j]
+    with_v = t_h[j] == t_pv[i]
+    together = (
+        sigma_h[j] ** 2 + (s0v[:, 2] * tau) ** 2 + acc_p + v_tilt * (dp[:, 0] ** 2 + dp[:, 1] ** 2)
+    )
+    alone = sigma_h[j] ** 2 + var_v[:, 2] * tau_h**2
+    var_p[:, 2] = np.where(with_v, together, alone)
+    return FreeInsSigma(
+        position_n=np.sqrt(var_p),
+        velocity_n=np.sqrt(var_v),
+        tilt=np.sqrt(v_tilt),
+        heading=np.sqrt(v_head),
+    )
