@@ -35,7 +35,7 @@ from replay.initial import METHODS as INIT_METHODS
 from replay.initial import InitReport, initial_state, start_from_truth, start_rng
 from replay.loose import Diagnostics, InitialUncertainty, LooseOptions, run_loose
 from replay.metrics import StateErrors, grid_rows, scalar_errors, state_errors
-from replay.separate import SeparateOptions, run_separate
+from replay.separate import SeparateOptions, StartSigma, run_separate
 from replay.solution import Solution
 from replay.specs import PRESETS, SensorSpec, SpecSource, load_spec
 from replay.strapdown import NavState
@@ -455,7 +455,21 @@ def replay_log(log: FlightLog, config: ReplayConfig | None = None, name: str = "
             restart_hz=config.restart_hz,
             receiver_kf=config.receiver_kf,
         )
-        sol = run_separate(log, start, config.spec, options, undulation_m=undulation)
+        sol = run_separate(
+            log,
+            start,
+            config.spec,
+            options,
+            undulation_m=undulation,
+            start_sigma=StartSigma(
+                position_m=report.sigma_position_m,
+                height_m=report.sigma_height_m,
+                velocity_mps=report.sigma_velocity_mps,
+                tilt_rad=report.sigma_tilt_rad,
+                heading_rad=report.sigma_heading_rad,
+            ),
+            baro_offset_m=baro_offset,
+        )
         schemes["separate"] = _judged(
             "separate", sol, None, None, None, None, reference, undulation, config.full_rate
         )

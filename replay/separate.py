@@ -37,7 +37,7 @@ from numpy.typing import NDArray
 from scipy.signal import lfilter
 
 from replay import earth, heights
-from replay.flightlog import FIX_3D, FlightLog, GnssStream, ImuStream, NavStream
+from replay.flightlog import FIX_3D, FlightLog, GnssStream, ImuStream, NavStream, usable_epochs
 from replay.solution import Solution
 from replay.specs import GnssSpec, ImuSpec, InertialSensorSpec, SensorSpec
 from replay.strapdown import (
@@ -207,13 +207,17 @@ def baro_height(
     undulation_m: float | None,
     gnss_height_ell: FloatArray,
     options: SeparateOptions,
+    baro_offset_m: float | None = None,
 ) -> tuple[FloatArray, FloatArray, str]:
-    """Baro heights on the INS's ellipsoidal datum: times, heights (m), how the datum was set."""
+    """Baro heights on the INS's ellipsoidal datum: times, heights (m), how the datum was set
+    (``baro_offset_m`` when given: the replay's one datum for both schemes)."""
     baro = log.baro
     h, datum = heights.baro_altitudes(baro)
     if options.baro_lowpass_hz:
         rate = (baro.t.size - 1) / (baro.t[-1] - baro.t[0])
         h = lowpass(h, rate, options.baro_lowpass_hz)
+    if baro_offset_m is not None:
+        return baro.t, h + baro_offset_m, f"the replay's baro datum, {baro_offset_m:+.3f} m"
     if datum == "isa_msl" and undulation_m is not None:
         return baro.t, h + undulation_m, f"ISA altitude + geoid undulation {undulation_m:g} m"
     offset, note = heights.baro_offset(log, h, datum, None, gnss_height_ell, "ellipsoid")
@@ -318,6 +322,7 @@ def run_separate(
     options: SeparateOptions | None = None,
     undulation_m: float | None = None,
     start_sigma: StartSigma | None = None,
+    baro_offset_m: float | None = None,
 ) -> Solution:
     """Run the separate scheme on a log from ``start``.
 
@@ -337,6 +342,9 @@ def run_separate(
     start_sigma : StartSigma, optional
         1-sigma of ``start``'s errors; default ``StartSigma()``: position and velocity as a fix,
         the height as the height source, the attitude exact.
+    baro_offset_m : float, optional
+        Added to the baro altitudes to put them on the INS's datum (the replay computes it once
+        for both schemes); None: from the undulation, else calibrated against GNSS here.
 
     Returns
     -------
@@ -362,7 +370,7 @@ def run_separate(
         notes["gnss datum"] = "MSL heights (undulation unknown): the solution's heights are MSL"
     g_geo = np.column_stack([gnss.lat, gnss.lon, g_height])
     g_vel = gnss.velocity_n
-    fix = gnss.fix >= FIX_3D
+    fix = usable_epochs(gnss)
     sig_p_fix = np.broadcast_to(spec.position_sigma_m, (gnss.t.size, 3)).copy()
     sig_v_fix = np.broadcast_to(spec.velocity_sigma_mps, (gnss.t.size, 3)).copy()
     if options.receiver_kf:
@@ -393,7 +401,7 @@ def run_separate(
     if options.height_source == "gnss":
         flags = np.where(fresh, flags | RESET_HEIGHT, flags)
     else:
-        t_b, h_b, datum_note = baro_height(log, undulation_m, g_height, options)
+        t_b, h_b, datum_note = baro_height(log, undulation_m, g_height, options, baro_offset_m)
         values[:, 2] = np.interp(t_imu[idx], t_b, h_b)
         use = fresh | options.baro_during_outage
         flags = np.where(use, flags | RESET_HEIGHT, flags)
