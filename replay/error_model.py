@@ -22,8 +22,9 @@ The paper's attitude errors (roll, yaw, pitch about X north, Y up, Z east) map t
 F is the full first-order linearisation of the mechanization's continuous equations
 (``replay.strapdown``): position from the geodetic rates including the curvature terms,
 velocity with ``[f_n x] phi``, Coriolis and transport-rate variations with latitude, height and
-velocity, the gravity gradient; attitude with ``-w_in x phi + dw_in - mat_nb dw_b``. SPEC.md's eq.
-8 is a subset of it. The tests check every column against finite differences of the equations.
+velocity, the gravity gradient; attitude with ``-w_in x phi + dw_in - mat_nb dw_b``. The
+paper's eq. 8 (docs/paper.md) is a subset of it. The tests check every column against finite
+differences of the equations.
 """
 
 from __future__ import annotations
@@ -218,7 +219,7 @@ def transition_matrix(
 
 
 def discrete_noise(sensors: SensorSpec, mat_nb: FloatArray, dt: float) -> FloatArray:
-    """``G Q G'`` over a step ``dt`` (s), discretised as SPEC.md says, (22, 22).
+    """``G Q G'`` over a step ``dt`` (s), discretised as docs/paper.md says, (22, 22).
 
     White sensor noise of density N adds ``N^2 dt`` to the velocity / attitude error variance; a
     Gauss-Markov state adds ``sigma^2 (1 - exp(-2 dt / tau))`` (exact for the step).

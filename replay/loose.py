@@ -9,10 +9,10 @@ and each with its own gate). So the 22x22 covariance step runs at 10 Hz, not per
 as in PX4 EKF2 and ArduPilot EKF3. ``update_interval_s=0`` makes every baro sample an epoch.
 At each epoch the covariance is propagated over the elapsed interval (``Phi = I + F dt +
 (F dt)^2 / 2`` with F from ``replay.error_model`` at the current state, ``Qd`` exact per
-SPEC.md) and the measurements of that epoch update it:
+docs/paper.md) and the measurements of that epoch update it:
 
 - baro height: ``y = h_ins - (h_baro - dH_est)``, H = -1 on the down-position error and -1 on
-  the baro state (SPEC.md's row, in NED);
+  the baro state (docs/paper.md's row, in NED);
 - GNSS position (north, east, and down when the height source is GNSS) and velocity, INS minus
   receiver, H = I on the position / velocity errors.
 
@@ -21,8 +21,8 @@ last IMU sample). After each update the navigation errors are fed back into the 
 sensor errors into the IMU compensation (the drift and baro parts decaying with their
 correlation times between epochs), and the error state is reset to zero.
 
-Coloured GNSS noise: SPEC.md's GNSS errors are Gauss-Markov with tau = 1 s sampled at 10 Hz; the
-default ``coloured_noise="inflate"`` multiplies the Gauss-Markov part of R by
+Coloured GNSS noise: the paper's GNSS errors (docs/paper.md) are Gauss-Markov with tau = 1 s
+sampled at 10 Hz; the default ``coloured_noise="inflate"`` multiplies the Gauss-Markov part of R by
 ``(1 + rho) / (1 - rho)``, ``rho = exp(-dt / tau)`` (the variance of the mean of correlated
 samples: the filter then takes in no more information than the independent samples hold), and
 gates with the uninflated R so that the gate keeps its meaning. ``"white"`` treats them as white

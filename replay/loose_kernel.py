@@ -95,6 +95,22 @@ def _zero_state(x, p, i, variance):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
+def _measure(kind, x, p, nav, c, meas, lever, n_pos, tables, work):  # pragma: no cover
+    """One scheduled measurement of ``kind`` through the one gated sequential update, in place.
+
+    ``tables`` are ``model``'s (R, R_gate, gate) per kind; ``work`` the rows and outputs
+    (idx, val, nnz, z, r, r_gate, y_out, s_out, u). Returns (rows, NIS, accepted).
+    """
+    r_tab, r_gate_tab, gate_tab = tables
+    idx, val, nnz, z, r, r_gate, y_out, s_out, u = work
+    k, gate = model(
+        kind, nav, c, meas, lever, n_pos, r_tab, r_gate_tab, gate_tab, idx, val, nnz, z, r, r_gate
+    )
+    nis, accepted = kalman.gated_update(x, p, idx, val, nnz, k, z, r, r_gate, gate, y_out, s_out, u)
+    return k, nis, accepted
+
+
+@njit(cache=True)
 def _increments(ts, t_prev, g_c, a_c, point, dth, dvl):  # pragma: no cover - compiled
     """Angle and velocity increments of one stretch of samples (interval averages, or point
     samples by the trapezoid)."""
@@ -220,6 +236,8 @@ def run(
     r_gate = np.zeros(kalman.MAX_ROWS)
     y_out = np.zeros(kalman.MAX_ROWS)
     s_out = np.zeros(kalman.MAX_ROWS)
+    tables = (r_tab, r_gate_tab, gate_tab)
+    work = (idx, val, nnz, z, r, r_gate, y_out, s_out, u_work)
     b_count, b_first = 0, 0
     o = 0
     for e in range(m):
@@ -307,13 +325,7 @@ def run(
         nav[NAV_M_PER_RAD_LAT], nav[NAV_M_PER_RAD_LON] = per_lat, per_lon
         for j in range(b_first, b_count):  # the baro samples since the last epoch, in order
             meas[0], meas[1] = b_y[j], t_e - b_t[j]
-            k, gate = model(
-                BARO_HEIGHT, nav, c, meas, lever, n_pos, r_tab, r_gate_tab, gate_tab,
-                idx, val, nnz, z, r, r_gate,
-            )  # fmt: skip
-            n_b, acc = kalman.gated_update(
-                x, p, idx, val, nnz, k, z, r, r_gate, gate, y_out, s_out, u_work
-            )
+            _, n_b, acc = _measure(BARO_HEIGHT, x, p, nav, c, meas, lever, n_pos, tables, work)
             b_y[j], b_s[j], b_nis[j], b_ok[j] = y_out[0], s_out[0], n_b, acc
             if acc:
                 last_ok[BARO_HEIGHT] = b_t[j]
@@ -331,25 +343,13 @@ def run(
             arm = c @ lever
             arm_v = c @ np.cross(w_b, lever)  # the antenna's velocity about the IMU
             meas[0], meas[1], meas[2] = g_lat[gi], g_lon[gi], g_h[gi]
-            k, gate = model(
-                GNSS_POSITION, nav, c, meas, lever, n_pos, r_tab, r_gate_tab, gate_tab,
-                idx, val, nnz, z, r, r_gate,
-            )  # fmt: skip
-            n_p, acc_p = kalman.gated_update(
-                x, p, idx, val, nnz, k, z, r, r_gate, gate, y_out, s_out, u_work
-            )
+            k, n_p, acc_p = _measure(GNSS_POSITION, x, p, nav, c, meas, lever, n_pos, tables, work)
             for i in range(k):
                 inn[o, i], inn_s[o, i] = y_out[i], s_out[i]
             nis[o, 0], ok[o, 0] = n_p, acc_p
             for i in range(3):
                 meas[i] = g_vel[gi, i]
-            k, gate = model(
-                GNSS_VELOCITY, nav, c, meas, lever, n_pos, r_tab, r_gate_tab, gate_tab,
-                idx, val, nnz, z, r, r_gate,
-            )  # fmt: skip
-            n_v, acc_v = kalman.gated_update(
-                x, p, idx, val, nnz, k, z, r, r_gate, gate, y_out, s_out, u_work
-            )
+            _, n_v, acc_v = _measure(GNSS_VELOCITY, x, p, nav, c, meas, lever, n_pos, tables, work)
             for i in range(3):
                 inn[o, 3 + i], inn_s[o, 3 + i] = y_out[i], s_out[i]
             nis[o, 1], ok[o, 1] = n_v, acc_v

@@ -12,7 +12,7 @@ Kinds (errors INS minus true, ``replay.error_model``'s states):
 - ``BARO_HEIGHT``: ``z = h_ins - (h_baro - dH_est)``, taken against the INS at the sample's own
   time and applied at the next epoch, ``age`` seconds later; H = -1 on the down-position
   error, -1 on the baro error, and ``+age`` on the down-velocity error (the down error then was
-  ``e_down - age e_vdown``). SPEC.md's row, in NED.
+  ``e_down - age e_vdown``). docs/paper.md's row, in NED.
 - ``GNSS_POSITION``: north, east (and down when GNSS gives the height), INS antenna minus
   receiver. With a lever arm ``l`` the antenna is at ``p + mat_nb l``, which moves with the
   misalignment as ``[(mat_nb l) x] phi``.

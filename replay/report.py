@@ -40,9 +40,7 @@ def summary(result: ReplayResult) -> dict[str, Any]:
             entry["rejected"] = dict(s.diagnostics.rejected)
             entry["resets"] = s.diagnostics.resets
         if result.reference.kind == "truth" and s.solution.sigma_position_n is not None:
-            c = consistency(
-                s.errors.position_n[s.judged], s.solution.sigma_position_n[s.judged]
-            )
+            c = consistency(s.errors.position_n[s.judged], s.solution.sigma_position_n[s.judged])
             entry["consistency"] = {
                 "position_nees": _finite(c.nees),
                 "position_within_3sigma": [_finite(float(w)) for w in c.within_3sigma],
