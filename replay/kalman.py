@@ -39,34 +39,29 @@ def predict_into(p, phi, qd, n_dense, out):  # pragma: no cover - compiled
 
     Rows ``n_dense`` and after of Phi must be diagonal (states that only decay, as Gauss-Markov
     states do): only the first ``n_dense`` rows are multiplied out in full. ``n_dense = n``
-    makes no assumption.
+    makes no assumption. ``Phi P Phi'`` is symmetric, so only its upper triangle is computed.
     """
     n = p.shape[0]
-    m = np.empty((n, n))  # Phi P
+    m = np.zeros((n_dense, n))  # the dense rows of Phi P, row by row along the rows of P
     for i in range(n_dense):
-        for j in range(n):
-            acc = 0.0
-            for k in range(n):
-                acc += phi[i, k] * p[k, j]
-            m[i, j] = acc
-    for i in range(n_dense, n):
-        d = phi[i, i]
-        for j in range(n):
-            m[i, j] = d * p[i, j]
+        for k in range(n):
+            f = phi[i, k]
+            if f != 0.0:
+                for j in range(n):
+                    m[i, j] += f * p[k, j]
     for i in range(n):
-        for j in range(n_dense):
-            acc = 0.0
-            for k in range(n):
-                acc += m[i, k] * phi[j, k]
-            out[i, j] = acc
-        for j in range(n_dense, n):
-            out[i, j] = m[i, j] * phi[j, j]
-    for i in range(n):
-        for j in range(i + 1, n):
-            s = 0.5 * (out[i, j] + out[j, i]) + 0.5 * (qd[i, j] + qd[j, i])
-            out[i, j] = s
-            out[j, i] = s
-        out[i, i] += qd[i, i]
+        for j in range(i, n):
+            if j < n_dense:  # i <= j < n_dense: (Phi P)_i . Phi_j
+                acc = 0.0
+                for k in range(n):
+                    acc += m[i, k] * phi[j, k]
+            elif i < n_dense:  # a dense row against a decaying one
+                acc = m[i, j] * phi[j, j]
+            else:  # both decaying
+                acc = phi[i, i] * p[i, j] * phi[j, j]
+            a = acc + 0.5 * (qd[i, j] + qd[j, i])
+            out[i, j] = a
+            out[j, i] = a
 
 
 @njit(cache=True)
@@ -103,17 +98,18 @@ def scalar_update(x, p, idx, val, nnz, z, r, u):  # pragma: no cover - compiled
         u[i] = acc
     hu = _row_dot(idx, val, nnz, u)
     s = hu + r
+    inv_s = 1.0 / s
     y = z - _row_dot(idx, val, nnz, x)
     for i in range(n):  # x = x + k y, k = P h / s
-        x[i] += u[i] / s * y
+        x[i] += u[i] * inv_s * y
     # A = (I - k h') P = P - k u'; then P = A (I - k h')' + r k k' = A - (A h) k' + r k k',
     # with A h = u - k (h' u). The result is symmetric term by term: the upper triangle is
     # computed and mirrored (P stays exactly symmetric, at half the work)
     for i in range(n):
-        k_i = u[i] / s
+        k_i = u[i] * inv_s
         b_i = u[i] - k_i * hu
         for j in range(i, n):
-            k_j = u[j] / s
+            k_j = u[j] * inv_s
             a = p[i, j] - k_i * u[j] - b_i * k_j + r * k_i * k_j
             p[i, j] = a
             p[j, i] = a
@@ -145,6 +141,18 @@ def gated_update(x, p, idx, val, nnz, m, z, r, r_gate, gate, y_out, s_out, u):  
         ``y' (H P H' + R_gate)^-1 y``.
     accepted : bool
     """
+    if m == 1:  # a scalar: no matrices
+        y0 = z[0] - _row_dot(idx[0], val[0], nnz[0], x)
+        hph = 0.0
+        for ja in range(nnz[0]):
+            for jb in range(nnz[0]):
+                hph += val[0, ja] * p[idx[0, ja], idx[0, jb]] * val[0, jb]
+        y_out[0], s_out[0] = y0, hph + r[0]
+        nis = y0 * y0 / (hph + r_gate[0])
+        if nis > gate:
+            return nis, False
+        scalar_update(x, p, idx[0], val[0], nnz[0], z[0], r[0], u)
+        return nis, True
     s_gate = np.empty((m, m))
     y = np.empty(m)
     for i in range(m):
@@ -159,10 +167,7 @@ def gated_update(x, p, idx, val, nnz, m, z, r, r_gate, gate, y_out, s_out, u):  
             s_gate[a, b] = acc
         s_out[a] = s_gate[a, a] + r[a]
         s_gate[a, a] += r_gate[a]
-    if m == 1:
-        nis = y[0] * y[0] / s_gate[0, 0]
-    else:
-        nis = y @ np.linalg.solve(s_gate, y)
+    nis = y @ np.linalg.solve(s_gate, y)
     if nis > gate:
         return nis, False
     for i in range(m):
@@ -172,18 +177,29 @@ def gated_update(x, p, idx, val, nnz, m, z, r, r_gate, gate, y_out, s_out, u):  
 
 @njit(cache=True)
 def check_covariance(p):  # pragma: no cover - compiled
-    """(verdict, state): ``COV_OK``, or the first state whose variance is not finite
-    (``COV_NOT_FINITE``) or not positive (``COV_NOT_POSITIVE``)."""
-    for i in range(p.shape[0]):
+    """(verdict, state): ``COV_OK``, or the first state whose variance is not positive
+    (``COV_NOT_POSITIVE``) or whose row holds a value that is not finite (``COV_NOT_FINITE``).
+
+    The fast path is one sum over P (a NaN or infinity anywhere makes it non-finite) and a
+    look at the diagonal; the rows are searched only when that fails.
+    """
+    n = p.shape[0]
+    total = 0.0
+    for i in range(n):
+        for j in range(n):
+            total += p[i, j]
+    finite = np.isfinite(total)
+    for i in range(n):
         d = p[i, i]
         if not np.isfinite(d):
             return COV_NOT_FINITE, i
         if d <= 0.0:
             return COV_NOT_POSITIVE, i
-    for i in range(p.shape[0]):
-        for j in range(p.shape[0]):
-            if not np.isfinite(p[i, j]):
-                return COV_NOT_FINITE, i
+    if not finite:
+        for i in range(n):
+            for j in range(n):
+                if not np.isfinite(p[i, j]):
+                    return COV_NOT_FINITE, i
     return COV_OK, -1
 
 

@@ -43,6 +43,8 @@ from replay.measurements import (
     NAV_SIZE,
     NAV_V,
     NAV_W,
+    antenna_offset_into,
+    antenna_velocity_into,
     model,
 )
 from replay.strapdown import _mechanize
@@ -237,6 +239,8 @@ def run(
     y_out = np.zeros(kalman.MAX_ROWS)
     s_out = np.zeros(kalman.MAX_ROWS)
     tables = (r_tab, r_gate_tab, gate_tab)
+    arm = np.zeros(3)  # the antenna about the IMU (NED, m) and its velocity (m/s), for resets
+    arm_v = np.zeros(3)
     work = (idx, val, nnz, z, r, r_gate, y_out, s_out, u_work)
     b_count, b_first = 0, 0
     o = 0
@@ -340,8 +344,6 @@ def run(
         b_first = b_count
         gi = ev_gnss[e]
         if gi >= 0 and g_ok[gi]:
-            arm = c @ lever
-            arm_v = c @ np.cross(w_b, lever)  # the antenna's velocity about the IMU
             meas[0], meas[1], meas[2] = g_lat[gi], g_lon[gi], g_h[gi]
             k, n_p, acc_p = _measure(GNSS_POSITION, x, p, nav, c, meas, lever, n_pos, tables, work)
             for i in range(k):
@@ -357,6 +359,7 @@ def run(
             if acc_p:
                 last_ok[GNSS_POSITION] = t_e
             elif t_e - last_ok[GNSS_POSITION] > glitch_s:
+                antenna_offset_into(c, lever, arm)
                 lat_e = g_lat[gi] - arm[0] / per_lat  # the IMU, not the antenna
                 lon_e = g_lon[gi] - arm[1] / per_lon
                 if not use_baro:
@@ -369,6 +372,7 @@ def run(
             if acc_v:
                 last_ok[GNSS_VELOCITY] = t_e
             elif t_e - last_ok[GNSS_VELOCITY] > glitch_s:
+                antenna_velocity_into(c, w_b, lever, arm_v)
                 for i in range(3):
                     v[i] = g_vel[gi, i] - arm_v[i]
                     _zero_state(x, p, VEL0 + i, r_gate_tab[GNSS_VELOCITY])

@@ -48,6 +48,29 @@ MEAS_SIZE = 3  #: baro (z, age, -); GNSS position (lat, lon, height); GNSS veloc
 
 
 @njit(cache=True)
+def _rotate_into(mat, v, out):  # pragma: no cover - compiled
+    """``out = mat @ v`` for a 3x3 matrix, without a BLAS call."""
+    for i in range(3):
+        out[i] = mat[i, 0] * v[0] + mat[i, 1] * v[1] + mat[i, 2] * v[2]
+
+
+@njit(cache=True)
+def antenna_velocity_into(mat_nb, w_b, lever_b, out):  # pragma: no cover - compiled
+    """The antenna's velocity about the IMU, ``mat_nb (w_b x lever_b)``, into ``out`` (3,)."""
+    c = np.empty(3)
+    c[0] = w_b[1] * lever_b[2] - w_b[2] * lever_b[1]
+    c[1] = w_b[2] * lever_b[0] - w_b[0] * lever_b[2]
+    c[2] = w_b[0] * lever_b[1] - w_b[1] * lever_b[0]
+    _rotate_into(mat_nb, c, out)
+
+
+@njit(cache=True)
+def antenna_offset_into(mat_nb, lever_b, out):  # pragma: no cover - compiled
+    """The antenna's offset from the IMU in NED, ``mat_nb lever_b``, into ``out`` (3,)."""
+    _rotate_into(mat_nb, lever_b, out)
+
+
+@njit(cache=True)
 def _skew_rows(idx, val, nnz, a, n_rows):  # pragma: no cover - compiled
     """Append ``[a x]`` (rows 0..n_rows-1) on the misalignment states to the sparse rows."""
     for i in range(n_rows):
@@ -123,7 +146,9 @@ def model(
         z[0] = meas[0]
         m = 1
     elif kind == GNSS_POSITION:
-        arm = mat_nb @ lever_b
+        arm = np.zeros(3)
+        if has_lever:
+            _rotate_into(mat_nb, lever_b, arm)
         z[0] = (nav[NAV_LAT] - meas[0]) * nav[NAV_M_PER_RAD_LAT] + arm[0]
         z[1] = (nav[NAV_LON] - meas[1]) * nav[NAV_M_PER_RAD_LON] + arm[1]
         z[2] = -(nav[NAV_H] - meas[2]) + arm[2]
@@ -133,8 +158,9 @@ def model(
         if has_lever:
             _skew_rows(idx, val, nnz, arm, m)
     else:  # GNSS_VELOCITY
-        w = nav[NAV_W : NAV_W + 3]
-        arm_v = mat_nb @ np.cross(w, lever_b)
+        arm_v = np.zeros(3)
+        if has_lever:
+            antenna_velocity_into(mat_nb, nav[NAV_W : NAV_W + 3], lever_b, arm_v)
         for i in range(3):
             z[i] = nav[NAV_V + i] + arm_v[i] - meas[i]
             idx[i, 0], val[i, 0], nnz[i] = VEL0 + i, 1.0, 1
