@@ -248,7 +248,6 @@ def start_from_truth(
     i = int(np.argmax(usable))
     t0 = float(g.t[i])
     truth_state = _from_nav(log.truth, t0, undulation_m)
-    h_fix = float(g.height_m[i]) + (undulation_m if g.height_datum == "msl" else 0.0)
     if height_source == "baro":
         if log.baro is None:
             raise ValueError("height from the baro, but the log has no barometer")
@@ -257,7 +256,8 @@ def start_from_truth(
         sigma_h = math.hypot(spec.baro.noise_sigma_m, spec.baro.dynamic_error.sigma)
         height_note = "height from the baro"
     else:
-        h0, sigma_h = h_fix, spec.gnss.position_sigma_m
+        h0 = float(g.height_m[i]) + (undulation_m if g.height_datum == "msl" else 0.0)
+        sigma_h = spec.gnss.position_sigma_m
         height_note = "height from the fix"
     phi = rng.normal(0.0, [TILT_SIGMA_RAD, TILT_SIGMA_RAD, HEADING_SIGMA_RAD])
     q0 = quat_multiply(quat_from_rotvec(phi), truth_state.quat_nb)

@@ -61,7 +61,7 @@ from replay.error_model import (
 )
 from replay.errors import ReplayError
 from replay.flightlog import FlightLog, GnssStream, NavStream, usable_epochs
-from replay.loose_kernel import PROCESS_FIELDS, node_flags, run
+from replay.loose_kernel import OK, PROCESS_FIELDS, node_flags, run
 from replay.measurements import BARO_HEIGHT, GNSS_POSITION, GNSS_VELOCITY, N_KINDS
 from replay.solution import Solution
 from replay.specs import SensorSpec
@@ -315,7 +315,7 @@ def run_loose(
             store_smoother,
         )
     )
-    if raw.status[0] != 0:
+    if raw.status[0] != OK:
         what = "not finite" if raw.status[0] == kalman.COV_NOT_FINITE else "not positive"
         raise ReplayError(
             f"the loose filter lost its covariance at t = {raw.status[1]:.3f} s: the variance "

@@ -65,7 +65,7 @@ PROCESS_FIELDS = (
 )
 P_GLITCH, P_TAU_A, P_TAU_G, P_TAU_B, P_N_A, P_N_G, P_S_A, P_S_G, P_S_B, P_F_REFRESH = range(10)
 #: ``run``'s status: (code, time s, state index)
-OK = 0
+OK = kalman.COV_OK  # the status code is check_covariance's verdict
 # the sensor-error offsets in the compensation vector ``comp`` (= x[N_NAV:] fed back)
 _AB, _AD = ACC_BIAS0 - N_NAV, ACC_DRIFT0 - N_NAV
 _GB, _GD = GYRO_BIAS0 - N_NAV, GYRO_DRIFT0 - N_NAV
