@@ -1,9 +1,10 @@
 """The separate integration scheme (docs/paper.md): the INS runs alone and is restarted.
 
-At every restart epoch (``restart_hz``) with a GNSS fix, the INS position (horizontal) and
-velocity are replaced by the receiver's, and its height by the barometer's or the receiver's
-(``height_source``); the attitude is never reset (the scheme has no means to). Between restarts
-and through GNSS outages the INS integrates freely. Each of the paper's refinements is an option:
+At every restart epoch (``restart_hz``, :func:`restart_schedule`) with a GNSS fix, the INS
+position (horizontal) and velocity are replaced by the receiver's, and its height by the
+barometer's or the receiver's (``height_source``); the attitude is never reset (the scheme has
+no means to). Between restarts and through GNSS outages the INS integrates freely. Each of the
+paper's refinements is an option:
 
 - ``imu_lowpass_hz``: first-order low-pass filter on the gyro and accelerometer samples;
 - ``accel_bias_b`` / ``gyro_bias_b``: zero-offset compensation with given values (calibration,
@@ -315,6 +316,82 @@ def _imu_prepared(
     )
 
 
+#: how far apart two times may be and still count as the same instant, s: well below any IMU
+#: period (1 ms at 1 kHz) and far above the rounding of times on a float64 clock (1e-13 s at
+#: 1000 s) or of nanosecond timestamps (5e-10 s)
+TIME_TOL_S = 1e-6
+
+
+@dataclass(frozen=True)
+class RestartSchedule:
+    """The separate scheme's restart epochs and the GNSS epoch each one uses.
+
+    Attributes
+    ----------
+    t : (m,) float64
+        Restart epochs, s.
+    imu_row : (m,) int64
+        Row in the IMU samples after the start at or after each epoch (within ``TIME_TOL_S``).
+    fix : (m,) int64
+        The GNSS epoch used: the last at or before the restart epoch (within ``TIME_TOL_S``).
+    fresh : (m,) bool
+        That epoch is usable and less than 1.5 receiver periods old: the restart has a fix.
+    """
+
+    t: FloatArray
+    imu_row: NDArray[np.int64]
+    fix: NDArray[np.int64]
+    fresh: NDArray[np.bool_]
+
+
+def restart_schedule(
+    t_imu: FloatArray,
+    t_gnss: FloatArray,
+    usable: NDArray[np.bool_],
+    start_t: float,
+    restart_hz: float,
+    gnss_rate_hz: float,
+) -> RestartSchedule:
+    """The restart epochs ``start_t + j / restart_hz`` (j >= 1) up to the last IMU sample.
+
+    The epochs run on the scheme's own clock, not on the fix times: that serves any restart
+    rate, whether or not it divides the receiver's, and a receiver whose epochs are offset or
+    jitter, the last fix being extrapolated to the restart's IMU sample by its velocity. When
+    the epochs nominally fall on fix times (a start at a fix, a rate dividing the receiver's),
+    ``start_t + j / restart_hz`` and the fix time differ only by rounding, either way: both
+    comparisons (the IMU sample at or after the epoch, the fix at or before it) allow
+    ``TIME_TOL_S``, so that such a restart uses the fix of its own time and not the one a
+    receiver period older.
+
+    Parameters
+    ----------
+    t_imu : (n,) float64
+        The IMU samples after the start, s, increasing.
+    t_gnss : (g,) float64
+        The GNSS epochs, s, increasing.
+    usable : (g,) bool
+        Epochs with a usable fix (finite position and velocity).
+    start_t : float
+        The start, s.
+    restart_hz : float
+        Restart rate, Hz (> 0).
+    gnss_rate_hz : float
+        The receiver's nominal rate, Hz: a fix older than 1.5 periods is not fresh.
+    """
+    t_restart = start_t + np.arange(1, int((t_imu[-1] - start_t) * restart_hz) + 2) / restart_hz
+    idx = np.searchsorted(t_imu, t_restart - TIME_TOL_S)
+    keep = idx < t_imu.size
+    t_restart, idx = t_restart[keep], idx[keep]
+    if t_gnss.size == 0:
+        none = np.zeros(idx.size, np.int64)
+        return RestartSchedule(t_restart, idx.astype(np.int64), none, none.astype(bool))
+    k = np.searchsorted(t_gnss, t_restart + TIME_TOL_S, side="right") - 1
+    k = np.clip(k, 0, t_gnss.size - 1)
+    age = t_restart - t_gnss[k]
+    fresh = usable[k] & (age > -TIME_TOL_S) & (age < 1.5 / max(gnss_rate_hz, 1e-9))
+    return RestartSchedule(t_restart, idx.astype(np.int64), k.astype(np.int64), fresh)
+
+
 def run_separate(
     log: FlightLog,
     start: NavState,
@@ -381,16 +458,11 @@ def run_separate(
     if imu_notes:
         notes["imu"] = imu_notes
     t_imu, _, _, _ = increments(imu, start.t)
-    # restart epochs, each at the first IMU sample at or after it
-    t_restart = start.t + np.arange(1, int((t_imu[-1] - start.t) * options.restart_hz) + 1) / (
-        options.restart_hz
+    usable = fix & np.all(np.isfinite(g_vel), axis=1) & np.all(np.isfinite(g_geo), axis=1)
+    schedule = restart_schedule(
+        t_imu, gnss.t, usable, float(start.t), options.restart_hz, spec.rate_hz
     )
-    idx = np.searchsorted(t_imu, t_restart - 1e-9)
-    ok = idx < t_imu.size
-    t_restart, idx = t_restart[ok], idx[ok]
-    k = np.clip(np.searchsorted(gnss.t, t_restart, side="right") - 1, 0, gnss.t.size - 1)
-    fresh = fix[k] & (t_restart - gnss.t[k] < 1.5 / max(spec.rate_hz, 1e-9))
-    fresh &= np.all(np.isfinite(g_vel[k]), axis=1) & np.all(np.isfinite(g_geo[k]), axis=1)
+    t_restart, idx, k, fresh = schedule.t, schedule.imu_row, schedule.fix, schedule.fresh
     lead = t_imu[idx] - gnss.t[k]  # extrapolate the fix to the IMU sample by its velocity
     values = np.zeros((idx.size, 6))
     vel = np.nan_to_num(g_vel[k])

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from replay import earth
-from replay.flightlog import NavStream
+from replay.flightlog import NavStream, usable_epochs
 from replay.initial import initial_state
 from replay.metrics import errors, state_errors
 from replay.rotation import quat_from_rotvec, quat_multiply
@@ -23,6 +23,7 @@ from replay.separate import (
     gyro_attitude_variance,
     lowpass,
     receiver_filter,
+    restart_schedule,
     run_separate,
 )
 from replay.specs import load_spec, spec_from_toml
@@ -86,6 +87,73 @@ def test_restarts_with_perfect_aiding_and_free_flight_in_outages():
     after = (err.t > 55.2) & (err.t < 56.0)
     assert np.nanmax(err.horizontal_m[after]) < 0.05
     assert "restarts" in sol.notes
+
+
+@pytest.mark.parametrize(("restart_hz", "experiment"), [(10.0, 1), (0.2, 1), (10.0, 2)])
+def test_each_restart_uses_the_fix_of_its_own_time(restart_hz, experiment):
+    """Started at the fix at 0.1 s (where ``insreplay`` starts on a synthesized log: its first
+    fix, at 0 s, comes before the first IMU sample), the restart epochs ``0.1 + j / restart_hz``
+    fall on fix times but differ from them by rounding, below them about one time in five: each
+    must still take the fix of its own time, not the one 0.1 s older (the INS velocity after the
+    restart is that fix's, its position the fix's), and every fix due is used once."""
+    spec = load_spec("vn100")
+    flight = simulate(
+        load_scenario("paper"),
+        spec,
+        SimulationConfig(seed=2, outages=EXPERIMENTS[experiment], duration_s=60.0),
+    )
+    start = _true_start(flight, 0.1)
+    assert start.t == 0.1 and np.any(flight.gnss.t == start.t)
+    options = SeparateOptions(height_source="gnss", restart_hz=restart_hz)
+    sol = run_separate(flight, start, spec, options, undulation_m=17.0)
+    nav, g = sol.nav, flight.gnss
+    imu_period = 1.0 / spec.imu.rate_hz
+    # the fixes due: usable, after the start, on the restart grid (every fix at 10 Hz, one in
+    # 50 at 0.2 Hz), up to the last IMU sample
+    usable = usable_epochs(g)
+    steps = (g.t - start.t) * restart_hz
+    on_grid = np.abs(steps - np.round(steps)) < 1e-6 * restart_hz
+    due = np.nonzero(usable & on_grid & (g.t > start.t + 1e-6) & (g.t <= nav.t[-1]))[0]
+    # 0.2 .. 60 s: 599 fixes; 5.1 .. 55.1 s: 11; less the 330 of the outage at 22-55 s
+    assert due.size == {(10.0, 1): 599, (0.2, 1): 11, (10.0, 2): 599 - 330}[restart_hz, experiment]
+    # the INS right after each restart holds that fix's velocity and position
+    rows = np.searchsorted(nav.t, g.t[due] - 1e-6)
+    assert np.all(nav.t[rows] - g.t[due] < imu_period)
+    np.testing.assert_allclose(nav.velocity_n[rows], g.velocity_n[due], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(nav.lat[rows], g.lat[due], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(nav.lon[rows], g.lon[due], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(nav.height_m[rows], g.height_m[due], rtol=0, atol=1e-6)
+    # the schedule: every fresh restart on the fix of its time, each fix due once
+    schedule = restart_schedule(nav.t, g.t, usable, float(start.t), restart_hz, spec.gnss.rate_hz)
+    fresh = schedule.fresh
+    np.testing.assert_array_equal(schedule.fix[fresh], due)
+    assert np.all(np.abs(schedule.t[fresh] - g.t[schedule.fix[fresh]]) < 1e-6)
+    assert np.all(np.abs(nav.t[schedule.imu_row[fresh]] - g.t[schedule.fix[fresh]]) < imu_period)
+    assert sol.notes["restarts"] == f"{due.size} with GNSS of {schedule.t.size} epochs"
+    assert schedule.t.size == math.floor((nav.t[-1] - start.t) * restart_hz + 1e-6)
+
+
+def test_restart_schedule_off_the_fix_grid_and_before_the_first_fix():
+    """Fixes offset from the restart grid (by 0.05 s) or rounded to nanoseconds, and restarts
+    before the first fix."""
+    t_imu = np.arange(1, 4001) / 400.0  # 0.0025 .. 10 s
+    t_gnss = 0.05 + np.arange(100) / 10.0  # 0.05 .. 9.95 s
+    usable = np.ones(t_gnss.size, bool)
+    s = restart_schedule(t_imu, t_gnss, usable, 0.0, 10.0, 10.0)
+    assert s.t.size == 100 and s.fresh.all()
+    np.testing.assert_allclose(s.t - t_gnss[s.fix], 0.05, atol=1e-12)  # the last fix, 0.05 s old
+    # nanosecond timestamps (as MCAP holds them), started on the fix at 0.05 s: the own fix
+    ns = np.round(t_gnss * 1e9) / 1e9
+    s = restart_schedule(np.round(t_imu * 1e9) / 1e9, ns, usable, ns[0], 10.0, 10.0)
+    np.testing.assert_array_equal(s.fix, np.arange(1, 100))
+    # a restart before the first fix has none (it must not take a fix from the future)
+    s = restart_schedule(t_imu, t_gnss[20:], usable[20:], 0.0, 10.0, 10.0)
+    assert not s.fresh[:20].any() and s.fresh[20:].all()
+    # an outage: stale fixes are not fresh
+    gap = usable.copy()
+    gap[30:60] = False
+    s = restart_schedule(t_imu, t_gnss, gap, 0.0, 10.0, 10.0)
+    assert s.fresh.sum() == 70
 
 
 def test_default_follows_spec_md_and_the_label_names_the_option():
