@@ -61,6 +61,9 @@ class ReplayConfig:
         The separate scheme's restart rate, Hz.
     receiver_kf : bool
         The separate scheme's Kalman filter in the receiver path.
+    baro_during_outage : bool
+        The separate scheme also restarts its height from the baro in GNSS outages (not the
+        paper's; ``SeparateOptions.baro_during_outage``).
     smooth : bool
         Also run the RTS smoother after the loose filter.
     init : {"truth", "exact", "reference", "align"} or None
@@ -81,6 +84,7 @@ class ReplayConfig:
     height_source: str = "baro"
     restart_hz: float = 10.0
     receiver_kf: bool = False
+    baro_during_outage: bool = False
     smooth: bool = False
     init: str | None = None
     spec: SensorSpec = field(default_factory=lambda: load_spec("vn100"))
@@ -454,6 +458,7 @@ def replay_log(log: FlightLog, config: ReplayConfig | None = None, name: str = "
             height_source=height_source,
             restart_hz=config.restart_hz,
             receiver_kf=config.receiver_kf,
+            baro_during_outage=config.baro_during_outage,
         )
         sol = run_separate(
             log,

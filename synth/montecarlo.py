@@ -9,8 +9,15 @@ As in the paper the INS is not restarted while GNSS is out; ``--baro-in-outages`
 height from the baro there too (``SeparateOptions.baro_during_outage``), and the header says
 which.
 
+Each run of either scheme is ``replay.pipeline.replay_log`` on the simulated flight with the
+command's defaults, so that a run's figures are those of ``insreplay`` on the flight that
+``inssynth --experiment E --seed S`` writes: the same start (at the first fix, the attitude drawn
+from the stream of the seed and experiment: ``replay.initial.start_from_truth``), the same baro
+datum and the same 10 Hz judging grid.
+
 Each run is a pure function of (seed, experiment, options) returning sums of squared errors, so
-a campaign can later be spread with Dask (``run_one`` pickles; no global state).
+a campaign can later be spread with Dask (``run_separate_configs`` and ``run_loose_one``
+pickle; no global state).
 """
 
 from __future__ import annotations
@@ -24,16 +31,17 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from replay.initial import initial_state
+from replay.flightlog import FlightLog
+from replay.initial import HEADING_SIGMA_RAD, TILT_SIGMA_RAD
 from replay.metrics import (
     QUANTITIES,
     Summary,
     consistency,
     scalar_errors,
-    state_errors,
     summarise,
 )
-from replay.separate import SeparateOptions, run_separate
+from replay.pipeline import JUDGING_RATE_HZ, ReplayConfig, replay_log
+from replay.separate import SeparateOptions
 from replay.specs import SensorSpec, load_spec
 from synth.scenario import load_scenario
 from synth.simulate import EXPERIMENTS, SimulationConfig, simulate
@@ -65,32 +73,86 @@ class RunResult:
     n_normalised: int = 0
 
 
+def separate_replay_config(
+    flight: FlightLog, options: SeparateOptions, spec: SensorSpec
+) -> ReplayConfig:
+    """The ReplayConfig ``insreplay FLIGHT --scheme separate --height H --restart-hz HZ
+    [--receiver-kf]`` uses (``ReplayConfig.for_log``), for ``options``.
+
+    Raises
+    ------
+    ValueError
+        ``options`` sets more than the replay does (height source, restart rate, receiver
+        filter, baro restarts in outages): the Monte Carlo would not be the command's run.
+    """
+    replayed = SeparateOptions(
+        height_source=options.height_source,
+        restart_hz=options.restart_hz,
+        receiver_kf=options.receiver_kf,
+        baro_during_outage=options.baro_during_outage,
+    )
+    if replayed != options:
+        raise ValueError(
+            f"the replay runs the separate scheme as {replayed!r}, not {options!r}: only the "
+            "height source, restart rate, receiver filter and baro in outages can be chosen"
+        )
+    return ReplayConfig.for_log(
+        flight,
+        spec=spec,
+        schemes=("separate",),
+        height_source=options.height_source,
+        restart_hz=options.restart_hz,
+        receiver_kf=options.receiver_kf,
+        baro_during_outage=options.baro_during_outage,
+    )
+
+
+def separate_run_result(
+    flight: FlightLog,
+    options: SeparateOptions,
+    spec: SensorSpec,
+    seed: int,
+    experiment: int,
+) -> RunResult:
+    """One configuration on one flight, as ``insreplay`` runs and judges it
+    (``replay.pipeline.replay_log`` with :func:`separate_replay_config`): the start at the first
+    fix (``replay.initial.start_from_truth`` with ``start_rng``), the pipeline's baro datum, the
+    errors on the judging grid (``pipeline.JUDGING_RATE_HZ``), the NEES over the grid's rows
+    whose sigma is finite and positive (as the command's ``consistency``)."""
+    scheme = replay_log(flight, separate_replay_config(flight, options, spec)).schemes["separate"]
+    err = scalar_errors(scheme.errors)
+    rows = scheme.judged
+    sq, n = {}, {}
+    for q in QUANTITIES:
+        x = getattr(err, q)[rows]
+        x = x[np.isfinite(x)]
+        sq[q], n[q] = float(np.sum(x**2)), int(x.size)
+    e = scheme.errors.position_n[rows]
+    sigma = scheme.solution.sigma_position_n[rows]
+    ok = np.all(np.isfinite(e) & np.isfinite(sigma) & (sigma > 0), axis=1)
+    z = e[ok] / sigma[ok]
+    in3 = tuple(int(c) for c in np.sum(np.abs(z) < 3.0, axis=0))
+    return RunResult(seed, experiment, scheme.name, sq, n, float(np.sum(z**2)), in3, len(z))
+
+
+def paper_flight(seed: int, experiment: int, spec: SensorSpec) -> FlightLog:
+    """The paper flight of one seed and experiment, as ``inssynth --experiment E --seed S``
+    writes it: its metadata hold both, and they seed the start's attitude draw
+    (``replay.initial.start_rng``)."""
+    return simulate(
+        load_scenario("paper"),
+        spec,
+        SimulationConfig(seed=seed, outages=EXPERIMENTS[experiment], experiment=experiment),
+    )
+
+
 def run_separate_configs(
     seed: int, experiment: int, configs: Sequence[SeparateOptions], spec: SensorSpec
 ) -> list[RunResult]:
-    """Simulate one seed of the paper flight and run every configuration on it."""
-    flight = simulate(
-        load_scenario("paper"), spec, SimulationConfig(seed=seed, outages=EXPERIMENTS[experiment])
-    )
-    undulation = float(flight.metadata["geoid_undulation_m"])
-    start, _ = initial_state(flight, "exact", t0=float(flight.truth.t[0]))
-    out = []
-    for options in configs:
-        sol = run_separate(flight, start, spec, options, undulation_m=undulation)
-        se = state_errors(sol.nav, flight.truth)
-        err = scalar_errors(se)
-        sq, n = {}, {}
-        for q in QUANTITIES:
-            x = getattr(err, q)
-            x = x[np.isfinite(x)]
-            sq[q], n[q] = float(np.sum(x**2)), int(x.size)
-        z = se.position_n / sol.sigma_position_n
-        z = z[np.all(np.isfinite(z), axis=1)]
-        in3 = tuple(int(c) for c in np.sum(np.abs(z) < 3.0, axis=0))
-        out.append(
-            RunResult(seed, experiment, options.label(), sq, n, float(np.sum(z**2)), in3, len(z))
-        )
-    return out
+    """Simulate one seed of the paper flight and run every configuration on it as
+    ``insreplay`` does (:func:`separate_run_result`)."""
+    flight = paper_flight(seed, experiment, spec)
+    return [separate_run_result(flight, options, spec, seed, experiment) for options in configs]
 
 
 def separate_configs(baro_in_outages: bool = False) -> list[SeparateOptions]:
@@ -205,10 +267,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     print(
         f"separate scheme, paper flight, {args.seeds} seeds ({args.first_seed}.."
-        f"{args.first_seed + args.seeds - 1}), vn100 spec, initial state exact (the truth's), "
-        f"baro low-pass {configs[0].baro_lowpass_hz} Hz; {in_outages}; statistics at every "
-        "IMU sample; sigma: a free INS since the last restart from the spec "
-        "(replay.separate.free_ins_sigma)"
+        f"{args.first_seed + args.seeds - 1}), vn100 spec, each run as insreplay makes it "
+        "(replay.pipeline.replay_log): start at the first fix (position/velocity from it, "
+        "height from the first baro sample or the fix), attitude truth + N(0, "
+        f"{math.degrees(TILT_SIGMA_RAD):g} deg tilt, {math.degrees(HEADING_SIGMA_RAD):g} deg "
+        "heading) drawn from the stream of (seed, experiment) "
+        "(replay.initial.start_from_truth, start_rng); the replay's baro datum; baro low-pass "
+        f"{configs[0].baro_lowpass_hz} Hz; {in_outages}; statistics on the "
+        f"{JUDGING_RATE_HZ:g} Hz judging grid; sigma: a free INS since the last restart from "
+        "the spec, from the start's uncertainty (replay.separate.free_ins_sigma)"
     )
     print(format_table(summarise_runs(results), consistency_of_runs(results)))
     return 0
