@@ -64,8 +64,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument(
         "--full-rate",
         action="store_true",
-        help="keep the separate scheme's solution at every IMU sample in the recording and the "
-        "export (default: the 10 Hz grid every scheme is judged on)",
+        help="keep the solutions at every IMU sample in the recording and the export (the "
+        "separate scheme, and the loose filter's corrected INS between its epochs; default: "
+        "the 10 Hz grid every scheme is judged on)",
     )
     run.add_argument(
         "--init",

@@ -132,12 +132,20 @@ def transition_into(lat, h, v, c, f_b, tau_a, tau_g, tau_b, f):  # pragma: no co
         dwen_dp[i, 2] = -dwen_dh[i]
     sv = np.zeros((3, 3))
     _skew_into(sv, 0, 0, vn, ve, vd, 1.0)
-    f_n = c @ f_b
+    f_n = np.empty(3)
+    for i in range(3):
+        f_n[i] = c[i, 0] * f_b[0] + c[i, 1] * f_b[1] + c[i, 2] * f_b[2]
     _skew_into(f, VEL0, ATT0, f_n[0], f_n[1], f_n[2], 1.0)
     wc = 2.0 * w_ie + w_en
     _skew_into(f, VEL0, VEL0, wc[0], wc[1], wc[2], -1.0)
-    f[VEL0 : VEL0 + 3, VEL0 : VEL0 + 3] += sv @ dwen_dv
-    f[VEL0 : VEL0 + 3, POS0 : POS0 + 3] = sv @ (2.0 * dwie_dp + dwen_dp)
+    for i in range(3):  # [v x] dw_en/dv and [v x] (2 dw_ie/dp + dw_en/dp)
+        for j in range(3):
+            acc_v, acc_p = 0.0, 0.0
+            for k in range(3):
+                acc_v += sv[i, k] * dwen_dv[k, j]
+                acc_p += sv[i, k] * (2.0 * dwie_dp[k, j] + dwen_dp[k, j])
+            f[VEL0 + i, VEL0 + j] += acc_v
+            f[VEL0 + i, POS0 + j] = acc_p
     eps_lat, eps_h = 1e-7, 1e-2
     gravity = earth.gravity_jit
     dg_dlat = (gravity(lat + eps_lat, h) - gravity(lat - eps_lat, h)) / (2 * eps_lat)
@@ -169,8 +177,11 @@ def noise_into(c, dt, n_a, n_g, s_a, tau_a, s_g, tau_g, s_b, tau_b, q):  # pragm
     """
     q[:, :] = 0.0
     qa, qg = n_a * n_a * dt, n_g * n_g * dt
-    q[VEL0 : VEL0 + 3, VEL0 : VEL0 + 3] = qa * (c @ c.T)
-    q[ATT0 : ATT0 + 3, ATT0 : ATT0 + 3] = qg * (c @ c.T)
+    for i in range(3):
+        for j in range(3):
+            cc = c[i, 0] * c[j, 0] + c[i, 1] * c[j, 1] + c[i, 2] * c[j, 2]  # (C C')_ij
+            q[VEL0 + i, VEL0 + j] = qa * cc
+            q[ATT0 + i, ATT0 + j] = qg * cc
     for i in range(3):
         q[ACC_DRIFT0 + i, ACC_DRIFT0 + i] = s_a * s_a * (1.0 - np.exp(-2.0 * dt / tau_a))
         q[GYRO_DRIFT0 + i, GYRO_DRIFT0 + i] = s_g * s_g * (1.0 - np.exp(-2.0 * dt / tau_g))

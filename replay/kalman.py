@@ -28,6 +28,7 @@ from numpy.typing import NDArray
 FloatArray = NDArray[np.float64]
 MAX_ROWS = 3  #: rows of one measurement vector
 MAX_NNZ = 6  #: non-zeros of one measurement row
+WORK = MAX_ROWS * (MAX_ROWS + 1)  #: the smallest workspace ``gated_update`` takes
 
 #: check_covariance's verdicts
 COV_OK, COV_NOT_FINITE, COV_NOT_POSITIVE = 0, 1, 2
@@ -62,6 +63,25 @@ def predict_into(p, phi, qd, n_dense, out):  # pragma: no cover - compiled
             a = acc + 0.5 * (qd[i, j] + qd[j, i])
             out[i, j] = a
             out[j, i] = a
+
+
+@njit(cache=True)
+def discretize_into(f, dt, phi):  # pragma: no cover - compiled
+    """``phi = I + F dt + (F dt)^2 / 2``, the transition over ``dt`` s of ``dx/dt = F x`` to
+    second order (F, phi: (n, n)); the zeros of F are skipped (an error model's F is sparse)."""
+    n = f.shape[0]
+    half = 0.5 * dt * dt
+    for i in range(n):
+        for j in range(n):
+            phi[i, j] = f[i, j] * dt
+        phi[i, i] += 1.0
+    for i in range(n):
+        for k in range(n):
+            a = f[i, k]
+            if a != 0.0:
+                a *= half
+                for j in range(n):
+                    phi[i, j] += a * f[k, j]
 
 
 @njit(cache=True)
@@ -132,7 +152,7 @@ def gated_update(x, p, idx, val, nnz, m, z, r, r_gate, gate, y_out, s_out, u):  
         Chi-square quantile for ``m`` degrees of freedom (``inf``: no gate).
     y_out, s_out : (MAX_ROWS,)
         Out: the innovation ``z - H x`` before the update and the diagonal of ``H P H' + R``.
-    u : (n,)
+    u : (max(n, WORK),)
         Workspace.
 
     Returns
@@ -153,21 +173,37 @@ def gated_update(x, p, idx, val, nnz, m, z, r, r_gate, gate, y_out, s_out, u):  
             return nis, False
         scalar_update(x, p, idx[0], val[0], nnz[0], z[0], r[0], u)
         return nis, True
-    s_gate = np.empty((m, m))
-    y = np.empty(m)
     for i in range(m):
-        y[i] = z[i] - _row_dot(idx[i], val[i], nnz[i], x)
-        y_out[i] = y[i]
+        y_out[i] = z[i] - _row_dot(idx[i], val[i], nnz[i], x)
+    # S_gate = H P H' + R_gate (lower triangle) and its Cholesky factor L, in place in u: S
+    # row-major in u[:m*m], then NIS = |L^-1 y|^2 by forward substitution (w in u[m*m:])
     for a in range(m):
-        for b in range(m):
+        for b in range(a + 1):
             acc = 0.0
             for ja in range(nnz[a]):
                 for jb in range(nnz[b]):
                     acc += val[a, ja] * p[idx[a, ja], idx[b, jb]] * val[b, jb]
-            s_gate[a, b] = acc
-        s_out[a] = s_gate[a, a] + r[a]
-        s_gate[a, a] += r_gate[a]
-    nis = y @ np.linalg.solve(s_gate, y)
+            u[a * m + b] = acc
+        s_out[a] = u[a * m + a] + r[a]
+        u[a * m + a] += r_gate[a]
+    nis = 0.0
+    for a in range(m):
+        for b in range(a + 1):
+            acc = u[a * m + b]
+            for k in range(b):
+                acc -= u[a * m + k] * u[b * m + k]
+            if a == b:
+                if not acc > 0.0:  # not positive definite: nothing to trust, reject
+                    return np.inf, False
+                u[a * m + a] = np.sqrt(acc)
+            else:
+                u[a * m + b] = acc / u[b * m + b]
+        w = y_out[a]
+        for k in range(a):
+            w -= u[a * m + k] * u[m * m + k]
+        w /= u[a * m + a]
+        u[m * m + a] = w
+        nis += w * w
     if nis > gate:
         return nis, False
     for i in range(m):
@@ -293,6 +329,7 @@ def update(
     x1, p1 = np.array(x, float), np.array(p, float)
     y, s = pad.copy(), pad.copy()
     g = np.inf if gate is None else gate
-    nis, ok = gated_update(x1, p1, idx, val, nnz, m, zz, rr, rg, g, y, s, np.empty(x1.size))
+    work = np.empty(max(x1.size, WORK))
+    nis, ok = gated_update(x1, p1, idx, val, nnz, m, zz, rr, rg, g, y, s, work)
     result = UpdateResult(y[:m].copy(), s[:m].copy(), float(nis), bool(ok))
     return (x1, p1, result) if ok else (x, p, result)

@@ -37,6 +37,7 @@ the INS height to the baro's (ArduPilot's height timeout).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -197,11 +198,44 @@ class Diagnostics:
 
 
 @dataclass(frozen=True)
+class FullRate:
+    """The corrected INS at every IMU sample after the start (``full_rate=True``).
+
+    Attributes
+    ----------
+    nav : NavStream
+        The INS as the filter runs it: between epochs the mechanization from the last epoch's
+        corrected state; at the sample of an epoch, that epoch's corrected state (the epoch's
+        row of the solution).
+    epoch : (n,) int64
+        Per sample, the last epoch at or before it (a row of ``Diagnostics.t``), -1 before the
+        first: its sigmas and sensor estimates are the ones in force there.
+    sigma_start : (22,) float64
+        sqrt(diag P) at the start, in force before the first epoch.
+    """
+
+    nav: NavStream
+    epoch: NDArray[np.int64]
+    sigma_start: FloatArray
+
+    def held(self, per_epoch: FloatArray, start: FloatArray) -> FloatArray:
+        """A per-epoch array (k, ...) held from each epoch to the next, at every sample; rows
+        before the first epoch are ``start``."""
+        return np.where(
+            (self.epoch >= 0).reshape((-1,) + (1,) * (per_epoch.ndim - 1)),
+            per_epoch[np.maximum(self.epoch, 0)],
+            start,
+        )
+
+
+@dataclass(frozen=True)
 class LooseResult:
-    """The solution at the IMU times and the filter's diagnostics."""
+    """The solution at the filter's epochs, the filter's diagnostics, and with
+    ``full_rate`` the corrected INS at every IMU sample."""
 
     solution: Solution
     diagnostics: Diagnostics
+    full_rate: FullRate | None = None
 
 
 def _inflation(dt: float, tau: float, mode: str) -> float:
@@ -243,6 +277,7 @@ def run_loose(
     baro_offset_m: float = 0.0,
     gnss_height_offset_m: float = 0.0,
     store_smoother: bool = False,
+    full_rate: bool = False,
 ) -> LooseResult:
     """Run the loosely coupled filter on a log from ``start``.
 
@@ -259,6 +294,9 @@ def run_loose(
     store_smoother : bool
         Keep what :func:`replay.smoother.smooth` needs at every filter epoch (three 22x22
         matrices, 11.6 kB an epoch: 0.42 GB per hour at 10 Hz epochs).
+    full_rate : bool
+        Also keep the corrected INS at every IMU sample (``LooseResult.full_rate``; 80 bytes a
+        sample: 0.12 GB per hour at 400 Hz).
 
     Raises
     ------
@@ -285,6 +323,7 @@ def run_loose(
     ev_baro, ev_gnss = _event_lookups(events, t_b, h_b, gnss.t)
     node = node_flags(events, ev_gnss, fix, float(start.t), float(options.update_interval_s))
     imu = log.imu
+    p0 = _initial_covariance(sensors, init)
     raw = _Raw(
         *run(
             imu.t,
@@ -310,9 +349,10 @@ def run_loose(
             float(start.height_m),
             np.asarray(start.velocity_n, float).copy(),
             np.asarray(start.quat_nb, float).copy(),
-            np.ascontiguousarray(_initial_covariance(sensors, init)),
+            np.ascontiguousarray(p0),
             np.asarray(options.lever_arm_b, float),
             store_smoother,
+            full_rate,
         )
     )
     if raw.status[0] != OK:
@@ -321,7 +361,24 @@ def run_loose(
             f"the loose filter lost its covariance at t = {raw.status[1]:.3f} s: the variance "
             f"of {NAMES[int(raw.status[2])]} is {what}"
         )
-    return _assemble(raw, events[node], n_pos, gnss, gnss_height_offset_m, options, prm)
+    result = _assemble(raw, events[node], n_pos, gnss, gnss_height_offset_m, options, prm)
+    if not full_rate:
+        return result
+    first = int(np.searchsorted(imu.t, start.t, side="right"))
+    full = FullRate(
+        NavStream(
+            t=imu.t[first : first + raw.full_epoch.size],
+            lat=raw.full_geo[:, 0],
+            lon=raw.full_geo[:, 1],
+            height_m=raw.full_geo[:, 2],
+            velocity_n=raw.full_velocity_n,
+            quat_nb=raw.full_quat_nb,
+            height_datum=result.solution.nav.height_datum,
+        ),
+        raw.full_epoch,
+        np.sqrt(np.diag(p0)),
+    )
+    return dataclasses.replace(result, full_rate=full)
 
 
 def fix_interval_s(gnss: GnssStream, usable: NDArray[np.bool_], spec: SensorSpec) -> float:
@@ -427,8 +484,9 @@ class _Raw(NamedTuple):
     """What ``replay.loose_kernel.run`` returns, in its order: per epoch the state after it
     (time, lat/lon/height, velocity, quaternion, sigmas, compensation), the GNSS innovations
     (position 3, velocity 3), their S, NIS and gate decisions, the GLITCH resets, per baro
-    sample (time, innovation, S, NIS, accepted), the smoother's nodes (empty unless stored)
-    and the status."""
+    sample (time, innovation, S, NIS, accepted), the smoother's nodes (empty unless stored),
+    the status, and per IMU sample the corrected INS and the epoch it follows (empty unless
+    ``full_rate``)."""
 
     t: FloatArray
     geo: FloatArray
@@ -452,6 +510,10 @@ class _Raw(NamedTuple):
     phi: FloatArray
     reset: NDArray[np.bool_]
     status: FloatArray
+    full_geo: FloatArray
+    full_velocity_n: FloatArray
+    full_quat_nb: FloatArray
+    full_epoch: NDArray[np.int64]
 
 
 def _event_lookups(

@@ -1,12 +1,13 @@
 """The loosely coupled filter's one loop, compiled with numba (see ``replay.loose``).
 
 Everything per IMU sample and per epoch runs inside ``run`` on preallocated arrays: the
-mechanization of the samples up to each epoch (``replay.strapdown._mechanize``), the covariance
-step (F and Qd rebuilt every ``f_refresh`` s, ``replay.kalman.predict_into``), the epoch's
-measurements (``replay.measurements.model``) through ``replay.kalman.gated_update``, the
-GLITCH_RAD-style resets, and the closed-loop feedback. It is checked against independent
-anchors (``tests/test_loose.py``): a noise-free flight against its truth, the Kalman core
-against batch least squares, the Monte Carlo NEES.
+mechanization sample by sample (``replay.strapdown.step_into``, the one strapdown step, on one
+running state corrected at the epochs), the covariance step (F and Qd rebuilt every
+``f_refresh`` s, Phi by ``replay.kalman.discretize_into``, ``replay.kalman.predict_into``),
+the epoch's measurements (``replay.measurements.model``) through
+``replay.kalman.gated_update``, the GLITCH_RAD-style resets, and the closed-loop feedback. It is
+checked against independent anchors (``tests/test_loose.py``): a noise-free flight against its
+truth, the Kalman core against batch least squares, the Monte Carlo NEES.
 """
 
 from __future__ import annotations
@@ -47,7 +48,7 @@ from replay.measurements import (
     antenna_velocity_into,
     model,
 )
-from replay.strapdown import _mechanize
+from replay.strapdown import M_H, M_LAT, M_LON, M_Q, M_V, M_V_PREV, MECH_SIZE, state_into, step_into
 
 N = N_STATES
 #: the process and reset parameters ``run`` takes as one array, in this order
@@ -113,24 +114,6 @@ def _measure(kind, x, p, nav, c, meas, lever, n_pos, tables, work):  # pragma: n
 
 
 @njit(cache=True)
-def _increments(ts, t_prev, g_c, a_c, point, dth, dvl):  # pragma: no cover - compiled
-    """Angle and velocity increments of one stretch of samples (interval averages, or point
-    samples by the trapezoid)."""
-    prev_t = t_prev
-    for j in range(ts.shape[0]):
-        dt_j = ts[j] - prev_t
-        jp = j - 1 if j > 0 else 0
-        for a in range(3):
-            if point:
-                dth[j, a] = 0.5 * (g_c[j, a] + g_c[jp, a]) * dt_j
-                dvl[j, a] = 0.5 * (a_c[j, a] + a_c[jp, a]) * dt_j
-            else:
-                dth[j, a] = g_c[j, a] * dt_j
-                dvl[j, a] = a_c[j, a] * dt_j
-        prev_t = ts[j]
-
-
-@njit(cache=True)
 def run(
     imu_t,
     gyro,
@@ -160,6 +143,7 @@ def run(
     p0,
     lever,
     store,
+    full,
 ):  # pragma: no cover
     """The loosely coupled filter over all events; see ``replay.loose.run_loose``.
 
@@ -206,15 +190,36 @@ def run(
     status = np.array([OK, np.nan, -1.0])
     p = p0.copy()
     p_next = np.empty((N, N))
-    u_work = np.empty(N)
+    u_work = np.empty(max(N, kalman.WORK))
     comp = np.zeros(N_SENSORS)  # the IMU and baro compensation: x[N_NAV:] fed back
-    v = v0.copy()
-    q = q0.copy()
+    # the INS: one mechanization state, stepped sample by sample and corrected at the epochs
+    mech = np.empty(MECH_SIZE)
+    state_into(lat, lon, h, v0, q0, mech)
+    v = mech[M_V : M_V + 3]  # views into it
+    v_prev = mech[M_V_PREV : M_V_PREV + 3]
+    q = mech[M_Q : M_Q + 4]
+    c_work = np.empty((3, 3))
+    q_work = np.empty((3, 4))
+    d_theta = np.empty(3)
+    d_vel = np.empty(3)
+    g_comp = np.zeros(3)  # the gyro and accelerometer compensation now (bias + drift)
+    a_comp = np.zeros(3)
+    f_sum = np.zeros(3)  # the compensated specific force summed since the last epoch
+    n_f = 0
     w_b = np.zeros(3)
+    f_b = np.zeros(3)
     c = np.empty((3, 3))
     t_cur = t0
     t_cov = t0
     k_cur = np.searchsorted(imu_t, t0, side="right")
+    k0 = k_cur
+    # the corrected INS at every IMU sample (``full``) and the epoch each row follows (-1: none)
+    k_last = np.searchsorted(imu_t, events[m - 1], side="right") if m else k0
+    n_full = k_last - k0 if full else 0
+    fr_geo = np.empty((n_full, 3))
+    fr_v = np.empty((n_full, 3))
+    fr_q = np.empty((n_full, 4))
+    fr_epoch = np.full(n_full, -1, np.int64)
     last_ok = np.full(3, t0)  # per kind: the last accepted measurement, s
     resets = 0
     have_f = False
@@ -223,9 +228,6 @@ def run(
     f = np.zeros((N, N))
     phi = np.eye(N)
     qd = np.zeros((N, N))
-    eye = np.eye(N)
-    no_idx = np.zeros(0, np.int64)
-    no_val = np.zeros((0, 6))
     qa = np.empty(4)
     qb = np.empty(4)
     nav = np.zeros(NAV_SIZE)
@@ -246,28 +248,43 @@ def run(
     o = 0
     for e in range(m):
         t_e = events[e]
-        k_end = np.searchsorted(imu_t, t_e, side="right")
-        have_seg = k_end > k_cur
-        f_b = np.zeros(3)
-        if have_seg:
-            ns = k_end - k_cur
-            ts = imu_t[k_cur:k_end]
-            a_c = accel[k_cur:k_end] - (comp[_AB : _AB + 3] + comp[_AD : _AD + 3])
-            g_c = gyro[k_cur:k_end] - (comp[_GB : _GB + 3] + comp[_GD : _GD + 3])
-            dth = np.empty((ns, 3))
-            dvl = np.empty((ns, 3))
-            _increments(ts, t_cur, g_c, a_c, point, dth, dvl)
-            o_lat, o_lon, o_h, o_v, o_q = _mechanize(
-                t_cur, ts, dth, dvl, lat, lon, h, v.copy(), q.copy(), no_idx, no_val, no_idx
-            )
-            lat, lon, h = o_lat[-1], o_lon[-1], o_h[-1]
-            v = o_v[-1].copy()
-            q = o_q[-1].copy()
+        while k_cur < imu_t.shape[0] and imu_t[k_cur] <= t_e:
+            # one IMU sample, compensated with the sensor errors estimated so far
+            dt_j = imu_t[k_cur] - t_cur
+            kp = k_cur - 1 if k_cur > 0 else 0
             for a in range(3):
-                f_b[a] = a_c[:, a].mean()  # for F: the mean over the stretch
-                w_b[a] = g_c[ns - 1, a]  # for the lever arm: the rate at the epoch
-            t_cur = ts[-1]
-            k_cur = k_end
+                g_j = gyro[k_cur, a] - g_comp[a]
+                a_j = accel[k_cur, a] - a_comp[a]
+                if point:  # the trapezoid between neighbours
+                    d_theta[a] = 0.5 * (g_j + gyro[kp, a] - g_comp[a]) * dt_j
+                    d_vel[a] = 0.5 * (a_j + accel[kp, a] - a_comp[a]) * dt_j
+                else:  # interval averages
+                    d_theta[a] = g_j * dt_j
+                    d_vel[a] = a_j * dt_j
+                w_b[a] = g_j  # for the lever arm: the rate at the epoch
+                f_sum[a] += a_j  # for F: the mean since the last epoch
+            n_f += 1
+            step_into(
+                mech,
+                dt_j,
+                d_theta[0],
+                d_theta[1],
+                d_theta[2],
+                d_vel[0],
+                d_vel[1],
+                d_vel[2],
+                c_work,
+                q_work,
+            )
+            if full:
+                row = k_cur - k0
+                fr_geo[row, 0], fr_geo[row, 1], fr_geo[row, 2] = mech[M_LAT], mech[M_LON], mech[M_H]
+                fr_v[row] = v
+                fr_q[row] = q
+                fr_epoch[row] = o - 1
+            t_cur = imu_t[k_cur]
+            k_cur += 1
+        lat, lon, h = mech[M_LAT], mech[M_LON], mech[M_H]
         # the INS at the event time (position by the velocity from the last sample)
         lead = t_e - t_cur
         r_m, r_n = earth.radii_jit(lat)
@@ -286,14 +303,18 @@ def run(
         dt = t_e - t_cov
         t_cov = t_e
         rotation.mat_from_quat_into(q, c)
-        if not have_seg:
+        if n_f:
+            for a in range(3):
+                f_b[a] = f_sum[a] / n_f
+                f_sum[a] = 0.0
+            n_f = 0
+        else:  # no IMU sample since the last epoch: at rest in the body
             g_here = earth.gravity_jit(lat, h)
             for a in range(3):
                 f_b[a] = -c[2, a] * g_here
         if (not have_f) or t_e - t_f >= prm[P_F_REFRESH] - 1e-9 or abs(dt - dt_f) > 0.01 * dt_f:
             transition_into(lat, h, v, c, f_b, tau_a, tau_g, tau_b, f)
-            fdt = f * dt
-            phi = eye + fdt + 0.5 * fdt @ fdt
+            kalman.discretize_into(f, dt, phi)
             noise_into(
                 c,
                 dt,
@@ -375,6 +396,7 @@ def run(
                 antenna_velocity_into(c, w_b, lever, arm_v)
                 for i in range(3):
                     v[i] = g_vel[gi, i] - arm_v[i]
+                    v_prev[i] = v[i]
                     _zero_state(x, p, VEL0 + i, r_gate_tab[GNSS_VELOCITY])
                 resets += 1
                 reset_here = True
@@ -406,12 +428,23 @@ def run(
             h_e += x[POS0 + 2]
             for a in range(3):
                 v[a] -= x[VEL0 + a]
+                v_prev[a] -= x[VEL0 + a]  # the extrapolation keeps its slope
             for i in range(N_SENSORS):
                 comp[i] += x[N_NAV + i]
+        for a in range(3):
+            g_comp[a] = comp[_GB + a] + comp[_GD + a]
+            a_comp[a] = comp[_AB + a] + comp[_AD + a]
         # carry the corrected state back to the last IMU sample time
         lat = lat_e - lead * v[0] / per_lat
         lon = lon_e - lead * v[1] / ((r_n + h) * np.cos(lat))
         h = h_e + lead * v[2]
+        mech[M_LAT], mech[M_LON], mech[M_H] = lat, lon, h
+        if full and k_cur > k0:  # the sample at the epoch: corrected
+            row = k_cur - 1 - k0
+            fr_geo[row, 0], fr_geo[row, 1], fr_geo[row, 2] = lat, lon, h
+            fr_v[row] = v
+            fr_q[row] = q
+            fr_epoch[row] = o
         out_t[o] = t_cur
         out_geo[o, 0], out_geo[o, 1], out_geo[o, 2] = lat, lon, h
         out_v[o] = v
@@ -443,4 +476,8 @@ def run(
         st_phi,
         st_r,
         status,
+        fr_geo,
+        fr_v,
+        fr_q,
+        fr_epoch,
     )

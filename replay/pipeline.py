@@ -14,7 +14,8 @@ processes or a Dask cluster. It
 4. runs each requested scheme (the loosely coupled filter, optionally with its RTS smoother, and
    the separate scheme) and judges each on one 10 Hz grid (``JUDGING_RATE_HZ``,
    ``replay.metrics.grid_rows``): per-axis errors and their RMS and maximum. The solutions are
-   kept on that grid too, unless ``full_rate`` (the separate scheme at every IMU sample).
+   kept on that grid too, unless ``full_rate`` (every scheme at every IMU sample: the
+   separate scheme's INS, and the loose filter's INS corrected at each epoch).
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ from replay.errors import ReplayError
 from replay.flightlog import FIX_3D, FlightLog, NavStream, usable_epochs
 from replay.initial import METHODS as INIT_METHODS
 from replay.initial import InitReport, initial_state, start_from_truth, start_rng
-from replay.loose import Diagnostics, InitialUncertainty, LooseOptions, run_loose
+from replay.loose import Diagnostics, InitialUncertainty, LooseOptions, LooseResult, run_loose
 from replay.metrics import StateErrors, grid_rows, scalar_errors, state_errors
 from replay.separate import SeparateOptions, StartSigma, run_separate
 from replay.solution import Solution
@@ -74,7 +75,9 @@ class ReplayConfig:
         The IMU white noise the filter believes: the spec's, or raised to what the log's samples
         show (``replay.imu_noise``; for logged flight-controller IMUs with vibration).
     full_rate : bool
-        Keep the separate scheme's solution at every IMU sample (default: the judging grid).
+        Keep the solutions at every IMU sample (default: the judging grid): the separate
+        scheme's, and the loose filter's INS between its epochs (its sigmas held from the last
+        epoch). The smoother's stays at the filter's epochs.
     """
 
     schemes: tuple[str, ...] = SCHEMES
@@ -523,16 +526,20 @@ def _run_loose(
         baro_offset_m=baro_offset or 0.0,
         gnss_height_offset_m=gnss_offset,
         store_smoother=config.smooth,
+        full_rate=config.full_rate,
     )
     sol, diag = result.solution, result.diagnostics
     rows = diag.solution_rows
+    sigma, sensors = diag.sigma[rows], diag.sensor_errors[rows]
+    if result.full_rate is not None:  # the corrected INS at every IMU sample
+        sol, sigma, sensors = _full_rate_loose(result)
     out = {
         "loose": _judged(
             "loose",
             sol,
-            diag.sigma[rows][:, ATT],
-            diag.sensor_errors[rows],
-            diag.sigma[rows][:, SENSORS],
+            sigma[:, ATT],
+            sensors,
+            sigma[:, SENSORS],
             diag,
             reference,
             undulation,
@@ -564,6 +571,26 @@ def _run_loose(
             config.full_rate,
         )
     return out
+
+
+def _full_rate_loose(result: LooseResult) -> tuple[Solution, FloatArray, FloatArray]:
+    """The loose solution at every IMU sample, with each epoch's sigmas (n, 22) and sensor
+    estimates (n, 13) held to the next epoch (the start's sigmas and zero estimates before the
+    first)."""
+    full, diag = result.full_rate, result.diagnostics
+    sigma = full.held(diag.sigma, full.sigma_start)
+    sensors = full.held(diag.sensor_errors, np.zeros(diag.sensor_errors.shape[1]))
+    sol = dataclasses.replace(
+        result.solution,
+        nav=full.nav,
+        sigma_position_n=sigma[:, POS],
+        sigma_velocity_n=sigma[:, VEL],
+        notes=dict(
+            result.solution.notes,
+            **{"full rate": "the corrected INS at every IMU sample; sigmas held from the epochs"},
+        ),
+    )
+    return sol, sigma, sensors
 
 
 def _judged(

@@ -100,6 +100,164 @@ def increments(imu: ImuStream, t0: float) -> tuple[FloatArray, FloatArray, Float
     return t, gyro * dt, accel * dt, first
 
 
+# The state one step carries, a (MECH_SIZE,) float64 array that ``step_into`` updates in place
+# (a running loop, e.g. the loose filter's, keeps one and corrects it at its epochs).
+M_LAT, M_LON, M_H = 0, 1, 2  #: rad, rad, m (ellipsoidal)
+M_V = 3  #: NED velocity, 3 values, m/s
+M_V_PREV = 6  #: the velocity one sample earlier (the mid-interval extrapolation), m/s
+M_Q = 9  #: quat_nb, 4 values
+M_DTH = 13  #: the previous interval's angle increment, 3 values, rad (two-sample terms)
+M_DV = 16  #: the previous interval's velocity increment, 3 values, m/s
+M_DT = 19  #: the previous interval, s (-1: none yet, no two-sample terms)
+MECH_SIZE = 20
+
+
+@njit(cache=True)
+def state_into(lat, lon, h, v, q, s):  # pragma: no cover - compiled
+    """A mechanization state at rest in its history (no previous interval) into ``s``."""
+    s[M_LAT], s[M_LON], s[M_H] = lat, lon, h
+    for i in range(3):
+        s[M_V + i] = v[i]
+        s[M_V_PREV + i] = v[i]
+        s[M_DTH + i] = 0.0
+        s[M_DV + i] = 0.0
+    for i in range(4):
+        s[M_Q + i] = q[i]
+    s[M_DT] = -1.0
+
+
+@njit(cache=True, inline="always")
+def step_into(s, dt, ax, ay, az, bx, by, bz, c, qw):  # pragma: no cover - compiled
+    """One IMU interval of ``dt`` s with increments ``(ax, ay, az)`` rad and ``(bx, by, bz)``
+    m/s (body FRD), applied to the state ``s`` (``M_*``) in place (module docstring).
+
+    ``c`` (3, 3) and ``qw`` (3, 4) are workspace.
+    """
+    q = s[M_Q : M_Q + 4]
+    lat, lon, h, vn, ve, vd = _step(
+        s[M_LAT],
+        s[M_LON],
+        s[M_H],
+        s[M_V],
+        s[M_V + 1],
+        s[M_V + 2],
+        s[M_V_PREV],
+        s[M_V_PREV + 1],
+        s[M_V_PREV + 2],
+        s[M_DTH],
+        s[M_DTH + 1],
+        s[M_DTH + 2],
+        s[M_DV],
+        s[M_DV + 1],
+        s[M_DV + 2],
+        s[M_DT],
+        q,
+        dt,
+        ax,
+        ay,
+        az,
+        bx,
+        by,
+        bz,
+        c,
+        qw,
+    )
+    s[M_V_PREV], s[M_V_PREV + 1], s[M_V_PREV + 2] = s[M_V], s[M_V + 1], s[M_V + 2]
+    s[M_LAT], s[M_LON], s[M_H] = lat, lon, h
+    s[M_V], s[M_V + 1], s[M_V + 2] = vn, ve, vd
+    s[M_DTH], s[M_DTH + 1], s[M_DTH + 2] = ax, ay, az
+    s[M_DV], s[M_DV + 1], s[M_DV + 2] = bx, by, bz
+    s[M_DT] = dt
+
+
+@njit(cache=True, inline="always")
+def _step(
+    lat,
+    lon,
+    h,
+    v0,
+    v1,
+    v2,
+    p0,
+    p1,
+    p2,
+    cx,
+    cy,
+    cz,
+    ex,
+    ey,
+    ez,
+    dt_last,
+    q,
+    dt,
+    ax,
+    ay,
+    az,
+    bx,
+    by,
+    bz,
+    c,
+    qw,
+):  # pragma: no cover - compiled
+    """``step_into`` on scalars: the new (lat, lon, h, vN, vE, vD); ``q`` in place. ``p*`` is
+    the previous velocity, ``c*`` / ``e*`` the previous increments, ``dt_last`` their interval."""
+    # body increments: rotation term, then two-sample coning and sculling
+    px, py, pz = ax, ay, az
+    ux = bx + 0.5 * (ay * bz - az * by)
+    uy = by + 0.5 * (az * bx - ax * bz)
+    uz = bz + 0.5 * (ax * by - ay * bx)
+    if dt_last > 0.0 and abs(dt - dt_last) <= _REGULAR * dt_last:
+        px += (cy * az - cz * ay) / 12.0
+        py += (cz * ax - cx * az) / 12.0
+        pz += (cx * ay - cy * ax) / 12.0
+        ux += ((cy * bz - cz * by) + (ey * az - ez * ay)) / 12.0
+        uy += ((cz * bx - cx * bz) + (ez * ax - ex * az)) / 12.0
+        uz += ((cx * by - cy * bx) + (ex * ay - ey * ax)) / 12.0
+    # navigation-frame rates at mid-interval (extrapolated velocity)
+    vmn = 1.5 * v0 - 0.5 * p0
+    vme = 1.5 * v1 - 0.5 * p1
+    vmd = 1.5 * v2 - 0.5 * p2
+    rm, rn = earth.radii_jit(lat)
+    lat_m = lat + 0.5 * dt * vmn / (rm + h)
+    h_m = h - 0.5 * dt * vmd
+    rm, rn = earth.radii_jit(lat_m)
+    sl, cl = np.sin(lat_m), np.cos(lat_m)
+    wie_n, wie_d = _W * cl, -_W * sl
+    wen_n = vme / (rn + h_m)
+    wen_e = -vmn / (rm + h_m)
+    wen_d = -vme * sl / cl / (rn + h_m)
+    zx, zy, zz = (wie_n + wen_n) * dt, wen_e * dt, (wie_d + wen_d) * dt
+    # specific-force increment in n: (I - [zeta x] / 2) mat_nb u
+    mat_from_quat_into(q, c)
+    fn = c[0, 0] * ux + c[0, 1] * uy + c[0, 2] * uz
+    fe = c[1, 0] * ux + c[1, 1] * uy + c[1, 2] * uz
+    fd = c[2, 0] * ux + c[2, 1] * uy + c[2, 2] * uz
+    fn2 = fn - 0.5 * (zy * fd - zz * fe)
+    fe2 = fe - 0.5 * (zz * fn - zx * fd)
+    fd2 = fd - 0.5 * (zx * fe - zy * fn)
+    # Coriolis and gravity at mid-interval
+    cn, ce, cd = 2 * wie_n + wen_n, wen_e, 2 * wie_d + wen_d
+    g = earth.gravity_jit(lat_m, h_m)
+    vn = v0 + fn2 - (ce * vmd - cd * vme) * dt
+    ve = v1 + fe2 - (cd * vmn - cn * vmd) * dt
+    vd = v2 + fd2 - (cn * vme - ce * vmn) * dt + g * dt
+    # position: trapezoid of the velocity
+    an, ae, ad = 0.5 * (v0 + vn), 0.5 * (v1 + ve), 0.5 * (v2 + vd)
+    lat_new = lat + dt * an / (rm + h_m)
+    lon = lon + dt * ae / ((rn + h_m) * np.cos(0.5 * (lat + lat_new)))
+    h = h - dt * ad
+    # attitude
+    q_a, q_b, q_tmp = qw[0], qw[1], qw[2]
+    quat_from_rotvec_into(-zx, -zy, -zz, q_a)
+    quat_from_rotvec_into(px, py, pz, q_b)
+    quat_multiply_into(q_a, q, q_tmp)
+    quat_multiply_into(q_tmp, q_b, q)
+    norm = np.sqrt(q[0] ** 2 + q[1] ** 2 + q[2] ** 2 + q[3] ** 2)
+    for i in range(4):
+        q[i] /= norm
+    return lat_new, lon, h, vn, ve, vd
+
+
 @njit(cache=True)
 def _mechanize(t0, t, dth, dv, lat, lon, h, v0, q0, r_idx, r_val, r_flag):  # pragma: no cover
     n = t.shape[0]
@@ -108,78 +266,48 @@ def _mechanize(t0, t, dth, dv, lat, lon, h, v0, q0, r_idx, r_val, r_flag):  # pr
     out_h = np.empty(n)
     out_v = np.empty((n, 3))
     out_q = np.empty((n, 4))
-    v = v0.copy()
-    v_prev = v0.copy()
+    vn, ve, vd = v0[0], v0[1], v0[2]
+    pn, pe, pd = vn, ve, vd
     q = q0.copy()
-    q_tmp = np.empty(4)
     c = np.empty((3, 3))
-    q_a = np.empty(4)
-    q_b = np.empty(4)
+    qw = np.empty((3, 4))
     t_prev = t0
     dt_last = -1.0
+    cx = cy = cz = ex = ey = ez = 0.0
     j = 0
     for k in range(n):
         dt = t[k] - t_prev
-        ax, ay, az = dth[k, 0], dth[k, 1], dth[k, 2]
-        bx, by, bz = dv[k, 0], dv[k, 1], dv[k, 2]
-        # body increments: rotation term, then two-sample coning and sculling
-        px, py, pz = ax, ay, az
-        ux = bx + 0.5 * (ay * bz - az * by)
-        uy = by + 0.5 * (az * bx - ax * bz)
-        uz = bz + 0.5 * (ax * by - ay * bx)
-        if k > 0 and dt_last > 0.0 and abs(dt - dt_last) <= _REGULAR * dt_last:
-            cx, cy, cz = dth[k - 1, 0], dth[k - 1, 1], dth[k - 1, 2]
-            ex, ey, ez = dv[k - 1, 0], dv[k - 1, 1], dv[k - 1, 2]
-            px += (cy * az - cz * ay) / 12.0
-            py += (cz * ax - cx * az) / 12.0
-            pz += (cx * ay - cy * ax) / 12.0
-            ux += ((cy * bz - cz * by) + (ey * az - ez * ay)) / 12.0
-            uy += ((cz * bx - cx * bz) + (ez * ax - ex * az)) / 12.0
-            uz += ((cx * by - cy * bx) + (ex * ay - ey * ax)) / 12.0
-        # navigation-frame rates at mid-interval (extrapolated velocity)
-        vmn = 1.5 * v[0] - 0.5 * v_prev[0]
-        vme = 1.5 * v[1] - 0.5 * v_prev[1]
-        vmd = 1.5 * v[2] - 0.5 * v_prev[2]
-        rm, rn = earth.radii_jit(lat)
-        lat_m = lat + 0.5 * dt * vmn / (rm + h)
-        h_m = h - 0.5 * dt * vmd
-        rm, rn = earth.radii_jit(lat_m)
-        sl, cl = np.sin(lat_m), np.cos(lat_m)
-        wie_n, wie_d = _W * cl, -_W * sl
-        wen_n = vme / (rn + h_m)
-        wen_e = -vmn / (rm + h_m)
-        wen_d = -vme * sl / cl / (rn + h_m)
-        zx, zy, zz = (wie_n + wen_n) * dt, wen_e * dt, (wie_d + wen_d) * dt
-        # specific-force increment in n: (I - [zeta x] / 2) mat_nb u
-        mat_from_quat_into(q, c)
-        fn = c[0, 0] * ux + c[0, 1] * uy + c[0, 2] * uz
-        fe = c[1, 0] * ux + c[1, 1] * uy + c[1, 2] * uz
-        fd = c[2, 0] * ux + c[2, 1] * uy + c[2, 2] * uz
-        fn2 = fn - 0.5 * (zy * fd - zz * fe)
-        fe2 = fe - 0.5 * (zz * fn - zx * fd)
-        fd2 = fd - 0.5 * (zx * fe - zy * fn)
-        # Coriolis and gravity at mid-interval
-        cn, ce, cd = 2 * wie_n + wen_n, wen_e, 2 * wie_d + wen_d
-        g = earth.gravity_jit(lat_m, h_m)
-        vn = v[0] + fn2 - (ce * vmd - cd * vme) * dt
-        ve = v[1] + fe2 - (cd * vmn - cn * vmd) * dt
-        vd = v[2] + fd2 - (cn * vme - ce * vmn) * dt + g * dt
-        # position: trapezoid of the velocity
-        an, ae, ad = 0.5 * (v[0] + vn), 0.5 * (v[1] + ve), 0.5 * (v[2] + vd)
-        lat_new = lat + dt * an / (rm + h_m)
-        lon = lon + dt * ae / ((rn + h_m) * np.cos(0.5 * (lat + lat_new)))
-        lat = lat_new
-        h = h - dt * ad
-        # attitude
-        quat_from_rotvec_into(-zx, -zy, -zz, q_a)
-        quat_from_rotvec_into(px, py, pz, q_b)
-        quat_multiply_into(q_a, q, q_tmp)
-        quat_multiply_into(q_tmp, q_b, q)
-        norm = np.sqrt(q[0] ** 2 + q[1] ** 2 + q[2] ** 2 + q[3] ** 2)
-        for i in range(4):
-            q[i] /= norm
-        v_prev[0], v_prev[1], v_prev[2] = v[0], v[1], v[2]
-        v[0], v[1], v[2] = vn, ve, vd
+        ax, ay, az, bx, by, bz = dth[k, 0], dth[k, 1], dth[k, 2], dv[k, 0], dv[k, 1], dv[k, 2]
+        lat, lon, h, wn, we, wd = _step(
+            lat,
+            lon,
+            h,
+            vn,
+            ve,
+            vd,
+            pn,
+            pe,
+            pd,
+            cx,
+            cy,
+            cz,
+            ex,
+            ey,
+            ez,
+            dt_last,
+            q,
+            dt,
+            ax,
+            ay,
+            az,
+            bx,
+            by,
+            bz,
+            c,
+            qw,
+        )
+        pn, pe, pd, vn, ve, vd = vn, ve, vd, wn, we, wd
+        cx, cy, cz, ex, ey, ez, dt_last = ax, ay, az, bx, by, bz, dt
         # restarts scheduled after this sample
         while j < r_idx.shape[0] and r_idx[j] == k:
             flag = r_flag[j]
@@ -188,15 +316,14 @@ def _mechanize(t0, t, dth, dv, lat, lon, h, v0, q0, r_idx, r_val, r_flag):  # pr
             if flag & 2:
                 h = r_val[j, 2]
             if flag & 4:
-                v[0], v[1], v[2] = r_val[j, 3], r_val[j, 4], r_val[j, 5]
-                v_prev[0], v_prev[1], v_prev[2] = v[0], v[1], v[2]
+                vn, ve, vd = r_val[j, 3], r_val[j, 4], r_val[j, 5]
+                pn, pe, pd = vn, ve, vd
             j += 1
         out_lat[k], out_lon[k], out_h[k] = lat, lon, h
-        out_v[k, 0], out_v[k, 1], out_v[k, 2] = v[0], v[1], v[2]
+        out_v[k, 0], out_v[k, 1], out_v[k, 2] = vn, ve, vd
         for i in range(4):
             out_q[k, i] = q[i]
         t_prev = t[k]
-        dt_last = dt
     return out_lat, out_lon, out_h, out_v, out_q
 
 

@@ -202,13 +202,35 @@ def test_a_noise_free_flight_stays_on_its_truth(height, lever):
     start, _ = initial_state(flight, "exact", t0=float(flight.gnss.t[1]))
     init = InitialUncertainty(0.01, 0.01, 0.01, 1e-4, 1e-3)
     options = LooseOptions(height_source=height, lever_arm_b=lever)
-    result = run_loose(flight, start, ideal, init, options, baro_offset_m=undulation)
-    err = errors(result.solution.nav, flight.truth)
+    result = run_loose(
+        flight, start, ideal, init, options, baro_offset_m=undulation, full_rate=True
+    )
     assert "R floored" in result.solution.notes  # the ideal spec has no noise to build R from
-    # achieved: 1.6e-5 m, 5e-6 m, 2.3e-6 m/s, 5.6e-6 deg at most
-    assert np.max(err.horizontal_m) < 5e-5 and np.max(np.abs(err.height_m)) < 2e-5
-    assert np.max(err.velocity_mps) < 1e-5 and np.max(err.attitude_deg) < 2e-5
+    # at the epochs and, with full_rate, at every IMU sample between them (the INS as the
+    # filter runs it): achieved at most 1.6e-5 m, 5e-6 m, 2.3e-6 m/s, 5.6e-6 deg
+    full = result.full_rate
+    k = np.clip(np.searchsorted(flight.truth.t, full.nav.t), 0, flight.truth.t.size - 1)
+    on_truth = np.abs(flight.truth.t[k] - full.nav.t) < 1e-9  # no interpolated truth (50 Hz)
+    for nav in (result.solution.nav, full.nav.rows(on_truth)):
+        err = errors(nav, flight.truth)
+        assert np.max(err.horizontal_m) < 5e-5 and np.max(np.abs(err.height_m)) < 2e-5
+        assert np.max(err.velocity_mps) < 1e-5 and np.max(err.attitude_deg) < 2e-5
     assert not result.diagnostics.rejected and result.diagnostics.resets == 0
+    # every sample after the start, and at each epoch's sample the epoch's own row
+    imu_t = flight.imu.t
+    assert np.array_equal(full.nav.t, imu_t[imu_t > start.t][: full.nav.t.size])
+    assert full.nav.t[-1] >= result.solution.nav.t[-1]
+    rows = np.searchsorted(full.nav.t, result.solution.nav.t)
+    assert np.array_equal(full.nav.t[rows], result.solution.nav.t)
+    assert np.array_equal(full.nav.lat[rows], result.solution.nav.lat)
+    assert np.array_equal(full.nav.velocity_n[rows], result.solution.nav.velocity_n)
+    assert np.array_equal(full.nav.quat_nb[rows], result.solution.nav.quat_nb)
+    # the epoch in force at each sample: the last one at or before it
+    t_epochs = result.diagnostics.t
+    expected = np.searchsorted(result.diagnostics.t, full.nav.t, side="right") - 1
+    held = full.epoch >= 0
+    assert np.all(t_epochs[full.epoch[held]] <= full.nav.t[held] + 1e-12)
+    assert np.mean(full.epoch == expected) > 0.99
 
 
 def _antenna_fixes(flight: FlightLog, lever_b: np.ndarray) -> FlightLog:

@@ -142,3 +142,25 @@ def test_gnss_latency_is_taken_out(flight):
         dataclasses.replace(delayed, gnss=dataclasses.replace(late, latency_s=None)), config
     ).schemes["loose"]
     assert ignored.accuracy.rms["horizontal_m"] > 1.3 * rms["horizontal_m"]
+
+
+def test_full_rate_keeps_every_imu_sample_and_judges_on_the_same_grid(flight):
+    """``full_rate`` keeps every scheme at the IMU rate (the loose filter's INS between its
+    epochs too) and changes no figure: the table is judged on the same 10 Hz grid."""
+    config = ReplayConfig.for_log(flight, init="exact")
+    grid = replay_log(flight, config)
+    full = replay_log(flight, dataclasses.replace(config, full_rate=True))
+    imu_t = flight.imu.t
+    for key in ("loose", "separate"):
+        g, f = grid.schemes[key], full.schemes[key]
+        n_full = f.solution.nav.t.size
+        assert n_full > 30 * g.solution.nav.t.size  # 400 Hz against 10 Hz
+        assert np.all(np.isin(f.solution.nav.t, imu_t))
+        assert np.array_equal(f.solution.nav.t[f.judged], g.solution.nav.t)
+        assert f.accuracy == g.accuracy
+        for a in (f.solution.sigma_position_n, f.sigma_sensor_errors, f.sensor_errors):
+            assert a is None or (a.shape[0] == n_full and np.all(np.isfinite(a)))
+    loose = full.schemes["loose"]
+    assert "full rate" in loose.solution.notes
+    # between epochs the INS runs on: its velocity changes from sample to sample
+    assert np.all(np.diff(loose.solution.nav.velocity_n[:400], axis=0).any(axis=1))
