@@ -13,6 +13,10 @@ Error models (paper eqs. 1-5, ``docs/paper.md``)::
     baro_alt   = H + dH_dyn_gm + white               (written as pressure through the ISA)
     gnss_pos   = pos + sv_error + gm                 (per NED axis, m)
     gnss_vel   = vel + systematic + gm               (per NED axis, m/s)
+    mag_b      = mat_nb' field_n + hard_iron (+ gm) + white   (per body axis, T; [mag], optional)
+
+Magnetic fields are given in ``ut`` (microtesla), ``nt``, ``mgauss`` or ``gauss`` (1 mGauss =
+0.1 uT) and held in tesla. A spec whose files have no ``[mag]`` section has ``mag = None``.
 """
 
 from __future__ import annotations
@@ -45,6 +49,11 @@ UNITS: dict[str, tuple[str, float]] = {
     "mps": ("speed", 1.0),
     "s": ("time", 1.0),
     "hz": ("frequency", 1.0),
+    "t": ("field", 1.0),
+    "ut": ("field", 1e-6),
+    "nt": ("field", 1e-9),
+    "gauss": ("field", 1e-4),
+    "mgauss": ("field", 1e-7),
 }
 
 SpecSource = Literal["vn100", "ideal"] | str | Path
@@ -145,13 +154,41 @@ class GnssSpec:
 
 
 @dataclass(frozen=True)
+class MagSpec:
+    """Three-axis magnetometer, after its calibration, the same on each body axis.
+
+    Attributes
+    ----------
+    rate_hz : float
+        Sample rate, Hz.
+    noise_sigma : float
+        White noise of one sample, T (1 sigma per axis).
+    hard_iron_sigma : float
+        Residual hard iron (the offset the calibration left), T, 1 sigma per axis: drawn once
+        per run from ``N(0, hard_iron_sigma^2)``.
+    hard_iron_drift : GaussMarkovSpec or None
+        A slow change of the hard iron over the flight (T), or None for none.
+    """
+
+    rate_hz: float
+    noise_sigma: float
+    hard_iron_sigma: float
+    hard_iron_drift: GaussMarkovSpec | None = None
+
+    def __post_init__(self) -> None:
+        if not (self.rate_hz > 0.0 and self.noise_sigma >= 0.0 and self.hard_iron_sigma >= 0.0):
+            raise SpecError(f"mag needs rate > 0 and sigmas >= 0, got {self}")
+
+
+@dataclass(frozen=True)
 class SensorSpec:
-    """The sensor set of one vehicle."""
+    """The sensor set of one vehicle (``mag`` None: the vehicle has no magnetometer)."""
 
     name: str
     imu: ImuSpec
     baro: BaroSpec
     gnss: GnssSpec
+    mag: MagSpec | None = None
 
     def to_datasheet(self) -> str:
         """The spec printed back in datasheet units (mg, deg/h, ug/sqrt(Hz), deg/s/sqrt(Hz))."""
@@ -176,6 +213,18 @@ class SensorSpec:
             f" {self.gnss.velocity_sys_sigma_mps:g} m/s + GM {self.gnss.velocity_gm.sigma:g} m/s /"
             f" {self.gnss.velocity_gm.tau_s:g} s",
         ]
+        if self.mag is not None:
+            m, ut = self.mag, 1e6
+            drift = (
+                ""
+                if m.hard_iron_drift is None
+                else f", hard-iron drift {m.hard_iron_drift.sigma * ut:g} uT /"
+                f" {m.hard_iron_drift.tau_s:g} s"
+            )
+            lines.append(
+                f"  mag {m.rate_hz:g} Hz, noise {m.noise_sigma * ut:g} uT per sample, residual"
+                f" hard iron {m.hard_iron_sigma * ut:g} uT per axis{drift}"
+            )
         return "\n".join(lines)
 
 
@@ -212,6 +261,13 @@ _SECTIONS: dict[str, dict[str, tuple[str, ...]]] = {
         "velocity_sys_sigma": ("speed",),
         "velocity_gm_sigma": ("speed",),
         "velocity_gm_tau": ("time",),
+    },
+    "mag": {
+        "rate": ("frequency",),
+        "noise_sigma": ("field",),
+        "hard_iron_sigma": ("field",),
+        "hard_iron_drift_sigma": ("field",),
+        "hard_iron_drift_tau": ("time",),
     },
 }
 _WORDS = {"imu": ("bias_mode",), "gnss": ("position_sv_mode",)}
@@ -258,7 +314,7 @@ def _parse_section(table: Mapping[str, Any], section: str, where: str) -> dict[s
 
 def _flatten(doc: Mapping[str, Any], where: str) -> dict[str, dict[str, float | str]]:
     """Parse every known section of a TOML document into SI quantities."""
-    unknown = set(doc) - {"name", "base", "imu", "baro", "gnss"}
+    unknown = set(doc) - {"name", "base", "imu", "baro", "gnss", "mag"}
     if unknown:
         raise SpecError(f"{where}: unknown top-level keys {sorted(unknown)}")
     parsed: dict[str, dict[str, float | str]] = {}
@@ -309,6 +365,7 @@ def _build(name: str, p: Mapping[str, Mapping[str, float | str]], where: str) ->
             velocity_gm=GaussMarkovSpec(float(g["velocity_gm_sigma"]), float(g["velocity_gm_tau"])),
             position_sv_mode=str(g.get("position_sv_mode", "epoch")),  # type: ignore[arg-type]
         )
+        mag = _mag(p["mag"])
     except KeyError as exc:
         raise SpecError(f"{where}: missing quantity {exc.args[0]!r}") from None
     except SpecError as exc:
@@ -320,7 +377,27 @@ def _build(name: str, p: Mapping[str, Mapping[str, float | str]], where: str) ->
     for label, rate_hz in (("imu", imu.rate_hz), ("baro", baro.rate_hz), ("gnss", gnss.rate_hz)):
         if not rate_hz > 0.0:
             raise SpecError(f"{where}: {label} rate must be > 0")
-    return SensorSpec(name=name, imu=imu, baro=baro, gnss=gnss)
+    return SensorSpec(name=name, imu=imu, baro=baro, gnss=gnss, mag=mag)
+
+
+def _mag(q: Mapping[str, float | str]) -> MagSpec | None:
+    """The magnetometer of a ``[mag]`` section, or None when no file of the chain has one."""
+    if not q:
+        return None
+    drift_keys = {"hard_iron_drift_sigma", "hard_iron_drift_tau"} & set(q)
+    if len(drift_keys) == 1:
+        raise SpecError("[mag] give hard_iron_drift_sigma and hard_iron_drift_tau together")
+    drift = (
+        GaussMarkovSpec(float(q["hard_iron_drift_sigma"]), float(q["hard_iron_drift_tau"]))
+        if drift_keys
+        else None
+    )
+    return MagSpec(
+        rate_hz=float(q["rate"]),
+        noise_sigma=float(q["noise_sigma"]),
+        hard_iron_sigma=float(q["hard_iron_sigma"]),
+        hard_iron_drift=drift,
+    )
 
 
 def _overlay(

@@ -1,6 +1,7 @@
 """Sensor specs: the VN-100 preset as docs/paper.md states it, unit conversions, bad files."""
 
 import math
+from importlib import resources
 
 import pytest
 
@@ -107,3 +108,61 @@ def test_a_file_can_build_on_the_ideal_preset():
     assert s.imu.rate_hz == 400 and s.gnss.rate_hz == 10  # ideal's own base, vn100, gives rates
     assert s.imu.gyro.bias_sigma == pytest.approx(math.radians(10) / 3600)
     assert s.imu.accel.noise_density == 0.0 and s.gnss.position_gm.sigma == 0.0
+
+
+def test_magnetometer_presets_in_tesla():
+    vn, mems, ideal = (load_spec(n).mag for n in ("vn100", "mems", "ideal"))
+    assert vn.rate_hz == 50 and vn.noise_sigma == pytest.approx(0.2e-6)  # 2 mGauss
+    assert vn.hard_iron_sigma == pytest.approx(0.5e-6)  # 5 mGauss
+    # issue 11's consumer compass: 0.5 uT per sample, residual hard iron N(0, 1 uT) per axis
+    assert mems.noise_sigma == pytest.approx(0.5e-6) and mems.hard_iron_sigma == pytest.approx(1e-6)
+    assert ideal.rate_hz == vn.rate_hz and ideal.noise_sigma == 0.0 == ideal.hard_iron_sigma
+    assert vn.hard_iron_drift is None and mems.hard_iron_drift is None
+    assert "mag 50 Hz, noise 0.5 uT per sample" in load_spec("mems").to_datasheet()
+
+
+def test_magnetometer_units_convert_once_to_si():
+    s = spec_from_toml(
+        """
+        [mag]
+        rate_hz = 100
+        noise_sigma_nt = 300
+        hard_iron_sigma_gauss = 0.02
+        hard_iron_drift_sigma_mgauss = 4
+        hard_iron_drift_tau_s = 600
+        """
+    )
+    m = s.mag
+    assert m.rate_hz == 100 and m.noise_sigma == pytest.approx(300e-9)
+    assert m.hard_iron_sigma == pytest.approx(2e-6)  # 0.02 G = 2 uT
+    assert (m.hard_iron_drift.sigma, m.hard_iron_drift.tau_s) == (pytest.approx(0.4e-6), 600.0)
+    assert "hard-iron drift 0.4 uT / 600 s" in s.to_datasheet()
+    # one quantity over the vn100 base keeps the rest of its [mag]
+    s = spec_from_toml("[mag]\nnoise_sigma_ut = 1\n")
+    assert s.mag.noise_sigma == pytest.approx(1e-6) and s.mag.rate_hz == 50
+
+
+def test_a_spec_without_a_magnetometer_loads_with_none():
+    # the vn100 file cut before its [mag] section: a root spec (no base) with no magnetometer
+    text = resources_text("vn100").split("[mag]")[0]
+    s = spec_from_toml(text, "nomag.toml")
+    assert s.mag is None and s.imu.rate_hz == 400 and s.gnss.rate_hz == 10
+    assert "mag" not in s.to_datasheet()
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("[mag]\nnoise_sigma_degps = 1", "not a noise_sigma unit"),
+        ("[mag]\nhard_iron_drift_sigma_ut = 1", "together"),
+        ("[mag]\nrate_hz = 0", "rate > 0"),
+    ],
+)
+def test_bad_magnetometer_sections(text, message):
+    with pytest.raises(SpecError, match=message):
+        spec_from_toml(text, "my.toml")
+
+
+def resources_text(name: str) -> str:
+    """The text of a preset file."""
+    return resources.files("replay").joinpath("specs", f"{name}.toml").read_text()
