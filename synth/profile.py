@@ -2,8 +2,9 @@
 
 A profile holds knots ``(t_i, v_i)``; between two knots it moves from ``v_i`` to ``v_{i+1}`` along
 ``s(u) = 10u^3 - 15u^4 + 6u^5`` (``u`` the fraction of the piece), so the value and its first two
-derivatives are continuous everywhere. Before the first knot and after the last one it holds.
-Value, derivative and integral are exact polynomials: no numerical differentiation anywhere.
+derivatives are continuous everywhere (the third steps at the knots). Before the first knot and
+after the last one it holds. Value, first and second derivative and integral are exact
+polynomials: no numerical differentiation anywhere.
 """
 
 from __future__ import annotations
@@ -66,6 +67,14 @@ class SmoothProfile:
         i, u, span = self._locate(t)
         ds = 30.0 * u**2 * (1.0 - u) ** 2
         return (self.v[i + 1] - self.v[i]) * ds / span
+
+    def second_derivative(self, t: ArrayLike) -> FloatArray:
+        """Second time derivative at ``t``: continuous, zero at the knots and outside them."""
+        if self.t.size == 1:
+            return np.zeros(np.shape(t))
+        i, u, span = self._locate(t)
+        dds = 60.0 * u * (1.0 - u) * (1.0 - 2.0 * u)
+        return (self.v[i + 1] - self.v[i]) * dds / span**2
 
     def integral(self, t: ArrayLike) -> FloatArray:
         """``integral from t_0 to t of value``, exact (holding before ``t_0`` and after ``t_m``)."""

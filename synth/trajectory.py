@@ -6,9 +6,24 @@ Kinematics come from the scenario's smooth channels (speed V, climb rate w, turn
     velocity_n = [v_h cos(yaw), v_h sin(yaw), -w]
     roll = atan(v_h r / g0)  (coordinated),  pitch = gamma + angle_of_attack
 
-all with exact derivatives. Latitude and longitude integrate ``velocity_n`` over the WGS-84 radii
-by Gauss-Legendre collocation (4 nodes per IMU interval, order 8, fixed-point iterations: the
-dependence on latitude is weak, so three sweeps reach machine precision).
+all with exact derivatives.
+
+A multirotor (:class:`~synth.scenario.MultirotorKinematics`) flies on its NED velocity profiles
+``v_n`` (acceleration ``a_n``, jerk ``j_n``: exact derivatives) and a commanded yaw. Its thrust
+axis, body -Z, is along the specific force it needs (``z_n = [0, 0, 1]``)::
+
+    d_n = -f_n = g z_n - a_n - 2 w_ie_n x v_n   (w_ie, g: at the start latitude, g at the height)
+    [X, Y, Z] = Rz(yaw)' d_n
+    pitch = atan2(X, Z),  roll = atan2(-Y, sqrt(X^2 + Z^2))
+
+so that ``mat_nb z_n`` is along ``d_n``; the Euler rates follow exactly from
+``d/dt d_n = dg/dt z_n - j_n - 2 w_ie_n x a_n``. The transport rate and the latitude change are
+left out of the thrust direction (below 1e-5 rad at survey speeds; the IMU's specific force is
+the full one). In a hover the attitude is exactly level.
+
+Latitude and longitude integrate ``velocity_n`` over the WGS-84 radii by Gauss-Legendre
+collocation (4 nodes per IMU interval, order 8, fixed-point iterations: the dependence on
+latitude is weak, so three sweeps reach machine precision).
 
 The ideal IMU output of interval ``(t_{k-1}, t_k]`` is the interval average of the true body rates::
 
@@ -30,7 +45,7 @@ from numpy.typing import NDArray
 
 from replay import earth
 from replay.rotation import mat_from_euler, quat_from_euler
-from synth.scenario import G0, Kinematics
+from synth.scenario import G0, AnyKinematics, Kinematics, MultirotorKinematics
 
 FloatArray = NDArray[np.float64]
 
@@ -69,8 +84,59 @@ class Motion:
     euler_rates: FloatArray  # d(roll, pitch, yaw)/dt
 
 
-def motion(kin: Kinematics, t: FloatArray) -> Motion:
+def motion(kin: AnyKinematics, t: FloatArray) -> Motion:
     """Evaluate the kinematics at times ``t`` (any shape), exactly."""
+    if isinstance(kin, MultirotorKinematics):
+        return _multirotor_motion(kin, t)
+    return _fixed_wing_motion(kin, t)
+
+
+def _multirotor_motion(kin: MultirotorKinematics, t: FloatArray) -> Motion:
+    """A multirotor's motion (module docstring): thrust along the specific force, yaw commanded."""
+    st = kin.start
+    velocity_n = np.stack([p.value(t) for p in kin.velocity_n], axis=-1)
+    accel_n = np.stack([p.derivative(t) for p in kin.velocity_n], axis=-1)
+    jerk_n = np.stack([p.second_derivative(t) for p in kin.velocity_n], axis=-1)
+    height = st.height_msl_m - kin.velocity_n[2].integral(t)
+    yaw = math.radians(st.heading_deg) + kin.yaw_rate.integral(t)
+    yaw_rate = kin.yaw_rate.value(t)
+    lat0 = math.radians(st.lat_deg)
+    w_ie = earth.earth_rate_n(lat0)
+    h_ell = height + st.geoid_undulation_m
+    g = earth.gravity(lat0, h_ell)
+    # normal gravity is quadratic in height: the central difference is its exact slope
+    g_rate = 0.5 * (earth.gravity(lat0, h_ell + 1.0) - earth.gravity(lat0, h_ell - 1.0))
+    g_rate = g_rate * -velocity_n[..., 2]
+    d = -accel_n - 2.0 * np.cross(w_ie, velocity_n)  # -f_n, the thrust axis (body +Z) direction
+    d[..., 2] += g
+    d_rate = -jerk_n - 2.0 * np.cross(w_ie, accel_n)
+    d_rate[..., 2] += g_rate
+    cy, sy = np.cos(yaw), np.sin(yaw)
+    x = cy * d[..., 0] + sy * d[..., 1]  # d in the yawed (heading) frame
+    y = -sy * d[..., 0] + cy * d[..., 1]
+    z = d[..., 2]
+    xd = cy * d_rate[..., 0] + sy * d_rate[..., 1] + yaw_rate * y
+    yd = -sy * d_rate[..., 0] + cy * d_rate[..., 1] - yaw_rate * x
+    zd = d_rate[..., 2]
+    xz = np.hypot(x, z)
+    xz_rate = (x * xd + z * zd) / xz
+    pitch = np.arctan2(x, z)
+    pitch_rate = (z * xd - x * zd) / xz**2
+    roll = np.arctan2(-y, xz)
+    roll_rate = (y * xz_rate - xz * yd) / (xz**2 + y**2)
+    return Motion(
+        height_msl=height,
+        velocity_n=velocity_n,
+        accel_n=accel_n,
+        roll=roll,
+        pitch=pitch,
+        yaw=yaw,
+        euler_rates=np.stack([roll_rate, pitch_rate, yaw_rate], axis=-1),
+    )
+
+
+def _fixed_wing_motion(kin: Kinematics, t: FloatArray) -> Motion:
+    """A coordinated fixed-wing's motion (module docstring)."""
     st = kin.start
     v, vd = kin.speed.value(t), kin.speed.derivative(t)
     w, wd = kin.climb_rate.value(t), kin.climb_rate.derivative(t)
@@ -185,7 +251,7 @@ class Truth:
 
 
 def truth_on_grid(
-    kin: Kinematics, t: FloatArray, progress: Callable[[float], None] | None = None
+    kin: AnyKinematics, t: FloatArray, progress: Callable[[float], None] | None = None
 ) -> Truth:
     """Truth and ideal IMU outputs on a strictly increasing time grid ``t`` (s), ``t[0]`` >= 0.
 
