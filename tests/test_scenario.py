@@ -23,6 +23,20 @@ def test_profile_derivative_and_integral_are_exact():
         assert abs(p.derivative(a) - p.derivative(b)) < 1e-5
 
 
+def test_profile_second_derivative_is_exact_and_continuous():
+    p = SmoothProfile(np.array([0.0, 2.0, 2.0, 5.0, 7.5]), np.array([1.0, 3.0, 3.0, 3.0, -2.0]))
+    t = np.linspace(-1.0, 9.0, 400001)
+    h = t[1] - t[0]
+    # central differences: O(h^2) inside a piece, O(h) at a knot where the third derivative steps
+    np.testing.assert_allclose(
+        np.gradient(p.derivative(t), h)[1:-1], p.second_derivative(t)[1:-1], atol=1e-3
+    )
+    # continuous at the knots (zero there), and nil outside them
+    for knot in p.t:
+        assert abs(p.second_derivative(knot - 1e-7) - p.second_derivative(knot + 1e-7)) < 1e-5
+    assert np.all(p.second_derivative(np.array([-1.0, 8.0])) == 0.0)
+
+
 @pytest.fixture(scope="module")
 def paper():
     return resolve(load_scenario("paper"))
