@@ -1,0 +1,199 @@
+"""Synthetic ArduPilot logs (.bin and ArduPilot-dialect tlog): what is written is what is read
+back (by our readers and by pymavlink's), to the resolution of the messages, and it agrees with
+the simulated truth."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from pymavlink import DFReader
+
+from replay.formats.dataflash import read_dataflash
+from replay.formats.dataflash_write import write_dataflash
+from replay.rotation import euler_from_quat, quat_conjugate, quat_multiply, rotvec_from_quat
+from replay.specs import load_spec
+from synth.ardupilot import (
+    ArdupilotConfig,
+    autopilot_view,
+    lowpass2p,
+)
+from synth.scenario import load_scenario
+from synth.simulate import SimulationConfig, simulate
+
+DEG_E7_RAD = math.radians(1e-7)
+
+
+@pytest.fixture(scope="module")
+def flight():
+    return simulate(
+        load_scenario("paper"),
+        load_spec("mems"),
+        SimulationConfig(seed=3, duration_s=40.0, truth_rate_hz=50.0),
+    )
+
+
+@pytest.fixture(scope="module")
+def config():
+    return ArdupilotConfig(imu_rate_hz=50.0, gps_delay_ms=120.0, hard_iron_b_t=(2e-6, -1e-6, 3e-6))
+
+
+@pytest.fixture(scope="module")
+def view(flight, config):
+    return autopilot_view(flight, config)
+
+
+@pytest.fixture(scope="module")
+def bin_path(tmp_path_factory, view):
+    path = tmp_path_factory.mktemp("ap") / "synth.bin"
+    write_dataflash(path, view)
+    return path
+
+
+def _angle_between(q1, q2):
+    return np.linalg.norm(rotvec_from_quat(quat_multiply(quat_conjugate(q1), q2)), axis=-1)
+
+
+def test_lowpass_has_unit_dc_gain_and_3db_at_the_cutoff():
+    fs, fc = 400.0, 20.0
+    t = np.arange(8000) / fs
+    x = np.column_stack([np.full(t.size, 1.5), np.sin(2 * np.pi * fc * t)])
+    y = lowpass2p(x, fs, fc)
+    assert np.allclose(y[:, 0], 1.5, atol=1e-12)  # started in its steady state
+    amplitude = np.sqrt(2.0) * np.std(y[4000:, 1])
+    assert amplitude == pytest.approx(1 / math.sqrt(2), rel=2e-3)
+
+
+def test_imu_is_low_passed_point_samples_at_the_log_rate(flight, view):
+    imu = view.imu
+    assert imu.sample_kind == "point"
+    assert np.allclose(np.diff(imu.t), 0.02)
+    assert set(np.round(imu.t * 400).astype(int)) <= set(np.round(flight.imu.t * 400).astype(int))
+    # the filtered samples follow the raw ones on average but are much less noisy
+    k = np.searchsorted(flight.imu.t, imu.t)
+    raw = flight.imu.gyro_b[k]
+    assert np.abs(np.mean(imu.gyro_b - raw, axis=0)).max() < 2e-3
+    assert np.std(np.diff(imu.gyro_b[:, 0])) < np.std(np.diff(flight.imu.gyro_b[:, 0]))
+
+
+def test_bin_reads_back_what_was_written(bin_path, view, config):
+    log = read_dataflash(bin_path)
+    sel = log.metadata["selected"]
+    assert sel["truth"] == "SIM + SIM2" and sel["reference"].startswith("XKF1")
+    assert log.metadata["firmware"].startswith("ArduCopter V4.5.0")
+    assert log.metadata["skipped"] == {}
+    # IMU: the float32 of what was written, on the same stamps
+    assert np.array_equal(log.imu.t, view.imu.t)
+    assert np.array_equal(log.imu.gyro_b, view.imu.gyro_b.astype(np.float32).astype(float))
+    assert np.array_equal(log.imu.accel_b, view.imu.accel_b.astype(np.float32).astype(float))
+    # GNSS: degE7 and cm, times less the stated delay give the time of validity back
+    g, w = log.gnss, view.gnss
+    assert g.latency_s == pytest.approx(config.gps_delay_ms / 1e3)
+    assert np.allclose(g.t - g.latency_s, view.gnss_validity_s, atol=1e-9)
+    ok = np.isfinite(w.lat)
+    assert np.abs(g.lat[ok] - w.lat[ok]).max() <= 0.5 * DEG_E7_RAD + 1e-15
+    assert np.abs(g.lon[ok] - w.lon[ok]).max() <= 0.5 * DEG_E7_RAD + 1e-15
+    assert np.abs(g.height_m[ok] - w.height_m[ok]).max() <= 0.005 + 1e-9
+    assert np.allclose(g.velocity_n[ok], w.velocity_n[ok], atol=1e-4)
+    assert np.allclose(g.h_acc_m[ok], w.h_acc_m[ok], atol=0.005)
+    # baro relative to the ground at arming
+    assert log.baro.altitude_m[0] == 0.0 and log.baro.altitude_datum == "arming"
+    assert np.allclose(log.baro.altitude_m, view.baro.altitude_m, atol=1e-4)
+
+
+def test_bin_truth_is_the_simulated_truth(bin_path, flight):
+    log = read_dataflash(bin_path)
+    tr, sim = log.truth, flight.truth
+    undulation = float(flight.metadata["geoid_undulation_m"])
+    assert np.array_equal(tr.t, sim.t)
+    assert np.abs(tr.lat - sim.lat).max() <= 0.5 * DEG_E7_RAD + 1e-15
+    assert np.abs(tr.lon - sim.lon).max() <= 0.5 * DEG_E7_RAD + 1e-15
+    assert np.allclose(tr.height_m, sim.height_m - undulation, atol=1e-4)  # float32 MSL
+    assert _angle_between(tr.quat_nb, sim.quat_nb).max() < 1e-6  # float32 quaternion
+    assert np.allclose(tr.velocity_n, sim.velocity_n, atol=1e-5)
+
+
+def test_reference_is_truth_plus_the_stated_error_trim_out_and_unaligned_first(
+    bin_path, flight, config
+):
+    log = read_dataflash(bin_path)
+    ref = log.reference
+    roll, pitch, yaw = euler_from_quat(ref.quat_nb)
+    t_roll, t_pitch, t_yaw = euler_from_quat(flight.truth.quat_nb)
+    before, after = ref.t < config.align_s, ref.t >= config.align_s
+    assert np.all(np.abs(yaw[before]) < 1e-9)
+    assert np.ptp(roll[before]) == 0.0 and np.ptp(pitch[before]) == 0.0
+    err = np.radians(config.attitude_error_deg)
+    cdeg = math.radians(0.005) + 1e-9  # half a centidegree
+    assert np.abs(roll[after] - (t_roll[after] + err[0] - config.trim_rad[0])).max() < cdeg
+    assert np.abs(pitch[after] - (t_pitch[after] + err[1] - config.trim_rad[1])).max() < cdeg
+    d_yaw = np.angle(np.exp(1j * (yaw[after] - t_yaw[after] - err[2])))
+    assert np.abs(d_yaw).max() < cdeg
+    assert np.all(np.isnan(ref.lat[before])) and np.all(np.isfinite(ref.lat[after]))
+    v_err = np.asarray(config.velocity_error_mps)
+    assert np.allclose(ref.velocity_n[after], flight.truth.velocity_n[after] + v_err, atol=1e-5)
+
+
+def test_pymavlink_dfreader_reads_the_bin(bin_path, view, config):
+    reader = DFReader.DFReader_binary(str(bin_path))
+    counts: dict[str, int] = {}
+    first = {}
+    while (m := reader.recv_msg()) is not None:
+        name = m.get_type()
+        counts[name] = counts.get(name, 0) + 1
+        first.setdefault(name, m)
+    for name in ("PARM", "MSG", "IMU", "GPS", "GPA", "BARO", "MAG", "SIM", "XKF1", "XKF4", "ORGN"):
+        assert counts.get(name, 0) > 0, name
+    assert counts["IMU"] == view.imu.t.size
+    assert first["IMU"].GyrX == pytest.approx(view.imu.gyro_b[0, 0], rel=1e-6)
+    assert first["GPS"].Lat == pytest.approx(math.degrees(view.gnss.lat[0]), abs=1e-7)
+    assert reader.params["GPS_DELAY_MS"] == config.gps_delay_ms
+    assert reader.params["INS_GYRO_FILTER"] == 20.0
+
+
+def test_mag_is_logged_after_the_offsets_and_the_offsets_are_parameters(bin_path, flight, config):
+    log = read_dataflash(bin_path)
+    hard = np.asarray(config.hard_iron_b_t)
+    assert np.abs(log.mag.field_b - (flight.mag.field_b - hard)).max() <= 0.5e-7 + 1e-12
+    reader = DFReader.DFReader_binary(str(bin_path))
+    for axis, value in zip("XYZ", hard, strict=True):
+        assert reader.params[f"COMPASS_OFS_{axis}"] == pytest.approx(-value / 1e-7)
+    assert reader.params["COMPASS_DEC"] == pytest.approx(
+        math.radians(float(flight.metadata.get("compass_dec_deg", 0.0))), rel=1e-6
+    )
+
+
+def test_texts_and_origin_at_the_alignment(bin_path, config):
+    reader = DFReader.DFReader_binary(str(bin_path))
+    texts, origin = [], None
+    while (m := reader.recv_match(type=["MSG", "ORGN"])) is not None:
+        if m.get_type() == "MSG":
+            texts.append((m.TimeUS / 1e6, m.Message))
+        else:
+            origin = m
+    assert texts[0][1].startswith("ArduCopter")
+    t_tilt = next(t for t, s in texts if s == "EKF3 IMU0 tilt alignment complete")
+    t_origin = next(t for t, s in texts if s == "EKF3 IMU0 origin set")
+    assert t_tilt == t_origin == pytest.approx(config.align_s) == origin.TimeUS / 1e6
+
+
+def test_3x_layout_has_ekf1_and_no_pos(tmp_path, flight):
+    ap = autopilot_view(flight, ArdupilotConfig(imu_rate_hz=25.0, layout="3.x"))
+    path = tmp_path / "v36.bin"
+    write_dataflash(path, ap, layout="3.x")
+    log = read_dataflash(path)
+    assert log.metadata["selected"]["reference"] == "EKF1"
+    assert np.all(np.isnan(log.reference.lat)) and log.metadata["selected"]["imu"] == "IMU"
+    assert np.allclose(np.diff(log.imu.t), 0.04)
+    reader = DFReader.DFReader_binary(str(path))
+    names = set()
+    while (m := reader.recv_msg()) is not None:
+        names.add(m.get_type())
+    assert {"EKF1", "EKF4", "IMU", "GPS", "SIM"} <= names and not {"XKF1", "POS"} & names
+
+
+def test_imu_rate_outside_range_or_not_a_divisor_is_refused(flight):
+    for rate in (10.0, 800.0, 30.0):
+        with pytest.raises(ValueError):
+            autopilot_view(flight, ArdupilotConfig(imu_rate_hz=rate))
