@@ -1,4 +1,4 @@
-"""Sensor models (paper eqs. 1-5): IMU, barometer and GNSS outputs from truth and a spec.
+"""Sensor models (paper eqs. 1-5): IMU, barometer, GNSS and magnetometer outputs from truth.
 
 Each error source has its own random stream, spawned in a fixed order from the run's seed, so a
 seed fixes every error whatever the outages, the duration cut or the output format.
@@ -13,8 +13,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from replay import atmosphere, earth
-from replay.flightlog import FIX_3D, FIX_NONE, BaroStream, GnssStream, ImuStream
-from replay.specs import BaroSpec, GnssSpec, ImuSpec
+from replay.flightlog import FIX_3D, FIX_NONE, BaroStream, GnssStream, ImuStream, MagStream
+from replay.specs import BaroSpec, GnssSpec, ImuSpec, MagSpec
 from synth.noise import constant, gauss_markov, white
 
 FloatArray = NDArray[np.float64]
@@ -33,6 +33,9 @@ STREAMS = (
     "gnss_position_gm",
     "gnss_velocity_sys",
     "gnss_velocity_gm",
+    "mag_hard_iron",
+    "mag_hard_iron_drift",
+    "mag_noise",
 )
 
 
@@ -157,3 +160,49 @@ def gnss_measurements(
         latency_s=0.0,
     )
     return stream, pos_err, vel_err
+
+
+def mag_measurements(
+    rng: dict[str, np.random.Generator],
+    t: FloatArray,
+    mat_nb: FloatArray,
+    field_n: FloatArray,
+    spec: MagSpec,
+) -> tuple[MagStream, FloatArray, FloatArray]:
+    """Magnetometer samples: the body field plus hard iron (drawn per run), its drift and noise.
+
+    ``field_b = mat_nb' field_n + hard_iron_b + drift_b + white``. Each term has its own random
+    stream (``mag_hard_iron``, ``mag_hard_iron_drift``, ``mag_noise``), so the magnetometer
+    changes no other sensor's draws.
+
+    Parameters
+    ----------
+    rng : dict of Generator
+        From :func:`random_streams`.
+    t : (n,) float64
+        Sample times, s (point samples).
+    mat_nb : (n, 3, 3) float64
+        True attitude at ``t`` (body FRD to NED).
+    field_n : (n, 3) float64
+        Earth field at the true position, NED, T.
+    spec : MagSpec
+
+    Returns
+    -------
+    MagStream
+        ``field_b`` in T.
+    (3,) float64
+        The hard iron drawn for the run, body FRD, T.
+    (n, 3) float64
+        The hard-iron drift per sample (zeros without one), body FRD, T.
+    """
+    n = t.size
+    hard_iron = constant(rng["mag_hard_iron"], spec.hard_iron_sigma)
+    drift = (
+        np.zeros((n, 3))
+        if spec.hard_iron_drift is None
+        else gauss_markov(rng["mag_hard_iron_drift"], t, spec.hard_iron_drift, 3)
+    )
+    field_b = np.einsum("nji,nj->ni", mat_nb, field_n)  # mat_nb' @ field_n per sample
+    noise = white(rng["mag_noise"], n, spec.noise_sigma, 3)
+    return MagStream(t=t, field_b=field_b + hard_iron + drift + noise), hard_iron, drift

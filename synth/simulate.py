@@ -5,10 +5,18 @@ averages the interval ``((k-1)/rate, k/rate]`` and is stamped at its end. Baro a
 ``j / rate`` from 0 s, point samples of the truth (the GNSS position and velocity are valid at the
 stamp: no latency). Truth is written at ``truth_rate_hz`` on the IMU grid from 0 s (the first
 truth record is the initial state, before any IMU sample).
+
+With a magnetometer in the spec, it samples at ``j / rate`` from 0 s too: the WMM2025 field
+(:mod:`replay.geomag`) at the true position on the flight date (``SimulationConfig.flight_date``,
+fixed so that a seed gives the same log on any day), seen in the true attitude, plus the spec's
+hard iron and noise. ``SimulationConfig.compass_dec_deg`` makes the field's declination at the
+start that value instead of the model's (the horizontal field turned about the down axis by the
+difference, everywhere in the flight), and it is what the log states as its COMPASS_DEC.
 """
 
 from __future__ import annotations
 
+import datetime as dt
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -16,14 +24,16 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from replay import __version__, earth
-from replay.flightlog import FlightLog, NavStream, SensorErrorStream
+from replay import __version__, earth, geomag
+from replay.flightlog import FlightLog, MagStream, NavStream, SensorErrorStream
+from replay.rotation import mat_from_euler
 from replay.specs import SensorSpec
 from synth.scenario import Kinematics, Scenario, resolve
 from synth.sensors import (
     baro_measurements,
     gnss_measurements,
     imu_measurements,
+    mag_measurements,
     random_streams,
 )
 from synth.trajectory import Truth, motion, truth_on_grid
@@ -36,6 +46,9 @@ EXPERIMENTS: dict[int, tuple[tuple[float, float], ...]] = {
     2: ((22.0, 55.0), (64.0, 95.0), (100.0, 120.0), (135.0, 145.0)),
 }
 
+#: the date every synthetic flight is flown on unless told otherwise (inside WMM2025's validity)
+FLIGHT_DATE = dt.date(2026, 12, 15)
+
 
 @dataclass(frozen=True)
 class SimulationConfig:
@@ -46,6 +59,11 @@ class SimulationConfig:
     duration_s: float | None = None
     truth_rate_hz: float = 50.0
     experiment: int | None = None
+    #: the date the flight is flown on: the magnetic field is the model's for it
+    flight_date: dt.date = FLIGHT_DATE
+    #: the declination the magnetometer's field has at the start, and the log states, deg
+    #: (positive east); None: the model's
+    compass_dec_deg: float | None = None
 
 
 def _grid(duration: float, rate_hz: float) -> FloatArray:
@@ -122,6 +140,8 @@ def simulate(
         rng, t_gnss, lat_g, lon_g, h_ell_g, mo_g.velocity_n, spec.gnss, config.outages
     )
 
+    mag, mag_meta = (None, {}) if spec.mag is None else _magnetometer(rng, kin, truth, spec, config)
+
     step = max(1, round(spec.imu.rate_hz / config.truth_rate_hz))
     idx = np.arange(0, grid.size, step)
     nav_truth = NavStream(
@@ -158,10 +178,55 @@ def simulate(
         "start_lat_deg": f"{kin.start.lat_deg:.9f}",
         "start_lon_deg": f"{kin.start.lon_deg:.9f}",
         "start_height_msl_m": f"{kin.start.height_msl_m:.3f}",
+        "flight_date": config.flight_date.isoformat(),
+        **mag_meta,
     }
     return FlightLog(
-        imu=imu, baro=baro, gnss=gnss, truth=nav_truth, sensor_errors=errors, metadata=metadata
+        imu=imu,
+        baro=baro,
+        gnss=gnss,
+        mag=mag,
+        truth=nav_truth,
+        sensor_errors=errors,
+        metadata=metadata,
     )
+
+
+def _magnetometer(
+    rng: dict[str, np.random.Generator],
+    kin: Kinematics,
+    truth: Truth,
+    spec: SensorSpec,
+    config: SimulationConfig,
+) -> tuple[MagStream, dict[str, str]]:
+    """The magnetometer stream and its metadata (model, declinations, the drawn hard iron)."""
+    assert spec.mag is not None
+    t = _grid(kin.duration_s, spec.mag.rate_hz)
+    lat, lon = _hermite_latlon(truth, kin, t)
+    mo = motion(kin, t)
+    height_ell = mo.height_msl + kin.start.geoid_undulation_m
+    year = geomag.decimal_year(config.flight_date)
+    field_n = geomag.field_n(lat, lon, height_ell, year)
+    dec_model = math.atan2(field_n[0, 1], field_n[0, 0])  # t[0] = 0 s: the start point
+    dec_log = dec_model if config.compass_dec_deg is None else math.radians(config.compass_dec_deg)
+    turn = dec_log - dec_model  # about the down axis: the declination grows by turn everywhere
+    c, s = math.cos(turn), math.sin(turn)
+    field_n = np.column_stack(
+        [
+            c * field_n[:, 0] - s * field_n[:, 1],
+            s * field_n[:, 0] + c * field_n[:, 1],
+            field_n[:, 2],
+        ]
+    )
+    mat_nb = mat_from_euler(mo.roll, mo.pitch, mo.yaw)
+    stream, hard_iron_b, _ = mag_measurements(rng, t, mat_nb, field_n, spec.mag)
+    meta = {
+        "magnetic_model": f"{geomag.MODEL} at decimal year {year:.4f}",
+        "declination_deg_model": f"{math.degrees(dec_model):.6f}",
+        "compass_dec_deg": f"{math.degrees(dec_log):.6f}",
+        "mag_hard_iron_b_ut": ",".join(f"{v * 1e6:.6f}" for v in hard_iron_b),
+    }
+    return stream, meta
 
 
 def format_outages(outages: Sequence[tuple[float, float]]) -> str:
