@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from mcap.reader import make_reader
@@ -96,6 +98,7 @@ def test_mcap_decodes_with_mcap_ros2_in_ros_axes(flight, mcap_file):
             "/baro": "sensor_msgs/msg/FluidPressure",
             "/gnss/fix": "sensor_msgs/msg/NavSatFix",
             "/gnss/vel": "geometry_msgs/msg/TwistStamped",
+            "/mag": "sensor_msgs/msg/MagneticField",
             "/truth/fix": "sensor_msgs/msg/NavSatFix",
             "/truth/vel": "geometry_msgs/msg/TwistStamped",
             "/truth/attitude": "geometry_msgs/msg/QuaternionStamped",
@@ -138,6 +141,46 @@ def test_mcap_decodes_with_mcap_ros2_in_ros_axes(flight, mcap_file):
     p = seen["/baro"][5][1]
     assert p.fluid_pressure == flight.baro.pressure_pa[5]
     assert p.variance == pytest.approx((10.0 / atmosphere.altitude_per_pascal(30.0)) ** 2, rel=0.01)
+
+
+def test_mcap_mag_round_trips_and_reads_with_the_mcap_library(flight, tmp_path):
+    assert flight.mag is not None  # the vn100 spec has a magnetometer
+    path = tmp_path / "mag.mcap"
+    write_mcap(path, flight, {"mag_t2": (0.2e-6) ** 2})
+    back = read_mcap(path)
+    np.testing.assert_array_equal(back.mag.t, flight.mag.t)
+    np.testing.assert_array_equal(back.mag.field_b, flight.mag.field_b)  # tesla, exactly
+    assert back.metadata["compass_dec_deg"] == flight.metadata["compass_dec_deg"]
+    assert back.metadata["mag_hard_iron_b_ut"] == flight.metadata["mag_hard_iron_b_ut"]
+    # the mcap library's own reader and mcap_ros2's decoder: ROS axes (FLU) and units (T)
+    with open(path, "rb") as f:
+        msgs = [
+            (message.log_time, decoded)
+            for _, channel, message, decoded in make_reader(
+                f, decoder_factories=[DecoderFactory()]
+            ).iter_decoded_messages(topics=["/mag"])
+            if channel.topic == "/mag"
+        ]
+    assert len(msgs) == flight.mag.t.size
+    k = 123
+    log_time, m = msgs[k]
+    assert log_time == round(flight.mag.t[k] * 1e9)
+    assert log_time == m.header.stamp.sec * 10**9 + m.header.stamp.nanosec
+    frd = flight.mag.field_b[k]
+    field = m.magnetic_field
+    assert (field.x, field.y, field.z) == (frd[0], -frd[1], -frd[2])
+    assert 30e-6 < np.linalg.norm(frd) < 70e-6  # the Earth's field, in tesla
+    assert m.magnetic_field_covariance[0] == pytest.approx(4e-14)
+    assert m.magnetic_field_covariance[1] == 0.0
+
+
+def test_mcap_without_a_magnetometer_has_no_mag_topic(flight, tmp_path):
+    path = tmp_path / "nomag.mcap"
+    write_mcap(path, dataclasses.replace(flight, mag=None))
+    with open(path, "rb") as f:
+        topics = {c.topic for c in make_reader(f).get_summary().channels.values()}
+    assert "/mag" not in topics and "/imu" in topics
+    assert read_mcap(path).mag is None
 
 
 def test_tlog_round_trip_to_float32(flight, tlog_file):

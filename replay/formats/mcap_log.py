@@ -12,6 +12,8 @@ topic                     type                                 content
                                                                STATUS_NO_FIX and NaN in outages
 ``/gnss/vel``             geometry_msgs/msg/TwistStamped       twist.linear = ENU velocity, m/s
                                                                (NaN while the fix is lost)
+``/mag``                  sensor_msgs/msg/MagneticField        field in the body (FLU), tesla;
+                                                               covariance diagonal (0: unknown)
 ``/truth/fix``            sensor_msgs/msg/NavSatFix            true position (ellipsoidal)
 ``/truth/vel``            geometry_msgs/msg/TwistStamped       true ENU velocity (angular unused)
 ``/truth/attitude``       geometry_msgs/msg/QuaternionStamped  FLU body in ENU
@@ -69,6 +71,7 @@ FIX_TYPE = "sensor_msgs/msg/NavSatFix"
 TWIST_TYPE = "geometry_msgs/msg/TwistStamped"
 QUAT_TYPE = "geometry_msgs/msg/QuaternionStamped"
 JOINT_TYPE = "sensor_msgs/msg/JointState"
+MAG_TYPE = ros2_cdr.MAGNETIC_FIELD
 
 STATUS_NO_FIX, STATUS_FIX = -1, 0
 SERVICE_GPS = 1
@@ -216,6 +219,23 @@ def _topics(log: FlightLog, sensor_variances: Mapping[str, float]) -> list[_Topi
                 priority=1,
             )
         )
+    if log.mag is not None:
+        m = log.mag
+        out.append(
+            _Topic(
+                "/mag",
+                MAG_TYPE,
+                "imu_link",
+                _ns(m.t),
+                {
+                    **_xyz("magnetic_field", m.field_b * _FLU),
+                    "magnetic_field_covariance": _diag9(
+                        np.full((m.t.size, 3), sensor_variances.get("mag_t2", 0.0))
+                    ),
+                },
+                priority=1,
+            )
+        )
     if log.truth is not None:
         tr = log.truth
         n = tr.t.size
@@ -299,7 +319,7 @@ def write_mcap(
         Streams to write; GNSS heights must be ellipsoidal.
     sensor_variances : mapping, optional
         Per-sample variances for the message covariance fields: ``"gyro"`` (rad/s)^2,
-        ``"accel"`` (m/s^2)^2, ``"baro_m2"`` m^2 (converted to Pa^2).
+        ``"accel"`` (m/s^2)^2, ``"baro_m2"`` m^2 (converted to Pa^2), ``"mag_t2"`` T^2.
 
     Returns
     -------
