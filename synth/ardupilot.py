@@ -132,7 +132,8 @@ def lowpass2p(x: FloatArray, sample_hz: float, cutoff_hz: float) -> FloatArray:
 
 
 def _rate_hz(t: FloatArray) -> float:
-    return float(1.0 / np.median(np.diff(t)))
+    """The sample rate of a grid, Hz (to 1e-6 Hz: grids are k / rate)."""
+    return round(float(1.0 / np.median(np.diff(t))), 6)
 
 
 def _hard_iron(flight: FlightLog, config: ArdupilotConfig) -> FloatArray:

@@ -8,10 +8,11 @@ import math
 
 import numpy as np
 import pytest
-from pymavlink import DFReader
+from pymavlink import DFReader, mavutil
 
 from replay.formats.dataflash import read_dataflash
 from replay.formats.dataflash_write import write_dataflash
+from replay.formats.tlog import read_tlog, write_tlog, write_tlog_ardupilot
 from replay.rotation import euler_from_quat, quat_conjugate, quat_multiply, rotvec_from_quat
 from replay.specs import load_spec
 from synth.ardupilot import (
@@ -197,3 +198,85 @@ def test_imu_rate_outside_range_or_not_a_divisor_is_refused(flight):
     for rate in (10.0, 800.0, 30.0):
         with pytest.raises(ValueError):
             autopilot_view(flight, ArdupilotConfig(imu_rate_hz=rate))
+
+
+# --- the ArduPilot telemetry dialect ------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def tlog_path(tmp_path_factory, view):
+    path = tmp_path_factory.mktemp("ap") / "synth.tlog"
+    write_tlog_ardupilot(path, view, stream_rate_hz=50.0)
+    return path
+
+
+def test_pymavlink_reads_the_ardupilot_tlog(tlog_path, view):
+    conn = mavutil.mavlink_connection(str(tlog_path))
+    counts: dict[str, int] = {}
+    heartbeat = None
+    while (m := conn.recv_match()) is not None:
+        counts[m.get_type()] = counts.get(m.get_type(), 0) + 1
+        if m.get_type() == "HEARTBEAT":
+            heartbeat = m
+    n = round(view.imu.t[-1] * 50)
+    for name in (
+        "RAW_IMU",
+        "SCALED_IMU2",
+        "SCALED_PRESSURE",
+        "GPS_RAW_INT",
+        "ATTITUDE",
+        "SIMSTATE",
+    ):
+        assert counts[name] == n, name
+    assert counts["PARAM_VALUE"] == len(view.params)
+    assert heartbeat.autopilot == mavutil.mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
+    assert heartbeat.type == mavutil.mavlink.MAV_TYPE_QUADROTOR
+    assert conn.params["GPS_DELAY_MS"] == 120.0
+
+
+def test_ardupilot_tlog_reads_with_simstate_truth_and_integer_units(tlog_path, view, bin_path):
+    log = read_tlog(tlog_path)
+    assert log.metadata["selected"]["truth"].startswith("SIMSTATE")
+    assert log.metadata["firmware"].startswith("ArduCopter")
+    tr = view.truth
+    k = np.searchsorted(tr.t, log.truth.t - 1e-9)
+    assert np.abs(log.truth.lat - tr.lat[k]).max() <= 0.5 * DEG_E7_RAD + 1e-15
+    assert _angle_between(log.truth.quat_nb, tr.quat_nb[k]).max() < 1e-6
+    # the IMU: the .bin's samples at the stream times, quantised to 1 mG and 1 mrad/s
+    b = read_dataflash(bin_path)
+    j = np.searchsorted(b.imu.t, log.imu.t - 1e-9)
+    assert np.array_equal(b.imu.t[j], log.imu.t)
+    assert np.abs(log.imu.accel_b - b.imu.accel_b[j]).max() <= 0.5 * 9.80665e-3 + 1e-6
+    assert np.abs(log.imu.gyro_b - b.imu.gyro_b[j]).max() <= 0.5e-3 + 1e-7
+    assert np.abs(log.imu.gyro_b - b.imu.gyro_b[j]).max() > 1e-4  # the quantisation is there
+    # the magnetometer in mgauss
+    assert (
+        np.abs(log.mag.field_b - b.mag.field_b[np.searchsorted(b.mag.t, log.mag.t - 1e-9)]).max()
+        <= 0.5e-7 + 1e-12
+    )
+
+
+def test_gps_raw_int_repeats_the_fix_and_has_no_vertical_velocity(tlog_path, view):
+    log = read_tlog(tlog_path)
+    g, w = log.gnss, view.gnss
+    assert log.metadata["skipped"]["gnss"]["duplicate time"] > 0  # the repeats
+    assert np.allclose(g.t[1:], w.t[1 : g.t.size], atol=1e-9)  # one sample per fix
+    k = np.searchsorted(w.t, g.t - 1e-9)
+    ok = np.isfinite(g.lat)
+    assert np.all(np.isnan(g.velocity_n[ok, 2]))
+    assert np.abs(g.lat[ok] - w.lat[k][ok]).max() <= 0.5 * DEG_E7_RAD + 1e-15
+    assert np.abs(g.height_m[ok] - w.height_m[k][ok]).max() <= 0.5e-3 + 1e-9
+    speed = np.hypot(*w.velocity_n[k][ok, :2].T)
+    assert np.abs(np.hypot(*g.velocity_n[ok, :2].T) - speed).max() <= 0.005 + 1e-9
+    assert np.allclose(g.h_acc_m[ok], w.h_acc_m[k][ok], atol=5e-4)
+    assert np.allclose(g.speed_acc_mps[ok], w.speed_acc_mps[k][ok], atol=5e-4)
+    assert g.latency_s == pytest.approx(0.12)
+
+
+def test_insreplay_tlog_carries_the_magnetometer(tmp_path, flight):
+    cut = flight.between(0.0, 5.0)
+    path = tmp_path / "own.tlog"
+    write_tlog(path, cut)
+    log = read_tlog(path)
+    k = np.clip(np.searchsorted(cut.mag.t, log.mag.t + 1e-9, side="right") - 1, 0, None)
+    assert np.allclose(log.mag.field_b, cut.mag.field_b[k], rtol=1e-6, atol=1e-12)

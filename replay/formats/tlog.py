@@ -14,7 +14,8 @@ HEARTBEAT           1 Hz    fixed wing, generic autopilot
 SYSTEM_TIME         1 Hz    Unix time and time since boot
 STATUSTEXT          once    ``insreplay:key=value`` lines of the log metadata
 HIGHRES_IMU         IMU     ``time_usec``; x/y/z acc (m/s^2) and gyro (rad/s), float32;
-                            ``fields_updated`` = 0x3F (acc and gyro)
+                            ``fields_updated`` = 0x3F (acc and gyro); with a magnetometer
+                            x/y/zmag (gauss, the latest sample), ``fields_updated`` = 0x1FF
 SCALED_PRESSURE     baro    ``press_abs`` hPa (float32), ISA temperature at the true altitude
 GPS_INPUT           GNSS    degE7 lat/lon, MSL alt, float NED velocity, accuracies; fix_type 1 in
                             outages (position and velocity zero then, as receivers report)
@@ -26,6 +27,10 @@ DEBUG_VECT          truth   true sensor errors (FRD): ``ACC_BIAS``, ``ACC_DRIFT`
 ==================  ======  =====================================================================
 
 HIGHRES_IMU carries float32, so precision tests use the MCAP (float64) as the reference.
+
+:func:`write_tlog_ardupilot` writes the other dialect, the telemetry an ArduPilot vehicle streams
+(RAW_IMU, GPS_RAW_INT, ATTITUDE, SIMSTATE ...) of a
+:class:`~replay.formats.dataflash_write.AutopilotLog`; its docstring lists the messages.
 """
 
 from __future__ import annotations
@@ -35,7 +40,7 @@ import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -61,9 +66,13 @@ from replay.formats.common import (
     gnss_latency_from_params,
     metadata_base,
     nav_from_sources,
+    nav_params,
 )
 from replay.formats.mavlink_bulk import MavBatch, decode_tlog, encode_tlog
 from replay.rotation import euler_from_quat, quat_from_euler
+
+if TYPE_CHECKING:
+    from replay.formats.dataflash_write import AutopilotLog
 from replay.timebase import boot_segments, fit_offset_us, unwrap_counter
 
 FloatArray = NDArray[np.float64]
@@ -76,6 +85,7 @@ _UINT16_MAX = 65535
 _FIX_NO, _FIX_3D_MAV = 1, 3
 MAV_TYPE_FIXED_WING, MAV_AUTOPILOT_GENERIC, MAV_STATE_ACTIVE = 1, 0, 4
 HIGHRES_FIELDS_ACC_GYRO = 0x3F
+HIGHRES_FIELDS_MAG = 0x1C0
 SENSOR_ERROR_VECTORS = {
     "ACC_BIAS": "accel_bias_b",
     "ACC_DRIFT": "accel_drift_b",
@@ -102,6 +112,12 @@ def _gps_time(t: FloatArray) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
     )
     week_ms = 7 * 86400 * 1000
     return gps_ms // week_ms, gps_ms % week_ms
+
+
+def _latest(t_src: FloatArray, values: np.ndarray, t: FloatArray) -> np.ndarray:
+    """The latest ``values`` row at or before each ``t`` (the first row before the first)."""
+    k = np.searchsorted(t_src, np.asarray(t) + 1e-9, side="right") - 1
+    return values[np.clip(k, 0, t_src.size - 1)]
 
 
 def _metadata_lines(metadata: Mapping[str, str]) -> list[str]:
@@ -280,23 +296,23 @@ def write_tlog(path: str | os.PathLike[str], log: FlightLog) -> int:
     batches = _housekeeping(max(ends, default=0.0), log.metadata)
     if log.imu is not None:
         imu = log.imu
-        batches.append(
-            MavBatch(
-                "HIGHRES_IMU",
-                EPOCH_BASE_US + _us(imu.t),
-                {
-                    "time_usec": _us(imu.t),
-                    "xacc": imu.accel_b[:, 0],
-                    "yacc": imu.accel_b[:, 1],
-                    "zacc": imu.accel_b[:, 2],
-                    "xgyro": imu.gyro_b[:, 0],
-                    "ygyro": imu.gyro_b[:, 1],
-                    "zgyro": imu.gyro_b[:, 2],
-                    "fields_updated": HIGHRES_FIELDS_ACC_GYRO,
-                    "id": 0,
-                },
-            )
-        )
+        fields: dict[str, Any] = {
+            "time_usec": _us(imu.t),
+            "xacc": imu.accel_b[:, 0],
+            "yacc": imu.accel_b[:, 1],
+            "zacc": imu.accel_b[:, 2],
+            "xgyro": imu.gyro_b[:, 0],
+            "ygyro": imu.gyro_b[:, 1],
+            "zgyro": imu.gyro_b[:, 2],
+            "fields_updated": HIGHRES_FIELDS_ACC_GYRO,
+            "id": 0,
+        }
+        if log.mag is not None and log.mag.t.size:
+            # the latest magnetometer sample at each IMU stamp, gauss (HIGHRES_IMU's unit)
+            field_g = _latest(log.mag.t, log.mag.field_b, imu.t) / _GAUSS_T
+            fields |= {"xmag": field_g[:, 0], "ymag": field_g[:, 1], "zmag": field_g[:, 2]}
+            fields["fields_updated"] = HIGHRES_FIELDS_ACC_GYRO | HIGHRES_FIELDS_MAG
+        batches.append(MavBatch("HIGHRES_IMU", EPOCH_BASE_US + _us(imu.t), fields))
     if log.baro is not None:
         if log.baro.pressure_pa is None:
             raise ValueError("the tlog writer needs baro pressure")
@@ -320,6 +336,259 @@ def write_tlog(path: str | os.PathLike[str], log: FlightLog) -> int:
     with atomic_output(path) as f:
         f.write(data)
     return sum(int(b.record_time_us.size) for b in batches)
+
+
+# --- the telemetry an ArduPilot vehicle streams ------------------------------------------------
+
+MAV_AUTOPILOT_ARDUPILOTMEGA = 3
+#: custom mode, stabilize, manual input and safety-armed flags: an armed ArduPilot vehicle
+MAV_MODE_ARMED = 0x01 | 0x10 | 0x40 | 0x80
+MAV_PARAM_TYPE_REAL32 = 9
+_G_MG = 9.80665e-3  # m/s^2 per milli-g, as ArduPilot scales RAW_IMU
+
+
+def _int_round(x: FloatArray, lo: int, hi: int) -> NDArray[np.int64]:
+    """Round to integers, clipped to a field's range (as ArduPilot's casts saturate)."""
+    return np.clip(np.round(np.nan_to_num(x)), lo, hi).astype(np.int64)
+
+
+def _stream_times(ap: AutopilotLog, rate_hz: float) -> FloatArray:
+    ends = [ap.imu.t[-1], ap.truth.t[-1], ap.gnss.t[-1], ap.baro.t[-1]]
+    n = math.floor(min(ends) * rate_hz + 1e-6)
+    return np.arange(1, n + 1) / rate_hz
+
+
+def _ardupilot_imu_batches(ap: AutopilotLog, t: FloatArray) -> list[MavBatch]:
+    k = np.clip(np.searchsorted(ap.imu.t, t + 1e-9, side="right") - 1, 0, ap.imu.t.size - 1)
+    t_imu = ap.imu.t[k]
+    acc = _int_round(ap.imu.accel_b[k] / _G_MG, -32768, 32767)
+    gyro = _int_round(ap.imu.gyro_b[k] * 1e3, -32768, 32767)
+    if ap.mag is not None and ap.mag.t.size:
+        mag = _int_round(_latest(ap.mag.t, ap.mag.field_b, t) / _MGAUSS_T, -32768, 32767)
+    else:
+        mag = np.zeros((t.size, 3), np.int64)
+    temp = _int_round(np.full(t.size, 45.0) * 100, -32768, 32767)
+    common = {
+        "xacc": acc[:, 0],
+        "yacc": acc[:, 1],
+        "zacc": acc[:, 2],
+        "xgyro": gyro[:, 0],
+        "ygyro": gyro[:, 1],
+        "zgyro": gyro[:, 2],
+        "xmag": mag[:, 0],
+        "ymag": mag[:, 1],
+        "zmag": mag[:, 2],
+        "temperature": temp,
+    }
+    rec = EPOCH_BASE_US + _us(t)
+    return [
+        MavBatch("RAW_IMU", rec, {"time_usec": _us(t_imu), "id": 0, **common}, priority=1),
+        MavBatch("SCALED_IMU2", rec, {"time_boot_ms": _us(t_imu) // 1000, **common}, priority=2),
+    ]
+
+
+def _ardupilot_gps_batch(ap: AutopilotLog, t: FloatArray) -> MavBatch:
+    """GPS_RAW_INT at the stream rate: the latest fix logged by then, repeated until the next."""
+    g = ap.gnss
+    k = np.searchsorted(g.t, t + 1e-9, side="right") - 1
+    have = k >= 0
+    k = np.maximum(k, 0)
+    ok = have & (g.fix[k] >= FIX_3D) & np.isfinite(g.lat[k])
+    vel = np.where(ok[:, None], np.nan_to_num(g.velocity_n[k]), 0.0)
+    speed = np.hypot(vel[:, 0], vel[:, 1])
+    cog = np.round(np.degrees(np.arctan2(vel[:, 1], vel[:, 0])) % 360 * 100) % 36000
+    h_msl = np.where(ok, np.nan_to_num(g.height_m[k]), 0.0)
+
+    def acc(x: FloatArray, scale: float) -> NDArray[np.int64]:
+        return np.where(ok, _int_round(np.nan_to_num(x[k]) * scale, 0, 2**32 - 1), 0)
+
+    return MavBatch(
+        "GPS_RAW_INT",
+        EPOCH_BASE_US + _us(t),
+        {
+            # ArduPilot stamps the fix with the time it was received (since boot), 0 before one
+            "time_usec": np.where(have, _us(g.t[k]), 0),
+            "fix_type": np.where(ok, _FIX_3D_MAV, np.where(have, _FIX_NO, 0)),
+            "lat": np.where(ok, _deg_e7(g.lat[k]), 0),
+            "lon": np.where(ok, _deg_e7(g.lon[k]), 0),
+            "alt": np.round(h_msl * 1e3).astype(np.int64),
+            "eph": np.where(ok, 80, _UINT16_MAX),
+            "epv": np.where(ok, 120, _UINT16_MAX),
+            "vel": _int_round(speed * 100, 0, _UINT16_MAX - 1),
+            "cog": cog.astype(np.int64),
+            "satellites_visible": np.where(ok, 12, 0),
+            "alt_ellipsoid": np.round((h_msl + np.where(ok, ap.undulation_m, 0.0)) * 1e3),
+            "h_acc": acc(g.h_acc_m, 1e3),
+            "v_acc": acc(g.v_acc_m, 1e3),
+            "vel_acc": acc(g.speed_acc_mps, 1e3),
+        },
+        priority=4,
+    )
+
+
+def _ardupilot_nav_batches(ap: AutopilotLog, t: FloatArray) -> list[MavBatch]:
+    rec = EPOCH_BASE_US + _us(t)
+    boot_ms = _us(t) // 1000
+    e = ap.estimate
+    k = np.clip(np.searchsorted(e.t, t + 1e-9, side="right") - 1, 0, e.t.size - 1)
+    roll, pitch, yaw = euler_from_quat(e.quat_nb[k])
+    rates = _latest(ap.imu.t, ap.imu.gyro_b, t)
+    out = [
+        MavBatch(
+            "ATTITUDE",
+            rec,
+            {
+                "time_boot_ms": boot_ms,
+                "roll": roll,
+                "pitch": pitch,
+                "yaw": yaw,
+                "rollspeed": rates[:, 0],
+                "pitchspeed": rates[:, 1],
+                "yawspeed": rates[:, 2],
+            },
+            priority=5,
+        )
+    ]
+    has = np.isfinite(e.lat[k])  # the position is streamed from the EKF origin on
+    vel = e.velocity_n[k][has]
+    out.append(
+        MavBatch(
+            "GLOBAL_POSITION_INT",
+            rec[has],
+            {
+                "time_boot_ms": boot_ms[has],
+                "lat": _deg_e7(e.lat[k][has]),
+                "lon": _deg_e7(e.lon[k][has]),
+                "alt": np.round(e.height_m[k][has] * 1e3),
+                "relative_alt": np.round((e.height_m[k][has] - float(ap.origin[3])) * 1e3),
+                "vx": _int_round(vel[:, 0] * 100, -32768, 32767),
+                "vy": _int_round(vel[:, 1] * 100, -32768, 32767),
+                "vz": _int_round(vel[:, 2] * 100, -32768, 32767),
+                "hdg": np.round(np.degrees(yaw[has]) % 360 * 100) % 36000,
+            },
+            priority=6,
+        )
+    )
+    tr = ap.truth
+    j = np.clip(np.searchsorted(tr.t, t + 1e-9, side="right") - 1, 0, tr.t.size - 1)
+    t_roll, t_pitch, t_yaw = euler_from_quat(tr.quat_nb[j])
+    out.append(
+        MavBatch(
+            "SIMSTATE",
+            rec,
+            {
+                "roll": t_roll,
+                "pitch": t_pitch,
+                "yaw": t_yaw,
+                "lat": _deg_e7(tr.lat[j]),
+                "lng": _deg_e7(tr.lon[j]),
+            },
+            priority=7,
+        )
+    )
+    return out
+
+
+def write_tlog_ardupilot(
+    path: str | os.PathLike[str], ap: AutopilotLog, stream_rate_hz: float = 50.0
+) -> int:
+    """Write the telemetry an ArduPilot vehicle streams of ``ap`` as a MAVLink 2 tlog.
+
+    Every stream message is sent at ``stream_rate_hz`` (as SRn_* set it), each the latest value
+    the vehicle has at the send time; record times are the vehicle clock plus
+    :data:`EPOCH_BASE_US` (no link delay):
+
+    ===================  =========================================================================
+    HEARTBEAT 1 Hz       ``ap.mav_type``, MAV_AUTOPILOT_ARDUPILOTMEGA, armed, active
+    SYSTEM_TIME 1 Hz     Unix time and time since boot
+    PARAM_VALUE once     every parameter of ``ap.params`` (REAL32), at the start
+    STATUSTEXT           ``ap.texts`` (no insreplay metadata: this is the vehicle's telemetry)
+    RAW_IMU              the latest IMU point sample: mG, mrad/s, mgauss (int16, rounded: the
+                         quantisation is real), ``time_usec`` = the sample's time
+    SCALED_IMU2          the same sensor's sample in the same units (one simulated IMU)
+    SCALED_PRESSURE      hPa (float32), cdegC
+    GPS_RAW_INT          the latest fix received (repeated until the next, with its own
+                         ``time_usec``), degE7, alt mm MSL, ``vel`` cm/s, ``cog`` cdeg,
+                         h_acc / v_acc mm, vel_acc mm/s; no vertical velocity
+    ATTITUDE             the estimate (trim out of roll / pitch), rad; rates from the IMU
+    GLOBAL_POSITION_INT  the estimate from the EKF origin on: degE7, mm MSL, mm above the origin,
+                         cm/s, hdg cdeg
+    SIMSTATE             the truth: Euler angles (rad) and degE7 position (no height, velocity or
+                         IMU fields: ArduPilot's SIMSTATE has no height or velocity)
+    ===================  =========================================================================
+
+    Returns
+    -------
+    int
+        Number of MAVLink messages written.
+    """
+    if not stream_rate_hz > 0:
+        raise ValueError(f"stream rate must be > 0 Hz, got {stream_rate_hz}")
+    t = _stream_times(ap, stream_rate_hz)
+    end = float(t[-1]) if t.size else 0.0
+    t_s = np.arange(0.0, math.floor(end) + 1.0)
+    rec_s = EPOCH_BASE_US + _us(t_s)
+    names = sorted(ap.params)
+    text_t = np.array([x for x, _ in ap.texts], float)
+    batches = [
+        MavBatch(
+            "HEARTBEAT",
+            rec_s,
+            {
+                "type": ap.mav_type,
+                "autopilot": MAV_AUTOPILOT_ARDUPILOTMEGA,
+                "base_mode": MAV_MODE_ARMED,
+                "system_status": MAV_STATE_ACTIVE,
+                "mavlink_version": 3,
+            },
+            priority=-3,
+        ),
+        MavBatch(
+            "SYSTEM_TIME",
+            rec_s,
+            {"time_unix_usec": rec_s, "time_boot_ms": _us(t_s) // 1000},
+            priority=-2,
+        ),
+        MavBatch(
+            "PARAM_VALUE",
+            np.full(len(names), EPOCH_BASE_US, np.int64),
+            {
+                "param_id": np.array([n.encode() for n in names]),
+                "param_value": np.array([ap.params[n] for n in names], float),
+                "param_type": MAV_PARAM_TYPE_REAL32,
+                "param_count": len(names),
+                "param_index": np.arange(len(names)),
+            },
+            priority=-1,
+        ),
+        MavBatch(
+            "STATUSTEXT",
+            EPOCH_BASE_US + _us(text_t),
+            {"severity": 6, "text": np.array([x.encode() for _, x in ap.texts])},
+            priority=-1,
+        ),
+    ]
+    batches.extend(_ardupilot_imu_batches(ap, t))
+    b = ap.baro
+    kb = np.clip(np.searchsorted(b.t, t + 1e-9, side="right") - 1, 0, b.t.size - 1)
+    batches.append(
+        MavBatch(
+            "SCALED_PRESSURE",
+            EPOCH_BASE_US + _us(t),
+            {
+                "time_boot_ms": _us(t) // 1000,
+                "press_abs": b.pressure_pa[kb] / 100.0,
+                "temperature": _int_round(ap.baro_temperature_c[kb] * 100, -32768, 32767),
+            },
+            priority=3,
+        )
+    )
+    batches.append(_ardupilot_gps_batch(ap, t))
+    batches.extend(_ardupilot_nav_batches(ap, t))
+    data = encode_tlog(batches)
+    with atomic_output(path) as f:
+        f.write(data)
+    return sum(int(x.record_time_us.size) for x in batches)
 
 
 # --- reading any tlog ---------------------------------------------------------------------------
@@ -761,6 +1030,8 @@ def read_tlog(path: str | os.PathLike[str], options: ReadOptions | None = None) 
     meta["sysid"] = str(sysid)
     meta["clock"] = clock.note
     meta["selected"] = {}
+    if kept := nav_params(_params(msgs)):
+        meta["params"] = kept
     imu, mag = _imu(msgs, options, clock, skipped, meta)
     log = FlightLog(
         imu=imu,
