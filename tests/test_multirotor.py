@@ -6,6 +6,7 @@ are physical: what the ideal IMU measures against what the truth says the vehicl
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -82,7 +83,7 @@ def test_noise_free_flight_integrates_back_to_its_truth(flight):
     tr, imu = flight.truth, flight.imu
     start = NavState(tr.t[0], tr.lat[0], tr.lon[0], tr.height_m[0], tr.velocity_n[0], tr.quat_nb[0])
     out = mechanize(imu, start)
-    assert out.t[-1] == tr.t[-1] == pytest.approx(238.46, abs=0.01)
+    assert out.t[-1] == tr.t[-1] == 240.0
     k = np.searchsorted(out.t, tr.t[1:])  # the solution at each truth time
     r_m, r_n = earth.radii(tr.lat[1:])
     north = (out.lat[k] - tr.lat[1:]) * (r_m + tr.height_m[1:])
@@ -90,7 +91,7 @@ def test_noise_free_flight_integrates_back_to_its_truth(flight):
     position = np.linalg.norm([north, east, out.height_m[k] - tr.height_m[1:]], axis=0)
     speed = np.linalg.norm(out.velocity_n[k] - tr.velocity_n[1:], axis=1)
     attitude = _attitude_error_rad(out.quat_nb[k], tr.quat_nb[1:])
-    # achieved: 0.50 mm and 6.4 um/s after 238 s (the largest along the way), attitude 1.1e-8 rad
+    # achieved: 0.50 mm and 6.4 um/s after 240 s (the largest along the way), attitude 1.1e-8 rad
     assert position[-1] < 1.5e-3 and speed[-1] < 2e-5
     assert position.max() < 1.5e-3 and speed.max() < 2e-5
     assert attitude.max() < 3e-8
@@ -180,16 +181,19 @@ def test_inssynth_writes_the_multirotor(tmp_path, capsys):
     assert log.gnss.t.size == 401 and log.baro.t.size == 4001
 
 
-def test_repeated_it_flies_the_same_closed_pattern(kin):
-    long = resolve(load_scenario("multirotor"), duration_s=2.0 * kin.duration_s)
-    t = np.linspace(0.0, kin.duration_s, 2001)
-    a, b = motion(long, t), motion(long, t + kin.duration_s)
+def test_repeated_it_flies_the_same_closed_pattern():
+    scenario = load_scenario("multirotor")
+    one_pass = resolve(dataclasses.replace(scenario, duration_s=None)).duration_s
+    assert 238.0 < one_pass < scenario.duration_s == 240.0
+    long = resolve(scenario, duration_s=2.0 * one_pass)
+    t = np.linspace(0.0, one_pass, 2001)
+    a, b = motion(long, t), motion(long, t + one_pass)
     np.testing.assert_allclose(b.velocity_n, a.velocity_n, atol=1e-12)
     np.testing.assert_allclose(b.height_msl, a.height_msl, atol=1e-9)
     np.testing.assert_allclose(np.cos(b.yaw - a.yaw), 1.0, atol=1e-12)
     # and it comes home: the horizontal offsets of one pass sum to nil (in metres; the legs fly
     # at different heights, so their angles differ by ~1e-5 relative: 5e-5 m achieved)
-    end = truth_on_grid(kin, np.linspace(0.0, kin.duration_s, 20001))
+    end = truth_on_grid(long, np.linspace(0.0, one_pass, 20001))
     r_m, r_n = earth.radii(end.lat[0])
     h = end.height_ell_m[0]
     north = (end.lat[-1] - end.lat[0]) * (r_m + h)
