@@ -1,4 +1,6 @@
-"""``inssynth``: write a simulated flight (VN-100 sensors by default) with truth as MCAP or tlog.
+"""``inssynth``: write a simulated flight (VN-100 sensors by default) with truth as MCAP, tlog
+(insreplay's own messages or the telemetry an ArduPilot vehicle streams) or an ArduPilot
+DataFlash ``.bin``.
 
 Exit codes: 0 written; 2 bad arguments, scenario or spec; 3 the output cannot be written.
 """
@@ -11,14 +13,19 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+from replay.formats.dataflash_write import write_dataflash
 from replay.formats.mcap_log import write_mcap
-from replay.formats.tlog import write_tlog
-from replay.specs import PRESETS, SpecError, load_spec
+from replay.formats.tlog import write_tlog, write_tlog_ardupilot
+from replay.specs import PRESETS, SpecError, load_spec, with_imu_rate
+from synth.ardupilot import IMU_RATE_RANGE_HZ, ArdupilotConfig, autopilot_view
 from synth.scenario import BUILTIN, ScenarioError, load_scenario
 from synth.simulate import EXPERIMENTS, SimulationConfig, format_outages, parse_outages, simulate
 
 EXIT_OK, EXIT_USAGE, EXIT_OUTPUT = 0, 2, 3
-WRITERS = {".mcap": "mcap", ".tlog": "tlog"}
+WRITERS = {".mcap": "mcap", ".tlog": "tlog", ".bin": "bin"}
+#: the truth rate by default: this, or the IMU rate when that is lower
+TRUTH_RATE_HZ = 50.0
+STREAM_RATE_HZ = 50.0
 #: what each preset spec is, for ``--help``
 SPEC_LABELS = {
     "vn100": "the paper's VN-100, the default",
@@ -41,7 +48,45 @@ def build_parser() -> argparse.ArgumentParser:
         "--output",
         required=True,
         type=Path,
-        help="output file; the format follows the extension: .mcap or .tlog",
+        help="output file; the format follows the extension (.mcap, .tlog, .bin) unless "
+        "--format says it",
+    )
+    p.add_argument(
+        "--format",
+        choices=sorted(set(WRITERS.values())),
+        default=None,
+        help="mcap (ROS 2 messages), tlog (MAVLink 2) or bin (ArduPilot DataFlash); it must "
+        "agree with the extension (default: from the extension)",
+    )
+    p.add_argument(
+        "--dialect",
+        choices=("insreplay", "ardupilot"),
+        default="insreplay",
+        help="tlog messages: insreplay's own (HIGHRES_IMU, GPS_INPUT, SIM_STATE) or what an "
+        "ArduPilot vehicle streams (RAW_IMU, GPS_RAW_INT, SIMSTATE) (default: insreplay)",
+    )
+    p.add_argument(
+        "--stream-rate",
+        type=float,
+        default=None,
+        metavar="HZ",
+        help=f"rate of the streamed messages of --dialect ardupilot (default: {STREAM_RATE_HZ:g})",
+    )
+    p.add_argument(
+        "--imu-rate",
+        type=float,
+        default=None,
+        metavar="HZ",
+        help="IMU rate: the simulated rate for mcap and insreplay tlogs; for bin and ardupilot "
+        "tlogs the logged rate (25 to 400 Hz, a divisor of the simulated rate: the spec's, or "
+        "this when higher) of the 20 Hz low-passed samples (default: the spec's, at most 400)",
+    )
+    p.add_argument(
+        "--ardupilot-layout",
+        choices=("4.x", "3.x"),
+        default="4.x",
+        help="DataFlash layouts of ArduPilot 4.5, or of 3.4 / 3.6 (EKF1 instead of XKF1, no POS) "
+        "(default: 4.x)",
     )
     p.add_argument(
         "--scenario",
@@ -82,8 +127,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--truth-rate",
         type=float,
-        default=50.0,
-        help="truth output rate in Hz, a divisor of the IMU rate (default: 50)",
+        default=None,
+        help=f"truth output rate in Hz, a divisor of the IMU rate (default: {TRUTH_RATE_HZ:g}, "
+        "or the IMU rate when lower)",
     )
     p.add_argument("-q", "--quiet", action="store_true", help="print nothing on success")
     return p
@@ -104,13 +150,64 @@ def _progress_bar(enabled: bool):
     return update, bar
 
 
+def _output_format(parser: argparse.ArgumentParser, args: argparse.Namespace) -> str:
+    """The format to write: --format, which must agree with the extension, else the extension."""
+    by_extension = WRITERS.get(args.output.suffix.lower())
+    if args.format is None:
+        if by_extension is None:
+            parser.error(
+                f"output {args.output} must end in .mcap, .tlog or .bin (or give --format)"
+            )
+        return by_extension
+    if by_extension is not None and by_extension != args.format:
+        parser.error(f"--format {args.format} does not match the extension of {args.output}")
+    return args.format
+
+
+def _rates(spec, ardupilot: bool, args) -> tuple[object, float, float | None]:
+    """(spec to simulate with, truth rate, IMU log rate of the ArduPilot view or None).
+
+    Raises ValueError when the rates do not fit together.
+    """
+    if args.imu_rate is not None and not args.imu_rate > 0:
+        raise ValueError("--imu-rate must be > 0")
+    log_rate = None
+    if ardupilot:
+        native = spec.imu.rate_hz
+        if args.imu_rate is not None and args.imu_rate > native:
+            spec, native = with_imu_rate(spec, args.imu_rate), args.imu_rate
+        log_rate = args.imu_rate if args.imu_rate is not None else min(native, IMU_RATE_RANGE_HZ[1])
+        lo, hi = IMU_RATE_RANGE_HZ
+        if not lo <= log_rate <= hi:
+            raise ValueError(f"--imu-rate {log_rate:g} Hz must be within {lo:g} to {hi:g} Hz")
+        if native % log_rate > 1e-9:
+            raise ValueError(f"--imu-rate {log_rate:g} must divide the simulated {native:g} Hz")
+        imu_rate = log_rate
+    else:
+        if args.imu_rate is not None:
+            spec = with_imu_rate(spec, args.imu_rate)
+        imu_rate = spec.imu.rate_hz
+    truth_rate = args.truth_rate if args.truth_rate is not None else min(TRUTH_RATE_HZ, imu_rate)
+    if not truth_rate > 0 or spec.imu.rate_hz % truth_rate > 1e-9:
+        raise ValueError(
+            f"--truth-rate {truth_rate:g} must divide the IMU rate {spec.imu.rate_hz:g} Hz"
+        )
+    return spec, truth_rate, log_rate
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the exit code."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    fmt = WRITERS.get(args.output.suffix.lower())
-    if fmt is None:
-        parser.error(f"output {args.output} must end in .mcap or .tlog")
+    fmt = _output_format(parser, args)
+    ardupilot = fmt == "bin" or (fmt == "tlog" and args.dialect == "ardupilot")
+    if args.dialect == "ardupilot" and fmt != "tlog":
+        parser.error("--dialect is for tlog output")
+    if args.stream_rate is not None and not (fmt == "tlog" and args.dialect == "ardupilot"):
+        parser.error("--stream-rate is for --format tlog --dialect ardupilot")
+    stream_rate = STREAM_RATE_HZ if args.stream_rate is None else args.stream_rate
+    if not stream_rate > 0:
+        parser.error("--stream-rate must be > 0")
     if not args.output.parent.is_dir():
         parser.error(f"output folder {args.output.parent} does not exist")
     if args.duration is not None and not args.duration > 0:
@@ -122,15 +219,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             windows = parse_outages(args.outages)
         else:
             windows = EXPERIMENTS[args.experiment] if args.experiment else ()
-        if not args.truth_rate > 0 or spec.imu.rate_hz % args.truth_rate > 1e-9:
-            raise ValueError(
-                f"--truth-rate {args.truth_rate} must divide the IMU rate {spec.imu.rate_hz:g} Hz"
-            )
+        spec, truth_rate, log_rate = _rates(spec, ardupilot, args)
         config = SimulationConfig(
             seed=args.seed,
             outages=windows,
             duration_s=args.duration,
-            truth_rate_hz=args.truth_rate,
+            truth_rate_hz=truth_rate,
             experiment=args.experiment,
         )
     except (ScenarioError, SpecError, ValueError) as exc:
@@ -142,6 +236,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     progress, bar = _progress_bar(long_run)
     try:
         log = simulate(scenario, spec, config, progress=progress)
+        view = (
+            autopilot_view(log, ArdupilotConfig(imu_rate_hz=log_rate, layout=args.ardupilot_layout))
+            if ardupilot
+            else None
+        )
     except (ScenarioError, ValueError) as exc:
         print(f"inssynth: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
@@ -157,6 +256,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if fmt == "mcap":
             n_messages = write_mcap(args.output, log, variances)
+        elif fmt == "bin":
+            n_messages = write_dataflash(args.output, view, layout=args.ardupilot_layout)
+        elif view is not None:
+            n_messages = write_tlog_ardupilot(args.output, view, stream_rate)
         else:
             n_messages = write_tlog(args.output, log)
     except OSError as exc:
@@ -166,7 +269,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_OUTPUT
     done = time.perf_counter()
     if not args.quiet:
-        print(summary(args.output, log, n_messages, simulated - started, done - simulated))
+        text = summary(args.output, log, n_messages, simulated - started, done - simulated)
+        if view is not None:
+            what = (
+                f"ArduPilot {args.ardupilot_layout} DataFlash"
+                if fmt == "bin"
+                else f"ArduPilot telemetry streamed at {stream_rate:g} Hz"
+            )
+            imu_hz = (view.imu.t.size - 1) / (view.imu.t[-1] - view.imu.t[0])
+            text += (
+                f"\n  {what}: IMU logged at {imu_hz:g} Hz after a "
+                f"{view.params['INS_GYRO_FILTER']:g} Hz low-pass"
+            )
+        print(text)
     return EXIT_OK
 
 

@@ -12,6 +12,7 @@ from replay.formats import mcap_log
 from replay.formats.mcap_log import read_mcap
 from replay.specs import PRESETS, load_spec
 from synth.cli import main
+from synth.scenario import BUILTIN
 
 
 def test_writes_a_log_and_prints_a_summary(tmp_path, capsys):
@@ -68,7 +69,12 @@ def test_help_calls_only_the_noise_free_spec_noise_free(capsys):
 BAD_ARGUMENTS = pytest.mark.parametrize(
     ("args", "message"),
     [
-        (["-o", "x.bin"], "must end in .mcap or .tlog"),
+        (["-o", "x.txt"], "must end in .mcap, .tlog or .bin"),
+        (["-o", "x.bin", "--format", "mcap"], "does not match the extension"),
+        (["-o", "x.mcap", "--dialect", "ardupilot"], "--dialect is for tlog"),
+        (["-o", "x.tlog", "--stream-rate", "10"], "--stream-rate is for"),
+        (["-o", "x.bin", "--imu-rate", "10"], "within 25 to 400 Hz"),
+        (["-o", "x.bin", "--imu-rate", "30"], "must divide"),
         (["-o", "x.mcap", "--experiment", "3"], "invalid choice"),
         (["-o", "x.mcap", "--experiment", "2", "--outages", "1-2"], "not allowed with"),
         (["-o", "x.mcap", "--duration", "-1"], "--duration must be > 0"),
@@ -123,3 +129,49 @@ def test_output_gets_the_usual_file_mode(tmp_path):
     mask = os.umask(0o022)
     os.umask(mask)
     assert out.stat().st_mode & 0o777 == 0o666 & ~mask
+
+
+def test_writes_an_ardupilot_bin(tmp_path, capsys):
+    from pymavlink import DFReader
+
+    from replay.formats.dataflash import read_dataflash
+
+    out = tmp_path / "f.bin"
+    args = ["--format", "bin", "--imu-rate", "50", "--imu", "mems", "--duration", "20"]
+    assert main([*args, "-o", str(out)]) == 0
+    assert "ArduPilot 4.x DataFlash: IMU logged at 50 Hz" in capsys.readouterr().out
+    log = read_dataflash(out)
+    assert log.imu.t.size == 1000 and log.truth.t.size == 1001  # truth at min(50, IMU rate)
+    reader = DFReader.DFReader_binary(str(out))
+    assert reader.recv_match(type="IMU") is not None
+
+
+def test_writes_an_ardupilot_tlog_and_a_default_bin_without_format(tmp_path, capsys):
+    from replay.formats.tlog import read_tlog
+
+    out = tmp_path / "f.tlog"
+    args = ["--dialect", "ardupilot", "--stream-rate", "25", "--imu", "mems", "--duration", "15"]
+    assert main([*args, "--format", "tlog", "-o", str(out)]) == 0
+    log = read_tlog(out)
+    assert log.metadata["selected"]["imu"].startswith("RAW_IMU")
+    assert log.imu.t.size == 15 * 25
+    assert main(["-o", str(tmp_path / "g.bin"), "--duration", "12", "-q"]) == 0
+    assert (tmp_path / "g.bin").stat().st_size > 10_000
+
+
+def test_imu_rate_sets_the_simulated_rate_of_mcap(tmp_path):
+    out = tmp_path / "r.mcap"
+    assert main(["-o", str(out), "--imu-rate", "200", "--duration", "3", "-q"]) == 0
+    log = read_mcap(out)
+    assert log.imu.t.size == 600
+    assert log.truth.t.size == 151  # 50 Hz
+
+
+@pytest.mark.skipif("multirotor" not in BUILTIN, reason="no multirotor scenario yet")
+def test_the_readme_forms_with_the_multirotor_scenario(tmp_path):
+    out = tmp_path / "m.bin"
+    args = ["--format", "bin", "--imu-rate", "50", "--scenario", "multirotor", "-o", str(out)]
+    assert main([*args, "--duration", "40", "-q"]) == 0
+    out = tmp_path / "m.tlog"
+    args = ["--format", "tlog", "--dialect", "ardupilot", "--stream-rate", "50"]
+    assert main([*args, "--scenario", "multirotor", "-o", str(out), "--duration", "40", "-q"]) == 0
