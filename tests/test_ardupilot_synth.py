@@ -280,3 +280,24 @@ def test_insreplay_tlog_carries_the_magnetometer(tmp_path, flight):
     log = read_tlog(path)
     k = np.clip(np.searchsorted(cut.mag.t, log.mag.t + 1e-9, side="right") - 1, 0, None)
     assert np.allclose(log.mag.field_b, cut.mag.field_b[k], rtol=1e-6, atol=1e-12)
+
+
+# --- the replay judges both against their truth -------------------------------------------------
+
+
+@pytest.mark.parametrize("form", ["bin", "tlog"])
+def test_replay_of_the_synthetic_ardupilot_logs_is_judged_against_truth(tmp_path, capsys, form):
+    import json
+
+    from replay.cli import main as insreplay
+    from synth.cli import main as inssynth
+
+    out = tmp_path / f"f.{form}"
+    extra = ["--dialect", "ardupilot", "--stream-rate", "50"] if form == "tlog" else []
+    args = ["--format", form, "--imu-rate", "50", "--imu", "mems", "--duration", "60"]
+    assert inssynth([*args, *extra, "--seed", "2", "-o", str(out), "-q"]) == 0
+    capsys.readouterr()
+    assert insreplay([str(out), "--json"]) == 0
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert result["reference_kind"] == "truth"
+    assert result["schemes"]["loose"]["rms"]["attitude_deg"] is not None
