@@ -95,9 +95,17 @@ def build_parser() -> argparse.ArgumentParser:
         "--lever-arm",
         type=float,
         nargs=3,
-        default=(0.0, 0.0, 0.0),
+        default=None,
         metavar=("X", "Y", "Z"),
-        help="loose: IMU to GNSS antenna, body FRD, m",
+        help="loose: IMU to GNSS antenna, body FRD, m (default: the log's GPS_POS1_* - "
+        "INS_POS1_* parameters, else none)",
+    )
+    run.add_argument(
+        "--gnss-accuracy",
+        choices=["spec", "log", "max"],
+        default="max",
+        help="GNSS sigma per fix: the spec's, the receiver's reported accuracy where the log "
+        "has it, or the larger of the two (default)",
     )
     out = p.add_argument_group("output")
     out.add_argument("-o", "--output", type=Path, metavar="OUT.rrd", help="rerun recording")
@@ -237,7 +245,8 @@ def _config(args: argparse.Namespace, log: Any):
         init=args.init,
         gate_probability=args.gate,
         update_interval_s=args.update_interval,
-        lever_arm_b=tuple(args.lever_arm),
+        lever_arm_b=None if args.lever_arm is None else tuple(args.lever_arm),
+        gnss_accuracy=args.gnss_accuracy,
         imu_noise=args.imu_noise,
         full_rate=args.full_rate,
     )

@@ -247,14 +247,11 @@ class FlightLog:
 
 
 def usable_epochs(gnss: GnssStream | None) -> NDArray[np.bool_]:
-    """The GNSS epochs the schemes may use, (n,) bool: a 3-D fix with a finite position and a
-    finite velocity. The one definition: the usability check, the start, both schemes and the
-    GNSS reference all take it from here."""
+    """The GNSS epochs the schemes may use, (n,) bool: a 3-D fix with a finite latitude and
+    longitude. The height and each velocity component are used where they are finite (a
+    GPS_RAW_INT has no vertical velocity, some receivers no velocity at all). The one
+    definition: the usability check, the start, both schemes and the GNSS reference all take it
+    from here."""
     if gnss is None:
         return np.zeros(0, bool)
-    return (
-        (gnss.fix >= FIX_3D)
-        & np.isfinite(gnss.lat)
-        & np.isfinite(gnss.lon)
-        & np.all(np.isfinite(gnss.velocity_n), axis=1)
-    )
+    return (gnss.fix >= FIX_3D) & np.isfinite(gnss.lat) & np.isfinite(gnss.lon)

@@ -39,6 +39,16 @@ COURSE_MIN_SPEED_MPS = 3.0
 TILT_SIGMA_RAD = math.radians(0.1)
 HEADING_SIGMA_RAD = math.radians(1.0)
 METHODS = ("truth", "exact", "reference", "align")
+#: 1-sigma of a vertical speed the receiver does not give, taken as 0: a small UAV climbs and
+#: sinks at up to a few m/s
+UNKNOWN_VERTICAL_SPEED_SIGMA_MPS = 2.0
+
+
+def fix_velocity(velocity_n: np.ndarray) -> tuple[np.ndarray, bool]:
+    """A fix's NED velocity (3,) with components the receiver does not give set to 0, and
+    whether its vertical component was given."""
+    v = np.asarray(velocity_n, float)
+    return np.where(np.isfinite(v), v, 0.0), bool(np.isfinite(v[2]))
 
 
 @dataclass(frozen=True)
@@ -52,6 +62,8 @@ class InitReport:
     sigma_tilt_rad: float
     sigma_heading_rad: float
     sigma_height_m: float | None = None  #: when it differs from the horizontal sigma
+    #: when it differs from the horizontal velocity's (a receiver without a vertical velocity)
+    sigma_velocity_down_mps: float | None = None
 
     @property
     def label(self) -> str:
@@ -161,8 +173,7 @@ def _align(log: FlightLog, t0: float, undulation_m: float) -> tuple[NavState, In
     k = min(k, int(fix.sum()) - 1)
     lat, lon, h = gnss.lat[fix][k], gnss.lon[fix][k], gnss.height_m[fix][k]
     h = h + (undulation_m if gnss.height_datum == "msl" else 0.0)
-    v = gnss.velocity_n[fix][k]
-    v = np.where(np.isfinite(v), v, 0.0)
+    v, has_down = fix_velocity(gnss.velocity_n[fix][k])
     speed = float(np.hypot(v[0], v[1]))
     q_ref = (
         interp_quaternions(np.array([t0]), log.reference.t, log.reference.quat_nb)[0]
@@ -196,6 +207,7 @@ def _align(log: FlightLog, t0: float, undulation_m: float) -> tuple[NavState, In
         0.3,
         sigma_tilt,
         sigma_heading,
+        sigma_velocity_down_mps=None if has_down else UNKNOWN_VERTICAL_SPEED_SIGMA_MPS,
     )
     return state, report
 
@@ -261,16 +273,19 @@ def start_from_truth(
         height_note = "height from the fix"
     phi = rng.normal(0.0, [TILT_SIGMA_RAD, TILT_SIGMA_RAD, HEADING_SIGMA_RAD])
     q0 = quat_multiply(quat_from_rotvec(phi), truth_state.quat_nb)
-    state = NavState(t0, float(g.lat[i]), float(g.lon[i]), h0, g.velocity_n[i].copy(), q0)
+    v0, has_down = fix_velocity(g.velocity_n[i])
+    state = NavState(t0, float(g.lat[i]), float(g.lon[i]), h0, v0, q0)
+    down_note = "" if has_down else f" (no vertical: 0 +- {UNKNOWN_VERTICAL_SPEED_SIGMA_MPS:g})"
     report = InitReport(
         "truth",
-        f"position and velocity from the first fix at {t0:.3f} s, {height_note}; attitude = "
-        f"truth + a draw of N(0, {math.degrees(TILT_SIGMA_RAD):g} deg tilt, "
+        f"position and velocity{down_note} from the first fix at {t0:.3f} s, {height_note}; "
+        f"attitude = truth + a draw of N(0, {math.degrees(TILT_SIGMA_RAD):g} deg tilt, "
         f"{math.degrees(HEADING_SIGMA_RAD):g} deg heading)",
         spec.gnss.position_sigma_m,
         spec.gnss.velocity_sigma_mps,
         TILT_SIGMA_RAD,
         HEADING_SIGMA_RAD,
         sigma_h,
+        None if has_down else UNKNOWN_VERTICAL_SPEED_SIGMA_MPS,
     )
     return state, report

@@ -59,13 +59,15 @@ from replay.error_model import (
     POS,
     POS0,
     VEL,
+    VEL0,
 )
 from replay.errors import ReplayError
 from replay.flightlog import FlightLog, GnssStream, NavStream, usable_epochs
+from replay.gnss_noise import RULES, GnssNoise, gnss_noise
 from replay.loose_kernel import OK, PROCESS_FIELDS, node_flags, run
 from replay.measurements import BARO_HEIGHT, GNSS_POSITION, GNSS_VELOCITY, N_KINDS
 from replay.solution import Solution
-from replay.specs import SensorSpec
+from replay.specs import GnssSpec, SensorSpec
 from replay.strapdown import NavState
 
 FloatArray = NDArray[np.float64]
@@ -82,6 +84,7 @@ class LooseOptions:
     glitch_reset_s: float = 5.0
     lever_arm_b: tuple[float, float, float] = (0.0, 0.0, 0.0)
     update_interval_s: float = 0.1
+    gnss_accuracy: str = "max"
 
     def label(self) -> str:
         return f"loose/{self.height_source}"
@@ -96,6 +99,7 @@ class InitialUncertainty:
     velocity_mps: float
     tilt_rad: float
     heading_rad: float
+    velocity_down_mps: float | None = None  #: when it differs (no vertical velocity measured)
 
 
 @dataclass(frozen=True)
@@ -252,6 +256,8 @@ def _initial_covariance(sensors: SensorSpec, init: InitialUncertainty) -> FloatA
     p[POS0 : POS0 + 2] = init.position_ne_m**2
     p[POS0 + 2] = init.height_m**2
     p[VEL] = init.velocity_mps**2
+    if init.velocity_down_mps is not None:
+        p[VEL0 + 2] = init.velocity_down_mps**2
     p[ATT0 : ATT0 + 2] = init.tilt_rad**2
     p[ATT0 + 2] = init.heading_rad**2
     imu = sensors.imu
@@ -324,6 +330,10 @@ def run_loose(
     node = node_flags(events, ev_gnss, fix, float(start.t), float(options.update_interval_s))
     imu = log.imu
     p0 = _initial_covariance(sensors, init)
+    noise = prm.gnss_noise(gnss, options.gnss_accuracy)
+    g_val = np.column_stack(
+        [gnss.lat, gnss.lon, gnss.height_m + gnss_height_offset_m, gnss.velocity_n]
+    )
     raw = _Raw(
         *run(
             imu.t,
@@ -334,10 +344,9 @@ def run_loose(
             node,
             ev_baro,
             ev_gnss,
-            np.nan_to_num(gnss.lat),
-            np.nan_to_num(gnss.lon),
-            np.nan_to_num(gnss.height_m + gnss_height_offset_m),
-            np.ascontiguousarray(np.nan_to_num(gnss.velocity_n)),
+            g_val,
+            noise.r_update,
+            noise.r_gate,
             fix,
             *prm.tables(),
             prm.process(),
@@ -361,7 +370,9 @@ def run_loose(
             f"the loose filter lost its covariance at t = {raw.status[1]:.3f} s: the variance "
             f"of {NAMES[int(raw.status[2])]} is {what}"
         )
-    result = _assemble(raw, events[node], n_pos, gnss, gnss_height_offset_m, options, prm)
+    result = _assemble(
+        raw, events[node], n_pos, gnss, gnss_height_offset_m, options, prm, noise, fix
+    )
     if not full_rate:
         return result
     first = int(np.searchsorted(imu.t, start.t, side="right"))
@@ -424,6 +435,8 @@ class FilterParameters:
     f_refresh: float
     inflation_pos: float
     inflation_vel: float
+    gate_probability: float
+    gnss_spec: GnssSpec
     floored: tuple[str, ...] = ()
 
     @classmethod
@@ -461,19 +474,35 @@ class FilterParameters:
             f_refresh=F_REFRESH_S,
             inflation_pos=infl_p,
             inflation_vel=infl_v,
+            gate_probability=options.gate_probability,
+            gnss_spec=gs,
             floored=tuple(k for k, v in raw.items() if v < r[k]),
         )
 
     def tables(self) -> tuple[FloatArray, FloatArray, FloatArray]:
         """Per measurement kind (``replay.measurements``): the update's R, the gate's R and the
         gate, as ``replay.loose_kernel.run`` takes them."""
-        r, rg, gate = np.zeros(N_KINDS), np.zeros(N_KINDS), np.zeros(N_KINDS)
+        r, rg = np.zeros(N_KINDS), np.zeros(N_KINDS)
         r[BARO_HEIGHT] = rg[BARO_HEIGHT] = self.r_baro  # the baro's R is its own noise
-        gate[BARO_HEIGHT] = self.gate_baro
         r[GNSS_POSITION], rg[GNSS_POSITION] = self.r_pos, self.r_pos_gate
         r[GNSS_VELOCITY], rg[GNSS_VELOCITY] = self.r_vel, self.r_vel_gate
-        gate[GNSS_POSITION], gate[GNSS_VELOCITY] = self.gate_pos, self.gate_vel
+        # the gate per kind and number of rows (a receiver without a vertical velocity gives 2)
+        rows = np.arange(kalman.MAX_ROWS + 1)
+        quantile = np.full(rows.size, np.inf)
+        quantile[1:] = chi2.ppf(self.gate_probability, rows[1:])
+        gate = np.broadcast_to(quantile, (N_KINDS, rows.size)).copy()
         return r, rg, gate
+
+    def gnss_noise(self, gnss: GnssStream, mode: str) -> GnssNoise:
+        """Per fix and axis the update's and the gate's R (``replay.gnss_noise``, this
+        filter's inflation), floored as the spec's are."""
+        noise = gnss_noise(gnss, self.gnss_spec, mode, self.inflation_pos, self.inflation_vel)
+        floor = np.array([R_FLOOR_M2] * 3 + [R_FLOOR_MPS2] * 3)
+        return dataclasses.replace(
+            noise,
+            r_update=np.ascontiguousarray(np.fmax(noise.r_update, floor)),
+            r_gate=np.ascontiguousarray(np.fmax(noise.r_gate, floor)),
+        )
 
     def process(self) -> FloatArray:
         """``replay.loose_kernel.PROCESS_FIELDS`` as one array."""
@@ -537,8 +566,10 @@ def _assemble(
     gnss_height_offset_m: float,
     options: LooseOptions,
     prm: FilterParameters,
+    noise: GnssNoise,
+    usable: NDArray[np.bool_],
 ) -> LooseResult:
-    """The Solution and Diagnostics of one run from either loop's per-epoch arrays."""
+    """The Solution and Diagnostics of one run from the loop's per-epoch arrays."""
     innovations, rejected = {}, {}
     if raw.baro_t.size:
         innovations["baro"] = Innovations(
@@ -602,6 +633,7 @@ def _assemble(
             "options": repr(options),
             "coloured noise": options.coloured_noise,
             "R inflation (pos, vel)": f"{prm.inflation_pos:.1f}, {prm.inflation_vel:.1f}",
+            "GNSS accuracy": _accuracy_note(noise, usable, options.gnss_accuracy),
             **(
                 {"R floored": ", ".join(prm.floored) + " (the spec has no noise there)"}
                 if prm.floored
@@ -610,6 +642,16 @@ def _assemble(
         },
     )
     return LooseResult(solution=solution, diagnostics=diag)
+
+
+def _accuracy_note(noise: GnssNoise, usable: NDArray[np.bool_], mode: str) -> str:
+    """How the GNSS sigmas were chosen, and how often the receiver's set them."""
+    text = f"{mode}: {RULES[mode]}"
+    n = int(usable.sum())
+    if n and mode != "spec":
+        share = noise.from_log[usable].any(axis=1).mean()
+        text += f"; the receiver's set it at {100 * share:.0f} % of {n} fixes"
+    return text
 
 
 def distinct_times(t: FloatArray) -> NDArray[np.bool_]:

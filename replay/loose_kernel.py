@@ -35,7 +35,10 @@ from replay.measurements import (
     BARO_HEIGHT,
     GNSS_POSITION,
     GNSS_VELOCITY,
+    MEAS_R,
+    MEAS_R_GATE,
     MEAS_SIZE,
+    MEAS_VALUE,
     NAV_H,
     NAV_LAT,
     NAV_LON,
@@ -102,13 +105,31 @@ def _measure(kind, x, p, nav, c, meas, lever, n_pos, tables, work):  # pragma: n
     """One scheduled measurement of ``kind`` through the one gated sequential update, in place.
 
     ``tables`` are ``model``'s (R, R_gate, gate) per kind; ``work`` the rows and outputs
-    (idx, val, nnz, z, r, r_gate, y_out, s_out, u). Returns (rows, NIS, accepted).
+    (idx, val, nnz, z, r, r_gate, y_out, s_out, u, axis). Returns (rows, NIS, accepted): (0,
+    NaN, False) when nothing was measured.
     """
     r_tab, r_gate_tab, gate_tab = tables
-    idx, val, nnz, z, r, r_gate, y_out, s_out, u = work
+    idx, val, nnz, z, r, r_gate, y_out, s_out, u, axis = work
     k, gate = model(
-        kind, nav, c, meas, lever, n_pos, r_tab, r_gate_tab, gate_tab, idx, val, nnz, z, r, r_gate
+        kind,
+        nav,
+        c,
+        meas,
+        lever,
+        n_pos,
+        r_tab,
+        r_gate_tab,
+        gate_tab,
+        idx,
+        val,
+        nnz,
+        z,
+        r,
+        r_gate,
+        axis,
     )
+    if k == 0:
+        return 0, np.nan, False
     nis, accepted = kalman.gated_update(x, p, idx, val, nnz, k, z, r, r_gate, gate, y_out, s_out, u)
     return k, nis, accepted
 
@@ -123,10 +144,9 @@ def run(
     node,
     ev_baro,
     ev_gnss,
-    g_lat,
-    g_lon,
-    g_h,
-    g_vel,
+    g_val,
+    g_r,
+    g_rg,
     g_ok,
     r_tab,
     r_gate_tab,
@@ -149,11 +169,14 @@ def run(
 
     ``node`` marks the filter epochs (``node_flags``); the baro samples since the previous epoch
     update each epoch one by one, after its covariance step, then the GNSS position and velocity.
-    ``r_tab``, ``r_gate_tab``, ``gate_tab`` are ``replay.measurements.model``'s per-kind
-    tables, ``prm`` the ``PROCESS_FIELDS``. With ``store`` the smoother's nodes (x+, P+, P-, Phi
-    per epoch) are kept. The last output, ``status`` (3,), is ``(OK, nan, -1)`` or a
-    ``replay.kalman.check_covariance`` verdict with the epoch time and the state, at which the
-    loop stopped.
+    ``g_val`` (n_gnss, 6) holds per fix lat, lon, height (rad, rad, m) and the NED velocity
+    (m/s), NaN where the receiver gives none; ``g_r`` and ``g_rg`` (n_gnss, 6) the update's and
+    the gate's variance per axis (``replay.gnss_noise``). ``r_tab``, ``r_gate_tab``,
+    ``gate_tab`` are ``replay.measurements.model``'s per-kind tables, ``prm`` the
+    ``PROCESS_FIELDS``. With ``store`` the smoother's nodes (x+, P+, P-, Phi per epoch) are
+    kept; with ``full`` the corrected INS at every IMU sample. The 22nd output, ``status``
+    (3,), is ``(OK, nan, -1)`` or a ``replay.kalman.check_covariance`` verdict with the epoch
+    time and the state, at which the loop stopped.
     """
     glitch_s, tau_a, tau_g, tau_b = prm[P_GLITCH], prm[P_TAU_A], prm[P_TAU_G], prm[P_TAU_B]
     m = events.shape[0]
@@ -240,10 +263,11 @@ def run(
     r_gate = np.zeros(kalman.MAX_ROWS)
     y_out = np.zeros(kalman.MAX_ROWS)
     s_out = np.zeros(kalman.MAX_ROWS)
+    axis = np.zeros(kalman.MAX_ROWS, np.int64)
     tables = (r_tab, r_gate_tab, gate_tab)
     arm = np.zeros(3)  # the antenna about the IMU (NED, m) and its velocity (m/s), for resets
     arm_v = np.zeros(3)
-    work = (idx, val, nnz, z, r, r_gate, y_out, s_out, u_work)
+    work = (idx, val, nnz, z, r, r_gate, y_out, s_out, u_work, axis)
     b_count, b_first = 0, 0
     o = 0
     for e in range(m):
@@ -365,39 +389,49 @@ def run(
         b_first = b_count
         gi = ev_gnss[e]
         if gi >= 0 and g_ok[gi]:
-            meas[0], meas[1], meas[2] = g_lat[gi], g_lon[gi], g_h[gi]
+            for i in range(3):
+                meas[MEAS_VALUE + i] = g_val[gi, i]
+                meas[MEAS_R + i], meas[MEAS_R_GATE + i] = g_r[gi, i], g_rg[gi, i]
             k, n_p, acc_p = _measure(GNSS_POSITION, x, p, nav, c, meas, lever, n_pos, tables, work)
             for i in range(k):
-                inn[o, i], inn_s[o, i] = y_out[i], s_out[i]
+                inn[o, axis[i]], inn_s[o, axis[i]] = y_out[i], s_out[i]
             nis[o, 0], ok[o, 0] = n_p, acc_p
             for i in range(3):
-                meas[i] = g_vel[gi, i]
-            _, n_v, acc_v = _measure(GNSS_VELOCITY, x, p, nav, c, meas, lever, n_pos, tables, work)
-            for i in range(3):
-                inn[o, 3 + i], inn_s[o, 3 + i] = y_out[i], s_out[i]
+                meas[MEAS_VALUE + i] = g_val[gi, 3 + i]
+                meas[MEAS_R + i], meas[MEAS_R_GATE + i] = g_r[gi, 3 + i], g_rg[gi, 3 + i]
+            k_v, n_v, acc_v = _measure(
+                GNSS_VELOCITY, x, p, nav, c, meas, lever, n_pos, tables, work
+            )
+            for i in range(k_v):
+                inn[o, 3 + axis[i]], inn_s[o, 3 + axis[i]] = y_out[i], s_out[i]
             nis[o, 1], ok[o, 1] = n_v, acc_v
             # GLITCH_RAD-style: a kind rejected for longer than glitch_s is reset to the receiver
             if acc_p:
                 last_ok[GNSS_POSITION] = t_e
             elif t_e - last_ok[GNSS_POSITION] > glitch_s:
                 antenna_offset_into(c, lever, arm)
-                lat_e = g_lat[gi] - arm[0] / per_lat  # the IMU, not the antenna
-                lon_e = g_lon[gi] - arm[1] / per_lon
-                if not use_baro:
-                    h_e = g_h[gi] + arm[2]
-                for i in range(2 if use_baro else 3):
-                    _zero_state(x, p, POS0 + i, r_gate_tab[GNSS_POSITION])
+                lat_e = g_val[gi, 0] - arm[0] / per_lat  # the IMU, not the antenna
+                lon_e = g_val[gi, 1] - arm[1] / per_lon
+                down = not use_baro and not np.isnan(g_val[gi, 2])
+                if down:
+                    h_e = g_val[gi, 2] + arm[2]
+                for i in range(3 if down else 2):
+                    _zero_state(x, p, POS0 + i, g_rg[gi, i])
                 resets += 1
                 reset_here = True
                 last_ok[GNSS_POSITION] = t_e
-            if acc_v:
+            if k_v == 0:
+                pass  # no velocity from this receiver: nothing to reset to
+            elif acc_v:
                 last_ok[GNSS_VELOCITY] = t_e
             elif t_e - last_ok[GNSS_VELOCITY] > glitch_s:
                 antenna_velocity_into(c, w_b, lever, arm_v)
                 for i in range(3):
-                    v[i] = g_vel[gi, i] - arm_v[i]
+                    if np.isnan(g_val[gi, 3 + i]):
+                        continue
+                    v[i] = g_val[gi, 3 + i] - arm_v[i]
                     v_prev[i] = v[i]
-                    _zero_state(x, p, VEL0 + i, r_gate_tab[GNSS_VELOCITY])
+                    _zero_state(x, p, VEL0 + i, g_rg[gi, 3 + i])
                 resets += 1
                 reset_here = True
                 last_ok[GNSS_VELOCITY] = t_e

@@ -43,8 +43,12 @@ NAV_W = 6  #: body rate (compensated, the last IMU sample's), 3 values, rad/s
 NAV_M_PER_RAD_LAT = 9  #: (R_M + h), m per radian of latitude
 NAV_M_PER_RAD_LON = 10  #: (R_N + h) cos lat, m per radian of longitude
 NAV_SIZE = 11
-# a measurement's values: ``meas`` (MEAS_SIZE,)
-MEAS_SIZE = 3  #: baro (z, age, -); GNSS position (lat, lon, height); GNSS velocity (N, E, D)
+# a measurement's values: ``meas`` (MEAS_SIZE,). Baro: (z, age). GNSS position: lat, lon,
+# height (rad, rad, m), then per axis N, E, D the update's R and the gate's R (m^2); GNSS
+# velocity: N, E, D (m/s), then the R and gate R per axis ((m/s)^2). A NaN value is an axis
+# the receiver does not give (GPS_RAW_INT has no vertical velocity): it gets no row.
+MEAS_VALUE, MEAS_R, MEAS_R_GATE = 0, 3, 6
+MEAS_SIZE = 9
 
 
 @njit(cache=True)
@@ -71,15 +75,17 @@ def antenna_offset_into(mat_nb, lever_b, out):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _skew_rows(idx, val, nnz, a, n_rows):  # pragma: no cover - compiled
-    """Append ``[a x]`` (rows 0..n_rows-1) on the misalignment states to the sparse rows."""
+def _skew_rows(idx, val, nnz, a, axis, n_rows):  # pragma: no cover - compiled
+    """Append ``[a x]`` on the misalignment states to the sparse rows 0..n_rows-1, row ``i``
+    being the NED axis ``axis[i]``."""
     for i in range(n_rows):
+        ax = axis[i]
         for j in range(3):
-            if i == j:
+            if ax == j:
                 continue
-            if i == 0:
+            if ax == 0:
                 v = -a[2] if j == 1 else a[1]
-            elif i == 1:
+            elif ax == 1:
                 v = a[2] if j == 0 else -a[0]
             else:
                 v = -a[1] if j == 0 else a[0]
@@ -105,6 +111,7 @@ def model(
     z,
     r,
     r_gate,
+    axis,
 ):  # pragma: no cover
     """One measurement of ``kind`` (module docstring) into the sparse rows and z, R, R_gate.
 
@@ -120,18 +127,22 @@ def model(
     lever_b : (3,) float64
         IMU-to-antenna lever arm, body FRD, m (zeros: none).
     n_pos : int
-        GNSS position rows: 2 (north, east) or 3 (and down).
-    r_tab, r_gate_tab, gate_tab : (N_KINDS,) float64
-        Per kind: the update's noise variance, the gate's, the gate's chi-square quantile for
-        the kind's rows.
+        GNSS position rows at most: 2 (north, east) or 3 (and down, where the height is finite).
+    r_tab, r_gate_tab : (N_KINDS,) float64
+        Per kind: the update's noise variance and the gate's (the baro's; the GNSS kinds carry
+        theirs in ``meas``).
+    gate_tab : (N_KINDS, MAX_ROWS + 1) float64
+        The gate's chi-square quantile per kind and number of rows.
     idx, val, nnz, z, r, r_gate
         Out: the rows (``replay.kalman.gated_update``'s layout), the observation and the
         variances.
+    axis : (MAX_ROWS,) int64
+        Out: the axis (N, E, D: 0, 1, 2) of each row (0 for the baro).
 
     Returns
     -------
     int
-        The number of rows.
+        The number of rows (0: nothing measured).
     float
         The gate.
     """
@@ -144,33 +155,39 @@ def model(
         idx[0, 2], val[0, 2] = VEL0 + 2, meas[1]
         nnz[0] = 3
         z[0] = meas[0]
-        m = 1
-    elif kind == GNSS_POSITION:
-        arm = np.zeros(3)
+        r[0], r_gate[0], axis[0] = r_tab[kind], r_gate_tab[kind], 0
+        return 1, gate_tab[kind, 1]
+    arm = np.zeros(3)
+    m = 0
+    if kind == GNSS_POSITION:
         if has_lever:
             _rotate_into(mat_nb, lever_b, arm)
-        z[0] = (nav[NAV_LAT] - meas[0]) * nav[NAV_M_PER_RAD_LAT] + arm[0]
-        z[1] = (nav[NAV_LON] - meas[1]) * nav[NAV_M_PER_RAD_LON] + arm[1]
-        z[2] = -(nav[NAV_H] - meas[2]) + arm[2]
-        m = n_pos
-        for i in range(m):
-            idx[i, 0], val[i, 0], nnz[i] = POS0 + i, 1.0, 1
-        if has_lever:
-            _skew_rows(idx, val, nnz, arm, m)
+        for a in range(n_pos):
+            if np.isnan(meas[MEAS_VALUE + a]):
+                continue
+            if a == 0:
+                z[m] = (nav[NAV_LAT] - meas[0]) * nav[NAV_M_PER_RAD_LAT] + arm[0]
+            elif a == 1:
+                z[m] = (nav[NAV_LON] - meas[1]) * nav[NAV_M_PER_RAD_LON] + arm[1]
+            else:
+                z[m] = -(nav[NAV_H] - meas[2]) + arm[2]
+            idx[m, 0], val[m, 0], nnz[m], axis[m] = POS0 + a, 1.0, 1, a
+            m += 1
     else:  # GNSS_VELOCITY
-        arm_v = np.zeros(3)
         if has_lever:
-            antenna_velocity_into(mat_nb, nav[NAV_W : NAV_W + 3], lever_b, arm_v)
-        for i in range(3):
-            z[i] = nav[NAV_V + i] + arm_v[i] - meas[i]
-            idx[i, 0], val[i, 0], nnz[i] = VEL0 + i, 1.0, 1
-        m = 3
-        if has_lever:
-            _skew_rows(idx, val, nnz, arm_v, 3)
+            antenna_velocity_into(mat_nb, nav[NAV_W : NAV_W + 3], lever_b, arm)
+        for a in range(3):
+            if np.isnan(meas[MEAS_VALUE + a]):
+                continue
+            z[m] = nav[NAV_V + a] + arm[a] - meas[MEAS_VALUE + a]
+            idx[m, 0], val[m, 0], nnz[m], axis[m] = VEL0 + a, 1.0, 1, a
+            m += 1
+    if has_lever:
+        _skew_rows(idx, val, nnz, arm, axis, m)
     for i in range(m):
-        r[i] = r_tab[kind]
-        r_gate[i] = r_gate_tab[kind]
-    return m, gate_tab[kind]
+        r[i] = meas[MEAS_R + axis[i]]
+        r_gate[i] = meas[MEAS_R_GATE + axis[i]]
+    return m, gate_tab[kind, m]
 
 
 def dense_rows(
@@ -183,7 +200,8 @@ def dense_rows(
 ) -> FloatArray:
     """H of one measurement as a dense (m, 22) matrix (for tests and reports).
 
-    ``meas`` as ``model`` takes it (for the baro: ``(z, age)``); ``mat_nb`` (identity),
+    ``meas`` as ``model`` takes it (for the baro: ``(z, age)``; NaN drops a GNSS axis);
+    ``mat_nb`` (identity),
     ``lever_b`` (none) and ``w_b`` (zero) as the INS has them.
     """
     nav = np.zeros(NAV_SIZE)
@@ -191,6 +209,7 @@ def dense_rows(
     if w_b is not None:
         nav[NAV_W : NAV_W + 3] = w_b
     mv = np.zeros(MEAS_SIZE)
+    mv[MEAS_R:] = 1.0
     if meas is not None:
         mv[: len(meas)] = meas
     idx = np.zeros((kalman.MAX_ROWS, kalman.MAX_NNZ), np.int64)
@@ -206,13 +225,14 @@ def dense_rows(
         n_pos,
         np.ones(N_KINDS),
         np.ones(N_KINDS),
-        np.full(N_KINDS, np.inf),
+        np.full((N_KINDS, kalman.MAX_ROWS + 1), np.inf),
         idx,
         val,
         nnz,
         z,
         r,
         rg,
+        np.zeros(kalman.MAX_ROWS, np.int64),
     )
     h = np.zeros((m, N_STATES))
     for i in range(m):

@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -32,6 +33,8 @@ from replay import heights
 from replay.error_model import ATT, POS, SENSORS, VEL
 from replay.errors import ReplayError
 from replay.flightlog import FIX_3D, FlightLog, NavStream, usable_epochs
+from replay.formats.common import lever_arm_from_params
+from replay.gnss_noise import MODES as GNSS_ACCURACY_MODES
 from replay.initial import METHODS as INIT_METHODS
 from replay.initial import InitReport, initial_state, start_from_truth, start_rng
 from replay.loose import Diagnostics, InitialUncertainty, LooseOptions, LooseResult, run_loose
@@ -77,6 +80,11 @@ class ReplayConfig:
     imu_noise : {"spec", "log"}
         The IMU white noise the filter believes: the spec's, or raised to what the log's samples
         show (``replay.imu_noise``; for logged flight-controller IMUs with vibration).
+    gnss_accuracy : {"spec", "log", "max"}
+        How the receiver's reported accuracy and the spec's sigma combine
+        (``replay.gnss_noise``).
+    lever_arm_source : str
+        Where ``lever_arm_b`` came from (the log's parameters, or the user), for the notes.
     full_rate : bool
         Keep the solutions at every IMU sample (default: the judging grid): the separate
         scheme's, and the loose filter's INS between its epochs (its sigmas held from the last
@@ -96,6 +104,8 @@ class ReplayConfig:
     update_interval_s: float = 0.1
     lever_arm_b: tuple[float, float, float] = (0.0, 0.0, 0.0)
     imu_noise: str = "spec"
+    gnss_accuracy: str = "max"
+    lever_arm_source: str = ""
     full_rate: bool = False
 
     @classmethod
@@ -107,7 +117,8 @@ class ReplayConfig:
         - ``spec``: the one the log names (a synthesized log), else ``mems`` (a flight
           controller's); a name, a TOML path or a SensorSpec;
         - ``imu_noise``: ``spec`` when the log names its spec, else ``log`` (the measured noise);
-        - ``height_source``: ``baro`` when the log has a barometer, else ``gnss``.
+        - ``height_source``: ``baro`` when the log has a barometer, else ``gnss``;
+        - ``lever_arm_b``: the log's ``GPS_POS1_* - INS_POS1_*`` when it sets them, else none.
 
         Overrides given as None are left at the default.
         """
@@ -117,6 +128,12 @@ class ReplayConfig:
             spec = named if named in PRESETS else "mems"
         given.setdefault("imu_noise", "spec" if named in PRESETS else "log")
         given.setdefault("height_source", "baro" if log.baro is not None else "gnss")
+        if "lever_arm_b" in given:
+            given.setdefault("lever_arm_source", "given")
+        else:
+            arm, how = lever_arm_from_params(log.metadata.get("params") or {})
+            if arm is not None:
+                given["lever_arm_b"], given["lever_arm_source"] = arm, f"the log's {how}"
         return cls(spec=spec if isinstance(spec, SensorSpec) else load_spec(spec), **given)
 
     def __post_init__(self) -> None:
@@ -131,6 +148,8 @@ class ReplayConfig:
             raise ValueError("restart_hz must be positive")
         if self.imu_noise not in ("spec", "log"):
             raise ValueError("imu_noise must be 'spec' or 'log'")
+        if self.gnss_accuracy not in GNSS_ACCURACY_MODES:
+            raise ValueError(f"gnss_accuracy must be one of {GNSS_ACCURACY_MODES}")
 
 
 @dataclass(frozen=True)
@@ -364,6 +383,9 @@ def _uncertainty(report: InitReport, config: ReplayConfig) -> InitialUncertainty
         max(report.sigma_velocity_mps, _FLOOR.velocity_mps),
         max(report.sigma_tilt_rad, _FLOOR.tilt_rad),
         max(report.sigma_heading_rad, _FLOOR.heading_rad),
+        None
+        if report.sigma_velocity_down_mps is None
+        else max(report.sigma_velocity_down_mps, _FLOOR.velocity_mps),
     )
 
 
@@ -481,6 +503,16 @@ def replay_log(log: FlightLog, config: ReplayConfig | None = None, name: str = "
         schemes["separate"] = _judged(
             "separate", sol, None, None, None, None, reference, undulation, config.full_rate
         )
+    if any(config.lever_arm_b):
+        arm = ", ".join(f"{a:g}" for a in config.lever_arm_b)
+        notes["lever arm"] = f"({arm}) m body FRD, IMU to antenna" + (
+            f", from {config.lever_arm_source}" if config.lever_arm_source else ""
+        )
+    usable = usable_epochs(gnss) & (gnss.t > start.t)
+    for key, res in schemes.items():
+        if message := gnss_use_warning(key, res, int(usable.sum())):
+            notes[f"GNSS use ({key})"] = message
+            warnings.warn(message, stacklevel=2)
     notes["judged on"] = (
         f"a {JUDGING_RATE_HZ:g} Hz grid: every scheme at its solution row at or just before "
         f"each {1 / JUDGING_RATE_HZ:g} s"
@@ -521,6 +553,7 @@ def _run_loose(
         gate_probability=config.gate_probability,
         update_interval_s=config.update_interval_s,
         lever_arm_b=config.lever_arm_b,
+        gnss_accuracy=config.gnss_accuracy,
     )
     result = run_loose(
         log,
@@ -576,6 +609,25 @@ def _run_loose(
             config.full_rate,
         )
     return out
+
+
+def gnss_use_warning(key: str, result: SchemeResult, n_fixes: int) -> str:
+    """A warning when a scheme used fewer than half of the ``n_fixes`` usable fix epochs after
+    the start, saying why; '' otherwise."""
+    if n_fixes == 0 or key == "loose_smoothed":
+        return ""
+    diag = result.diagnostics
+    if diag is not None:  # the loose filter: every fix is offered; the gate decides
+        inn = diag.innovations.get("gnss_position")
+        used = int(inn.accepted.sum()) if inn is not None else 0
+        if used >= n_fixes / 2:
+            return ""
+        return (
+            f"{result.name} used {used} of {n_fixes} fixes: the gate refused "
+            f"{diag.rejected.get('gnss_position', 0)} (innovations beyond the receiver's and "
+            f"the INS's sigmas), {diag.resets} resets to the receiver"
+        )
+    return result.solution.notes.get("GNSS use", "")  # the separate scheme says it itself
 
 
 def _full_rate_loose(result: LooseResult) -> tuple[Solution, FloatArray, FloatArray]:

@@ -37,14 +37,15 @@ from numba import njit
 from numpy.typing import NDArray
 from scipy.signal import lfilter
 
-from replay import earth, heights
+from replay import earth, heights, kalman
 from replay.flightlog import FIX_3D, FlightLog, GnssStream, ImuStream, NavStream, usable_epochs
 from replay.solution import Solution
 from replay.specs import GnssSpec, ImuSpec, InertialSensorSpec, SensorSpec
 from replay.strapdown import (
     RESET_HEIGHT,
     RESET_HORIZONTAL,
-    RESET_VELOCITY,
+    RESET_VELOCITY_DOWN,
+    RESET_VELOCITY_NE,
     NavState,
     Resets,
     increments,
@@ -92,8 +93,10 @@ def lowpass(x: FloatArray, rate_hz: float, cutoff_hz: float) -> FloatArray:
 
 
 @njit(cache=True)
-def _receiver_kf(t, ok, z_p, z_v, x0, p0, r, h, i0, tau_p, sigma_p, tau_v, sigma_v, psd):
-    """The per-axis receiver Kalman filter recursion (see :func:`receiver_filter`)."""
+def _receiver_kf(t, ok, z_p, z_v, x0, p0, r, i0, tau_p, sigma_p, tau_v, sigma_v, psd):
+    """The per-axis receiver Kalman filter recursion (see :func:`receiver_filter`): per fix
+    and axis, the position and the velocity (where finite) as scalar updates of
+    ``replay.kalman``; ``r`` (2,) their variances."""
     n = t.shape[0]
     out_p = np.full((n, 3), np.nan)
     out_v = np.full((n, 3), np.nan)
@@ -105,7 +108,10 @@ def _receiver_kf(t, ok, z_p, z_v, x0, p0, r, h, i0, tau_p, sigma_p, tau_v, sigma
         p[axis] = p0
     f = np.eye(4)
     q = np.zeros((4, 4))
-    eye = np.eye(4)
+    # the rows z_p = p + e_p and z_v = v + e_v, as the Kalman core's sparse rows
+    idx = np.array([[0, 2], [1, 3]], np.int64)
+    val = np.ones((2, 2))
+    u = np.empty(4)
     for k in range(i0, n):
         if k > i0:
             dt = t[k] - t[k - 1]
@@ -124,12 +130,10 @@ def _receiver_kf(t, ok, z_p, z_v, x0, p0, r, h, i0, tau_p, sigma_p, tau_v, sigma
                 p[axis] = f @ p[axis] @ f.T + q  # P = F P F' + Q
         if ok[k]:
             for axis in range(3):
-                y = np.array([z_p[k, axis], z_v[k, axis]]) - h @ x[axis]
-                s = h @ p[axis] @ h.T + r
-                gain = p[axis] @ h.T @ np.linalg.inv(s)
-                x[axis] = x[axis] + gain @ y
-                i_kh = eye - gain @ h
-                p[axis] = i_kh @ p[axis] @ i_kh.T + gain @ r @ gain.T  # Joseph form
+                if not np.isnan(z_p[k, axis]):
+                    kalman.scalar_update(x[axis], p[axis], idx[0], val[0], 2, z_p[k, axis], r[0], u)
+                if not np.isnan(z_v[k, axis]):
+                    kalman.scalar_update(x[axis], p[axis], idx[1], val[1], 2, z_v[k, axis], r[1], u)
         for axis in range(3):
             out_p[k, axis], out_v[k, axis] = x[axis, 0], x[axis, 1]
             sig_p[k, axis] = np.sqrt(p[axis, 0, 0])
@@ -166,10 +170,9 @@ def receiver_filter(
     )
     z_v = gnss.velocity_n
     gp, gv = spec.position_gm, spec.velocity_gm
-    r = np.diag(
+    r = np.array(
         [max(spec.position_sv_sigma_m, 1e-3) ** 2, max(spec.velocity_sys_sigma_mps, 1e-3) ** 2]
     )
-    h = np.array([[1.0, 0.0, 1.0, 0.0], [0.0, 1.0, 0.0, 1.0]])
     x = np.zeros((3, 4))
     x[:, 0], x[:, 1] = z_p[i0], np.nan_to_num(z_v[i0])
     # the first fix is truth plus all its error: p and e_p start fully correlated
@@ -179,16 +182,15 @@ def receiver_filter(
     p[2, 2], p[3, 3] = gp.sigma**2, gv.sigma**2
     p[0, 2] = p[2, 0] = -(gp.sigma**2)
     p[1, 3] = p[3, 1] = -(gv.sigma**2)
-    ok = fix & np.all(np.isfinite(z_v), axis=1)
+    ok = fix & np.all(np.isfinite(z_p[:, :2]), axis=1)  # the height and velocity where finite
     out_p, out_v, sig_p, sig_v = _receiver_kf(
         gnss.t,
         ok,
         np.ascontiguousarray(z_p),
-        np.nan_to_num(z_v),
+        np.ascontiguousarray(z_v, dtype=float),
         x,
         p,
         r,
-        h,
         i0,
         gp.tau_s,
         gp.sigma,
@@ -458,7 +460,9 @@ def run_separate(
     if imu_notes:
         notes["imu"] = imu_notes
     t_imu, _, _, _ = increments(imu, start.t)
-    usable = fix & np.all(np.isfinite(g_vel), axis=1) & np.all(np.isfinite(g_geo), axis=1)
+    # a fix restarts the horizontal position; the height, the horizontal and the vertical
+    # velocity where the receiver gives them (GPS_RAW_INT has no vertical velocity)
+    usable = fix & np.all(np.isfinite(g_geo[:, :2]), axis=1)
     schedule = restart_schedule(
         t_imu, gnss.t, usable, float(start.t), options.restart_hz, spec.rate_hz
     )
@@ -469,9 +473,13 @@ def run_separate(
     rates = earth.geodetic_rates(g_geo[k, 0], g_geo[k, 2], vel)
     values[:, :3] = g_geo[k] + rates * lead[:, None]
     values[:, 3:] = vel
-    flags = np.where(fresh, RESET_HORIZONTAL | RESET_VELOCITY, 0)
+    has_ne = np.all(np.isfinite(g_vel[k, :2]), axis=1)
+    has_down = np.isfinite(g_vel[k, 2])
+    flags = np.where(fresh, RESET_HORIZONTAL, 0)
+    flags |= np.where(fresh & has_ne, RESET_VELOCITY_NE, 0)
+    flags |= np.where(fresh & has_down, RESET_VELOCITY_DOWN, 0)
     if options.height_source == "gnss":
-        flags = np.where(fresh, flags | RESET_HEIGHT, flags)
+        flags = np.where(fresh & np.isfinite(g_geo[k, 2]), flags | RESET_HEIGHT, flags)
     else:
         t_b, h_b, datum_note = baro_height(log, undulation_m, g_height, options, baro_offset_m)
         values[:, 2] = np.interp(t_imu[idx], t_b, h_b)
@@ -483,6 +491,16 @@ def run_separate(
         index=idx[keep].astype(np.int64), values=values[keep], flags=flags[keep].astype(np.int64)
     )
     notes["restarts"] = f"{int(fresh.sum())} with GNSS of {t_restart.size} epochs"
+    # restart epochs with a usable fix in the second before: the ones that could have used one
+    last = np.searchsorted(gnss.t[usable], t_restart + TIME_TOL_S, side="right") - 1
+    t_last = gnss.t[usable][np.clip(last, 0, None)] if usable.any() else t_restart
+    near = int(np.sum((last >= 0) & (t_restart - t_last < 1.0)))
+    if fresh.sum() < near / 2:
+        notes["GNSS use"] = (
+            f"{options.label()} restarted on {int(fresh.sum())} of {near} restart epochs with a "
+            f"fix in the second before: a fix older than 1.5 periods of the spec's "
+            f"{spec.rate_hz:g} Hz is not used (is the receiver slower than the spec says?)"
+        )
     notes["baro during outages"] = str(options.baro_during_outage)
     nav = replace(mechanize(imu, start, resets), height_datum=datum)
     s0 = start_sigma or StartSigma()

@@ -34,7 +34,8 @@ from replay.rotation import mat_from_quat_into, quat_from_rotvec_into, quat_mult
 FloatArray = NDArray[np.float64]
 
 #: reset flags (bits), per reset
-RESET_HORIZONTAL, RESET_HEIGHT, RESET_VELOCITY = 1, 2, 4
+RESET_HORIZONTAL, RESET_HEIGHT, RESET_VELOCITY_NE, RESET_VELOCITY_DOWN = 1, 2, 4, 8
+RESET_VELOCITY = RESET_VELOCITY_NE | RESET_VELOCITY_DOWN
 _REGULAR = 0.1  # relative interval mismatch up to which the two-sample corrections apply
 
 _W = earth.RATE
@@ -64,7 +65,8 @@ class Resets:
     values : (m, 6) float64
         ``lat, lon, height_m, vN, vE, vD`` (rad, rad, m, m/s).
     flags : (m,) int64
-        Bitwise OR of :data:`RESET_HORIZONTAL`, :data:`RESET_HEIGHT`, :data:`RESET_VELOCITY`.
+        Bitwise OR of :data:`RESET_HORIZONTAL`, :data:`RESET_HEIGHT`,
+        :data:`RESET_VELOCITY_NE`, :data:`RESET_VELOCITY_DOWN` (both: :data:`RESET_VELOCITY`).
     """
 
     index: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
@@ -316,8 +318,11 @@ def _mechanize(t0, t, dth, dv, lat, lon, h, v0, q0, r_idx, r_val, r_flag):  # pr
             if flag & 2:
                 h = r_val[j, 2]
             if flag & 4:
-                vn, ve, vd = r_val[j, 3], r_val[j, 4], r_val[j, 5]
-                pn, pe, pd = vn, ve, vd
+                vn, ve = r_val[j, 3], r_val[j, 4]
+                pn, pe = vn, ve
+            if flag & 8:
+                vd = r_val[j, 5]
+                pd = vd
             j += 1
         out_lat[k], out_lon[k], out_h[k] = lat, lon, h
         out_v[k, 0], out_v[k, 1], out_v[k, 2] = vn, ve, vd

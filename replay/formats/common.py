@@ -145,6 +145,44 @@ def gnss_latency_from_params(
     return None, ""
 
 
+#: the autopilot parameters a replay uses, kept in ``metadata["params"]`` when a log has them:
+#: antenna and IMU positions (lever arms), the declination, compass offsets, AHRS trims, the
+#: receiver delays and the IMU's logged filtering
+NAV_PARAMS = (
+    *(f"GPS_POS{i}_{a}" for i in (1, 2) for a in "XYZ"),
+    *(f"INS_POS{i}_{a}" for i in (1, 2, 3) for a in "XYZ"),
+    "COMPASS_DEC",
+    *(f"COMPASS_OFS_{a}" for a in "XYZ"),
+    *(f"AHRS_TRIM_{a}" for a in "XYZ"),
+    "AHRS_EKF_TYPE",
+    "GPS_DELAY_MS",
+    "GPS_DELAY_MS2",
+    "EK3_GPS_DELAY",
+    "EK2_GPS_DELAY",
+    "INS_GYRO_FILTER",
+    "INS_ACCEL_FILTER",
+)
+
+
+def nav_params(params: Mapping[str, float]) -> dict[str, float]:
+    """The :data:`NAV_PARAMS` a log's parameters hold."""
+    return {k: float(params[k]) for k in NAV_PARAMS if k in params}
+
+
+def lever_arm_from_params(
+    params: Mapping[str, float], instance: int = 0
+) -> tuple[tuple[float, float, float] | None, str]:
+    """The IMU-to-antenna lever arm (body FRD, m) that ArduPilot's parameters state, and how:
+    ``GPS_POSn_*`` (the antenna about the body origin) minus ``INS_POS1_*`` (the IMU's).
+    ``(None, "")`` when no antenna position is set."""
+    gps = [params.get(f"GPS_POS{instance + 1}_{a}", 0.0) for a in "XYZ"]
+    ins = [params.get(f"INS_POS1_{a}", 0.0) for a in "XYZ"]
+    if not any(gps) and not any(ins):
+        return None, ""
+    arm = tuple(float(g - i) for g, i in zip(gps, ins, strict=True))
+    return arm, f"GPS_POS{instance + 1}_* - INS_POS1_* = ({arm[0]:g}, {arm[1]:g}, {arm[2]:g}) m"
+
+
 def metadata_base(path: Any, fmt: str) -> dict[str, Any]:
     """The metadata every reader starts from."""
     return {"source": str(path), "format": fmt}

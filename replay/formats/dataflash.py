@@ -53,6 +53,7 @@ from replay.formats.common import (
     gnss_latency_from_params,
     metadata_base,
     nav_from_sources,
+    nav_params,
 )
 from replay.formats.dataflash_bulk import scan_dataflash
 from replay.rotation import quat_from_euler
@@ -402,6 +403,8 @@ def read_dataflash(path: str | os.PathLike[str], options: ReadOptions | None = N
     meta["clock"] = "TimeUS / TimeMS: time since boot (GPS.T in 3.1 logs)"
     meta["selected"] = {}
     params = _params(msgs)
+    if kept := nav_params(params):
+        meta["params"] = kept
     if "AHRS_EKF_TYPE" in params:
         meta["ahrs_ekf_type"] = str(int(params["AHRS_EKF_TYPE"]))
     try:

@@ -66,6 +66,7 @@ from replay.formats.common import (
     gnss_latency_from_params,
     metadata_base,
     nav_from_sources,
+    nav_params,
 )
 from replay.formats.mavlink_bulk import MavBatch, decode_tlog, encode_tlog
 from replay.rotation import euler_from_quat, quat_from_euler
@@ -1029,6 +1030,8 @@ def read_tlog(path: str | os.PathLike[str], options: ReadOptions | None = None) 
     meta["sysid"] = str(sysid)
     meta["clock"] = clock.note
     meta["selected"] = {}
+    if kept := nav_params(_params(msgs)):
+        meta["params"] = kept
     imu, mag = _imu(msgs, options, clock, skipped, meta)
     log = FlightLog(
         imu=imu,
