@@ -101,6 +101,13 @@ def build_parser() -> argparse.ArgumentParser:
         "INS_POS1_* parameters, else none)",
     )
     run.add_argument(
+        "--mag",
+        choices=["auto", "on", "off"],
+        default="auto",
+        help="loose: the magnetometer's 3-axis field update, with hard-iron states (auto: "
+        "when the log has a magnetometer)",
+    )
+    run.add_argument(
         "--gnss-accuracy",
         choices=["spec", "log", "max"],
         default="max",
@@ -247,6 +254,7 @@ def _config(args: argparse.Namespace, log: Any):
         update_interval_s=args.update_interval,
         lever_arm_b=None if args.lever_arm is None else tuple(args.lever_arm),
         gnss_accuracy=args.gnss_accuracy,
+        mag=args.mag,
         imu_noise=args.imu_noise,
         full_rate=args.full_rate,
     )
@@ -292,7 +300,7 @@ def replay_one(
         use = usability(log, args.force)
         for text in use.warnings:
             say.say(text)
-        if not use.replayable:
+        if not use.replayable and not use.imu_too_slow:
             raise _Failed(EXIT_INPUT, f"{path}: cannot be replayed: " + "; ".join(use.problems))
         bar.update()
         try:
@@ -300,11 +308,15 @@ def replay_one(
         except (SpecError, ValueError) as exc:
             raise _Failed(EXIT_USAGE, f"{path}: {exc}") from None
         bar.set_postfix_str("filtering" + (" and smoothing" if config.smooth else ""))
-        from replay.pipeline import ReplayError, replay_log
+        from replay.pipeline import ReplayError, replay_log, replay_without_ins
 
         try:
             with say.catching():
-                result = replay_log(log, config, name=str(path))
+                if use.imu_too_slow:  # no INS: what the GNSS and the baro say, labelled so
+                    say.say(f"no INS replay: {use.problems[0]}; GNSS/baro only")
+                    result = replay_without_ins(log, config, use.problems[0], name=str(path))
+                else:
+                    result = replay_log(log, config, name=str(path))
         except ReplayError as exc:
             raise _Failed(EXIT_INPUT, f"{path}: {exc}") from None
         bar.update()

@@ -61,6 +61,11 @@ SE_ACC_DRIFT = slice(ACC_DRIFT0 - N_NAV, ACC_DRIFT0 - N_NAV + 3)
 SE_GYRO_BIAS = slice(GYRO_BIAS0 - N_NAV, GYRO_BIAS0 - N_NAV + 3)
 SE_GYRO_DRIFT = slice(GYRO_DRIFT0 - N_NAV, GYRO_DRIFT0 - N_NAV + 3)
 SE_BARO = BARO0 - N_NAV
+#: with a magnetometer, three more states after them: the body field's hard iron (true minus
+#: estimated, tesla, body FRD), a random constant; F and Qd leave them alone (zero rows)
+MAG0 = N_STATES
+MAG = slice(MAG0, MAG0 + 3)
+N_STATES_MAG = N_STATES + 3
 #: state names, in order, for reports and exports
 NAMES = (
     *(f"pos_{a}_m" for a in "ned"),
@@ -71,6 +76,7 @@ NAMES = (
     *(f"gyro_bias_{a}_radps" for a in "xyz"),
     *(f"gyro_drift_{a}_radps" for a in "xyz"),
     "baro_error_m",
+    *(f"mag_hard_iron_{a}_t" for a in "xyz"),
 )
 
 
@@ -91,7 +97,8 @@ def _skew_into(out, r0, c0, x, y, z, sign):  # pragma: no cover - compiled
 
 @njit(cache=True)
 def transition_into(lat, h, v, c, f_b, tau_a, tau_g, tau_b, f):  # pragma: no cover - compiled
-    """F at one navigation state into ``f`` (22, 22); see :func:`transition_matrix`."""
+    """F at one navigation state into ``f`` (n, n), n >= 22 (the states after the 22nd, the
+    magnetometer's hard iron, are random constants: zero rows); see :func:`transition_matrix`."""
     f[:, :] = 0.0
     vn, ve, vd = v[0], v[1], v[2]
     s, co = np.sin(lat), np.cos(lat)
@@ -169,7 +176,8 @@ def transition_into(lat, h, v, c, f_b, tau_a, tau_g, tau_b, f):  # pragma: no co
 
 @njit(cache=True)
 def noise_into(c, dt, n_a, n_g, s_a, tau_a, s_g, tau_g, s_b, tau_b, q):  # pragma: no cover
-    """``G Q G'`` over ``dt`` into ``q`` (22, 22); see :func:`discrete_noise`.
+    """``G Q G'`` over ``dt`` into ``q`` (n, n), n >= 22 (nothing drives the states after the
+    22nd); see :func:`discrete_noise`.
 
     G maps the accelerometer white noise (body) into the velocity rows through ``mat_nb``, the
     gyro noise into the attitude rows through ``-mat_nb``, and the drives of the drifts and the
@@ -266,10 +274,13 @@ def position_error_n(
     radii at the reference (rad, rad, m in; the filter's own definition, first order in the
     error)."""
     r_m, r_n = earth.radii(lat_ref)
+    # a reference without a height (NaN: ArduPilot's SIMSTATE) still gives the horizontal
+    # error, with the radii at the solution's height (100 m of height is 1.6e-5 of them)
+    h_radii = np.where(np.isfinite(h_ref), h_ref, h)
     return np.column_stack(
         [
-            (lat - lat_ref) * (r_m + h_ref),
-            (lon - lon_ref) * (r_n + h_ref) * np.cos(lat_ref),
+            (lat - lat_ref) * (r_m + h_radii),
+            (lon - lon_ref) * (r_n + h_radii) * np.cos(lat_ref),
             -(h - h_ref),
         ]
     )

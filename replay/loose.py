@@ -54,6 +54,8 @@ from replay.error_model import (
     BARO,
     GYRO_BIAS,
     GYRO_DRIFT,
+    MAG,
+    N_NAV,
     N_STATES,
     NAMES,
     POS,
@@ -65,7 +67,8 @@ from replay.errors import ReplayError
 from replay.flightlog import FlightLog, GnssStream, NavStream, usable_epochs
 from replay.gnss_noise import RULES, GnssNoise, gnss_noise
 from replay.loose_kernel import OK, PROCESS_FIELDS, node_flags, run
-from replay.measurements import BARO_HEIGHT, GNSS_POSITION, GNSS_VELOCITY, N_KINDS
+from replay.magnetic import MagInput
+from replay.measurements import BARO_HEIGHT, GNSS_POSITION, GNSS_VELOCITY, MAG_FIELD, N_KINDS
 from replay.solution import Solution
 from replay.specs import GnssSpec, SensorSpec
 from replay.strapdown import NavState
@@ -163,8 +166,9 @@ class Diagnostics:
     ----------
     t : (n,) float64
         Epoch times, s.
-    sigma : (n, 22) float64
-        sqrt(diag P) after each epoch, in the states' units (error_model's slices).
+    sigma : (n, 22) or (n, 25) float64
+        sqrt(diag P) after each epoch, in the states' units (error_model's slices; 25 with a
+        magnetometer).
     sensor_errors : (n, 13) float64
         The IMU and baro compensation after each epoch: accel bias, accel drift (m/s^2), gyro
         bias, gyro drift (rad/s), baro error (m); body FRD.
@@ -179,6 +183,9 @@ class Diagnostics:
         sample between them): ``sigma[solution_rows]`` lines up with ``solution.nav``.
     smoother : SmootherNodes or None
         With ``store_smoother=True``.
+    mag_hard_iron : (n, 3) float64 or None
+        With a magnetometer: the estimated hard iron after each epoch, body FRD, T (its sigma
+        is ``sigma[:, MAG]``).
     """
 
     t: FloatArray
@@ -189,6 +196,7 @@ class Diagnostics:
     resets: int
     solution_rows: NDArray[np.bool_]
     smoother: SmootherNodes | None = None
+    mag_hard_iron: FloatArray | None = None
 
     def arrays(
         self, kind: str
@@ -284,6 +292,7 @@ def run_loose(
     gnss_height_offset_m: float = 0.0,
     store_smoother: bool = False,
     full_rate: bool = False,
+    mag: MagInput | None = None,
 ) -> LooseResult:
     """Run the loosely coupled filter on a log from ``start``.
 
@@ -300,6 +309,9 @@ def run_loose(
     store_smoother : bool
         Keep what :func:`replay.smoother.smooth` needs at every filter epoch (three 22x22
         matrices, 11.6 kB an epoch: 0.42 GB per hour at 10 Hz epochs).
+    mag : MagInput, optional
+        The magnetometer (``replay.magnetic.mag_input``): with it the filter has three more
+        states, the body field's hard iron, and a 3-axis field update at each epoch.
     full_rate : bool
         Also keep the corrected INS at every IMU sample (``LooseResult.full_rate``; 80 bytes a
         sample: 0.12 GB per hour at 400 Hz).
@@ -330,6 +342,15 @@ def run_loose(
     node = node_flags(events, ev_gnss, fix, float(start.t), float(options.update_interval_s))
     imu = log.imu
     p0 = _initial_covariance(sensors, init)
+    if mag is not None:  # the hard-iron states after the 22
+        p0 = np.pad(p0, ((0, 3), (0, 3)))
+        p0[MAG, MAG] = np.eye(3) * mag.hard_iron_sigma**2
+        m_t, m_field, m_earth = mag.t, mag.field_b, mag.earth_n
+    else:
+        m_t, m_field, m_earth = np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3))
+    r_tab, r_gate_tab, gate_tab = prm.tables()
+    if mag is not None:
+        r_tab[MAG_FIELD] = r_gate_tab[MAG_FIELD] = mag.r
     noise = prm.gnss_noise(gnss, options.gnss_accuracy)
     g_val = np.column_stack(
         [gnss.lat, gnss.lon, gnss.height_m + gnss_height_offset_m, gnss.velocity_n]
@@ -348,7 +369,12 @@ def run_loose(
             noise.r_update,
             noise.r_gate,
             fix,
-            *prm.tables(),
+            m_t,
+            m_field,
+            m_earth,
+            r_tab,
+            r_gate_tab,
+            gate_tab,
             prm.process(),
             n_pos,
             use_baro,
@@ -373,6 +399,8 @@ def run_loose(
     result = _assemble(
         raw, events[node], n_pos, gnss, gnss_height_offset_m, options, prm, noise, fix
     )
+    if mag is not None:
+        result.solution.notes["magnetometer"] = mag.note
     if not full_rate:
         return result
     first = int(np.searchsorted(imu.t, start.t, side="right"))
@@ -581,7 +609,11 @@ def _assemble(
         )
         if n_rej := int((~raw.baro_accepted).sum()):
             rejected["baro"] = n_rej
-    kinds = (("gnss_position", 0, slice(0, n_pos)), ("gnss_velocity", 1, slice(3, 6)))
+    kinds = (
+        ("gnss_position", 0, slice(0, n_pos)),
+        ("gnss_velocity", 1, slice(3, 6)),
+        ("mag", 2, slice(6, 9)),
+    )
     for kind, col, cols in kinds:
         rows = np.nonzero(np.isfinite(raw.nis[:, col]))[0]
         if rows.size:
@@ -608,12 +640,22 @@ def _assemble(
             raw.geo,
             raw.velocity_n,
             raw.quat_nb,
-            raw.sensor_errors,
+            raw.sensor_errors[:, : N_STATES - N_NAV],
             datum,
         )
     keep = distinct_times(raw.t)
+    sensors = raw.sensor_errors[:, : N_STATES - N_NAV]
+    hard_iron = raw.sensor_errors[:, N_STATES - N_NAV :] if raw.sigma.shape[1] > N_STATES else None
     diag = Diagnostics(
-        t_epochs, raw.sigma, raw.sensor_errors, innovations, rejected, int(raw.resets), keep, nodes
+        t_epochs,
+        raw.sigma,
+        sensors,
+        innovations,
+        rejected,
+        int(raw.resets),
+        keep,
+        nodes,
+        hard_iron,
     )
     nav = NavStream(
         t=raw.t[keep],

@@ -22,8 +22,8 @@ from replay.error_model import (
     ATT0,
     GYRO_BIAS0,
     GYRO_DRIFT0,
+    MAG0,
     N_NAV,
-    N_SENSORS,
     N_STATES,
     POS0,
     SE_BARO,
@@ -35,10 +35,12 @@ from replay.measurements import (
     BARO_HEIGHT,
     GNSS_POSITION,
     GNSS_VELOCITY,
+    MAG_FIELD,
     MEAS_R,
     MEAS_R_GATE,
     MEAS_SIZE,
     MEAS_VALUE,
+    NAV_FIELD,
     NAV_H,
     NAV_LAT,
     NAV_LON,
@@ -73,6 +75,9 @@ OK = kalman.COV_OK  # the status code is check_covariance's verdict
 # the sensor-error offsets in the compensation vector ``comp`` (= x[N_NAV:] fed back)
 _AB, _AD = ACC_BIAS0 - N_NAV, ACC_DRIFT0 - N_NAV
 _GB, _GD = GYRO_BIAS0 - N_NAV, GYRO_DRIFT0 - N_NAV
+_MB = MAG0 - N_NAV  # the magnetometer's hard iron, when the filter has it
+#: the oldest magnetometer sample an epoch uses, s
+MAG_MAX_AGE_S = 0.1
 
 
 @njit(cache=True)
@@ -94,7 +99,7 @@ def node_flags(events, ev_gnss, g_ok, t0, interval):  # pragma: no cover - compi
 def _zero_state(x, p, i, variance):  # pragma: no cover - compiled
     """A reset of state ``i``: no error left, its covariance row and column cleared."""
     x[i] = 0.0
-    for j in range(N):
+    for j in range(p.shape[0]):
         p[i, j] = 0.0
         p[j, i] = 0.0
     p[i, i] = variance
@@ -148,6 +153,9 @@ def run(
     g_r,
     g_rg,
     g_ok,
+    m_t,
+    m_field,
+    m_earth,
     r_tab,
     r_gate_tab,
     gate_tab,
@@ -179,6 +187,9 @@ def run(
     time and the state, at which the loop stopped.
     """
     glitch_s, tau_a, tau_g, tau_b = prm[P_GLITCH], prm[P_TAU_A], prm[P_TAU_G], prm[P_TAU_B]
+    n = p0.shape[0]  # 22, or 25 with the magnetometer's hard iron
+    use_mag = n > N and m_t.shape[0] > 0
+    j_mag = 0  # the next magnetometer sample not yet looked at
     m = events.shape[0]
     n_out = 0
     for e in range(m):
@@ -189,12 +200,12 @@ def run(
     out_geo = np.empty((n_out, 3))
     out_v = np.empty((n_out, 3))
     out_q = np.empty((n_out, 4))
-    out_sig = np.empty((n_out, N))
-    out_comp = np.empty((n_out, N_SENSORS))
-    inn = np.full((n_out, 6), np.nan)  # gnss position y (3), gnss velocity y (3)
-    inn_s = np.full((n_out, 6), np.nan)
-    nis = np.full((n_out, 2), np.nan)  # position, velocity
-    ok = np.zeros((n_out, 2), np.bool_)
+    out_sig = np.empty((n_out, n))
+    out_comp = np.empty((n_out, n - N_NAV))
+    inn = np.full((n_out, 9), np.nan)  # gnss position y (3), gnss velocity y (3), mag y (3)
+    inn_s = np.full((n_out, 9), np.nan)
+    nis = np.full((n_out, 3), np.nan)  # position, velocity, mag
+    ok = np.zeros((n_out, 3), np.bool_)
     n_bs = 0
     if use_baro:
         for e in range(m):
@@ -205,16 +216,16 @@ def run(
     b_s = np.full(n_bs, np.nan)
     b_nis = np.full(n_bs, np.nan)
     b_ok = np.zeros(n_bs, np.bool_)
-    st_x = np.zeros((n_st, N))
+    st_x = np.zeros((n_st, n))
     st_r = np.zeros(n_st, np.bool_)  # a reset at the epoch: the smoother must not cross it
-    st_pp = np.empty((n_st, N, N))
-    st_pm = np.empty((n_st, N, N))
-    st_phi = np.empty((n_st, N, N))
+    st_pp = np.empty((n_st, n, n))
+    st_pm = np.empty((n_st, n, n))
+    st_phi = np.empty((n_st, n, n))
     status = np.array([OK, np.nan, -1.0])
     p = p0.copy()
-    p_next = np.empty((N, N))
-    u_work = np.empty(max(N, kalman.WORK))
-    comp = np.zeros(N_SENSORS)  # the IMU and baro compensation: x[N_NAV:] fed back
+    p_next = np.empty((n, n))
+    u_work = np.empty(max(n, kalman.WORK))
+    comp = np.zeros(n - N_NAV)  # the IMU, baro (and mag) compensation: x[N_NAV:] fed back
     # the INS: one mechanization state, stepped sample by sample and corrected at the epochs
     mech = np.empty(MECH_SIZE)
     state_into(lat, lon, h, v0, q0, mech)
@@ -248,9 +259,9 @@ def run(
     have_f = False
     structured = False
     t_f, dt_f = 0.0, 0.0
-    f = np.zeros((N, N))
-    phi = np.eye(N)
-    qd = np.zeros((N, N))
+    f = np.zeros((n, n))
+    phi = np.eye(n)
+    qd = np.zeros((n, n))
     qa = np.empty(4)
     qb = np.empty(4)
     nav = np.zeros(NAV_SIZE)
@@ -355,7 +366,7 @@ def run(
             have_f, t_f, dt_f = True, t_e, dt
             structured = kalman.diagonal_below(phi, N_NAV)
         # P = Phi P Phi' + Qd
-        kalman.predict_into(p, phi, qd, N_NAV if structured else N, p_next)
+        kalman.predict_into(p, phi, qd, N_NAV if structured else n, p_next)
         p, p_next = p_next, p
         if store:
             st_pm[o] = p
@@ -365,7 +376,7 @@ def run(
             comp[_AD + a] *= da
             comp[_GD + a] *= dg
         comp[SE_BARO] *= db
-        x = np.zeros(N)
+        x = np.zeros(n)
         reset_here = False
         nav[NAV_LAT], nav[NAV_LON], nav[NAV_H] = lat_e, lon_e, h_e
         for a in range(3):
@@ -435,6 +446,29 @@ def run(
                 resets += 1
                 reset_here = True
                 last_ok[GNSS_VELOCITY] = t_e
+        if use_mag:
+            # the newest magnetometer sample since the last one used, if at most MAG_MAX_AGE_S
+            # old: its field carried to the epoch by the body rate (d m_b/dt = -w_b x m_b)
+            while j_mag + 1 < m_t.shape[0] and m_t[j_mag + 1] <= t_e:
+                j_mag += 1
+            age = t_e - m_t[j_mag]
+            if 0.0 <= age <= MAG_MAX_AGE_S:
+                mb = m_field[j_mag]
+                wx = w_b[1] * mb[2] - w_b[2] * mb[1]
+                wy = w_b[2] * mb[0] - w_b[0] * mb[2]
+                wz = w_b[0] * mb[1] - w_b[1] * mb[0]
+                meas[MEAS_VALUE] = mb[0] - age * wx - comp[_MB]
+                meas[MEAS_VALUE + 1] = mb[1] - age * wy - comp[_MB + 1]
+                meas[MEAS_VALUE + 2] = mb[2] - age * wz - comp[_MB + 2]
+                for a in range(3):
+                    nav[NAV_FIELD + a] = m_earth[j_mag, a]
+                k_m, n_m, acc_m = _measure(
+                    MAG_FIELD, x, p, nav, c, meas, lever, n_pos, tables, work
+                )
+                for i in range(k_m):
+                    inn[o, 6 + axis[i]], inn_s[o, 6 + axis[i]] = y_out[i], s_out[i]
+                nis[o, 2], ok[o, 2] = n_m, acc_m
+                j_mag += 1  # used
         verdict, state = kalman.check_covariance(p)
         if verdict != kalman.COV_OK:
             status[0], status[1], status[2] = verdict, t_e, state
@@ -452,7 +486,7 @@ def run(
             for i in range(4):
                 q[i] = sign * qb[i] / nq
         anyx = False
-        for i in range(N):
+        for i in range(n):
             if x[i] != 0.0:
                 anyx = True
                 break
@@ -463,7 +497,7 @@ def run(
             for a in range(3):
                 v[a] -= x[VEL0 + a]
                 v_prev[a] -= x[VEL0 + a]  # the extrapolation keeps its slope
-            for i in range(N_SENSORS):
+            for i in range(n - N_NAV):
                 comp[i] += x[N_NAV + i]
         for a in range(3):
             g_comp[a] = comp[_GB + a] + comp[_GD + a]
@@ -483,7 +517,7 @@ def run(
         out_geo[o, 0], out_geo[o, 1], out_geo[o, 2] = lat, lon, h
         out_v[o] = v
         out_q[o] = q
-        for i in range(N):
+        for i in range(n):
             out_sig[o, i] = np.sqrt(p[i, i])
         out_comp[o] = comp
         o += 1

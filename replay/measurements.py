@@ -19,6 +19,13 @@ Kinds (errors INS minus true, ``replay.error_model``'s states):
 - ``GNSS_VELOCITY``: NED, INS antenna minus receiver; the antenna moves at ``v + mat_nb (w_b x
   l)`` (the Earth and transport rates, 1e-4 of it, are left out), which moves with the
   misalignment as ``[(mat_nb (w_b x l)) x] phi``.
+- ``MAG_FIELD``: the 3-axis body field, predicted ``mat_nb' h_n`` (the Earth's field in NED at
+  the epoch, ``nav[NAV_FIELD]``) minus the measured field less the estimated hard iron. With the
+  misalignment ``phi`` (``mat_nb,true = (I + [phi x]) mat_nb``) and the hard-iron error ``b``
+  (true minus estimated): ``z = -mat_nb' [h_n x] phi - b``. A 3-axis update rather than a
+  heading: a heading from a tilt-compensated compass carries the tilt error times
+  tan(inclination) (3.5x at 74 deg), the 3-axis row weighs each axis by what it says; the
+  hard-iron states take the residual calibration, observable as the vehicle turns.
 """
 
 from __future__ import annotations
@@ -28,13 +35,13 @@ from numba import njit
 from numpy.typing import NDArray
 
 from replay import kalman
-from replay.error_model import ATT0, BARO0, N_STATES, POS0, VEL0
+from replay.error_model import ATT0, BARO0, MAG0, N_STATES, N_STATES_MAG, POS0, VEL0
 
 FloatArray = NDArray[np.float64]
 
-BARO_HEIGHT, GNSS_POSITION, GNSS_VELOCITY = 0, 1, 2
-N_KINDS = 3
-KIND_NAMES = ("baro", "gnss_position", "gnss_velocity")
+BARO_HEIGHT, GNSS_POSITION, GNSS_VELOCITY, MAG_FIELD = 0, 1, 2, 3
+N_KINDS = 4
+KIND_NAMES = ("baro", "gnss_position", "gnss_velocity", "mag")
 
 # what a model sees of the INS at the epoch: ``nav`` (NAV_SIZE,)
 NAV_LAT, NAV_LON, NAV_H = 0, 1, 2  #: rad, rad, m: the INS at the measurement time
@@ -42,11 +49,13 @@ NAV_V = 3  #: NED velocity, 3 values, m/s
 NAV_W = 6  #: body rate (compensated, the last IMU sample's), 3 values, rad/s
 NAV_M_PER_RAD_LAT = 9  #: (R_M + h), m per radian of latitude
 NAV_M_PER_RAD_LON = 10  #: (R_N + h) cos lat, m per radian of longitude
-NAV_SIZE = 11
+NAV_FIELD = 11  #: the Earth's magnetic field in NED at the epoch, 3 values, tesla
+NAV_SIZE = 14
 # a measurement's values: ``meas`` (MEAS_SIZE,). Baro: (z, age). GNSS position: lat, lon,
 # height (rad, rad, m), then per axis N, E, D the update's R and the gate's R (m^2); GNSS
 # velocity: N, E, D (m/s), then the R and gate R per axis ((m/s)^2). A NaN value is an axis
 # the receiver does not give (GPS_RAW_INT has no vertical velocity): it gets no row.
+# Magnetometer: the body field less the estimated hard iron (T), then R and gate R (T^2).
 MEAS_VALUE, MEAS_R, MEAS_R_GATE = 0, 3, 6
 MEAS_SIZE = 9
 
@@ -173,6 +182,20 @@ def model(
                 z[m] = -(nav[NAV_H] - meas[2]) + arm[2]
             idx[m, 0], val[m, 0], nnz[m], axis[m] = POS0 + a, 1.0, 1, a
             m += 1
+    elif kind == MAG_FIELD:
+        h = nav[NAV_FIELD : NAV_FIELD + 3]
+        for a in range(3):  # row a: mat_nb' h minus the field; -(mat_nb' [h x]) on phi, -1 on b
+            z[a] = mat_nb[0, a] * h[0] + mat_nb[1, a] * h[1] + mat_nb[2, a] * h[2]
+            z[a] -= meas[MEAS_VALUE + a]
+            # row a of mat_nb' [h x] is (c x h)', c the column a of mat_nb: the row is (h x c)'
+            c0, c1, c2 = mat_nb[0, a], mat_nb[1, a], mat_nb[2, a]
+            idx[a, 0], val[a, 0] = ATT0, h[1] * c2 - h[2] * c1
+            idx[a, 1], val[a, 1] = ATT0 + 1, h[2] * c0 - h[0] * c2
+            idx[a, 2], val[a, 2] = ATT0 + 2, h[0] * c1 - h[1] * c0
+            idx[a, 3], val[a, 3] = MAG0 + a, -1.0
+            nnz[a], axis[a] = 4, a
+            r[a], r_gate[a] = r_tab[kind], r_gate_tab[kind]
+        return 3, gate_tab[kind, 3]
     else:  # GNSS_VELOCITY
         if has_lever:
             antenna_velocity_into(mat_nb, nav[NAV_W : NAV_W + 3], lever_b, arm)
@@ -197,8 +220,10 @@ def dense_rows(
     lever_b: FloatArray | None = None,
     w_b: FloatArray | None = None,
     n_pos: int = 3,
+    field_n: FloatArray | None = None,
 ) -> FloatArray:
-    """H of one measurement as a dense (m, 22) matrix (for tests and reports).
+    """H of one measurement as a dense (m, 25) matrix (for tests and reports; the last three
+    columns, the magnetometer's hard iron, exist only in a filter with a magnetometer).
 
     ``meas`` as ``model`` takes it (for the baro: ``(z, age)``; NaN drops a GNSS axis);
     ``mat_nb`` (identity),
@@ -208,6 +233,8 @@ def dense_rows(
     nav[NAV_M_PER_RAD_LAT] = nav[NAV_M_PER_RAD_LON] = 1.0
     if w_b is not None:
         nav[NAV_W : NAV_W + 3] = w_b
+    if field_n is not None:
+        nav[NAV_FIELD : NAV_FIELD + 3] = field_n
     mv = np.zeros(MEAS_SIZE)
     mv[MEAS_R:] = 1.0
     if meas is not None:
@@ -234,7 +261,7 @@ def dense_rows(
         rg,
         np.zeros(kalman.MAX_ROWS, np.int64),
     )
-    h = np.zeros((m, N_STATES))
+    h = np.zeros((m, N_STATES_MAG if kind == MAG_FIELD else N_STATES))
     for i in range(m):
         for j in range(nnz[i]):
             h[i, idx[i, j]] += val[i, j]
@@ -260,3 +287,8 @@ def velocity_rows(
 ) -> FloatArray:
     """H (3, 22) of the GNSS velocity."""
     return dense_rows(GNSS_VELOCITY, mat_nb=mat_nb, lever_b=lever_b, w_b=w_b)
+
+
+def mag_rows(mat_nb: FloatArray, field_n: FloatArray) -> FloatArray:
+    """H (3, 25) of the magnetometer's body field, for an Earth field ``field_n`` (NED, T)."""
+    return dense_rows(MAG_FIELD, mat_nb=mat_nb, field_n=field_n)

@@ -38,8 +38,10 @@ from replay.gnss_noise import MODES as GNSS_ACCURACY_MODES
 from replay.initial import METHODS as INIT_METHODS
 from replay.initial import InitReport, initial_state, start_from_truth, start_rng
 from replay.loose import Diagnostics, InitialUncertainty, LooseOptions, LooseResult, run_loose
+from replay.magnetic import MODES as MAG_MODES
+from replay.magnetic import mag_input
 from replay.metrics import StateErrors, grid_rows, scalar_errors, state_errors
-from replay.separate import SeparateOptions, StartSigma, run_separate
+from replay.separate import SeparateOptions, StartSigma, baro_sigma, receiver_filter, run_separate
 from replay.solution import Solution
 from replay.specs import PRESETS, SensorSpec, SpecSource, load_spec
 from replay.strapdown import NavState
@@ -85,6 +87,9 @@ class ReplayConfig:
         (``replay.gnss_noise``).
     lever_arm_source : str
         Where ``lever_arm_b`` came from (the log's parameters, or the user), for the notes.
+    mag : {"auto", "on", "off"}
+        The loose filter's magnetometer update (``replay.magnetic``); auto: when the log has a
+        magnetometer.
     full_rate : bool
         Keep the solutions at every IMU sample (default: the judging grid): the separate
         scheme's, and the loose filter's INS between its epochs (its sigmas held from the last
@@ -106,6 +111,7 @@ class ReplayConfig:
     imu_noise: str = "spec"
     gnss_accuracy: str = "max"
     lever_arm_source: str = ""
+    mag: str = "auto"
     full_rate: bool = False
 
     @classmethod
@@ -148,6 +154,8 @@ class ReplayConfig:
             raise ValueError("restart_hz must be positive")
         if self.imu_noise not in ("spec", "log"):
             raise ValueError("imu_noise must be 'spec' or 'log'")
+        if self.mag not in MAG_MODES:
+            raise ValueError(f"mag must be one of {MAG_MODES}")
         if self.gnss_accuracy not in GNSS_ACCURACY_MODES:
             raise ValueError(f"gnss_accuracy must be one of {GNSS_ACCURACY_MODES}")
 
@@ -436,6 +444,8 @@ def replay_log(log: FlightLog, config: ReplayConfig | None = None, name: str = "
         from replay.formats.common import describe_skipped
 
         notes["skipped records"] = describe_skipped(skipped)
+    if repeats := log.metadata.get("gnss_repeats"):
+        notes["gnss repeats"] = str(repeats)
     if config.imu_noise == "log":
         from replay.imu_noise import estimate_imu_noise, with_log_noise
 
@@ -503,6 +513,12 @@ def replay_log(log: FlightLog, config: ReplayConfig | None = None, name: str = "
         schemes["separate"] = _judged(
             "separate", sol, None, None, None, None, reference, undulation, config.full_rate
         )
+    if "loose" in schemes:  # what the loose filter made of the receiver and the magnetometer
+        for key in ("GNSS accuracy", "magnetometer"):
+            if key in schemes["loose"].solution.notes:
+                notes[key] = schemes["loose"].solution.notes[key]
+    elif config.mag == "on":
+        notes["magnetometer"] = "used by the loose filter only"
     if any(config.lever_arm_b):
         arm = ", ".join(f"{a:g}" for a in config.lever_arm_b)
         notes["lever arm"] = f"({arm}) m body FRD, IMU to antenna" + (
@@ -513,6 +529,17 @@ def replay_log(log: FlightLog, config: ReplayConfig | None = None, name: str = "
         if message := gnss_use_warning(key, res, int(usable.sum())):
             notes[f"GNSS use ({key})"] = message
             warnings.warn(message, stacklevel=2)
+    if reference.kind == "truth":
+        missing = [
+            name
+            for name, col in (
+                ("height", reference.nav.height_m),
+                ("velocity", reference.nav.velocity_n),
+            )
+            if not np.isfinite(col).any()
+        ]
+        if missing:  # e.g. ArduPilot's SIMSTATE: attitude and latitude / longitude only
+            notes["reference"] = f"the truth has no {' or '.join(missing)}: not compared"
     notes["judged on"] = (
         f"a {JUDGING_RATE_HZ:g} Hz grid: every scheme at its solution row at or just before "
         f"each {1 / JUDGING_RATE_HZ:g} s"
@@ -565,6 +592,7 @@ def _run_loose(
         gnss_height_offset_m=gnss_offset,
         store_smoother=config.smooth,
         full_rate=config.full_rate,
+        mag=_magnetometer(log, start, config, undulation),
     )
     sol, diag = result.solution, result.diagnostics
     rows = diag.solution_rows
@@ -609,6 +637,77 @@ def _run_loose(
             config.full_rate,
         )
     return out
+
+
+def _magnetometer(log: FlightLog, start: NavState, config: ReplayConfig, undulation: float | None):
+    """The loose filter's magnetometer input, or None (``config.mag``)."""
+    if config.mag == "off":
+        return None
+    mag = mag_input(log, config.spec.mag, float(start.t), undulation or 0.0)
+    if mag is None and config.mag == "on":
+        raise ReplayError("--mag on: the log has no magnetometer samples after the start")
+    return mag
+
+
+def replay_without_ins(
+    log: FlightLog, config: ReplayConfig, reason: str, name: str = ""
+) -> ReplayResult:
+    """What a log whose IMU cannot be integrated still says: the receiver filter's position and
+    velocity (``replay.separate.receiver_filter``, no INS) with the height from the baro (the
+    separate scheme's height channel) or the fix, at the GNSS epochs, judged against the log's
+    reference and labelled as what it is (``reason``: why there is no INS). No attitude.
+    """
+    if log.gnss is None or not np.any(usable_epochs(log.gnss)):
+        raise ReplayError("no usable GNSS fix: nothing to replay without an INS either")
+    gnss = log.gnss
+    reference = choose_reference(log)
+    undulation = heights.gnss_undulation(log)
+    ellipsoid = gnss.height_datum == "ellipsoid" or undulation is not None
+    g_offset = undulation if gnss.height_datum == "msl" and undulation is not None else 0.0
+    geo, vel, sig_p, sig_v = receiver_filter(gnss, config.spec.gnss, 1.0)
+    fix = usable_epochs(gnss) & np.all(np.isfinite(geo[:, :2]), axis=1)
+    height = geo[:, 2] + g_offset
+    notes = {"no INS": reason}
+    sigma_h = sig_p[:, 2]
+    if log.baro is not None and config.height_source == "baro":
+        h_baro, datum = heights.baro_altitudes(log.baro)
+        offset, notes["baro datum"] = heights.baro_offset(
+            log,
+            h_baro,
+            datum,
+            undulation,
+            gnss.height_m + g_offset,
+            "ellipsoid" if ellipsoid else "msl",
+        )
+        height = np.interp(gnss.t, log.baro.t, h_baro + offset)
+        sigma_h = np.full(gnss.t.size, baro_sigma(config.spec, SeparateOptions()))
+    nav = NavStream(
+        t=gnss.t[fix],
+        lat=geo[fix, 0],
+        lon=geo[fix, 1],
+        height_m=height[fix],
+        velocity_n=vel[fix],
+        quat_nb=np.full((int(fix.sum()), 4), np.nan),
+        height_datum="ellipsoid" if ellipsoid else "msl",
+    )
+    sigma_p = np.column_stack([sig_p[fix, :2], sigma_h[fix]])
+    baro_height = log.baro is not None and config.height_source == "baro"
+    label = f"gnss+{'baro' if baro_height else 'gnss'}/no-INS"
+    sol = Solution(label, nav, sigma_p, sig_v[fix], {"scheme": "receiver filter, no INS"})
+    if reference.kind == "gnss":
+        notes["self-reference"] = "judged against the very fixes it filters: not an accuracy"
+    result = _judged("gnss_only", sol, None, None, None, None, reference, undulation, True)
+    notes["judged on"] = "the GNSS epochs (no INS between them)"
+    init = InitReport("none", "no INS to start", math.nan, math.nan, math.nan, math.nan)
+    return ReplayResult(
+        log=name or str(log.metadata.get("source", "")),
+        reference=reference,
+        init=init,
+        start_t=float(nav.t[0]),
+        schemes={"gnss_only": result},
+        gnss_gaps=gnss_gaps(log),
+        notes=notes,
+    )
 
 
 def gnss_use_warning(key: str, result: SchemeResult, n_fixes: int) -> str:

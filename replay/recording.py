@@ -318,7 +318,10 @@ _INNOVATION_AXES = {
     "baro": ("height",),
     "gnss_position": ("north", "east", "down"),
     "gnss_velocity": ("north", "east", "down"),
+    "mag": ("x_uT", "y_uT", "z_uT"),  # body axes, shown in microtesla
 }
+#: what a kind's innovations are multiplied by in the recording (the magnetometer's T to uT)
+_INNOVATION_SCALE = {"mag": 1e6}
 
 
 def _innovations(w: _Writer, key: str, s: SchemeResult) -> None:
@@ -326,13 +329,14 @@ def _innovations(w: _Writer, key: str, s: SchemeResult) -> None:
     if d is None:
         return
     for kind, inn in d.innovations.items():
+        scale = _INNOVATION_SCALE.get(kind, 1.0)
         for i in range(inn.innovation.shape[1]):
             axis = _INNOVATION_AXES[kind][i]
             w.bounded(
                 f"/{key}/innovation/{kind}/{axis}",
                 inn.t,
-                inn.innovation[:, i],
-                np.sqrt(inn.s_diag[:, i]),
+                scale * inn.innovation[:, i],
+                scale * np.sqrt(inn.s_diag[:, i]),
                 f"{kind} {axis}",
                 AXIS_COLORS[i % 3],
             )

@@ -26,7 +26,6 @@ from numpy.typing import NDArray
 
 from replay.error_model import (
     ATT,
-    N_STATES,
     NAMES,
     POS0,
     SENSORS,
@@ -66,16 +65,16 @@ class Smoothed:
 def _rts(x_plus, p_plus, p_minus, phi, reset):  # pragma: no cover - compiled
     """The backward pass: smoothed errors s (n, 22) and their variances (n, 22). At an epoch
     with a reset (not a Kalman update) the pass restarts from the filter's estimate before it."""
-    n = x_plus.shape[0]
-    s = np.zeros((n, N_STATES))
-    var = np.empty((n, N_STATES))
+    n, n_x = x_plus.shape
+    s = np.zeros((n, n_x))
+    var = np.empty((n, n_x))
     ps = p_plus[n - 1].copy()
-    for i in range(N_STATES):
+    for i in range(n_x):
         var[n - 1, i] = ps[i, i]
     for k in range(n - 2, -1, -1):
         if reset[k + 1]:
             ps = p_plus[k].copy()
-            for i in range(N_STATES):
+            for i in range(n_x):
                 var[k, i] = ps[i, i]
             continue  # s[k] = 0: the filtered state
         # C' = (P-_{k+1})^-1 Phi_{k+1} P+_k (P- symmetric)
@@ -84,7 +83,7 @@ def _rts(x_plus, p_plus, p_minus, phi, reset):  # pragma: no cover - compiled
         s[k] = c @ (s[k + 1] + x_plus[k + 1])
         ps = p_plus[k] + c @ (ps - p_minus[k + 1]) @ ct
         ps = 0.5 * (ps + ps.T)
-        for i in range(N_STATES):
+        for i in range(n_x):
             var[k, i] = ps[i, i]
     return s, var
 

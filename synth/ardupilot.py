@@ -16,10 +16,11 @@ which :func:`~replay.formats.dataflash_write.write_dataflash` writes as a ``.bin
   ArduPilot takes out again). A lever arm ``GPS_POS1_*`` moves the fixes to the antenna.
 * **Baro.** ``Alt`` is the ISA altitude of the pressure less that of the first sample (the ground
   at arming); the temperature is the ISA's at that altitude.
-* **Magnetometer.** ``flight.mag`` (when present) holds the sensor's field with its hard iron. The
-  hard iron comes from :attr:`ArdupilotConfig.hard_iron_b_t`, else the simulator's metadata
-  ``mag_hard_iron_b_ut`` (``"x,y,z"``, µT; or ``mag_hard_iron_t`` in tesla), else 0. ArduPilot
-  adds COMPASS_OFS = minus the hard iron and logs the corrected field (its drift stays in).
+* **Magnetometer.** ``flight.mag`` (when present) is the field after calibration: the Earth's,
+  the residual hard iron the calibration left (the spec's, drawn per run) and noise. The raw
+  sensor read that plus the vehicle's iron (:attr:`ArdupilotConfig.hard_iron_b_t`); ArduPilot
+  takes it out with COMPASS_OFS = minus it and logs the corrected field, which is therefore the
+  simulated one (as on real logs, where MAG has the offsets applied).
 * **The estimate** (XKF1, POS, ATTITUDE, GLOBAL_POSITION_INT) is the truth plus a stated constant
   error (:attr:`ArdupilotConfig.attitude_error_deg` ...), with the AHRS trim taken out of roll and
   pitch as ArduPilot's EKF does (``euler - trim``). Before ``align_s`` it is unaligned: yaw 0,
@@ -84,7 +85,9 @@ class ArdupilotConfig:
     attitude_error_deg, position_error_m, velocity_error_mps : (3,) floats
         The estimate's constant error: roll, pitch, yaw (deg); N, E, D (m); N, E, D (m/s).
     hard_iron_b_t : (3,) floats or None
-        The magnetometer's hard iron, tesla (None: from the flight's metadata, else 0).
+        The vehicle's raw hard iron that the compass calibration took out before logging
+        (COMPASS_OFS_* = minus it, in mGauss), tesla; None: ``RAW_HARD_IRON_B_T``. The logged
+        field keeps the simulated residual (the spec's hard iron, drawn per run).
     layout : {"4.x", "3.x"}
         Which ArduPilot generation's messages (EKF3 / XKF1 or EKF1; firmware text).
     vehicle : {"copter", "plane"}
@@ -136,14 +139,15 @@ def _rate_hz(t: FloatArray) -> float:
     return round(float(1.0 / np.median(np.diff(t))), 6)
 
 
-def _hard_iron(flight: FlightLog, config: ArdupilotConfig) -> FloatArray:
-    if config.hard_iron_b_t is not None:
-        return np.asarray(config.hard_iron_b_t, float)
-    for key, scale in (("mag_hard_iron_b_ut", 1e-6), ("mag_hard_iron_t", 1.0)):
-        text = flight.metadata.get(key)
-        if text:
-            return np.array([float(v) for v in str(text).replace(",", " ").split()]) * scale
-    return np.zeros(3)
+#: the vehicle's raw hard iron that a compass calibration removes (COMPASS_OFS = minus it), T
+RAW_HARD_IRON_B_T = (15e-6, -10e-6, 25e-6)
+
+
+def _calibrated_iron(config: ArdupilotConfig) -> FloatArray:
+    """The raw hard iron the autopilot's offsets take out before it logs the field."""
+    return np.asarray(
+        RAW_HARD_IRON_B_T if config.hard_iron_b_t is None else config.hard_iron_b_t, float
+    )
 
 
 def compass_declination_rad(metadata: dict) -> float:
@@ -287,9 +291,11 @@ def autopilot_view(flight: FlightLog, config: ArdupilotConfig | None = None) -> 
 
     mag, offsets = None, np.zeros(3)
     if flight.mag is not None:
-        hard = _hard_iron(flight, config)
-        offsets = -hard
-        mag = MagStream(t=flight.mag.t, field_b=flight.mag.field_b + offsets)
+        # the raw sensor read the field plus the vehicle's iron; the offsets took that out, so
+        # the log holds the simulated field: the Earth's, the residual the calibration left
+        # (the spec's hard iron, drawn per run) and noise
+        offsets = -_calibrated_iron(config)
+        mag = MagStream(t=flight.mag.t, field_b=flight.mag.field_b.copy())
 
     ekf = "EKF3" if config.layout == "4.x" else "EKF2"
     firmware = (FIRMWARE if config.layout == "4.x" else FIRMWARE_3X)[config.vehicle]

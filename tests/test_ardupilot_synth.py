@@ -155,8 +155,9 @@ def test_pymavlink_dfreader_reads_the_bin(bin_path, view, config):
 
 def test_mag_is_logged_after_the_offsets_and_the_offsets_are_parameters(bin_path, flight, config):
     log = read_dataflash(bin_path)
-    hard = np.asarray(config.hard_iron_b_t)
-    assert np.abs(log.mag.field_b - (flight.mag.field_b - hard)).max() <= 0.5e-7 + 1e-12
+    hard = np.asarray(config.hard_iron_b_t)  # the raw iron the offsets took out
+    # the logged field is the simulated one: the residual hard iron the calibration left stays
+    assert np.abs(log.mag.field_b - flight.mag.field_b).max() <= 0.5e-7 + 1e-12
     reader = DFReader.DFReader_binary(str(bin_path))
     for axis, value in zip("XYZ", hard, strict=True):
         assert reader.params[f"COMPASS_OFS_{axis}"] == pytest.approx(-value / 1e-7)

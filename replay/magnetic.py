@@ -1,0 +1,139 @@
+"""The magnetometer as the loose filter uses it: the body field, and the Earth's field it should
+read there, turned to the declination the log states.
+
+- **The Earth's field** (``replay.geomag``, WMM2025) at the GNSS positions, interpolated to the
+  magnetometer's sample times (the field changes by nanotesla per kilometre: a fix's position is
+  more than good enough).
+- **The declination**: the log's (``COMPASS_DEC``, or ``compass_dec_deg`` in a synthesized log's
+  metadata) when it states one, else the model's. The model's horizontal field is turned about
+  the down axis to it; its intensity and inclination are kept. ``COMPASS_DEC = 0`` is read as
+  unset (ArduPilot's default before it learns one).
+- **The date**: the log's ``flight_date`` when it has one, else today's (a log without a date
+  costs about 0.1 deg of declination a year).
+- **Offsets**: ArduPilot's DataFlash MAG and its MAVLink IMU messages carry the field with the
+  compass offsets (``COMPASS_OFS_*``) already applied: on the logs here the field's magnitude
+  varies by 0.8 uT (plane 4.0) and 3 uT (copter 3.6) over the flight, by 3-12 uT with the
+  offsets added or removed once more. What is left of the calibration is the filter's hard iron.
+- **R** per axis: the spec's noise per sample and the model's own error (:data:`MODEL_SIGMA_T`).
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from replay import geomag
+from replay.flightlog import FlightLog, usable_epochs
+from replay.specs import MagSpec
+
+FloatArray = NDArray[np.float64]
+
+MODES = ("auto", "on", "off")
+#: 1-sigma per axis of the model field against the real one, T: WMM's stated main-field error
+#: is about 0.15 uT per component; local crustal fields add as much again
+MODEL_SIGMA_T = 0.3e-6
+#: the hard iron's 1-sigma when the spec gives none (a calibrated compass), T
+DEFAULT_HARD_IRON_SIGMA_T = 1.0e-6
+
+
+@dataclass(frozen=True)
+class MagInput:
+    """What the filter's magnetometer update takes.
+
+    Attributes
+    ----------
+    t : (m,) float64
+        Sample times, s.
+    field_b : (m, 3) float64
+        The measured body field (FRD), T.
+    earth_n : (m, 3) float64
+        The Earth's field there, NED, T, turned to ``declination_rad``.
+    declination_rad : float
+    r : float
+        The update's variance per axis, T^2.
+    hard_iron_sigma : float
+        The hard iron's initial 1-sigma per axis, T.
+    note : str
+        Where the declination and the date came from.
+    """
+
+    t: FloatArray
+    field_b: FloatArray
+    earth_n: FloatArray
+    declination_rad: float
+    r: float
+    hard_iron_sigma: float
+    note: str
+
+
+def flight_year(log: FlightLog) -> tuple[float, str]:
+    """The flight's decimal year, and where it came from."""
+    date = str(log.metadata.get("flight_date", ""))
+    if date:
+        try:
+            return geomag.decimal_year(dt.date.fromisoformat(date)), f"the flight date {date}"
+        except ValueError:
+            pass
+    today = dt.date.today()
+    return geomag.decimal_year(today), f"today's date, {today.isoformat()} (the log has none)"
+
+
+def declination(
+    log: FlightLog, lat: float, lon: float, height_m: float, year: float
+) -> tuple[float, str]:
+    """The declination the log states (rad), else the model's at that point; and its source."""
+    meta = log.metadata
+    if meta.get("compass_dec_deg", "") != "":
+        return math.radians(float(meta["compass_dec_deg"])), "the log's compass_dec_deg"
+    params = meta.get("params") or {}
+    if params.get("COMPASS_DEC", 0.0) != 0.0:
+        return float(params["COMPASS_DEC"]), "the log's COMPASS_DEC"
+    d = float(geomag.declination_rad(lat, lon, height_m, year)[0])
+    return d, "the model's (the log states none)"
+
+
+def mag_input(
+    log: FlightLog, spec: MagSpec | None, t_start: float, undulation_m: float = 0.0
+) -> MagInput | None:
+    """The magnetometer samples after ``t_start`` with the Earth's field at each, or None when
+    the log has no magnetometer or no fix to place the field.
+
+    ``undulation_m`` turns MSL GNSS heights into ellipsoidal ones (the model's height).
+    """
+    mag, gnss = log.mag, log.gnss
+    if mag is None or gnss is None:
+        return None
+    usable = usable_epochs(gnss)
+    keep = mag.t > t_start
+    if not usable.any() or not keep.any():
+        return None
+    t = mag.t[keep]
+    lat, lon = gnss.lat[usable], gnss.lon[usable]
+    h = np.nan_to_num(gnss.height_m[usable]) + (undulation_m if gnss.height_datum == "msl" else 0)
+    year, date_note = flight_year(log)
+    field = geomag.field_n(lat, lon, h, np.full(lat.size, year))
+    dec, dec_note = declination(log, float(lat[0]), float(lon[0]), float(h[0]), year)
+    # the horizontal field turned about down to the stated declination (one for the flight, as
+    # the autopilot has it); the model's intensity and inclination kept
+    horizontal = np.hypot(field[:, 0], field[:, 1])
+    field = np.column_stack([horizontal * math.cos(dec), horizontal * math.sin(dec), field[:, 2]])
+    t_fix = gnss.t[usable]
+    earth = np.column_stack([np.interp(t, t_fix, field[:, a]) for a in range(3)])
+    noise = spec.noise_sigma if spec is not None else 0.5e-6
+    hard = spec.hard_iron_sigma if spec is not None else DEFAULT_HARD_IRON_SIGMA_T
+    return MagInput(
+        t=t,
+        field_b=np.ascontiguousarray(mag.field_b[keep], dtype=float),
+        earth_n=np.ascontiguousarray(earth),
+        declination_rad=dec,
+        r=noise * noise + MODEL_SIGMA_T**2,
+        hard_iron_sigma=max(hard, 0.05e-6),
+        note=(
+            f"declination {math.degrees(dec):.2f} deg from {dec_note}; WMM2025 field for "
+            f"{date_note}; R {math.sqrt(noise**2 + MODEL_SIGMA_T**2) * 1e6:.2f} uT per axis"
+        ),
+    )
