@@ -259,7 +259,11 @@ def start_from_truth(
         raise ValueError("no GNSS fix to start from")
     i = int(np.argmax(usable))
     t0 = float(g.t[i])
-    truth_state = _from_nav(log.truth, t0, undulation_m)
+    # only the truth's attitude is used (a truth without height or velocity, as ArduPilot's
+    # SIMSTATE, is enough)
+    q_truth = interp_quaternions(np.array([t0]), log.truth.t, log.truth.quat_nb)[0]
+    if not np.all(np.isfinite(q_truth)):
+        raise ValueError(f"the truth has no attitude at t = {t0:.3f} s")
     if height_source == "baro":
         if log.baro is None:
             raise ValueError("height from the baro, but the log has no barometer")
@@ -272,7 +276,7 @@ def start_from_truth(
         sigma_h = spec.gnss.position_sigma_m
         height_note = "height from the fix"
     phi = rng.normal(0.0, [TILT_SIGMA_RAD, TILT_SIGMA_RAD, HEADING_SIGMA_RAD])
-    q0 = quat_multiply(quat_from_rotvec(phi), truth_state.quat_nb)
+    q0 = quat_multiply(quat_from_rotvec(phi), q_truth)
     v0, has_down = fix_velocity(g.velocity_n[i])
     state = NavState(t0, float(g.lat[i]), float(g.lon[i]), h0, v0, q0)
     down_note = "" if has_down else f" (no vertical: 0 +- {UNKNOWN_VERTICAL_SPEED_SIGMA_MPS:g})"

@@ -127,6 +127,8 @@ class Usability:
     replayable: bool
     problems: list[str] = field(default_factory=list)  # why it cannot be replayed
     warnings: list[str] = field(default_factory=list)  # what degrades the result
+    #: the IMU is the only problem (too slow): a GNSS/baro-only result is still possible
+    imu_too_slow: bool = False
 
 
 def usability(log: FlightLog, force: bool = False) -> Usability:
@@ -149,7 +151,14 @@ def usability(log: FlightLog, force: bool = False) -> Usability:
                 f"{MIN_IMU_RATE_HZ:g} Hz; telemetry-rate IMU data cannot follow the motion)"
             )
             (warnings if force else problems).append(
-                text + (" [forced]" if force else "; force it to replay anyway")
+                text
+                + (
+                    " [forced]"
+                    if force
+                    else ". To replay it: stream the IMU faster (ArduPilot's SRn_RAW_SENS, up "
+                    "to 50 Hz on a fast link), replay the vehicle's DataFlash log (its IMU at "
+                    "full rate), or pass --force to integrate these samples anyway"
+                )
             )
         elif rate < GOOD_IMU_RATE_HZ * (1 - RATE_SLACK):
             warnings.append(
@@ -160,7 +169,11 @@ def usability(log: FlightLog, force: bool = False) -> Usability:
         problems.append("no usable GNSS fix: nothing to aid the INS with")
     if log.baro is None:
         warnings.append("no barometer: only GNSS height is available")
-    return Usability(replayable=not problems, problems=problems, warnings=warnings)
+    slow = log.imu is not None and log.imu.t.size >= 2 and not force and len(problems) == 1
+    slow = slow and "too slow for strapdown" in problems[0]
+    return Usability(
+        replayable=not problems, problems=problems, warnings=warnings, imu_too_slow=slow
+    )
 
 
 def describe(log: FlightLog, force: bool = False) -> dict[str, Any]:

@@ -255,9 +255,12 @@ def test_real_logs(realdata, capsys, tmp_path):
     assert loiter["horizontal_m"] < 4.5 and loiter["height_m"] < 4.5
     # against GNSS there is no attitude to compare
     assert objs[2]["schemes"]["loose"]["rms"]["attitude_deg"] is None
-    # a telemetry-rate tlog is refused with the reason
-    code, _, err = _run(capsys, [str(realdata / "sitl_quadplane_vtol.tlog")])
-    assert code == 3 and "too slow for strapdown" in err
+    # a telemetry-rate tlog: no INS, what GNSS and baro say, with the reason and what to do
+    code, out, err = _run(capsys, ["--json", str(realdata / "sitl_quadplane_vtol.tlog")])
+    assert code == 0 and "too slow for strapdown" in err and "SRn_RAW_SENS" in err
+    only = json.loads(out)
+    assert list(only["schemes"]) == ["gnss_only"] and "no INS" in only["notes"]
+    assert only["schemes"]["gnss_only"]["label"].endswith("/no-INS")
 
 
 def test_a_truncated_log_is_replayed_and_says_so(tmp_path, capsys):
@@ -293,3 +296,41 @@ def test_the_sitl_loiter_is_on_its_truth_until_its_shock(realdata):
     # achieved before it: 0.017 m horizontal RMS (max 0.033), 0.026 m height RMS
     assert np.sqrt(np.mean(err.horizontal_m[before] ** 2)) < 0.05
     assert np.sqrt(np.mean(err.height_m[before] ** 2)) < 0.08
+
+
+def test_a_telemetry_rate_tlog_gives_gnss_and_baro_only(tmp_path, capsys):
+    """An ArduPilot tlog streamed at 4 Hz: no strapdown (the reason and the remedies are
+    printed), a GNSS/baro-only result judged against the truth; --force integrates anyway."""
+    from replay.flightlog import NavStream
+    from replay.formats.tlog import write_tlog_ardupilot
+    from replay.specs import load_spec
+    from synth.ardupilot import autopilot_view
+    from synth.scenario import load_scenario
+    from synth.simulate import SimulationConfig, simulate
+
+    flight = simulate(
+        load_scenario("paper"), load_spec("mems"), SimulationConfig(seed=2, duration_s=60)
+    )
+    path = tmp_path / "slow.tlog"
+    write_tlog_ardupilot(path, autopilot_view(flight), stream_rate_hz=4.0)
+    code, out, err = _run(capsys, ["--json", str(path)])
+    assert code == 0, err
+    for remedy in ("SRn_RAW_SENS", "DataFlash", "--force"):
+        assert remedy in err
+    obj = json.loads(out)
+    only = obj["schemes"]["gnss_only"]
+    assert obj["reference_kind"] == "truth" and only["label"] == "gnss+baro/no-INS"
+    # a 4 Hz stream shows 4 of the 5 Hz receiver's fixes a second: 239 in 60 s
+    assert only["samples"] > 200
+    # no worse than the raw fixes against the truth (the receiver filter smooths their noise)
+    from replay.metrics import errors
+    from replay.pipeline import choose_reference
+
+    g = flight.gnss
+    raw = NavStream(g.t, g.lat, g.lon, g.height_m, g.velocity_n, np.full((g.t.size, 4), np.nan))
+    truth = choose_reference(flight).nav
+    raw_rms = float(np.sqrt(np.nanmean(errors(raw, truth).horizontal_m ** 2)))
+    assert only["rms"]["horizontal_m"] <= 1.1 * raw_rms
+    assert only["rms"]["attitude_deg"] is None
+    code, out, _ = _run(capsys, ["--json", "--force", "--scheme", "loose", str(path)])
+    assert code == 0 and "loose" in json.loads(out)["schemes"]

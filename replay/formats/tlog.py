@@ -856,22 +856,27 @@ def _gnss(msgs, options: ReadOptions, clock: _Clock, skipped: Skipped, meta: dic
         h_acc, v_acc, s_acc = acc("h_acc"), acc("v_acc"), acc("vel_acc")
     vel = vel * nan[:, None]
     t = _time_s(m, clock, "time_usec", zero_is_unset=name != "GPS_INPUT")
-    t, cols = clean_columns(
-        "gnss",
-        t,
-        {
-            "lat": lat,
-            "lon": lon,
-            "height_m": height,
-            "velocity_n": vel,
-            "fix": fix,
-            "h_acc_m": np.where(ok, h_acc, np.nan),
-            "v_acc_m": np.where(ok, v_acc, np.nan),
-            "speed_acc_mps": np.where(ok, s_acc, np.nan),
-        },
-        skipped,
-        required=(),
-    )
+    columns = {
+        "lat": lat,
+        "lon": lon,
+        "height_m": height,
+        "velocity_n": vel,
+        "fix": fix,
+        "h_acc_m": np.where(ok, h_acc, np.nan),
+        "v_acc_m": np.where(ok, v_acc, np.nan),
+        "speed_acc_mps": np.where(ok, s_acc, np.nan),
+    }
+    # a streamed GPS_RAW_INT repeats the last fix (its time_usec) at the stream rate: one
+    # sample per fix time is the receiver's
+    repeat = np.concatenate([[False], (np.diff(t) == 0) & (t[1:] > 0)]) if t.size else t > 0
+    if repeat.any():
+        t = t[~repeat]
+        columns = {k: v[~repeat] for k, v in columns.items()}
+        meta["gnss_repeats"] = (
+            f"{int(repeat.sum())} {name} messages repeat a fix (streamed faster than the "
+            "receiver's rate): one sample per fix time kept"
+        )
+    t, cols = clean_columns("gnss", t, columns, skipped, required=())
     meta["selected"]["gnss"] = name
     latency = meta.get("gnss_latency_s")
     if latency is None:
