@@ -191,9 +191,13 @@ def _align(log: FlightLog, t0: float, undulation_m: float) -> tuple[NavState, In
         cr, sr, cp, sp = math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch)
         mx = m[0] * cp + m[1] * sr * sp + m[2] * cr * sp
         my = m[1] * cr - m[2] * sr
-        yaw = math.atan2(-my, mx)
+        from replay.magnetic import declination, flight_year
+
+        dec, dec_note = declination(log, lat, lon, h, flight_year(log)[0])
+        yaw = math.atan2(-my, mx) + dec
         heading_note, sigma_heading = (
-            "heading from the magnetometer (no declination)",
+            f"heading from the magnetometer, declination {math.degrees(dec):.1f} deg from "
+            f"{dec_note}",
             math.radians(10.0),
         )
     else:
