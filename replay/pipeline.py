@@ -494,6 +494,7 @@ def replay_log(log: FlightLog, config: ReplayConfig | None = None, name: str = "
             restart_hz=config.restart_hz,
             receiver_kf=config.receiver_kf,
             baro_during_outage=config.baro_during_outage,
+            gnss_accuracy=config.gnss_accuracy,
         )
         sol = run_separate(
             log,

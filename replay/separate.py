@@ -39,6 +39,7 @@ from scipy.signal import lfilter
 
 from replay import earth, heights, kalman
 from replay.flightlog import FIX_3D, FlightLog, GnssStream, ImuStream, NavStream, usable_epochs
+from replay.gnss_noise import gnss_noise
 from replay.solution import Solution
 from replay.specs import GnssSpec, ImuSpec, InertialSensorSpec, SensorSpec
 from replay.strapdown import (
@@ -69,6 +70,7 @@ class SeparateOptions:
     receiver_accel_psd: float = 1.0  # (m/s^2)^2/Hz: how fast the vehicle can change velocity
     baro_lowpass_hz: float | None = 0.3
     baro_during_outage: bool = False
+    gnss_accuracy: str = "max"  # the restart's sigma per fix (replay.gnss_noise)
 
     def label(self) -> str:
         """A short name: ``separate/baro/10Hz``, ``separate/gnss/0.2Hz/kf``,
@@ -450,8 +452,9 @@ def run_separate(
     g_geo = np.column_stack([gnss.lat, gnss.lon, g_height])
     g_vel = gnss.velocity_n
     fix = usable_epochs(gnss)
-    sig_p_fix = np.broadcast_to(spec.position_sigma_m, (gnss.t.size, 3)).copy()
-    sig_v_fix = np.broadcast_to(spec.velocity_sigma_mps, (gnss.t.size, 3)).copy()
+    # a restart is as good as its fix: the receiver's accuracy with the spec's (gnss_noise)
+    chosen = gnss_noise(gnss, spec, options.gnss_accuracy).sigma
+    sig_p_fix, sig_v_fix = chosen[:, :3].copy(), chosen[:, 3:].copy()
     if options.receiver_kf:
         g_geo, g_vel, sig_p_fix, sig_v_fix = receiver_filter(gnss, spec, options.receiver_accel_psd)
         g_geo[:, 2] += und if gnss.height_datum == "msl" else 0.0

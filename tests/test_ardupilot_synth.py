@@ -260,7 +260,8 @@ def test_ardupilot_tlog_reads_with_simstate_truth_and_integer_units(tlog_path, v
 def test_gps_raw_int_repeats_the_fix_and_has_no_vertical_velocity(tlog_path, view):
     log = read_tlog(tlog_path)
     g, w = log.gnss, view.gnss
-    assert log.metadata["skipped"]["gnss"]["duplicate time"] > 0  # the repeats
+    assert "repeat a fix" in log.metadata["gnss_repeats"]  # the repeats, dropped
+    assert "duplicate time" not in log.metadata["skipped"].get("gnss", {})
     assert np.allclose(g.t[1:], w.t[1 : g.t.size], atol=1e-9)  # one sample per fix
     k = np.searchsorted(w.t, g.t - 1e-9)
     ok = np.isfinite(g.lat)

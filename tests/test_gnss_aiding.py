@@ -126,6 +126,10 @@ def test_receiver_sigmas_of_5_m_are_believed(flight):
     assert 1.0 <= c.nees <= 5.0
     assert (~pos.accepted).mean() < 0.01
     assert "the receiver's set it at 100 %" in result.solution.notes["GNSS accuracy"]
+    # the separate scheme restarts on fixes it takes to be 5 m good, not the spec's 2.06 m
+    sep = replay_log(data, dataclasses.replace(config, schemes=("separate",)))
+    sigma_n = sep.schemes["separate"].solution.sigma_position_n[:, 0]
+    assert np.median(sigma_n) == pytest.approx(5.0, rel=0.05)
     spec_only = dataclasses.replace(config, gnss_accuracy="spec", height_source="gnss")
     with pytest.warns(UserWarning, match=r"loose/gnss used \d+ of \d+ fixes: the gate refused"):
         refused = replay_log(data, spec_only).schemes["loose"]
