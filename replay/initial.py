@@ -25,6 +25,7 @@ import numpy as np
 
 from replay import atmosphere
 from replay.flightlog import FIX_3D, FlightLog, NavStream, usable_epochs
+from replay.gnss_noise import gnss_noise
 from replay.rotation import euler_from_quat, quat_from_euler, quat_from_rotvec, quat_multiply
 from replay.specs import SensorSpec
 from replay.strapdown import NavState
@@ -240,8 +241,11 @@ def start_from_truth(
     rng: np.random.Generator,
     undulation_m: float = 0.0,
     baro_offset_m: float = 0.0,
+    gnss_accuracy: str = "max",
 ) -> tuple[NavState, InitReport]:
     """The honest start on a log with truth (module docstring), at the first usable GNSS fix.
+    Its sigmas are that fix's (``replay.gnss_noise``: the receiver's accuracy and the spec's,
+    by ``gnss_accuracy``).
 
     Parameters
     ----------
@@ -254,6 +258,7 @@ def start_from_truth(
         Added to MSL GNSS heights (the INS's datum is the ellipsoid), m.
     baro_offset_m : float
         Added to the ISA baro altitude to put it on the INS's datum, m.
+    gnss_accuracy : {"spec", "log", "max"}
     """
     if log.truth is None:
         raise ValueError("the log has no truth to start from")
@@ -263,6 +268,7 @@ def start_from_truth(
         raise ValueError("no GNSS fix to start from")
     i = int(np.argmax(usable))
     t0 = float(g.t[i])
+    fix_sigma = gnss_noise(g, spec.gnss, gnss_accuracy).sigma[i]  # N, E, D, vN, vE, vD
     # only the truth's attitude is used (a truth without height or velocity, as ArduPilot's
     # SIMSTATE, is enough)
     q_truth = interp_quaternions(np.array([t0]), log.truth.t, log.truth.quat_nb)[0]
@@ -277,7 +283,7 @@ def start_from_truth(
         height_note = "height from the baro"
     else:
         h0 = float(g.height_m[i]) + (undulation_m if g.height_datum == "msl" else 0.0)
-        sigma_h = spec.gnss.position_sigma_m
+        sigma_h = float(fix_sigma[2])
         height_note = "height from the fix"
     phi = rng.normal(0.0, [TILT_SIGMA_RAD, TILT_SIGMA_RAD, HEADING_SIGMA_RAD])
     q0 = quat_multiply(quat_from_rotvec(phi), q_truth)
@@ -289,8 +295,8 @@ def start_from_truth(
         f"position and velocity{down_note} from the first fix at {t0:.3f} s, {height_note}; "
         f"attitude = truth + a draw of N(0, {math.degrees(TILT_SIGMA_RAD):g} deg tilt, "
         f"{math.degrees(HEADING_SIGMA_RAD):g} deg heading)",
-        spec.gnss.position_sigma_m,
-        spec.gnss.velocity_sigma_mps,
+        float(fix_sigma[0]),
+        float(fix_sigma[3]),
         TILT_SIGMA_RAD,
         HEADING_SIGMA_RAD,
         sigma_h,

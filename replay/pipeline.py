@@ -419,6 +419,7 @@ def _start(
                     start_rng(log),
                     undulation_m=undulation_m,
                     baro_offset_m=baro_offset_m,
+                    gnss_accuracy=config.gnss_accuracy,
                 )
             return initial_state(log, method, undulation_m=undulation_m)
         except ValueError as exc:

@@ -122,9 +122,15 @@ def test_receiver_sigmas_of_5_m_are_believed(flight):
     c = consistency(
         result.errors.position_n[result.judged], result.solution.sigma_position_n[result.judged]
     )
-    # achieved (seed 5): NEES 4.97, 0 of 1499 fixes gated out
+    # achieved (seed 5): NEES 1.76, 0 of 1499 fixes gated out (the start takes the first
+    # fix's 5 m too; with the spec's 2.06 m there it was 4.97, and 18.6 with GNSS height)
     assert 1.0 <= c.nees <= 5.0
     assert (~pos.accepted).mean() < 0.01
+    gnss_height = replay_log(data, dataclasses.replace(config, height_source="gnss"))
+    g = gnss_height.schemes["loose"]
+    c = consistency(g.errors.position_n[g.judged], g.solution.sigma_position_n[g.judged])
+    assert 1.0 <= c.nees <= 5.0  # achieved 2.93
+    assert (~g.diagnostics.innovations["gnss_position"].accepted).mean() < 0.01
     assert "the receiver's set it at 100 %" in result.solution.notes["GNSS accuracy"]
     # the separate scheme restarts on fixes it takes to be 5 m good, not the spec's 2.06 m
     sep = replay_log(data, dataclasses.replace(config, schemes=("separate",)))
