@@ -225,16 +225,54 @@ def info_one(path: Path, options: ReadOptions, force: bool, as_json: bool) -> in
     return EXIT_OK
 
 
-def _output_path(base: Path | None, log: Path, several: bool, suffix: str) -> Path | None:
-    """Where one log's output goes: ``base`` itself for one log; for several, a file per log
-    inside ``base`` when it is a directory, else ``<base stem>_<log stem><suffix>``."""
+def distinct_names(logs: list[Path]) -> list[str]:
+    """A name per log for its outputs: its file stem, with as many parent folders in front
+    (joined by ``_``) as it takes to tell logs with the same stem apart (ArduPilot numbers its
+    logs per SD card: ``sd1/00000001.BIN`` and ``sd2/00000001.BIN`` become ``sd1_00000001``
+    and ``sd2_00000001``). The same path given twice keeps one name (refused later)."""
+    resolved = [p.resolve() for p in logs]
+    depth = {p: 0 for p in resolved}
+
+    def name(p: Path) -> str:
+        parts = [*p.parent.parts[len(p.parent.parts) - depth[p] :]] if depth[p] else []
+        return "_".join([*parts, p.stem]).lstrip("_/") or p.stem
+
+    while True:
+        names = {p: name(p) for p in resolved}
+        clash = [p for p in resolved if sum(n == names[p] for n in names.values()) > 1]
+        grow = [p for p in clash if depth[p] < len(p.parent.parts)]
+        if not grow:
+            return [names[p] for p in resolved]
+        for p in grow:
+            depth[p] += 1
+
+
+def output_paths(base: Path | None, logs: list[Path], suffix: str) -> list[Path | None]:
+    """Where each log's output goes: ``base`` itself for one log; for several, a file per log
+    inside ``base`` when it is a directory, else ``<base stem>_<name><suffix>``, with the
+    names of :func:`distinct_names`.
+
+    Raises
+    ------
+    ValueError
+        Two logs would write the same file (the same log given twice).
+    """
     if base is None:
-        return None
+        return [None] * len(logs)
     if base.is_dir():
-        return base / f"{log.stem}{suffix}"
-    if not several:
-        return base
-    return base.with_name(f"{base.stem}_{log.stem}{base.suffix or suffix}")
+        out = [base / f"{n}{suffix}" for n in distinct_names(logs)]
+    elif len(logs) == 1:
+        out = [base]
+    else:
+        out = [
+            base.with_name(f"{base.stem}_{n}{base.suffix or suffix}") for n in distinct_names(logs)
+        ]
+    seen: dict[Path, Path] = {}
+    for log, path in zip(logs, out, strict=True):
+        if path in seen:
+            raise ValueError(f"{log} and {seen[path]} would both write {path}: give each log once")
+        seen[path] = log
+    return out
 
 
 def _config(args: argparse.Namespace, log: Any):
@@ -261,7 +299,11 @@ def _config(args: argparse.Namespace, log: Any):
 
 
 def replay_one(
-    path: Path, args: argparse.Namespace, options: ReadOptions, several: bool
+    path: Path,
+    args: argparse.Namespace,
+    options: ReadOptions,
+    rrd: Path | None = None,
+    table: Path | None = None,
 ) -> tuple[int, dict[str, Any] | None]:
     """Read, replay and report one log; returns (exit code, JSON summary or None).
 
@@ -321,12 +363,10 @@ def replay_one(
             raise _Failed(EXIT_INPUT, f"{path}: {exc}") from None
         bar.update()
         code = EXIT_OK
-        rrd = _output_path(args.output, path, several, ".rrd")
         if rrd is not None:
             bar.set_postfix_str("writing the recording")
             code = max(code, _write(path, rrd, lambda: _recording(result, log, path, config, rrd)))
             bar.update()
-        table = _output_path(args.export, path, several, ".parquet")
         if table is not None:
             from replay.export import write_export
 
@@ -378,14 +418,18 @@ def main(argv: Sequence[str] | None = None) -> int:
             parser.error(str(exc))
     if not args.update_interval >= 0 or not args.restart_hz > 0 or not 0 < args.gate < 1:
         parser.error("--update-interval must be >= 0, --restart-hz > 0 and 0 < --gate < 1")
-    several = len(args.logs) > 1
+    try:
+        rrds = output_paths(args.output, args.logs, ".rrd")
+        tables = output_paths(args.export, args.logs, ".parquet")
+    except ValueError as exc:
+        parser.error(str(exc))
     codes = []
-    for path in args.logs:
+    for path, rrd, table in zip(args.logs, rrds, tables, strict=True):
         try:
             if args.info:
                 codes.append(info_one(path, options, args.force, args.json))
                 continue
-            code, obj = replay_one(path, args, options, several)
+            code, obj = replay_one(path, args, options, rrd, table)
         except _Failed as exc:
             print(f"insreplay: error: {exc}", file=sys.stderr)
             code, obj = exc.code, {"log": str(path), "error": str(exc), "exit_code": exc.code}

@@ -334,3 +334,29 @@ def test_a_telemetry_rate_tlog_gives_gnss_and_baro_only(tmp_path, capsys):
     assert only["rms"]["attitude_deg"] is None
     code, out, _ = _run(capsys, ["--json", "--force", "--scheme", "loose", str(path)])
     assert code == 0 and "loose" in json.loads(out)["schemes"]
+
+
+def test_outputs_of_logs_with_the_same_name_do_not_overwrite_each_other(tmp_path, capsys):
+    """ArduPilot numbers its logs per SD card: sd1/00000001 and sd2/00000001 get one output
+    each, named by their folder; the same log given twice is refused before anything runs."""
+    from replay.cli import distinct_names
+
+    assert distinct_names([Path("a/sd1/x.bin"), Path("a/sd2/x.bin"), Path("b/y.bin")]) == [
+        "sd1_x",
+        "sd2_x",
+        "y",
+    ]
+    logs = []
+    for card in ("sd1", "sd2"):
+        (tmp_path / card).mkdir()
+        logs.append(tmp_path / card / "00000001.mcap")
+        shutil.copy(SAMPLE, logs[-1])
+    out = tmp_path / "out"
+    out.mkdir()
+    code, _, err = _run(capsys, ["--scheme", "separate", "-o", str(out), *map(str, logs)])
+    assert code == 0, err
+    assert sorted(p.name for p in out.iterdir()) == ["sd1_00000001.rrd", "sd2_00000001.rrd"]
+    with pytest.raises(SystemExit) as usage:
+        main([str(logs[0]), str(logs[0]), "-o", str(out)])
+    assert usage.value.code == 2
+    assert "would both write" in capsys.readouterr().err
