@@ -29,8 +29,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from replay import heights
-from replay.error_model import ATT, POS, SENSORS, VEL
+from replay import earth, heights
+from replay.error_model import ATT, POS, SENSORS, VEL, position_error_n
 from replay.errors import ReplayError
 from replay.flightlog import FIX_3D, FlightLog, NavStream, usable_epochs
 from replay.formats.common import lever_arm_from_params
@@ -162,11 +162,61 @@ class ReplayConfig:
 
 @dataclass(frozen=True)
 class Reference:
-    """What the schemes are judged against: ``kind`` is "truth", "autopilot" or "gnss"."""
+    """What the schemes are judged against: ``kind`` is "truth", "autopilot" or "gnss".
+
+    ``at_own_times``: judged only at the reference's own sample times (the solution's row
+    nearest each, carried to it by the solution's velocity), never interpolated between them:
+    held-back GNSS fixes.
+    """
 
     kind: str
     label: str
     nav: NavStream
+    at_own_times: bool = False
+
+
+#: against a GNSS reference the schemes lose GNSS for the last HOLD_BACK_S of every
+#: HOLD_BACK_PERIOD_S (an artificial outage) and are judged on the fixes they did not see
+HOLD_BACK_S, HOLD_BACK_PERIOD_S = 1.0, 10.0
+
+
+def hold_back_fixes(
+    log: FlightLog, hold_s: float = HOLD_BACK_S, period_s: float = HOLD_BACK_PERIOD_S
+) -> tuple[FlightLog, Reference]:
+    """The log with the usable fixes of the last ``hold_s`` of every ``period_s`` taken from
+    the schemes (fix type set to no fix), and those fixes as the reference, judged at their
+    own times.
+
+    Why blocks, not single fixes: a receiver's error is correlated from fix to fix (tens of
+    seconds), so a scheme restarted on the fix 0.1 s before a held-back one would look as good
+    as the receiver is smooth. Over a held-back block the schemes coast on their INS; the
+    errors are then what they drift from the receiver's track in up to ``hold_s``, a figure of
+    the schemes' own, not the receiver's accuracy (which a GNSS reference cannot give).
+    """
+    g = log.gnss
+    usable = usable_epochs(g)
+    t0 = g.t[usable][0] if usable.any() else 0.0
+    phase = np.mod(g.t - t0, period_s)
+    held_mask = usable & (phase >= period_s - hold_s - 1e-9)
+    held = np.nonzero(held_mask)[0]
+    fix = g.fix.copy()
+    fix[held] = 0
+    nav = NavStream(
+        t=g.t[held],
+        lat=g.lat[held],
+        lon=g.lon[held],
+        height_m=g.height_m[held],
+        velocity_n=g.velocity_n[held],
+        quat_nb=np.full((held.size, 4), np.nan),
+        height_datum=g.height_datum,
+    )
+    label = (
+        f"GNSS fixes held back from the schemes: the last {hold_s:g} s of every {period_s:g} s "
+        f"({held.size} of {int(usable.sum())} fixes); errors are drift from the receiver's "
+        "track while coasting, not the receiver's accuracy; no attitude"
+    )
+    schemes_log = dataclasses.replace(log, gnss=dataclasses.replace(g, fix=fix))
+    return schemes_log, Reference("gnss", label, nav, at_own_times=True)
 
 
 @dataclass(frozen=True)
@@ -365,6 +415,8 @@ def _on_datum(nav: NavStream, datum: str, undulation_m: float | None) -> NavStre
 
 def _errors(nav: NavStream, reference: Reference, undulation_m: float | None) -> StateErrors:
     """Errors against the reference; heights NaN when the datums cannot be reconciled."""
+    if reference.at_own_times:
+        return _errors_at_reference_times(nav, reference, undulation_m)
     ref = _on_datum(reference.nav, nav.height_datum, undulation_m)
     if ref is None:
         ref = NavStream(
@@ -377,6 +429,33 @@ def _errors(nav: NavStream, reference: Reference, undulation_m: float | None) ->
             height_datum=nav.height_datum,
         )
     return state_errors(nav, ref)
+
+
+def _errors_at_reference_times(
+    nav: NavStream, reference: Reference, undulation_m: float | None
+) -> StateErrors:
+    """Errors at the solution rows nearest each reference sample (within 0.5 s), the solution
+    carried to the sample's time by its own velocity; NaN at every other row."""
+    ref = _on_datum(reference.nav, nav.height_datum, undulation_m)
+    n = nav.t.size
+    nan3 = np.full((n, 3), np.nan)
+    position, velocity = nan3.copy(), nan3.copy()
+    if ref is None or n == 0 or reference.nav.t.size == 0:
+        return StateErrors(nav.t, position, velocity, nan3.copy())
+    k = np.clip(np.searchsorted(nav.t, ref.t), 1, n - 1)
+    k = np.where(np.abs(nav.t[k - 1] - ref.t) < np.abs(nav.t[k] - ref.t), k - 1, k)
+    near = np.abs(nav.t[k] - ref.t) <= 0.5
+    k, rt = k[near], ref.rows(near)
+    dt = rt.t - nav.t[k]
+    moved = nav.rows(k)
+    r_m, r_n = earth.radii(moved.lat)
+    v = moved.velocity_n
+    lat = moved.lat + v[:, 0] * dt / (r_m + moved.height_m)
+    lon = moved.lon + v[:, 1] * dt / ((r_n + moved.height_m) * np.cos(moved.lat))
+    h = moved.height_m - v[:, 2] * dt
+    position[k] = position_error_n(lat, lon, h, rt.lat, rt.lon, rt.height_m)
+    velocity[k] = v - rt.velocity_n
+    return StateErrors(nav.t, position, velocity, nan3.copy())
 
 
 def _uncertainty(report: InitReport, config: ReplayConfig) -> InitialUncertainty:
@@ -469,6 +548,9 @@ def replay_log(log: FlightLog, config: ReplayConfig | None = None, name: str = "
     if height_source == "baro" and log.baro is None:
         raise ReplayError("--height baro: the log has no barometer (use --height gnss)")
     reference = choose_reference(log)
+    gaps = gnss_gaps(log)  # the log's own, not the held-back blocks
+    if reference.kind == "gnss":  # never judge a scheme against the fixes it used
+        log, reference = hold_back_fixes(log)
     undulation = heights.gnss_undulation(log)
     gnss = log.gnss
     # the INS's datum: ellipsoidal when the GNSS is, or when the undulation converts it
@@ -555,7 +637,7 @@ def replay_log(log: FlightLog, config: ReplayConfig | None = None, name: str = "
         init=report,
         start_t=float(start.t),
         schemes=schemes,
-        gnss_gaps=gnss_gaps(log),
+        gnss_gaps=gaps,
         notes=notes,
         baro_offset_m=baro_offset,
         gnss_height_offset_m=gnss_offset,
@@ -661,13 +743,15 @@ def replay_without_ins(
     """
     if log.gnss is None or not np.any(usable_epochs(log.gnss)):
         raise ReplayError("no usable GNSS fix: nothing to replay without an INS either")
-    gnss = log.gnss
     reference = choose_reference(log)
+    if reference.kind == "gnss":  # as for the schemes: judged on fixes it did not filter
+        log, reference = hold_back_fixes(log)
+    gnss = log.gnss
     undulation = heights.gnss_undulation(log)
     ellipsoid = gnss.height_datum == "ellipsoid" or undulation is not None
     g_offset = undulation if gnss.height_datum == "msl" and undulation is not None else 0.0
     geo, vel, sig_p, sig_v = receiver_filter(gnss, config.spec.gnss, 1.0)
-    fix = usable_epochs(gnss) & np.all(np.isfinite(geo[:, :2]), axis=1)
+    fix = np.all(np.isfinite(geo[:, :2]), axis=1)  # every epoch the filter has a state at
     height = geo[:, 2] + g_offset
     notes = {"no INS": reason}
     sigma_h = sig_p[:, 2]
@@ -696,8 +780,6 @@ def replay_without_ins(
     baro_height = log.baro is not None and config.height_source == "baro"
     label = f"gnss+{'baro' if baro_height else 'gnss'}/no-INS"
     sol = Solution(label, nav, sigma_p, sig_v[fix], {"scheme": "receiver filter, no INS"})
-    if reference.kind == "gnss":
-        notes["self-reference"] = "judged against the very fixes it filters: not an accuracy"
     result = _judged("gnss_only", sol, None, None, None, None, reference, undulation, True)
     notes["judged on"] = "the GNSS epochs (no INS between them)"
     init = InitReport("none", "no INS to start", math.nan, math.nan, math.nan, math.nan)

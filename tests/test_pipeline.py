@@ -164,3 +164,31 @@ def test_full_rate_keeps_every_imu_sample_and_judges_on_the_same_grid(flight):
     assert "full rate" in loose.solution.notes
     # between epochs the INS runs on: its velocity changes from sample to sample
     assert np.all(np.diff(loose.solution.nav.velocity_n[:400], axis=0).any(axis=1))
+
+
+def test_against_gnss_the_schemes_are_judged_on_fixes_they_did_not_use(flight):
+    """Without truth or an autopilot estimate the fixes are the reference: the last 1 s of
+    every 10 s is held back from both schemes and they are judged there, coasting. The
+    separate scheme, restarted on every fix, no longer looks as good as the receiver is
+    smooth (the issue measured 0.04 m against the fixes it restarts on)."""
+    from replay.pipeline import HOLD_BACK_PERIOD_S, HOLD_BACK_S, hold_back_fixes
+
+    gnss_only = dataclasses.replace(flight, truth=None, reference=None)
+    schemes_log, ref = hold_back_fixes(gnss_only)
+    t0 = flight.gnss.t[flight.gnss.fix >= 3][0]
+    phase = np.mod(ref.nav.t - t0, HOLD_BACK_PERIOD_S)
+    assert ref.at_own_times and np.all(phase >= HOLD_BACK_PERIOD_S - HOLD_BACK_S - 1e-9)
+    held = np.isin(flight.gnss.t, ref.nav.t)
+    assert np.all(schemes_log.gnss.fix[held] == 0) and np.all(schemes_log.gnss.fix[~held] >= 0)
+    result = replay_log(gnss_only, ReplayConfig.for_log(gnss_only, init="align"))
+    assert result.reference.kind == "gnss" and "held back" in result.reference.label
+    loose = result.schemes["loose"]
+    used = loose.diagnostics.innovations["gnss_position"].t
+    held_t = result.reference.nav.t
+    assert held_t.size >= 0.09 * np.count_nonzero(flight.gnss.fix >= 3)
+    assert not np.isin(used, held_t).any()  # no held-back fix reached the filter
+    for key in ("loose", "separate"):
+        acc = result.schemes[key].accuracy
+        assert acc.samples >= 0.9 * held_t.size
+        assert acc.rms["horizontal_m"] > 0.1  # coasting 1 s, against a 2-10 m receiver
+        assert np.isnan(acc.rms["attitude_deg"])
