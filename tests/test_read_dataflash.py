@@ -59,7 +59,10 @@ def test_si_units_frd_and_one_clock(logs, name):
         assert 1e-5 < np.median(np.linalg.norm(log.mag.field_b, axis=1)) < 1.5e-4  # tesla
 
 
-@pytest.mark.parametrize("name", [n for n in EXPECTED if n != "copter313_2014-10-18_20-04-24.bin"])
+@pytest.mark.parametrize(
+    "name",
+    [n for n in EXPECTED if n not in ("copter313_2014-10-18_20-04-24.bin", "copter36_chibios.bin")],
+)
 def test_gnss_agrees_with_the_autopilot_estimate(logs, name):
     """The GNSS fixes and the EKF position (POS) on one clock, same datum: metres apart."""
     log = logs[name]
@@ -74,13 +77,7 @@ def test_gnss_agrees_with_the_autopilot_estimate(logs, name):
     de = (log.gnss.lon[fix][ok] - geo[ok, 1]) * 6.37e6 * np.cos(geo[ok, 0])
     assert np.median(np.hypot(dn, de)) < 10.0
     offset = np.median(log.gnss.height_m[fix][ok] - geo[ok, 2])
-    if name == "copter36_chibios.bin":  # flew on DCM with a home altitude of 0: not MSL
-        assert log.metadata["selected"]["reference"].endswith("(AHRS_EKF_TYPE=0: DCM)")
-        assert (
-            15.0 < offset < 35.0 and "not mean sea level" in log.metadata["reference_height_note"]
-        )
-    else:
-        assert abs(offset) < 10.0 and "reference_height_note" not in log.metadata
+    assert abs(offset) < 10.0 and log.metadata["reference_height_datum"] == "msl"
     # GNSS velocity (course and speed) against the EKF's NED velocity
     if np.isfinite(ref.velocity_n).any():
         v = interp_columns(log.gnss.t[fix], ref.t, ref.velocity_n, 1.0)[ok]
@@ -133,3 +130,85 @@ def test_plane40_no_fix_first(logs):
     fix = log.gnss.fix >= 3
     assert not fix[0] and log.gnss.t[fix][0] - log.gnss.t[0] > 15.0
     assert np.isnan(log.gnss.lat[~fix]).all()
+
+
+# the autopilot's estimate as a reference (issue 12): valid where it is used, trim put back, datum
+# stated; what each log holds was read off its XKF4/NKF4 SS bits and MSG lines by hand
+VALID_FROM = {  # file -> (attitude from, position from) s, NaN: never
+    "plane40_box_pilot.BIN": (28.75, 58.47),  # "EKF3 IMU0 tilt alignment complete" 28.73 s
+    "copter36_chibios.bin": (16.74, np.nan),  # NKF4 in constant-position mode throughout
+    "copter313_2014-10-18_20-04-24.bin": (312.99, np.nan),  # DCM ATT, no position
+    "copter344_mechanical_failure.bin": (224.69, 224.69),  # the log starts in flight
+    "sitl_copter_loiter.BIN": (195.69, 195.69),
+    "sitl_plane_soaring.bin": (2.80, 2.80),  # AHRS_EKF_TYPE=10: the simulator's state
+}
+DATUM = {
+    "plane40_box_pilot.BIN": "msl",
+    "copter36_chibios.bin": "relative",
+    "copter313_2014-10-18_20-04-24.bin": "unknown",
+    "copter344_mechanical_failure.bin": "msl",
+    "sitl_copter_loiter.BIN": "msl",
+    "sitl_plane_soaring.bin": "msl",
+}
+
+
+@pytest.mark.parametrize("name", list(VALID_FROM))
+def test_reference_valid_span_and_blanking(logs, name):
+    """metadata["reference_valid"] gives the spans; the samples before them are NaN."""
+    log = logs[name]
+    valid = log.metadata["reference_valid"]
+    t_att, t_pos = VALID_FROM[name]
+    np.testing.assert_allclose(valid["attitude_from_s"], t_att, atol=0.01)
+    np.testing.assert_allclose(valid["position_from_s"], t_pos, atol=0.01)
+    assert valid["how"]
+    t_att, t_pos = valid["attitude_from_s"], valid["position_from_s"]
+    ref = log.reference
+    att = np.isfinite(ref.quat_nb).all(axis=1)
+    assert not att[ref.t < t_att].any() and att[ref.t >= t_att].mean() > 0.99
+    pos = np.isfinite(ref.lat) | np.isfinite(ref.velocity_n).any(axis=1)
+    if np.isnan(t_pos):
+        assert not pos.any()
+    else:
+        assert not pos[ref.t < t_pos].any() and pos[ref.t >= t_pos].mean() > 0.99
+
+
+def test_plane40_unaligned_xkf1_is_blanked(logs):
+    """Plane 4.0's XKF1 before alignment: yaw 0 and roll / pitch frozen; none of it is kept."""
+    ref = logs["plane40_box_pilot.BIN"].reference
+    kept = np.isfinite(ref.quat_nb[:, 0])
+    assert ref.t[kept][0] > 28.7  # the XKF1 samples from 5.7 s on are frozen until 25.7 s
+    _, pitch, yaw = (np.degrees(a) for a in euler_from_quat(ref.quat_nb[kept][:50]))
+    assert not np.any((np.abs(yaw) < 0.01) & (np.abs(pitch) < 0.01))
+    assert "XKF4.SS" in logs["plane40_box_pilot.BIN"].metadata["reference_valid"]["how"]
+
+
+@pytest.mark.parametrize("name", list(DATUM))
+def test_reference_height_datum(logs, name):
+    meta = logs[name].metadata
+    assert meta["reference_height_datum"] == DATUM[name]
+    assert meta["reference_height_note"]
+    if name == "copter36_chibios.bin":  # POS.Alt relative (-1.4 to 2.8 m), GPS.Alt 12-28 m
+        assert "+20.2 m" in meta["reference_height_note"]
+
+
+def test_reference_trim_put_back(logs):
+    """AHRS_TRIM_X/Y go back onto the logged roll / pitch: copter36's 3.4 deg of roll."""
+    log = logs["copter36_chibios.bin"]
+    trim = log.metadata["reference_trim_deg"]
+    np.testing.assert_allclose(trim["roll_deg"], np.degrees(0.05856412276625633), rtol=1e-6)
+    plane = logs["plane40_box_pilot.BIN"].metadata["reference_trim_deg"]
+    np.testing.assert_allclose(plane["pitch_deg"], 3.46, atol=0.01)
+    # the frozen pre-alignment pitch of XKF1 is 0 - AHRS_TRIM_Y: with the trim back, level
+    # (checked on the raw message, the reference itself blanks those samples)
+
+
+def test_ekf_core_missing_fails_naming_the_cores(realdata):
+    from replay.formats.common import LogFormatError
+
+    with pytest.raises(LogFormatError, match=r"EKF core 3 is not in the log.*XKF1 cores 0, 1"):
+        read_log(realdata / "plane40_box_pilot.BIN", ReadOptions(ekf_core=3))
+    with pytest.raises(LogFormatError, match=r"core 2 .*XKF1 cores 0, 1"):
+        read_log(realdata / "sitl_copter_loiter.BIN", ReadOptions(ekf_core=2))
+    second = read_log(realdata / "plane40_box_pilot.BIN", ReadOptions(ekf_core=1))
+    assert second.metadata["selected"]["reference"].startswith("XKF6")
+    assert "XKF9.SS" in second.metadata["reference_valid"]["how"]

@@ -28,6 +28,7 @@ is reported when the parameters state it (GPS_DELAY_MS > 0, else EK3_GPS_DELAY /
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Mapping
 from pathlib import Path
@@ -36,6 +37,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from replay import earth
 from replay.flightlog import (
     FIX_3D,
     BaroStream,
@@ -45,6 +47,7 @@ from replay.flightlog import (
     MagStream,
     NavStream,
 )
+from replay.formats import reference
 from replay.formats.common import (
     LogFormatError,
     ReadOptions,
@@ -56,6 +59,7 @@ from replay.formats.common import (
     nav_params,
 )
 from replay.formats.dataflash_bulk import scan_dataflash
+from replay.formats.reference import Validity
 from replay.rotation import quat_from_euler
 
 FloatArray = NDArray[np.float64]
@@ -76,10 +80,15 @@ _NAMES = (
     "MAG2",
     "MAG3",
     "XKF1",
+    "XKF4",
     "XKF6",
+    "XKF9",
     "NKF1",
+    "NKF4",
     "NKF6",
+    "NKF9",
     "EKF1",
+    "EKF4",
     "ATT",
     "POS",
     "AHR2",
@@ -92,6 +101,10 @@ _NAMES = (
 )
 _EKF_BY_TYPE = {3: "XKF1", 2: "NKF1", 1: "EKF1"}
 _SECOND_CORE = {"XKF1": "XKF6", "NKF1": "NKF6"}
+#: the solution-status message of each EKF output message (4.0: XKF6..XKF10 are core 1's)
+_STATUS_OF = {"XKF1": "XKF4", "XKF6": "XKF9", "NKF1": "NKF4", "NKF6": "NKF9", "EKF1": "EKF4"}
+#: the EKF's name in its text messages
+_EKF_TEXT = {"XKF": "EKF3", "NKF": "EKF2", "EKF": "EKF"}
 _VEHICLES = {
     "ArduCopter": "copter",
     "ArduPlane": "plane",
@@ -272,6 +285,18 @@ def _mag(msgs, options: ReadOptions, skipped: Skipped, meta: dict):
     return MagStream(t=t, **cols)
 
 
+def _texts(msgs) -> list[tuple[float, str]]:
+    """The MSG lines with their times, s (none when MSG has no time column, as in 3.1)."""
+    m = msgs.get("MSG")
+    if m is None or not m.size or not {"TimeUS", "TimeMS"} & set(m.dtype.names or ()):
+        return []
+    t = _time_s(m, "MSG")
+    return [
+        (float(ti), raw.split(b"\0", 1)[0].decode("ascii", "replace"))
+        for ti, raw in zip(t, m["Message"], strict=True)
+    ]
+
+
 def _position(msgs) -> tuple[FloatArray, ...] | None:
     pos = msgs.get("POS")
     if pos is None or not pos.size:
@@ -289,8 +314,24 @@ def _position(msgs) -> tuple[FloatArray, ...] | None:
     return t, c["lat"], c["lon"], c["h"]
 
 
-def _ekf(msgs, core: int, order: tuple[str, ...]) -> tuple[str, np.ndarray] | None:
-    """The EKF output message of ``core``: XKF1/NKF1 filtered on ``C``, or the core's own name."""
+def _ekf_cores(msgs, order: tuple[str, ...]) -> dict[str, list[int]]:
+    """The EKF cores each output message of ``order`` holds (``C``, or XKF1 / XKF6 in 4.0)."""
+    out: dict[str, list[int]] = {}
+    for name in order:
+        m = msgs.get(name)
+        if m is None or not m.size:
+            continue
+        if "C" in m.dtype.names:
+            out[name] = sorted(int(c) for c in np.unique(m["C"]))
+        else:
+            second = msgs.get(_SECOND_CORE.get(name, ""))
+            out[name] = [0, 1] if second is not None and second.size else [0]
+    return out
+
+
+def _ekf(msgs, core: int, order: tuple[str, ...]) -> tuple[str, str, np.ndarray] | None:
+    """The EKF output of ``core``: ``(label, message name, rows)`` of XKF1/NKF1 filtered on
+    ``C``, or of the core's own name (4.0: XKF6 for core 1)."""
     for name in order:
         m = msgs.get(name)
         if m is None or not m.size:
@@ -298,44 +339,224 @@ def _ekf(msgs, core: int, order: tuple[str, ...]) -> tuple[str, np.ndarray] | No
         if "C" in m.dtype.names:
             sel = m[m["C"] == core]
             if sel.size:
-                return f"{name} C={core}", sel
+                return f"{name} C={core}", name, sel
         elif core == 0:
-            return name, m
-        elif name in _SECOND_CORE and msgs.get(_SECOND_CORE[name]) is not None and core == 1:
-            return _SECOND_CORE[name], msgs[_SECOND_CORE[name]]
+            return name, name, m
+        elif core == 1 and name in _SECOND_CORE:
+            second = msgs.get(_SECOND_CORE[name])
+            if second is not None and second.size:
+                return _SECOND_CORE[name], _SECOND_CORE[name], second
     return None
 
 
+def _ekf_validity(msgs, name: str, core: int, texts) -> tuple[Validity | None, Validity | None]:
+    """(from the solution status, from the text messages) of the EKF output ``name``."""
+    status = None
+    sname = _STATUS_OF.get(name, "")
+    m = msgs.get(sname)
+    if m is not None and m.size and "SS" in m.dtype.names:
+        label = f"{sname}.SS"
+        if "C" in m.dtype.names:
+            m, label = m[m["C"] == core], f"{sname}.SS C={core}"
+        if m.size:
+            status = reference.from_status(_time_s(m, sname), m["SS"], label)
+    return status, reference.from_texts(texts, _EKF_TEXT[name[:3]], core)
+
+
+def _origins(msgs) -> dict[int, np.ndarray]:
+    """ORGN rows by Type (0: the EKF origin, 1: home), each (t, lat rad, lon rad, alt m MSL)."""
+    m = msgs.get("ORGN")
+    if m is None or not m.size:
+        return {}
+    kinds = m["Type"].astype(int) if "Type" in m.dtype.names else np.zeros(m.size, int)
+    rows = np.column_stack(
+        [_time_s(m, "ORGN"), np.radians(_cols(m, "Lat", "Lng")), m["Alt"].astype(float)]
+    )
+    return {int(k): rows[kinds == k] for k in np.unique(kinds)}
+
+
+def _ned_position(
+    ned: FloatArray, t: FloatArray, msgs, gnss: GnssStream | None, t_valid: float, meta: dict
+) -> tuple[FloatArray, ...] | None:
+    """Lat, lon, MSL height from the EKF's PN/PE/PD about its origin (for logs without POS):
+    the ORGN of Type 0, else the GNSS fix nearest the first valid sample less the EKF's NED
+    there. ``metadata["reference_origin"]`` says which."""
+    orgn = _origins(msgs).get(0)
+    if orgn is not None and orgn.size:
+        _, lat0, lon0, h0 = orgn[0]
+        how = f"ORGN (Type 0, the EKF origin) at {orgn[0, 0]:.2f} s"
+        if orgn.shape[0] > 1 and np.ptp(orgn[:, 1:3], axis=0).max() * 6.4e6 > 1.0:
+            how += "; later ORGN lines move it by over 1 m, the first is used"
+    else:
+        if gnss is None or not np.isfinite(t_valid):
+            return None
+        fix = np.nonzero((gnss.fix >= FIX_3D) & np.isfinite(gnss.lat) & (gnss.t >= t_valid))[0]
+        if not fix.size:
+            return None
+        g = int(fix[0])
+        k = int(np.clip(np.searchsorted(t, gnss.t[g]), 0, t.size - 1))
+        lat0, lon0, h0 = earth.ned_to_geodetic(
+            -ned[k], (gnss.lat[g], gnss.lon[g], gnss.height_m[g])
+        )
+        how = (
+            f"no ORGN: the first GNSS fix once the EKF uses GNSS ({gnss.t[g]:.2f} s) less the "
+            "EKF's PN/PE/PD there"
+        )
+    lat0, lon0, h0 = float(lat0), float(lon0), float(h0)
+    meta["reference_origin"] = {
+        "lat_deg": math.degrees(lat0),
+        "lon_deg": math.degrees(lon0),
+        "alt_msl_m": h0,
+        "how": how,
+    }
+    lat, lon, h = earth.ned_to_geodetic(ned, (lat0, lon0, h0))
+    return t, lat, lon, h
+
+
+def _euler(m: np.ndarray) -> FloatArray:
+    return np.radians(_cols(m, "Roll", "Pitch", "Yaw"))
+
+
+def _same_attitude(t_a: FloatArray, e_a: FloatArray, t_b: FloatArray, e_b: FloatArray) -> bool:
+    """Whether two logged roll/pitch series are one (median difference under 0.05 deg)."""
+    from replay.timebase import interp_columns
+
+    if t_a.size < 10 or t_b.size < 10:
+        return False
+    e = interp_columns(t_a, t_b, e_b[:, :2], 1.0)
+    d = np.abs(e - e_a[:, :2])
+    return bool(np.isfinite(d).any() and np.nanmedian(d) < math.radians(0.05))
+
+
+def _first_fix_s(gnss: GnssStream | None) -> float:
+    if gnss is None:
+        return math.nan
+    ok = (gnss.fix >= FIX_3D) & np.isfinite(gnss.lat)
+    return float(gnss.t[np.argmax(ok)]) if ok.any() else math.nan
+
+
 def _reference(
-    msgs, options: ReadOptions, skipped: Skipped, meta: dict, params: dict[str, float]
+    msgs,
+    options: ReadOptions,
+    skipped: Skipped,
+    meta: dict,
+    params: dict[str, float],
+    gnss: GnssStream | None = None,
 ) -> NavStream | None:
+    """The autopilot's estimate, valid where it is used (:mod:`replay.formats.reference`).
+
+    The EKF the autopilot flew on (AHRS_EKF_TYPE), or ATT + POS; the trim put back; the samples
+    before alignment (attitude) or before the EKF uses GNSS (position, velocity) NaN;
+    ``metadata["reference_valid"]``, ``["reference_trim_deg"]``, ``["reference_height_datum"]``
+    and ``["reference_height_note"]`` say so.
+
+    Raises
+    ------
+    LogFormatError
+        ``options.ekf_core`` (when not 0) is not in the log.
+    """
     ekf_type = int(params.get("AHRS_EKF_TYPE", -1))
     order = ("XKF1", "NKF1", "EKF1")
     if ekf_type in _EKF_BY_TYPE:  # the EKF the autopilot flew on first
         order = (_EKF_BY_TYPE[ekf_type], *(n for n in order if n != _EKF_BY_TYPE[ekf_type]))
-    found = None if ekf_type in (0, 10) else _ekf(msgs, options.ekf_core, order)
-    position = _position(msgs)
-    if found is not None:
-        label, m = found
-        q = quat_from_euler(*(np.radians(m[c].astype(float)) for c in ("Roll", "Pitch", "Yaw")))
-        t, cols = clean_columns(
-            "reference",
-            _time_s(m, label.split()[0]),
-            {"q": q, "v": _cols(m, "VN", "VE", "VD")},
-            skipped,
+    found = _ekf(msgs, options.ekf_core, order)
+    if found is None and options.ekf_core != 0:
+        cores = _ekf_cores(msgs, order)
+        have = "; ".join(f"{n} cores {', '.join(map(str, c))}" for n, c in cores.items())
+        raise LogFormatError(
+            f"EKF core {options.ekf_core} is not in the log ("
+            + (f"it has {have}" if have else "it has no EKF output")
+            + ")"
         )
-        meta["selected"]["reference"] = label + (" + POS" if position is not None else "")
-        return nav_from_sources(t, cols["q"], position, (t, cols["v"]), "msl")
-    att = msgs.get("ATT")
-    if att is None or not att.size:
-        return None
-    q = quat_from_euler(*(np.radians(att[c].astype(float)) for c in ("Roll", "Pitch", "Yaw")))
-    t, cols = clean_columns("reference", _time_s(att, "ATT"), {"q": q}, skipped)
-    note = {10: " (AHRS_EKF_TYPE=10: the simulator's truth)", 0: " (AHRS_EKF_TYPE=0: DCM)"}.get(
-        ekf_type, ""
-    )
-    meta["selected"]["reference"] = "ATT" + (" + POS" if position is not None else "") + note
-    return nav_from_sources(t, cols["q"], position, None, "msl")
+    if ekf_type in (0, 10) and options.ekf_core == 0:
+        found = None  # DCM or the simulator's truth flew: ATT + POS is what it flew on
+    texts = _texts(msgs)
+    trim = reference.trim_rad(params)
+    position = _position(msgs)
+    first_fix = _first_fix_s(gnss)
+    if found is not None:
+        label, name, m = found
+        t_raw = _time_s(m, name)
+        euler = _euler(m)
+        status, by_text = _ekf_validity(msgs, name, options.ekf_core, texts)
+        q = quat_from_euler(*reference.untrim(euler, trim).T)
+        cols_in = {"q": q, "v": _cols(m, "VN", "VE", "VD"), "e": euler}
+        cols_in["ned"] = _cols(m, "PN", "PE", "PD")
+        t, cols = clean_columns("reference", t_raw, cols_in, skipped)
+        validity = reference.combine(
+            status, by_text, t, cols["e"], first_fix, "the first 3-D GNSS fix"
+        )
+        source = label + (" + POS" if position is not None else "")
+        if position is None:
+            position = _ned_position(cols["ned"], t, msgs, gnss, validity.position_from_s, meta)
+            source = label + (" PN/PE/PD about the origin" if position is not None else "")
+        nav = nav_from_sources(t, cols["q"], position, (t, cols["v"]), "msl")
+        trim_source = label
+    else:
+        att = msgs.get("ATT")
+        if att is None or not att.size:
+            return None
+        euler_raw = _euler(att)
+        q = quat_from_euler(*reference.untrim(euler_raw, trim).T)
+        t, cols = clean_columns("reference", _time_s(att, "ATT"), {"q": q, "e": euler_raw}, skipped)
+        note = {10: " (AHRS_EKF_TYPE=10: the simulator's truth)", 0: " (AHRS_EKF_TYPE=0: DCM)"}
+        source = "ATT" + (" + POS" if position is not None else "") + note.get(ekf_type, "")
+        nav = nav_from_sources(t, cols["q"], position, None, "msl")
+        t_pos = (
+            float(position[0][np.argmax(position[0] >= first_fix)])
+            if position is not None and np.isfinite(first_fix) and (position[0] >= first_fix).any()
+            else math.nan
+        )
+        ekf = _ekf(msgs, 0, order)
+        pos_how = "the first POS at a 3-D GNSS fix" if position is not None else "no POS in the log"
+        if ekf_type == 10:
+            validity = Validity(
+                float(t[0]) if t.size else math.nan,
+                float(position[0][0]) if position is not None and position[0].size else math.nan,
+                "AHRS_EKF_TYPE=10: ATT and POS are the simulator's state, valid throughout",
+            )
+        elif ekf is not None and _same_attitude(
+            t, cols["e"], _time_s(ekf[2], ekf[1]), _euler(ekf[2])
+        ):
+            status, by_text = _ekf_validity(msgs, ekf[1], 0, texts)
+            inner = reference.combine(status, by_text, t, cols["e"], t_pos, pos_how)
+            validity = Validity(
+                inner.attitude_from_s,
+                inner.position_from_s,
+                f"ATT equals {ekf[0]} (the vehicle flies on its EKF whatever AHRS_EKF_TYPE "
+                f"says): {inner.how}",
+            )
+        else:
+            validity = reference.combine(None, None, t, cols["e"], t_pos, pos_how)
+        trim_source = "ATT"
+    meta["selected"]["reference"] = source
+    meta["reference_trim_deg"] = reference.trim_metadata(trim, trim_source)
+    return _on_datum(nav, validity, msgs, gnss, meta)
+
+
+def _on_datum(
+    nav: NavStream, validity: Validity, msgs, gnss: GnssStream | None, meta: dict
+) -> NavStream:
+    """Blank ``nav`` outside its validity, and state (or convert) its height datum."""
+    valid = reference.blank(nav, validity)
+    judged = valid if np.isfinite(valid.height_m).any() else nav
+    datum = reference.height_datum(judged, gnss)
+    note = datum.note
+    if datum.datum == "relative":
+        orgn = _origins(msgs)
+        home = orgn.get(1) if orgn.get(1) is not None else orgn.get(0)
+        if home is not None and home.size:
+            converted = reference.to_msl(valid, float(home[0, 3]))
+            check = reference.height_datum(converted, gnss)
+            if check.datum == "msl":
+                valid = converted
+                kind = "home (ORGN Type 1)" if orgn.get(1) is not None else "the EKF origin"
+                note += f"; made MSL with the {kind} altitude {home[0, 3]:.2f} m: {check.note}"
+                datum = check
+    meta["reference_valid"] = validity.as_dict()
+    meta["reference_height_datum"] = datum.datum
+    meta["reference_height_note"] = note
+    return valid
 
 
 def _truth(msgs, skipped: Skipped, meta: dict) -> NavStream | None:
@@ -408,40 +629,19 @@ def read_dataflash(path: str | os.PathLike[str], options: ReadOptions | None = N
     if "AHRS_EKF_TYPE" in params:
         meta["ahrs_ekf_type"] = str(int(params["AHRS_EKF_TYPE"]))
     try:
+        gnss = _gnss(msgs, options, skipped, meta, params)
         log = FlightLog(
             imu=_imu(msgs, options, skipped, meta),
             baro=_baro(msgs, options, skipped, meta),
-            gnss=_gnss(msgs, options, skipped, meta, params),
+            gnss=gnss,
             mag=_mag(msgs, options, skipped, meta),
-            reference=_reference(msgs, options, skipped, meta, params),
+            reference=_reference(msgs, options, skipped, meta, params, gnss),
             truth=_truth(msgs, skipped, meta),
             metadata=meta,
         )
+    except LogFormatError as exc:  # a choice the log cannot meet
+        raise LogFormatError(f"{path}: {exc}") from None
     except (KeyError, ValueError) as exc:  # a layout without the columns we need
         raise LogFormatError(f"{path}: unexpected message layout: {exc}") from None
-    note = _height_datum_note(log)
-    if note:
-        meta["reference_height_note"] = note
     meta["skipped"] = skipped.as_dict()
     return log
-
-
-def _height_datum_note(log: FlightLog) -> str:
-    """Say so when the reference heights are evidently not MSL (median offset to GNSS > 10 m)."""
-    from replay.timebase import interp_columns
-
-    ref, gnss = log.reference, log.gnss
-    if ref is None or gnss is None or not np.isfinite(ref.height_m).any():
-        return ""
-    fix = gnss.fix >= FIX_3D
-    h_ref = interp_columns(gnss.t[fix], ref.t, ref.height_m, 1.0)
-    diff = gnss.height_m[fix] - h_ref
-    if not np.isfinite(diff).any():
-        return ""
-    offset = float(np.nanmedian(diff))
-    if abs(offset) <= 10.0:
-        return ""
-    return (
-        f"the reference heights are {offset:+.1f} m (median) off the GNSS MSL heights: "
-        "their datum is not mean sea level (e.g. home-relative)"
-    )
