@@ -76,3 +76,25 @@ def test_imu_instances(realdata):
     second = read_log(realdata / "sitl_copter_pymavtut.tlog", ReadOptions(imu=1))
     assert second.metadata["selected"]["imu"].startswith("SCALED_IMU2")
     assert 9.0 < np.median(np.linalg.norm(second.imu.accel_b, axis=1)) < 10.6
+
+
+def test_reference_valid_from_the_ekf_status(copter):
+    """pymavtut: EKF3 flags 167 (constant-position mode) until it uses GPS, then 831."""
+    valid = copter.metadata["reference_valid"]
+    assert "EKF_STATUS_REPORT" in valid["how"]
+    assert valid["attitude_from_s"] < valid["position_from_s"]
+    ref = copter.reference
+    early = ref.t < valid["position_from_s"]
+    assert early.any() and np.isnan(ref.lat[early]).all()
+    assert np.isnan(ref.velocity_n[early]).all()
+    assert np.isfinite(ref.lat[~early]).mean() > 0.99
+    assert np.isnan(ref.quat_nb[ref.t < valid["attitude_from_s"]]).all()
+    # "EKF3 IMU0 is using GPS" is the first text of that kind, near the flags' switch
+    assert copter.metadata["reference_height_datum"] == "msl"
+
+
+def test_simulated_estimator_is_valid_throughout(quadplane):
+    valid = quadplane.metadata["reference_valid"]
+    assert "AHRS_EKF_TYPE=10" in valid["how"]
+    assert valid["attitude_from_s"] == quadplane.reference.t[0]
+    assert quadplane.metadata["reference_trim_deg"]["roll_deg"] == 0.0

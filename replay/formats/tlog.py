@@ -57,6 +57,7 @@ from replay.flightlog import (
     NavStream,
     SensorErrorStream,
 )
+from replay.formats import reference
 from replay.formats.atomic import atomic_output
 from replay.formats.common import (
     LogFormatError,
@@ -899,7 +900,55 @@ def _params(msgs: Mapping[str, np.ndarray]) -> dict[str, float]:
     }
 
 
-def _reference(msgs, clock: _Clock, skipped: Skipped, meta: dict) -> NavStream | None:
+def _texts(msgs, clock: _Clock) -> list[tuple[float, str]]:
+    """STATUSTEXT lines with their vehicle times, s (insreplay's own metadata lines left out)."""
+    st = msgs.get("STATUSTEXT")
+    if st is None or not st.size:
+        return []
+    t = _time_s(st, clock, None)
+    return [
+        (float(ti), raw.split(b"\0", 1)[0].decode("ascii", "replace"))
+        for ti, raw in zip(t, st["text"], strict=True)
+        if not raw.startswith(STATUSTEXT_PREFIX.encode())
+    ]
+
+
+def _reference_validity(
+    msgs, clock: _Clock, t: FloatArray, euler: FloatArray, t_pos: float, params, name: str
+) -> reference.Validity:
+    """Where ATTITUDE + GLOBAL_POSITION_INT is valid: the simulator's state (AHRS_EKF_TYPE=10)
+    throughout; else EKF_STATUS_REPORT flags, the EKF's STATUSTEXT lines, or frozen attitude."""
+    if int(params.get("AHRS_EKF_TYPE", -1)) == 10:
+        return reference.Validity(
+            float(t[0]) if t.size else math.nan,
+            t_pos,
+            "AHRS_EKF_TYPE=10: the estimate is the simulator's state, valid throughout",
+        )
+    if name != "ATTITUDE":  # AHRS2 / AHRS3: a secondary estimator, no status
+        return reference.combine(None, None, t, euler, t_pos, f"the first {name} position")
+    status = None
+    rep = msgs.get("EKF_STATUS_REPORT")
+    if rep is not None and rep.size and np.any(rep["flags"]):
+        status = reference.from_status(
+            _time_s(rep, clock, None), rep["flags"], "EKF_STATUS_REPORT.flags"
+        )
+    ekf = {3: "EKF3", 2: "EKF2"}.get(int(params.get("AHRS_EKF_TYPE", 3)), "EKF3")
+    by_text = reference.from_texts(_texts(msgs, clock), ekf, 0)
+    return reference.combine(status, by_text, t, euler, t_pos, "the first GLOBAL_POSITION_INT")
+
+
+def _reference(
+    msgs,
+    clock: _Clock,
+    skipped: Skipped,
+    meta: dict,
+    params: Mapping[str, float] | None = None,
+    gnss: GnssStream | None = None,
+) -> NavStream | None:
+    """ATTITUDE + GLOBAL_POSITION_INT (or AHRS2 / AHRS3), valid where it is used
+    (:mod:`replay.formats.reference`): trim put back, samples before alignment or GNSS use
+    NaN, ``metadata["reference_valid"]``, ``["reference_trim_deg"]`` and the height datum."""
+    params = params or {}
     att = msgs.get("ATTITUDE")
     name, timed = "ATTITUDE", "time_boot_ms"
     for fallback in ("AHRS2", "AHRS3"):  # no time field: placed on the vehicle clock
@@ -908,12 +957,13 @@ def _reference(msgs, clock: _Clock, skipped: Skipped, meta: dict) -> NavStream |
     if att is None or not att.size:
         return None
     t = _time_s(att, clock, timed)
-    q = quat_from_euler(
-        att["roll"].astype(float), att["pitch"].astype(float), att["yaw"].astype(float)
-    )
-    t, cols = clean_columns("reference", t, {"q": q}, skipped)
+    euler = np.column_stack([att["roll"], att["pitch"], att["yaw"]]).astype(float)
+    trim = reference.trim_rad(params)
+    q = quat_from_euler(*reference.untrim(euler, trim).T)
+    t, cols = clean_columns("reference", t, {"q": q, "e": euler}, skipped)
     pos = vel = None
     gpi = msgs.get("GLOBAL_POSITION_INT")
+    source = name
     if gpi is not None and gpi.size:
         tp = _time_s(gpi, clock, "time_boot_ms")
         geo = np.column_stack(
@@ -923,11 +973,20 @@ def _reference(msgs, clock: _Clock, skipped: Skipped, meta: dict) -> NavStream |
         tp, c = clean_columns("reference", tp, {"geo": geo, "v": v}, Skipped())
         pos = (tp, c["geo"][:, 0], c["geo"][:, 1], c["geo"][:, 2])
         vel = (tp, c["v"])
-        name += " + GLOBAL_POSITION_INT"
+        source += " + GLOBAL_POSITION_INT"
     elif name in ("AHRS2", "AHRS3"):
         pos = (t, np.radians(att["lat"] / 1e7), np.radians(att["lng"] / 1e7), att["altitude"])
-    meta["selected"]["reference"] = name
-    return nav_from_sources(t, cols["q"], pos, vel, "msl")
+    meta["selected"]["reference"] = source
+    meta["reference_trim_deg"] = reference.trim_metadata(trim, name)
+    nav = nav_from_sources(t, cols["q"], pos, vel, "msl")
+    t_pos = float(pos[0][0]) if pos is not None and pos[0].size else math.nan
+    validity = _reference_validity(msgs, clock, t, cols["e"], t_pos, params, name)
+    valid = reference.blank(nav, validity)
+    datum = reference.height_datum(valid if np.isfinite(valid.height_m).any() else nav, gnss)
+    meta["reference_valid"] = validity.as_dict()
+    meta["reference_height_datum"] = datum.datum
+    meta["reference_height_note"] = datum.note
+    return valid
 
 
 def _truth(msgs, clock: _Clock, skipped: Skipped, meta: dict) -> NavStream | None:
@@ -1035,15 +1094,17 @@ def read_tlog(path: str | os.PathLike[str], options: ReadOptions | None = None) 
     meta["sysid"] = str(sysid)
     meta["clock"] = clock.note
     meta["selected"] = {}
-    if kept := nav_params(_params(msgs)):
+    params = _params(msgs)
+    if kept := nav_params(params):
         meta["params"] = kept
     imu, mag = _imu(msgs, options, clock, skipped, meta)
+    gnss = _gnss(msgs, options, clock, skipped, meta)
     log = FlightLog(
         imu=imu,
         baro=_baro(msgs, options, clock, skipped, meta),
-        gnss=_gnss(msgs, options, clock, skipped, meta),
+        gnss=gnss,
         mag=mag,
-        reference=_reference(msgs, clock, skipped, meta),
+        reference=_reference(msgs, clock, skipped, meta, params, gnss),
         truth=_truth(msgs, clock, skipped, meta),
         sensor_errors=_sensor_errors(msgs["DEBUG_VECT"], skipped) if "DEBUG_VECT" in msgs else None,
         metadata=meta,
