@@ -357,6 +357,146 @@ def imu_segments(log: FlightLog, min_gap_s: float = 1.0) -> list[tuple[float, fl
     return [(float(t[a]), float(t[b])) for a, b in zip(starts, ends, strict=True)]
 
 
+#: the shortest IMU stretch replayed as a segment of its own, s
+MIN_SEGMENT_S = 10.0
+
+
+def replay_segments(log: FlightLog) -> list[tuple[float, float]]:
+    """The IMU stretches to replay each from a start of its own: those between gaps too long
+    to bridge (``imu_segments``; shorter gaps the filter propagates through, its covariance
+    growing) with at least ``MIN_SEGMENT_S`` under GNSS fix."""
+    g = log.gnss
+    t_fix = g.t[usable_epochs(g)] if g is not None else np.zeros(0)
+
+    def covered(a: float, b: float) -> float:  # time under fix inside the stretch
+        inside = t_fix[(t_fix >= a) & (t_fix <= b)]
+        return float(inside[-1] - inside[0]) if inside.size > 1 else 0.0
+
+    return [(a, b) for a, b in imu_segments(log) if covered(a, b) >= MIN_SEGMENT_S]
+
+
+def _cat(parts: list) -> FloatArray | None:
+    return None if any(p is None for p in parts) else np.concatenate(parts)
+
+
+def _merge_diagnostics(parts: list[Diagnostics | None]) -> Diagnostics | None:
+    """One scheme's diagnostics over several segments, end to end (no smoother nodes)."""
+    if any(d is None for d in parts):
+        return None
+    kinds = {k for d in parts for k in d.innovations}
+    innovations = {}
+    for kind in sorted(kinds):
+        got = [d.innovations[kind] for d in parts if kind in d.innovations]
+        innovations[kind] = type(got[0])(
+            *(np.concatenate([getattr(i, f) for i in got]) for f in got[0].__dataclass_fields__)
+        )
+    rejected: dict[str, int] = {}
+    for d in parts:
+        for k, v in d.rejected.items():
+            rejected[k] = rejected.get(k, 0) + v
+    width = max(d.sigma.shape[1] for d in parts)
+    sigma = np.concatenate(
+        [
+            np.pad(d.sigma, ((0, 0), (0, width - d.sigma.shape[1])), constant_values=np.nan)
+            for d in parts
+        ]
+    )
+    iron = [d.mag_hard_iron for d in parts]
+    return Diagnostics(
+        np.concatenate([d.t for d in parts]),
+        sigma,
+        np.concatenate([d.sensor_errors for d in parts]),
+        innovations,
+        rejected,
+        sum(d.resets for d in parts),
+        np.concatenate([d.solution_rows for d in parts]),
+        None,
+        None if any(i is None for i in iron) else np.concatenate(iron),
+    )
+
+
+def _merge_scheme(parts: list[SchemeResult]) -> SchemeResult:
+    """One scheme's results over several segments, end to end, judged over all of them."""
+    sols = [p.solution for p in parts]
+    navs = [s.nav for s in sols]
+    nav = NavStream(
+        t=np.concatenate([n.t for n in navs]),
+        lat=np.concatenate([n.lat for n in navs]),
+        lon=np.concatenate([n.lon for n in navs]),
+        height_m=np.concatenate([n.height_m for n in navs]),
+        velocity_n=np.concatenate([n.velocity_n for n in navs]),
+        quat_nb=np.concatenate([n.quat_nb for n in navs]),
+        height_datum=navs[0].height_datum,
+    )
+    solution = Solution(
+        sols[0].scheme,
+        nav,
+        np.concatenate([s.sigma_position_n for s in sols]),
+        np.concatenate([s.sigma_velocity_n for s in sols]),
+        dict(sols[0].notes),
+    )
+    errs = [p.errors for p in parts]
+    errors = StateErrors(
+        *(np.concatenate([getattr(e, f) for e in errs]) for f in StateErrors.__dataclass_fields__)
+    )
+    judged = np.concatenate([p.judged for p in parts])
+    return SchemeResult(
+        parts[0].key,
+        parts[0].name,
+        solution,
+        _cat([p.sigma_attitude_n for p in parts]),
+        _cat([p.sensor_errors for p in parts]),
+        _cat([p.sigma_sensor_errors for p in parts]),
+        _merge_diagnostics([p.diagnostics for p in parts]),
+        errors,
+        accuracy(errors, judged),
+        judged,
+    )
+
+
+def merge_segments(results: list[ReplayResult], failed: list[str]) -> ReplayResult:
+    """Replays of consecutive IMU segments as one result: the schemes end to end, judged over
+    all segments, the first segment's start and reference; the notes list the segments."""
+    # judged against one kind of reference: the one of the segment with the most samples
+    longest = max(
+        results, key=lambda r: max((s.accuracy.samples for s in r.schemes.values()), default=0)
+    )
+    failed = failed + [
+        f"{r.start_t:.1f} s on (its reference is {r.reference.kind}, the others' "
+        f"{longest.reference.kind})"
+        for r in results
+        if r.reference.kind != longest.reference.kind
+    ]
+    results = [r for r in results if r.reference.kind == longest.reference.kind]
+    first = results[0]
+    keys = [k for k in first.schemes if all(k in r.schemes for r in results)]
+    schemes = {k: _merge_scheme([r.schemes[k] for r in results]) for k in keys}
+    notes = dict(first.notes)
+    spans = [
+        f"{r.schemes[keys[0]].solution.nav.t[0]:.1f}-{r.schemes[keys[0]].solution.nav.t[-1]:.1f} s"
+        f" (start: {r.init.method})"
+        for r in results
+        if keys
+    ]
+    notes["segments"] = (
+        f"{len(results)} IMU segments, each replayed from a start of its own (IMU gaps too long "
+        f"to bridge): " + ", ".join(spans)
+    )
+    if failed:
+        notes["segments not replayed"] = "; ".join(failed)
+    for r in results[1:]:
+        for k, v in r.notes.items():
+            if k not in notes:
+                notes[k] = v
+    return dataclasses.replace(
+        first,
+        reference=longest.reference,
+        schemes=schemes,
+        notes=notes,
+        gnss_gaps=[g for r in results for g in r.gnss_gaps],
+    )
+
+
 def replay_span(log: FlightLog) -> tuple[float, float, str]:
     """The IMU stretch to replay: the whole log, or at IMU gaps the stretch with the most time
     under GNSS fix (strapdown integration cannot bridge a gap in the IMU data)."""
@@ -517,7 +657,6 @@ def replay_log(log: FlightLog, config: ReplayConfig | None = None, name: str = "
     config = config or ReplayConfig()
     if log.imu is None or log.gnss is None or not np.any(log.gnss.fix >= FIX_3D):
         raise ReplayError("replaying needs an IMU and at least one GNSS fix")
-    height_source = config.height_source
     notes: dict[str, str] = {}
     skipped = log.metadata.get("skipped") or {}
     if skipped:
@@ -537,6 +676,17 @@ def replay_log(log: FlightLog, config: ReplayConfig | None = None, name: str = "
             log, gnss=dataclasses.replace(log.gnss, t=log.gnss.t - latency, latency_s=0.0)
         )
         notes["gnss latency"] = f"fixes taken as valid {latency:g} s before they were logged"
+    spans = replay_segments(log)
+    if len(spans) > 1:  # IMU gaps too long to bridge: each stretch replayed from a new start
+        results, failed = [], []
+        for a, b in spans:
+            try:
+                results.append(_replay_span(log.between(a, b), config, dict(notes), name))
+            except ReplayError as exc:
+                failed.append(f"{a:.1f}-{b:.1f} s ({exc})")
+        if not results:
+            raise ReplayError("no IMU segment could be replayed: " + "; ".join(failed))
+        return merge_segments(results, failed)
     t0, t1, span_note = replay_span(log)
     if span_note:
         notes["replayed span"] = span_note
@@ -545,6 +695,14 @@ def replay_log(log: FlightLog, config: ReplayConfig | None = None, name: str = "
         log = log.between(t0, t1)
         if not np.any(log.gnss.fix >= FIX_3D):
             raise ReplayError(f"no GNSS fix in the replayed span {t0:.1f}-{t1:.1f} s")
+    return _replay_span(log, config, notes, name)
+
+
+def _replay_span(
+    log: FlightLog, config: ReplayConfig, notes: dict[str, str], name: str
+) -> ReplayResult:
+    """``replay_log`` on one stretch of continuous IMU data (``notes`` so far)."""
+    height_source = config.height_source
     if height_source == "baro" and log.baro is None:
         raise ReplayError("--height baro: the log has no barometer (use --height gnss)")
     reference = choose_reference(log)

@@ -63,10 +63,38 @@ def test_an_imu_gap_splits_the_replay(flight):
     assert len(segments) == 2 and segments[0][1] < 15.0 and segments[1][0] > 18.0
     t0, t1, note = replay_span(gapped)
     assert t0 > 18.0 and t1 == pytest.approx(60.0) and "IMU data stops" in note
-    result = replay_log(gapped, ReplayConfig(schemes=("loose",)))
-    assert result.start_t > 18.0 and "replayed span" in result.notes
+    # both stretches are replayed, each from a start of its own, and judged end to end
+    result = replay_log(gapped, ReplayConfig.for_log(gapped, schemes=("loose", "separate")))
+    assert result.notes["segments"].startswith("2 IMU segments")
+    for key in ("loose", "separate"):
+        s = result.schemes[key]
+        t = s.solution.nav.t
+        assert t[0] < 1.0 and t[-1] > 59.0 and not np.any((t > 15.0) & (t < 18.0))
+    # achieved (seed 21, vn100): height 0.48 m loose, 1.67 m separate (0.28 and 1.61 without
+    # the gap: the second start is 2 s before a 10 s outage)
     assert result.schemes["loose"].accuracy.rms["height_m"] < 1.0
+    assert result.schemes["separate"].accuracy.rms["height_m"] < 3.0
     assert replay_span(flight)[2] == ""  # no gap, nothing said
+
+
+def test_a_short_imu_gap_is_bridged_with_the_covariance_growing(flight):
+    """0.5 s without IMU samples: one segment, propagated through, its sigma grown."""
+    keep = (flight.imu.t < 40.0) | (flight.imu.t > 40.5)
+    imu = dataclasses.replace(
+        flight.imu,
+        t=flight.imu.t[keep],
+        gyro_b=flight.imu.gyro_b[keep],
+        accel_b=flight.imu.accel_b[keep],
+    )
+    gapped = dataclasses.replace(flight, imu=imu)
+    assert len(imu_segments(gapped)) == 1
+    result = replay_log(gapped, ReplayConfig.for_log(gapped, schemes=("loose",)))
+    assert "segments" not in result.notes
+    d = result.schemes["loose"].diagnostics
+    before = d.sigma[np.searchsorted(d.t, 40.0) - 1, 3]  # north velocity sigma
+    during = d.sigma[np.searchsorted(d.t, 40.45), 3]
+    assert during > before
+    assert result.schemes["loose"].accuracy.rms["horizontal_m"] < 5.0
 
 
 def test_reference_order(flight):
