@@ -1,7 +1,8 @@
 """What every reader shares: the error type, read options, and the bookkeeping of skipped records.
 
-A reader keeps every good record, drops bad ones (bad time stamps, NaN / inf values, records of
-another boot) and counts them per stream and reason in ``metadata["skipped"]``; it raises
+A reader keeps every good record, drops bad ones (bad time stamps, NaN / inf values, values beyond
+the physical limits of :mod:`replay.plausibility`, records of another boot) and counts them per
+stream and reason in ``metadata["skipped"]``; it raises
 :class:`LogFormatError` (file, what, where) only when nothing usable remains.
 """
 
@@ -14,7 +15,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from replay import plausibility
 from replay.flightlog import NavStream
+from replay.plausibility import DEFAULT_LIMITS, Limits
 from replay.timebase import clean_times
 
 
@@ -68,8 +71,13 @@ def clean_columns(
     skipped: Skipped,
     required: tuple[str, ...] | None = None,
     positive: tuple[str, ...] = (),
+    limits: Limits | None = DEFAULT_LIMITS,
 ) -> tuple[NDArray[np.float64], dict[str, np.ndarray]]:
-    """Drop samples with bad time stamps or non-finite values; count them in ``skipped``.
+    """Drop samples with bad time stamps, non-finite or impossible values; count them.
+
+    Each dropped sample is counted once, under the first reason it meets, in this order:
+    non-finite time, non-finite value, non-positive column, a plausibility limit (in column
+    order), a time fault (:func:`replay.timebase.clean_times`), a position jump.
 
     Parameters
     ----------
@@ -78,13 +86,18 @@ def clean_columns(
     t : (n,) float64
         Time stamps on the vehicle clock, s, in file order.
     columns : mapping of (n, ...) arrays
-        The stream's data columns.
+        The stream's data columns, SI.
     required : tuple of str, optional
         Columns that must be finite (default: all float columns). NaN in other columns is data
         (e.g. no velocity without a fix).
     positive : tuple of str
         Columns that must also be > 0 (pressures); other samples are counted as
         ``non-positive <column>``.
+    limits : Limits or None
+        Plausibility limits (:mod:`replay.plausibility`), applied to the columns it knows by
+        name (``accel_b``, ``gyro_b``, ``lat``, ``lon``, ``height_m``, ``velocity_n``,
+        ``field_b``, ``pressure_pa``, ...), and position jumps between consecutive kept samples
+        where there are ``lat`` and ``lon``. None applies none.
 
     Returns
     -------
@@ -106,11 +119,21 @@ def clean_columns(
             bad = t_ok & finite & ~(np.asarray(columns[name]) > 0.0)
         skipped.add(stream, f"non-positive {name}", int(bad.sum()))
         finite &= ~bad
+    if limits is not None:
+        for reason, implausible in plausibility.implausible(columns, limits):
+            bad = t_ok & finite & implausible
+            skipped.add(stream, reason, int(bad.sum()))
+            finite &= ~bad
     cleaning = clean_times(np.where(finite, t, np.nan))
     for reason, n in cleaning.counts().items():
         if reason != "non-finite time":  # counted above, split into time and value
             skipped.add(stream, reason, n)
     keep = cleaning.keep
+    if limits is not None and (position := plausibility.positions(columns)) is not None:
+        k = np.flatnonzero(keep)
+        jumps = plausibility.position_jumps(t[k], *(c[k] for c in position), limits=limits)
+        skipped.add(stream, limits.reason("jump"), int(jumps.sum()))
+        keep[k[jumps]] = False
     if keep.all():  # the usual case: no copies
         return t, {name: np.asarray(col) for name, col in columns.items()}
     return t[keep], {name: np.asarray(col)[keep] for name, col in columns.items()}

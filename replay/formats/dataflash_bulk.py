@@ -61,6 +61,8 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
+from replay.plausibility import quiet_nans
+
 __all__ = ["DataflashFormat", "DataflashScan", "scan_dataflash"]
 
 HEAD1 = 0xA3
@@ -605,6 +607,7 @@ def _decode(buf: np.ndarray, offsets: np.ndarray, layout: _Layout) -> np.ndarray
         chars = mat[:, pos : pos + width]
         chars[np.logical_or.accumulate(chars == 0, axis=1)] = 0
     wire = mat.view(layout.wire_dtype).reshape(offsets.size)
+    quiet_nans(wire)  # corrupted bytes can make a signalling NaN, which raises at its first cast
     if not layout.converted:
         return wire
     out = np.empty(offsets.size, dtype=layout.fmt.dtype)

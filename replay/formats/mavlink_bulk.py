@@ -34,6 +34,8 @@ import numpy as np
 from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
+from replay.plausibility import quiet_nans
+
 __all__ = ["MavBatch", "TlogScan", "decode_tlog", "encode_tlog"]
 
 MAGIC_V2 = 0xFD
@@ -884,6 +886,7 @@ def decode_tlog(data: bytes | np.ndarray) -> TlogScan:
         mat = np.empty((rows.size, _ROW_PREFIX + full_len), dtype=np.uint8)
         _gather_rows(buf, rows, full_len, mat)
         messages[spec.name] = mat.view(spec.decoded_dtype).reshape(rows.size)
+        quiet_nans(messages[spec.name])  # a NaN of the payload must not raise at its first use
     messages = dict(sorted(messages.items()))
     n_good, n_bad, n_unknown, n_garbage, n_truncated, n_v1 = (int(c) for c in counts)
     return TlogScan(
