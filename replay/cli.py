@@ -101,6 +101,12 @@ def build_parser() -> argparse.ArgumentParser:
         "INS_POS1_* parameters, else none)",
     )
     run.add_argument(
+        "--reference",
+        choices=["truth", "autopilot", "gnss", "none"],
+        help="what the schemes are judged against (default: truth, else the autopilot's "
+        "estimate where it is valid, else held-back GNSS fixes)",
+    )
+    run.add_argument(
         "--mag",
         choices=["auto", "on", "off"],
         default="auto",
@@ -293,6 +299,7 @@ def _config(args: argparse.Namespace, log: Any):
         lever_arm_b=None if args.lever_arm is None else tuple(args.lever_arm),
         gnss_accuracy=args.gnss_accuracy,
         mag=args.mag,
+        reference=args.reference,
         imu_noise=args.imu_noise,
         full_rate=args.full_rate,
     )

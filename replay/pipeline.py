@@ -87,6 +87,8 @@ class ReplayConfig:
         (``replay.gnss_noise``).
     lever_arm_source : str
         Where ``lever_arm_b`` came from (the log's parameters, or the user), for the notes.
+    reference : {"truth", "autopilot", "gnss", "none"} or None
+        What the schemes are judged against (None: the best the log has).
     mag : {"auto", "on", "off"}
         The loose filter's magnetometer update (``replay.magnetic``); auto: when the log has a
         magnetometer.
@@ -112,6 +114,7 @@ class ReplayConfig:
     gnss_accuracy: str = "max"
     lever_arm_source: str = ""
     mag: str = "auto"
+    reference: str | None = None
     full_rate: bool = False
 
     @classmethod
@@ -282,18 +285,29 @@ class ReplayResult:
     gnss_height_offset_m: float = 0.0
 
 
-def choose_reference(log: FlightLog) -> Reference:
-    """Truth, else the autopilot's estimate (with a position), else the GNSS fixes."""
-    if log.truth is not None and log.truth.t.size:
-        return Reference("truth", "simulation truth", log.truth)
+REFERENCE_KINDS = ("truth", "autopilot", "gnss", "none")
+
+
+def _autopilot_reference(log: FlightLog) -> Reference | None:
+    """The autopilot's estimate as the reader left it (blank before its alignment / GNSS use,
+    the AHRS trim put back), with heights withheld on a datum not tied to the INS's; None when
+    it has no valid attitude."""
     ref = log.reference
-    if ref is not None and ref.t.size and np.isfinite(ref.lat).any():
-        selected = log.metadata.get("selected", {})
-        source = selected.get("reference", "") if isinstance(selected, dict) else ""
-        label = "autopilot estimate" + (f" ({source})" if source else "")
-        return Reference("autopilot", label, ref)
-    if log.gnss is None:
-        raise ReplayError("no reference at all: no truth, no autopilot estimate and no GNSS")
+    if ref is None or not ref.t.size or not np.isfinite(ref.quat_nb).all(axis=1).any():
+        return None
+    meta = log.metadata
+    selected = meta.get("selected", {})
+    source = selected.get("reference", "") if isinstance(selected, dict) else ""
+    label = "autopilot estimate" + (f" ({source})" if source else "")
+    if meta.get("reference_height_datum") in ("relative", "unknown"):
+        ref = dataclasses.replace(ref, height_m=np.full(ref.t.size, np.nan))
+        label += "; heights not compared: " + str(meta.get("reference_height_note", "untied"))
+    if not np.isfinite(ref.lat).any():
+        label += "; attitude only (no valid position)"
+    return Reference("autopilot", label, ref)
+
+
+def _gnss_reference(log: FlightLog) -> Reference:
     g = log.gnss
     fix = usable_epochs(g)
     nav = NavStream(
@@ -306,6 +320,37 @@ def choose_reference(log: FlightLog) -> Reference:
         height_datum=g.height_datum,
     )
     return Reference("gnss", "GNSS fixes (no attitude; outages not compared)", nav)
+
+
+def choose_reference(log: FlightLog, requested: str | None = None) -> Reference:
+    """Truth, else the autopilot's estimate (where it is valid: attitude alone is enough),
+    else the GNSS fixes; or the ``requested`` kind (``REFERENCE_KINDS``; ``none``: nothing
+    is judged).
+
+    Raises
+    ------
+    ReplayError
+        The requested reference is not in the log, or there is none at all.
+    """
+    if requested not in (None, *REFERENCE_KINDS):
+        raise ReplayError(f"reference must be one of {', '.join(REFERENCE_KINDS)}")
+    if requested == "none":
+        empty = NavStream(*(np.zeros((0, k)) if k else np.zeros(0) for k in (0, 0, 0, 0, 3, 4)))
+        return Reference("none", "none (nothing judged, as asked)", empty)
+    has_truth = log.truth is not None and log.truth.t.size > 0
+    if requested in (None, "truth") and has_truth:
+        return Reference("truth", "simulation truth", log.truth)
+    if requested == "truth":
+        raise ReplayError("--reference truth: the log has no truth")
+    if requested in (None, "autopilot"):
+        ref = _autopilot_reference(log)
+        if ref is not None:
+            return ref
+        if requested == "autopilot":
+            raise ReplayError("--reference autopilot: the log has no valid autopilot estimate")
+    if log.gnss is None or not usable_epochs(log.gnss).any():
+        raise ReplayError("no reference at all: no truth, no autopilot estimate and no GNSS")
+    return _gnss_reference(log)
 
 
 def choose_init(log: FlightLog, requested: str | None) -> str:
@@ -705,8 +750,17 @@ def _replay_span(
     height_source = config.height_source
     if height_source == "baro" and log.baro is None:
         raise ReplayError("--height baro: the log has no barometer (use --height gnss)")
-    reference = choose_reference(log)
+    reference = choose_reference(log, config.reference)
     gaps = gnss_gaps(log)  # the log's own, not the held-back blocks
+    if reference.kind == "autopilot":
+        valid = log.metadata.get("reference_valid") or {}
+        if valid.get("how"):
+            notes["reference span"] = str(valid["how"])
+        trim = log.metadata.get("reference_trim_deg") or {}
+        if trim.get("how"):
+            notes["reference trim"] = (
+                f"{trim['how']}: roll {trim['roll_deg']:+.2f}, pitch {trim['pitch_deg']:+.2f} deg"
+            )
     if reference.kind == "gnss":  # never judge a scheme against the fixes it used
         log, reference = hold_back_fixes(log)
     undulation = heights.gnss_undulation(log)
@@ -901,7 +955,7 @@ def replay_without_ins(
     """
     if log.gnss is None or not np.any(usable_epochs(log.gnss)):
         raise ReplayError("no usable GNSS fix: nothing to replay without an INS either")
-    reference = choose_reference(log)
+    reference = choose_reference(log, config.reference)
     if reference.kind == "gnss":  # as for the schemes: judged on fixes it did not filter
         log, reference = hold_back_fixes(log)
     gnss = log.gnss

@@ -115,20 +115,19 @@ def test_bin_truth_is_the_simulated_truth(bin_path, flight):
     assert np.allclose(tr.velocity_n, sim.velocity_n, atol=1e-5)
 
 
-def test_reference_is_truth_plus_the_stated_error_trim_out_and_unaligned_first(
-    bin_path, flight, config
-):
+def test_reference_is_truth_plus_the_stated_error_once_aligned(bin_path, flight, config):
+    """XKF1 is written with the trim taken out and an unaligned first 10 s; the reader blanks
+    what precedes the alignment and puts the trim back (tests/test_reference_validity.py)."""
     log = read_dataflash(bin_path)
     ref = log.reference
     roll, pitch, yaw = euler_from_quat(ref.quat_nb)
     t_roll, t_pitch, t_yaw = euler_from_quat(flight.truth.quat_nb)
     before, after = ref.t < config.align_s, ref.t >= config.align_s
-    assert np.all(np.abs(yaw[before]) < 1e-9)
-    assert np.ptp(roll[before]) == 0.0 and np.ptp(pitch[before]) == 0.0
+    assert np.all(np.isnan(ref.quat_nb[before]))
     err = np.radians(config.attitude_error_deg)
     cdeg = math.radians(0.005) + 1e-9  # half a centidegree
-    assert np.abs(roll[after] - (t_roll[after] + err[0] - config.trim_rad[0])).max() < cdeg
-    assert np.abs(pitch[after] - (t_pitch[after] + err[1] - config.trim_rad[1])).max() < cdeg
+    assert np.abs(roll[after] - (t_roll[after] + err[0])).max() < cdeg
+    assert np.abs(pitch[after] - (t_pitch[after] + err[1])).max() < cdeg
     d_yaw = np.angle(np.exp(1j * (yaw[after] - t_yaw[after] - err[2])))
     assert np.abs(d_yaw).max() < cdeg
     assert np.all(np.isnan(ref.lat[before])) and np.all(np.isfinite(ref.lat[after]))
@@ -185,8 +184,8 @@ def test_3x_layout_has_ekf1_and_no_pos(tmp_path, flight):
     path = tmp_path / "v36.bin"
     write_dataflash(path, ap, layout="3.x")
     log = read_dataflash(path)
-    assert log.metadata["selected"]["reference"] == "EKF1"
-    assert np.all(np.isnan(log.reference.lat)) and log.metadata["selected"]["imu"] == "IMU"
+    assert log.metadata["selected"]["reference"].startswith("EKF1 PN/PE/PD")  # no POS
+    assert log.metadata["selected"]["imu"] == "IMU"
     assert np.allclose(np.diff(log.imu.t), 0.04)
     reader = DFReader.DFReader_binary(str(path))
     names = set()

@@ -236,7 +236,7 @@ def test_real_logs(realdata, capsys, tmp_path):
     logs = {
         "sitl_copter_loiter.BIN": "truth",
         "plane40_box_pilot.BIN": "autopilot",
-        "copter313_2014-10-18_20-04-24.bin": "gnss",
+        "copter313_2014-10-18_20-04-24.bin": "autopilot",
     }
     rrd = tmp_path / "real"
     rrd.mkdir()
@@ -253,8 +253,9 @@ def test_real_logs(realdata, capsys, tmp_path):
     # 2.5 m for the rest of the log (test_the_sitl_loiter_is_on_its_truth_until_its_shock):
     # achieved 1.43 m horizontal, 1.57 m height
     assert loiter["horizontal_m"] < 4.5 and loiter["height_m"] < 4.5
-    # against GNSS there is no attitude to compare
-    assert objs[2]["schemes"]["loose"]["rms"]["attitude_deg"] is None
+    # copter 3.3: ATT and no position; the attitude is compared, the position is not
+    rms313 = objs[2]["schemes"]["loose"]["rms"]
+    assert rms313["attitude_deg"] is not None and rms313["horizontal_m"] is None
     # a telemetry-rate tlog: no INS, what GNSS and baro say, with the reason and what to do
     code, out, err = _run(capsys, ["--json", str(realdata / "sitl_quadplane_vtol.tlog")])
     assert code == 0 and "too slow for strapdown" in err and "SRn_RAW_SENS" in err
