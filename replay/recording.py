@@ -4,32 +4,50 @@ Everything goes in with ``send_columns`` (one call per series, not one per sampl
 timeline, ``time`` (the log's clock, seconds as a duration). No wall clock is written and the
 recording id is given by the caller (derived from the log), so two recordings of the same replay
 hold the same content. The blueprint is in the same file, so ``rerun out.rrd`` opens on the
-layout. Entity paths:
+layout.
+
+A line series is broken where its own samples stop (more than ``max(1 s, 5 x`` its median
+interval), or around a GNSS or IMU gap): the recording holds an empty row there, which the
+viewer draws as a break, so no line is drawn across an outage. Entity paths:
 
 ``/map/gnss``, ``/map/<scheme>``, ``/map/reference``
     GNSS fixes and tracks, latitude/longitude (the map view).
 ``/world/...``
     The same tracks in local NED metres about the first fix (the 3D view; the viewer is told
-    the axes are forward-right-down, i.e. x north, y east, z down).
+    the axes are forward-right-down, i.e. x north, y east, z down). Point and line sizes are
+    scaled to the track's extent.
 ``/height/<source>``
-    Heights (m, on the replay's datum) from baro, GNSS, the reference and each scheme.
+    Heights (m) from baro, GNSS, the reference and each scheme; the views and the series names
+    say on which datum (ellipsoid, MSL, relative).
 ``/<scheme>/error/{north,east,down,height,horizontal}``, ``/<scheme>/error/velocity/{n,e,d}``,
 ``/<scheme>/error/attitude/{n,e,d}``
     Errors against the reference (m, m/s, deg); each with ``.../plus3sigma`` and
     ``.../minus3sigma`` children from the scheme's own sigma where it has one.
+``/outages/gnss``, ``/outages/imu``
+    The GNSS gaps and IMU gaps as a wide band along zero, drawn on every error plot.
 ``/<scheme>/sensor/{accel_bias,accel_drift,gyro_bias,gyro_drift}/{x,y,z}``, ``.../baro_error``
     The loose filter's sensor error estimates (m/s^2, deg/h, m) with +-3 sigma, beside
     ``/truth/sensor/...`` when the log has the true values (the paper's Fig. 5).
-``/loose/innovation/<kind>/...``, ``/loose/nis/<kind>``, ``/loose/rejected/<kind>``
-    Innovations, NIS and the epochs the gate rejected (as points on the NIS).
+``/loose/innovation/<kind>/<axis>``
+    Innovations, with ``.../gate_plus3sigma`` / ``.../gate_minus3sigma`` from the S the gate
+    uses (its R is the receiver's per-fix noise, not inflated) and ``.../plus3sigma`` /
+    ``.../minus3sigma`` from the update's S (R inflated for the coloured GNSS noise).
+``/loose/nis/<kind>``, ``/loose/nis/<kind>/threshold``, ``/loose/rejected/<kind>``
+    NIS per measurement kind (one colour per kind), the gate's chi-square threshold for the
+    rows offered, and the epochs the gate rejected (as points on the NIS).
 ``/events``
-    GNSS gaps (outages and no-fix spans), resets, the start: a text log; ``/gnss/fix`` the
-    receiver's fix type.
+    A text log: the start, GNSS gaps, IMU gaps and segments, the loose filter's resets, bursts
+    of gate rejections, and each scheme's verdict; ``/gnss/fix`` the receiver's fix type.
+``/verdicts``
+    Each scheme's verdict and its reasons (a markdown document), when the result has them.
 """
 
 from __future__ import annotations
 
+import ast
+import dataclasses
 import hashlib
+import itertools
 import os
 import uuid
 from pathlib import Path
@@ -37,12 +55,13 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.stats import chi2
 
 from replay import earth, heights
 from replay.error_model import SE_ACC_BIAS, SE_ACC_DRIFT, SE_BARO, SE_GYRO_BIAS, SE_GYRO_DRIFT
-from replay.flightlog import FIX_3D, FlightLog, NavStream
+from replay.flightlog import FIX_3D, FlightLog, NavStream, usable_epochs
 from replay.formats.atomic import atomic_path
-from replay.pipeline import ReplayResult, SchemeResult
+from replay.pipeline import ReplayConfig, ReplayResult, SchemeResult, imu_segments, replay_span
 
 FloatArray = NDArray[np.float64]
 APP_ID = "insreplay"
@@ -58,7 +77,24 @@ COLORS = {
     "baro": (150, 80, 200),
 }
 AXIS_COLORS = ((220, 50, 50), (40, 160, 60), (50, 80, 220))
+#: one colour per measurement kind (NIS, rejections, bursts)
+KIND_COLORS = {
+    "baro": (150, 80, 200),
+    "gnss_position": (220, 40, 60),
+    "gnss_velocity": (230, 150, 0),
+    "mag": (0, 150, 160),
+}
+GATE_BAND_COLOR = (90, 90, 90)
+UPDATE_BAND_COLOR = (170, 200, 235)
+OUTAGE_COLOR = (220, 40, 60, 70)  #: translucent: the band lies under the data
+IMU_GAP_COLOR = (120, 60, 200, 70)
 MAX_PLOT_HZ = 50.0  #: time series are decimated to at most this rate
+GAP_MIN_S = 1.0  #: a line breaks where its samples stop for longer than this ...
+GAP_MEDIAN_FACTOR = 5.0  #: ... and than this many times its median interval
+BURST_MIN = 3  #: consecutive rejections of one kind reported as a burst in /events
+HEIGHT_DATUM_NAMES = {"ellipsoid": "ellipsoid", "msl": "MSL", "relative": "relative"}
+GATE_BAND = "gate S ±3σ"
+UPDATE_BAND = "update S (inflated for coloured noise) ±3σ"
 
 
 def recording_id(log_path: str | os.PathLike[str], settings: str) -> str:
@@ -77,15 +113,71 @@ def _duration(t: FloatArray) -> NDArray[np.timedelta64]:
     return np.round(np.asarray(t, float) * 1e9).astype(np.int64).astype("timedelta64[ns]")
 
 
-class _Writer:
-    """send_columns helpers bound to one recording."""
+def line_breaks(t: FloatArray, gaps: FloatArray | None = None) -> NDArray[np.int64]:
+    """Where a line through samples at times ``t`` must break.
 
-    def __init__(self, rec: Any) -> None:  # a rerun.RecordingStream
+    Parameters
+    ----------
+    t : (n,) float64
+        Increasing sample times, s.
+    gaps : (k, 2) float64, optional
+        Known gaps (start, end), s: a line breaks between two samples that lie either side
+        of one.
+
+    Returns
+    -------
+    (m,) int64
+        Indices ``i`` such that the line must not join ``t[i]`` and ``t[i + 1]``: they are
+        more than ``max(GAP_MIN_S, GAP_MEDIAN_FACTOR x the median interval)`` apart, or a
+        known gap lies between them.
+    """
+    t = np.asarray(t, float)
+    if t.size < 2:
+        return np.zeros(0, np.int64)
+    dt = np.diff(t)
+    cut = dt > max(GAP_MIN_S, GAP_MEDIAN_FACTOR * float(np.median(dt)))
+    if gaps is not None and len(gaps):
+        gaps = np.asarray(gaps, float).reshape(-1, 2)
+        i = np.searchsorted(t, gaps[:, 0], side="right") - 1  # the last sample at or before
+        inside = (i >= 0) & (i < t.size - 1)
+        inside[inside] &= t[i[inside] + 1] >= gaps[inside, 1]
+        cut[i[inside]] = True
+    return np.nonzero(cut)[0].astype(np.int64)
+
+
+def _split_rows(rows: FloatArray, t: FloatArray, gaps: FloatArray | None) -> list[FloatArray]:
+    """``rows`` (n, d) cut into the runs between :func:`line_breaks` (each of 2 rows or more)."""
+    cuts = line_breaks(t, gaps) + 1
+    return [r for r in np.split(rows, cuts) if len(r) >= 2]
+
+
+def _matches(pattern: str, path: str) -> bool:
+    """Whether a blueprint content expression (``/a/b`` or ``/a/b/**``) includes ``path``."""
+    if pattern.endswith("/**"):
+        root = pattern[:-3]
+        return path == root or path.startswith(root + "/")
+    return path == pattern
+
+
+class _Writer:
+    """send_columns helpers bound to one recording.
+
+    Parameters
+    ----------
+    rec : rerun.RecordingStream
+    gaps : (k, 2) float64
+        The GNSS and IMU gaps (start, end), s: no line is drawn across one.
+    """
+
+    def __init__(self, rec: Any, gaps: FloatArray | None = None) -> None:
         import rerun as rr
 
         self.rr = rr
         self.rec = rec
+        self.gaps = np.zeros((0, 2)) if gaps is None else np.asarray(gaps, float).reshape(-1, 2)
         self.paths: list[str] = []
+        #: per series path: its display name and a thinned copy of (t, values), to place legends
+        self.series: dict[str, tuple[str, FloatArray, FloatArray]] = {}
 
     def scalar(
         self,
@@ -93,12 +185,18 @@ class _Writer:
         t: FloatArray,
         values: FloatArray,
         name: str,
-        color: tuple[int, int, int],
+        color: tuple[int, ...],
         width: float = 1.5,
         points: bool = False,
+        breaks: bool = True,
     ) -> None:
-        """One scalar series (non-finite samples left out) with its static style."""
+        """One scalar series (non-finite samples left out) with its static style.
+
+        A line gets an empty row (a break for the viewer) between samples that
+        :func:`line_breaks` separates; ``breaks=False`` joins all samples.
+        """
         rr = self.rr
+        t = np.asarray(t, float)
         values = np.asarray(values, float)
         ok = np.isfinite(values)
         if not ok.any():
@@ -109,18 +207,26 @@ class _Writer:
                 keep = np.zeros(t.size, bool)
                 keep[::step] = True
                 ok &= keep
+        t_ok, v_ok = t[ok], values[ok]
         style = (
             rr.SeriesPoints(colors=[color], names=name, markers="circle", marker_sizes=3.0)
             if points
             else rr.SeriesLines(colors=[color], names=name, widths=width)
         )
         self.rec.log(path, style, static=True)
+        cuts = line_breaks(t_ok, self.gaps) if breaks and not points else np.zeros(0, np.int64)
+        # the break rows: mid-way between the samples either side, with no scalar
+        times = np.concatenate([t_ok, 0.5 * (t_ok[cuts] + t_ok[cuts + 1])])
+        lengths = np.concatenate([np.ones(t_ok.size, np.int32), np.zeros(cuts.size, np.int32)])
+        order = np.argsort(times, kind="stable")
         self.rec.send_columns(
             path,
-            indexes=[rr.TimeColumn(TIMELINE, duration=_duration(t[ok]))],
-            columns=rr.Scalars.columns(scalars=values[ok]),
+            indexes=[rr.TimeColumn(TIMELINE, duration=_duration(times[order]))],
+            columns=rr.Scalars.columns(scalars=v_ok).partition(lengths[order]),
         )
         self.paths.append(path)
+        thin = max(1, t_ok.size // 1000)
+        self.series[path] = (name, t_ok[::thin], v_ok[::thin])
 
     def bounded(
         self,
@@ -130,13 +236,52 @@ class _Writer:
         sigma: FloatArray | None,
         name: str,
         color: tuple[int, int, int],
+        band: str | None = None,
     ) -> None:
-        """A series and, given a sigma, its +-3 sigma bounds as children."""
+        """A series and, given a sigma, its +-3 sigma bounds as children (both named ``band``,
+        default ``"<name> ±3σ"``: one legend entry)."""
         self.scalar(path, t, values, name, color)
         if sigma is not None:
             light = tuple(int(c + 0.55 * (255 - c)) for c in color)
-            self.scalar(f"{path}/plus3sigma", t, 3.0 * sigma, f"{name} +3σ", light, 1.0)
-            self.scalar(f"{path}/minus3sigma", t, -3.0 * sigma, f"{name} -3σ", light, 1.0)
+            label = band or f"{name} ±3σ"
+            self.scalar(f"{path}/plus3sigma", t, 3.0 * sigma, label, light, 1.0)
+            self.scalar(f"{path}/minus3sigma", t, -3.0 * sigma, label, light, 1.0)
+
+    def legend_corner(self, contents: list[str]) -> Any:  # rerun.blueprint.Corner2D or None
+        """The corner of a plot of ``contents`` with the fewest samples under it (the first
+        of equals: right top, left top, right bottom, left bottom); None when the plot would
+        name one series only."""
+        import rerun.blueprint as rrb
+
+        found = [v for p, v in self.series.items() if any(_matches(c, p) for c in contents)]
+        names = {name for name, _, _ in found}
+        if len(names) <= 1:
+            return None
+        t = np.concatenate([s[1] for s in found])
+        v = np.concatenate([s[2] for s in found])
+        t0, t1, v0, v1 = t.min(), t.max(), v.min(), v.max()
+        # the legend's box: a third of the width, more of the height the more names it lists
+        tw = 0.35 * max(t1 - t0, 1e-9)
+        vh = min(0.8, 0.3 + 0.05 * len(names)) * max(v1 - v0, 1e-9)
+        left, top = t <= t0 + tw, v >= v1 - vh
+        right, bottom = t >= t1 - tw, v <= v0 + vh
+        corners = (
+            (rrb.Corner2D.RightTop, right & top),
+            (rrb.Corner2D.LeftTop, left & top),
+            (rrb.Corner2D.RightBottom, right & bottom),
+            (rrb.Corner2D.LeftBottom, left & bottom),
+        )
+        return min(corners, key=lambda c: int(c[1].sum()))[0]
+
+    def legend(self, contents: list[str]) -> Any:  # rerun.blueprint.PlotLegend
+        """A legend for a view of ``contents``: in :meth:`legend_corner`, or hidden where the
+        view's title names the only series."""
+        import rerun.blueprint as rrb
+
+        corner = self.legend_corner(contents)
+        if corner is None:
+            return rrb.PlotLegend(visible=False)
+        return rrb.PlotLegend(corner=corner, visible=True)
 
 
 def _local_ned(nav: NavStream, origin: tuple[float, float, float]) -> FloatArray:
@@ -166,40 +311,73 @@ def _tracks(w: _Writer, result: ReplayResult, log: FlightLog) -> None:
         velocity_n=np.zeros((int(fix.sum()), 3)),
         quat_nb=np.tile([1.0, 0.0, 0.0, 0.0], (int(fix.sum()), 1)),
     )
-    rec.log(
-        "/world/gnss",
-        rr.Points3D(_local_ned(gnss_nav, origin), colors=[COLORS["gnss"]], radii=0.6),
-        static=True,
-    )
+    gnss_ned = _local_ned(gnss_nav, origin)
     navs = {"reference": result.reference.nav}
     navs |= {key: s.solution.nav for key, s in result.schemes.items()}
+    tracks = {}
     for key, nav in navs.items():
         ok = np.isfinite(nav.lat) & np.isfinite(nav.lon)
         if ok.sum() < 2:
             continue
         step = max(1, int(ok.sum()) // 20000)  # a track line needs no more points than that
-        pts = np.degrees(np.column_stack([nav.lat[ok], nav.lon[ok]]))[::step]
+        ned = _local_ned(nav.rows(ok), origin)[::step]
+        finite = np.all(np.isfinite(ned), axis=1)
+        tracks[key] = (nav.t[ok][::step][finite], ned[finite], nav, ok, step)
+    # sizes from the flight's extent: 1/1000 of it for a line, so a 50 m hover and a 20 km
+    # survey both show their tracks, not spheres the size of the flight
+    every = [gnss_ned[np.all(np.isfinite(gnss_ned), axis=1)]] + [v[1] for v in tracks.values()]
+    every = np.concatenate(every) if every else np.zeros((0, 3))
+    extent = float(np.ptp(every, axis=0).max()) if len(every) > 1 else 0.0
+    size = max(extent, 1.0) / 1000.0
+    rec.log(
+        "/world/gnss",
+        rr.Points3D(gnss_ned, colors=[COLORS["gnss"]], radii=1.5 * size),
+        static=True,
+    )
+    for key, (t, ned, nav, ok, step) in tracks.items():
         color = COLORS.get(key, COLORS["reference"])
+        latlon = np.degrees(np.column_stack([nav.lat[ok], nav.lon[ok]]))[::step]
         rec.log(
             f"/map/{key}",
-            rr.GeoLineStrings(lat_lon=[pts], radii=rr.Radius.ui_points(1.5), colors=[color]),
+            rr.GeoLineStrings(
+                lat_lon=_split_rows(latlon, nav.t[ok][::step], w.gaps),
+                radii=rr.Radius.ui_points(1.5),
+                colors=[color],
+            ),
             static=True,
         )
-        ned = _local_ned(nav.rows(ok), origin)
-        ned = ned[np.all(np.isfinite(ned), axis=1)][::step]
-        rec.log(f"/world/{key}", rr.LineStrips3D([ned], colors=[color], radii=0.3), static=True)
+        rec.log(
+            f"/world/{key}",
+            rr.LineStrips3D(_split_rows(ned, t, w.gaps), colors=[color], radii=0.6 * size),
+            static=True,
+        )
         if key in result.schemes:
-            t = nav.t[ok]
             rec.send_columns(
                 f"/world/{key}/position",
-                indexes=[rr.TimeColumn(TIMELINE, duration=_duration(t[::step]))],
-                columns=rr.Points3D.columns(positions=ned, radii=np.full(len(ned), 1.5)),
+                indexes=[rr.TimeColumn(TIMELINE, duration=_duration(t))],
+                columns=rr.Points3D.columns(positions=ned, radii=np.full(len(ned), 4.0 * size)),
             )
+
+
+def _datum(name: str | None) -> str:
+    """A height datum as the recording names it."""
+    return HEIGHT_DATUM_NAMES.get(str(name), str(name))
+
+
+def height_datum(result: ReplayResult) -> str:
+    """The datum of the schemes' heights (the solutions' ``nav.height_datum``), e.g.
+    ``"ellipsoid"``; schemes on different datums are named together (``"ellipsoid / MSL"``)."""
+    datums = [_datum(s.solution.nav.height_datum) for s in result.schemes.values()]
+    if not datums:
+        note = result.notes.get("height datum", "")
+        datums = ["ellipsoid" if note.startswith("ellipsoid") else "MSL" if note else "unknown"]
+    return " / ".join(dict.fromkeys(datums))
 
 
 def _heights(w: _Writer, result: ReplayResult, log: FlightLog) -> None:
     g = log.gnss
     fix = g.fix >= FIX_3D
+    main = height_datum(result)
     w.scalar(
         "/height/gnss",
         g.t[fix],
@@ -212,10 +390,44 @@ def _heights(w: _Writer, result: ReplayResult, log: FlightLog) -> None:
         h, _ = heights.baro_altitudes(log.baro)
         w.scalar("/height/baro", log.baro.t, h + result.baro_offset_m, "baro", COLORS["baro"], 1.0)
     ref = result.reference.nav
-    w.scalar("/height/reference", ref.t, ref.height_m, result.reference.kind, COLORS["truth"])
+    ref_datum = _datum(ref.height_datum)
+    label = result.reference.kind + ("" if ref_datum == main else f" ({ref_datum})")
+    w.scalar("/height/reference", ref.t, ref.height_m, label, COLORS["truth"])
     for key, s in result.schemes.items():
         nav = s.solution.nav
-        w.scalar(f"/height/{key}", nav.t, nav.height_m, s.name, COLORS.get(key, (0, 0, 0)))
+        datum = _datum(nav.height_datum)
+        name = s.name + ("" if datum == main else f" ({datum})")
+        w.scalar(f"/height/{key}", nav.t, nav.height_m, name, COLORS.get(key, (0, 0, 0)))
+
+
+def _outages(w: _Writer, result: ReplayResult, log: FlightLog) -> None:
+    """The GNSS and IMU gaps as wide translucent bands along zero (one line per gap)."""
+    imu = np.asarray(_imu_gaps(log), float).reshape(-1, 2)
+    for path, gaps, name, color in (
+        (
+            "/outages/gnss",
+            np.asarray(result.gnss_gaps, float).reshape(-1, 2),
+            "GNSS outage",
+            OUTAGE_COLOR,
+        ),
+        ("/outages/imu", imu, "IMU gap", IMU_GAP_COLOR),
+    ):
+        if not len(gaps):
+            continue
+        rr = w.rr
+        times = gaps.reshape(-1)  # start, end, start, end ...
+        w.rec.log(path, rr.SeriesLines(colors=[color], names=name, widths=10.0), static=True)
+        # a break row between one gap's end and the next one's start
+        between = 0.5 * (gaps[1:, 0] + gaps[:-1, 1])
+        all_t = np.concatenate([times, between])
+        lengths = np.concatenate([np.ones(times.size, np.int32), np.zeros(between.size, np.int32)])
+        order = np.argsort(all_t, kind="stable")
+        w.rec.send_columns(
+            path,
+            indexes=[rr.TimeColumn(TIMELINE, duration=_duration(all_t[order]))],
+            columns=rr.Scalars.columns(scalars=np.zeros(times.size)).partition(lengths[order]),
+        )
+        w.paths.append(path)
 
 
 def _errors(w: _Writer, key: str, s: SchemeResult) -> None:
@@ -320,27 +532,205 @@ _INNOVATION_AXES = {
     "gnss_velocity": ("north", "east", "down"),
     "mag": ("x_uT", "y_uT", "z_uT"),  # body axes, shown in microtesla
 }
+_INNOVATION_UNITS = {"baro": "m", "gnss_position": "m", "gnss_velocity": "m/s", "mag": "µT"}
 #: what a kind's innovations are multiplied by in the recording (the magnetometer's T to uT)
 _INNOVATION_SCALE = {"mag": 1e6}
+#: the columns of replay.gnss_noise's (n, 6) variances per GNSS kind
+_GNSS_NOISE_COLUMNS = {"gnss_position": slice(0, 3), "gnss_velocity": slice(3, 6)}
 
 
-def _innovations(w: _Writer, key: str, s: SchemeResult) -> None:
+def _shifted(log: FlightLog) -> FlightLog:
+    """The log with the GNSS fixes at the times they were valid (the receiver's latency
+    taken out), as ``replay.pipeline.replay_log`` replays it."""
+    g = log.gnss
+    if g is None or not g.latency_s:
+        return log
+    return dataclasses.replace(log, gnss=dataclasses.replace(g, t=g.t - g.latency_s, latency_s=0.0))
+
+
+def _replayed_spans(log: FlightLog) -> list[tuple[float, float]]:
+    """The IMU stretches the replay ran: ``replay.pipeline.replay_segments`` where the
+    pipeline replays each segment from a start of its own, else ``replay_span``'s one."""
+    from replay import pipeline
+
+    shifted = _shifted(log)
+    segments = getattr(pipeline, "replay_segments", None)
+    if segments is not None and len(spans := segments(shifted)) > 1:
+        return spans
+    t0, t1, _ = replay_span(shifted)
+    return [(t0, t1)]
+
+
+def _replayed(log: FlightLog) -> FlightLog:
+    """The stretch of ``log`` that ``replay.pipeline.replay_log`` replays (its cut: the IMU
+    span of ``replay_span``, when the IMU stops or starts after the first fix)."""
+    log = _shifted(log)
+    if len(_replayed_spans(log)) > 1:
+        return log  # several segments: the fixes of all of them
+    t0, t1, note = replay_span(log)
+    fix_t = log.gnss.t[log.gnss.fix >= FIX_3D]
+    if note or (fix_t.size and fix_t[0] < t0):
+        log = log.between(t0, t1)
+    return log
+
+
+def _loose_options(result: ReplayResult, config: ReplayConfig | None) -> Any:
+    """The loose filter's options (``replay.loose.LooseOptions``): from the config when given,
+    else read back from the solution's ``options`` note (its repr); None if neither works."""
+    from replay.loose import LooseOptions
+
+    if config is not None:
+        return LooseOptions(
+            height_source=config.height_source,
+            coloured_noise=config.coloured_noise,
+            gate_probability=config.gate_probability,
+            update_interval_s=config.update_interval_s,
+            lever_arm_b=config.lever_arm_b,
+            gnss_accuracy=config.gnss_accuracy,
+        )
+    loose = result.schemes.get("loose")
+    text = loose.solution.notes.get("options", "") if loose is not None else ""
+    try:
+        call = ast.parse(text, mode="eval").body
+        if not (isinstance(call, ast.Call) and getattr(call.func, "id", "") == "LooseOptions"):
+            return None
+        return LooseOptions(**{k.arg: ast.literal_eval(k.value) for k in call.keywords if k.arg})
+    except (SyntaxError, ValueError, TypeError):
+        return None
+
+
+def gate_variances(
+    result: ReplayResult, log: FlightLog, config: ReplayConfig | None = None
+) -> dict[str, FloatArray]:
+    """Per measurement kind, the diagonal of the S the loose filter's gate used, (k, m).
+
+    - A scalar kind (baro): ``S = y^2 / NIS``, from the innovations alone (exact).
+    - GNSS position and velocity: the update's S with the update's R swapped for the gate's,
+      ``S_gate = S_update - R_update + R_gate`` per axis, with the per-fix variances of
+      ``replay.gnss_noise`` as the filter's ``FilterParameters`` sets them. This needs the
+      spec and the options: from ``config``, else from the result (the ``spec`` note names a
+      preset, the solution's ``options`` note the options). Left out when they cannot be had,
+      or when the result fails the check every gate S must pass: no axis alone exceeds the
+      NIS, ``y_i^2 / S_ii <= NIS``.
+    - The magnetometer: the filter gates it with its update's R, so its update S.
+    """
+    from replay.loose import FilterParameters, fix_interval_s
+    from replay.specs import load_spec
+
+    loose = result.schemes.get("loose")
+    d = loose.diagnostics if loose is not None else None
+    if d is None:
+        return {}
+    out: dict[str, FloatArray] = {}
+    noise = None
+    options = _loose_options(result, config)
+    for kind, inn in d.innovations.items():
+        y, s_update = inn.innovation, inn.s_diag
+        if y.shape[1] == 1:
+            with np.errstate(divide="ignore", invalid="ignore"):
+                s = y[:, 0] ** 2 / inn.nis
+            out[kind] = np.where((inn.nis > 0) & np.isfinite(s), s, np.nan)[:, None]
+            continue
+        if kind == "mag":
+            out[kind] = s_update
+            continue
+        if kind not in _GNSS_NOISE_COLUMNS or options is None:
+            continue
+        if noise is None:
+            try:
+                spec = config.spec if config is not None else load_spec(result.notes["spec"])
+            except (KeyError, ValueError, OSError):
+                return out
+            cut = _replayed(log)
+            gnss = cut.gnss
+            usable = usable_epochs(gnss)
+            n_pos = 3 if options.height_source == "gnss" else 2
+            prm = FilterParameters.from_spec(
+                spec, options, fix_interval_s(gnss, usable, spec), n_pos
+            )
+            noise = (gnss.t, prm.gnss_noise(gnss, options.gnss_accuracy))
+        t_fix, gn = noise
+        k = np.clip(np.searchsorted(t_fix, inn.t), 0, max(t_fix.size - 1, 0))
+        if t_fix.size == 0 or not np.array_equal(t_fix[k], inn.t):
+            continue  # the epochs are not this log's fixes: nothing exact to draw
+        cols = _GNSS_NOISE_COLUMNS[kind]
+        m = y.shape[1]
+        r_update = gn.r_update[k, cols][:, :m]
+        r_gate = gn.r_gate[k, cols][:, :m]
+        s = s_update - r_update + r_gate
+        with np.errstate(divide="ignore", invalid="ignore"):
+            alone = y**2 / s
+        alone = np.where(np.isfinite(alone), alone, 0.0)
+        if np.any(s <= 0) or np.any(alone > inn.nis[:, None] * (1 + 1e-6) + 1e-9):
+            continue
+        out[kind] = s
+    return out
+
+
+def gate_threshold(innovation: FloatArray, probability: float) -> FloatArray:
+    """Per epoch, the chi-square quantile at ``probability`` for the rows offered (the
+    finite components of the innovation), (k,) float64."""
+    rows = np.isfinite(np.asarray(innovation, float)).sum(axis=1)
+    out = np.full(rows.size, np.nan)
+    out[rows > 0] = chi2.ppf(probability, rows[rows > 0])
+    return out
+
+
+def _innovations(
+    w: _Writer, key: str, s: SchemeResult, gate_s: dict[str, FloatArray], probability: float
+) -> None:
     d = s.diagnostics
     if d is None:
         return
     for kind, inn in d.innovations.items():
         scale = _INNOVATION_SCALE.get(kind, 1.0)
+        unit = _INNOVATION_UNITS.get(kind, "")
+        gate = gate_s.get(kind)
         for i in range(inn.innovation.shape[1]):
             axis = _INNOVATION_AXES[kind][i]
+            path = f"/{key}/innovation/{kind}/{axis}"
             w.bounded(
-                f"/{key}/innovation/{kind}/{axis}",
+                path,
                 inn.t,
                 scale * inn.innovation[:, i],
-                scale * np.sqrt(inn.s_diag[:, i]),
-                f"{kind} {axis}",
+                None,
+                f"{axis} {unit}",
                 AXIS_COLORS[i % 3],
             )
-        w.scalar(f"/{key}/nis/{kind}", inn.t, inn.nis, f"NIS {kind}", COLORS.get(key, (0, 0, 0)))
+            sigma_update = scale * np.sqrt(inn.s_diag[:, i])
+            w.scalar(f"{path}/plus3sigma", inn.t, 3 * sigma_update, UPDATE_BAND, UPDATE_BAND_COLOR)
+            w.scalar(
+                f"{path}/minus3sigma", inn.t, -3 * sigma_update, UPDATE_BAND, UPDATE_BAND_COLOR
+            )
+            if gate is not None:
+                sigma_gate = scale * np.sqrt(gate[:, i])
+                w.scalar(
+                    f"{path}/gate_plus3sigma",
+                    inn.t,
+                    3 * sigma_gate,
+                    GATE_BAND,
+                    GATE_BAND_COLOR,
+                    1.0,
+                )
+                w.scalar(
+                    f"{path}/gate_minus3sigma",
+                    inn.t,
+                    -3 * sigma_gate,
+                    GATE_BAND,
+                    GATE_BAND_COLOR,
+                    1.0,
+                )
+        color = KIND_COLORS.get(kind, COLORS.get(key, (0, 0, 0)))
+        w.scalar(f"/{key}/nis/{kind}", inn.t, inn.nis, f"NIS {kind}", color)
+        threshold = gate_threshold(inn.innovation, probability)
+        w.scalar(
+            f"/{key}/nis/{kind}/threshold",
+            inn.t,
+            threshold,
+            f"gate {kind} (χ² {probability:g})",
+            tuple(int(c * 0.6) for c in color),
+            1.0,
+        )
         rejected = ~inn.accepted
         if rejected.any():
             w.scalar(
@@ -348,18 +738,97 @@ def _innovations(w: _Writer, key: str, s: SchemeResult) -> None:
                 inn.t[rejected],
                 inn.nis[rejected],
                 f"rejected {kind}",
-                (220, 0, 0),
+                color,
                 points=True,
             )
+
+
+def _imu_gaps(log: FlightLog) -> list[tuple[float, float]]:
+    """The spans with no IMU samples between ``replay.pipeline.imu_segments``."""
+    if log.imu is None:
+        return []
+    return [(a[1], b[0]) for a, b in itertools.pairwise(imu_segments(log))]
+
+
+def rejection_bursts(
+    t: FloatArray, accepted: NDArray[np.bool_], min_run: int = BURST_MIN
+) -> list[tuple[float, float, int]]:
+    """Runs of at least ``min_run`` consecutive rejections among one kind's offered epochs:
+    (first rejected time, last rejected time, count)."""
+    rejected = ~np.asarray(accepted, bool)
+    if not rejected.any():
+        return []
+    edges = np.diff(np.concatenate([[0], rejected.astype(np.int8), [0]]))
+    starts, ends = np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0]
+    return [
+        (float(t[a]), float(t[b - 1]), int(b - a))
+        for a, b in zip(starts, ends, strict=True)
+        if b - a >= min_run
+    ]
 
 
 def _events(w: _Writer, result: ReplayResult, log: FlightLog) -> None:
     rr = w.rr
     times, texts, levels = [result.start_t], [f"start ({result.init.method})"], ["INFO"]
+
+    def add(t: float, text: str, level: str) -> None:
+        times.append(float(t))
+        texts.append(text)
+        levels.append(level)
+
     for a, b in result.gnss_gaps:
-        times += [a, b]
-        texts += [f"GNSS gap begins ({b - a:.1f} s without a fix)", "GNSS fix again"]
-        levels += ["WARN", "INFO"]
+        add(a, f"GNSS gap begins ({b - a:.1f} s without a fix)", "WARN")
+        add(b, "GNSS fix again", "INFO")
+    if log.imu is not None:
+        segments = imu_segments(log)
+        replayed_spans = _replayed_spans(log)
+        if len(segments) > 1:
+            for i, (a, b) in enumerate(segments):
+                replayed = any(a <= t0 + 1e-9 and b >= t1 - 1e-9 for t0, t1 in replayed_spans)
+                add(
+                    a,
+                    f"IMU segment {i + 1} of {len(segments)}: {a:.1f}-{b:.1f} s"
+                    + (" (replayed)" if replayed else " (not replayed)"),
+                    "INFO",
+                )
+            for a, b in _imu_gaps(log):
+                add(a, f"IMU gap begins ({b - a:.1f} s without IMU samples)", "WARN")
+                add(b, "IMU samples again", "INFO")
+    for s in result.schemes.values():
+        d = s.diagnostics
+        if d is not None:
+            reset_t = getattr(d, "reset_t", None)
+            if reset_t is None and d.smoother is not None:
+                reset_t = d.smoother.t[d.smoother.reset]
+            if reset_t is not None:
+                for t in np.asarray(reset_t, float):
+                    add(
+                        t,
+                        f"{s.name}: reset to the receiver (a measurement gated out too long)",
+                        "WARN",
+                    )
+            elif d.resets:
+                add(
+                    result.start_t,
+                    f"{s.name}: {d.resets} resets to the receiver (their times are kept only "
+                    "with --smooth)",
+                    "WARN",
+                )
+            for kind, inn in d.innovations.items():
+                for a, b, n in rejection_bursts(inn.t, inn.accepted):
+                    add(
+                        a,
+                        f"{s.name}: {kind} rejected {n} times in a row ({a:.1f}-{b:.1f} s)",
+                        "WARN",
+                    )
+        verdict = getattr(s, "verdict", None)
+        if verdict:
+            reasons = "; ".join(getattr(s, "verdict_reasons", ()) or ())
+            add(
+                result.start_t,
+                f"{s.name}: {verdict}" + (f" ({reasons})" if reasons else ""),
+                "INFO" if verdict == "consistent" else "WARN",
+            )
     order = np.argsort(times, kind="stable")
     w.rec.send_columns(
         "/events",
@@ -369,7 +838,26 @@ def _events(w: _Writer, result: ReplayResult, log: FlightLog) -> None:
         ),
     )
     g = log.gnss
-    w.scalar("/gnss/fix", g.t, g.fix.astype(float), "fix type", COLORS["gnss"], 1.0)
+    w.scalar("/gnss/fix", g.t, g.fix.astype(float), "fix type", COLORS["gnss"], 1.0, breaks=False)
+
+
+def verdict_markdown(result: ReplayResult) -> str | None:
+    """Each scheme's verdict and reasons as markdown, or None when the result has none."""
+    parts = []
+    for s in result.schemes.values():
+        verdict = getattr(s, "verdict", None)
+        if not verdict:
+            continue
+        parts.append(f"### {s.name}: **{verdict}**")
+        parts += [f"- {reason}" for reason in getattr(s, "verdict_reasons", ()) or ()]
+        parts.append("")
+    return "\n".join(parts).strip() + "\n" if parts else None
+
+
+def _verdicts(w: _Writer, result: ReplayResult) -> None:
+    text = verdict_markdown(result)
+    if text is not None:
+        w.rec.log("/verdicts", w.rr.TextDocument(text, media_type="text/markdown"), static=True)
 
 
 def _map_zoom(result: ReplayResult) -> float:
@@ -388,9 +876,13 @@ def _map_zoom(result: ReplayResult) -> float:
     return float(np.clip(np.log2(metres_per_px_at_zoom0 * 200.0 / span_m), 1.0, 19.0))
 
 
-def blueprint(result: ReplayResult) -> Any:  # rerun.blueprint.Blueprint
+def blueprint(result: ReplayResult, writer: _Writer | None = None) -> Any:
     """The layout: an overview (map, heights, errors), per-scheme error grids, the sensor
-    estimates, the innovations, and the 3D tracks."""
+    estimates, the innovations, and the 3D tracks.
+
+    With the ``writer`` that wrote the series, each plot's legend is placed in the corner its
+    data leaves free (or hidden where the title names the only series).
+    """
     import rerun as rr
     import rerun.blueprint as rrb
 
@@ -400,43 +892,49 @@ def blueprint(result: ReplayResult) -> Any:  # rerun.blueprint.Blueprint
         )
     )
     keys = list(result.schemes)
+    outages = ["/outages/**"]
 
     def series(name: str, contents: list[str]) -> rrb.TimeSeriesView:
-        return rrb.TimeSeriesView(origin="/", contents=contents, name=name, axis_x=full)
+        legend = writer.legend(contents) if writer is not None else None
+        return rrb.TimeSeriesView(
+            origin="/", contents=contents, name=name, axis_x=full, plot_legend=legend
+        )
 
     main = "loose" if "loose" in keys else keys[0]
     # the overview's height error: the filter (and smoother) with its bounds; the separate
     # scheme's metre-level noise would hide them (it has its own tab, and is in the table)
     filtered = [k for k in keys if k.startswith("loose")] or [main]
-    overview = rrb.Grid(
+    overview_views = [
         rrb.MapView(origin="/map", name="Map: GNSS fixes and tracks", zoom=_map_zoom(result)),
-        series("Height (m)", ["/height/**"]),
+        series(f"Height (m, {height_datum(result)})", ["/height/**"]),
         series(
             f"Height error (m): {' and '.join(filtered)}, ±3σ",
-            [f"/{k}/error/height" for k in filtered] + [f"/{main}/error/height/**"],
+            [f"/{k}/error/height" for k in filtered] + [f"/{main}/error/height/**"] + outages,
         ),
-        series("Horizontal error (m)", [f"/{k}/error/horizontal" for k in keys]),
+        series("Horizontal error (m)", [f"/{k}/error/horizontal" for k in keys] + outages),
         rrb.TextLogView(origin="/events", name="Events"),
         series("GNSS fix type", ["/gnss/fix"]),
-        grid_columns=2,
-        name="Overview",
-    )
+    ]
+    if verdict_markdown(result) is not None:
+        overview_views.append(rrb.TextDocumentView(origin="/verdicts", name="Verdicts"))
+    overview = rrb.Grid(*overview_views, grid_columns=2, name="Overview")
     tabs = [overview]
     for k in keys:
         views = [
-            series(f"{k}: {a} error (m), ±3σ", [f"/{k}/error/{a}/**"])
+            series(f"{k}: {a} error (m), ±3σ", [f"/{k}/error/{a}/**", *outages])
             for a in ("north", "east", "down")
         ]
         views += [
-            series(f"{k}: velocity {a} error (m/s), ±3σ", [f"/{k}/error/velocity/{a}/**"])
+            series(f"{k}: velocity {a} error (m/s), ±3σ", [f"/{k}/error/velocity/{a}/**", *outages])
             for a in "ned"
         ]
         views += [
-            series(f"{k}: misalignment {a} (deg), ±3σ", [f"/{k}/error/attitude/{a}/**"])
+            series(f"{k}: misalignment {a} (deg), ±3σ", [f"/{k}/error/attitude/{a}/**", *outages])
             for a in "ned"
         ]
         tabs.append(rrb.Grid(*views, grid_columns=3, name=f"Errors: {k}"))
-    if result.schemes.get(main) is not None and result.schemes[main].sensor_errors is not None:
+    scheme = result.schemes.get(main)
+    if scheme is not None and scheme.sensor_errors is not None:
         views = []
         for group, _, _, unit in _SENSOR_GROUPS:
             for axis in "xyz":
@@ -450,16 +948,24 @@ def blueprint(result: ReplayResult) -> Any:  # rerun.blueprint.Blueprint
             series("baro error (m)", [f"/{main}/sensor/baro_error/**", "/truth/sensor/baro_error"])
         )
         tabs.append(rrb.Grid(*views, grid_columns=3, name="Sensor errors"))
-        tabs.append(
-            rrb.Grid(
-                series("NIS and rejections", [f"/{main}/nis/**", f"/{main}/rejected/**"]),
-                series("baro innovation (m), ±σ", [f"/{main}/innovation/baro/**"]),
-                series("GNSS position innovation (m)", [f"/{main}/innovation/gnss_position/**"]),
-                series("GNSS velocity innovation (m/s)", [f"/{main}/innovation/gnss_velocity/**"]),
-                grid_columns=2,
-                name="Innovations",
+    if scheme is not None and scheme.diagnostics is not None:
+        # per kind: its innovations with both bands, and its NIS with the gate's threshold
+        views = []
+        for kind in scheme.diagnostics.innovations:
+            unit = _INNOVATION_UNITS.get(kind, "")
+            views.append(
+                series(
+                    f"{kind} innovation ({unit}): gate S and update S, ±3σ",
+                    [f"/{main}/innovation/{kind}/**", *outages],
+                )
             )
-        )
+            views.append(
+                series(
+                    f"{kind} NIS, gate threshold, rejections",
+                    [f"/{main}/nis/{kind}/**", f"/{main}/rejected/{kind}", *outages],
+                )
+            )
+        tabs.append(rrb.Grid(*views, grid_columns=2, name="Innovations"))
     tabs.append(
         rrb.Spatial3DView(
             origin="/world",
@@ -484,28 +990,50 @@ def write_recording(
     log: FlightLog,
     path: str | os.PathLike[str],
     recording_id: str,
+    config: ReplayConfig | None = None,
 ) -> list[str]:
     """Write the recording of ``result`` to ``path`` (atomically); returns the entity paths of
-    the time series written."""
+    the time series written.
+
+    Parameters
+    ----------
+    result : ReplayResult
+    log : FlightLog
+        The log as read (before the replay's latency shift and cut).
+    path : path-like
+    recording_id : str
+        :func:`recording_id` of the log and the settings.
+    config : ReplayConfig, optional
+        The replay's configuration: the gate's probability and the GNSS noise the gate used
+        (the innovations' gate bands). Without it they are read back from the result's notes
+        (a preset spec), else the GNSS gate bands are left out and the gate probability is
+        ``ReplayConfig``'s default.
+    """
     import rerun as rr
 
     rec = rr.RecordingStream(APP_ID, recording_id=recording_id, send_properties=False)
     rec.set_log_time_enabled(False)
     rec.set_log_tick_enabled(False)
-    w = _Writer(rec)
+    gaps = list(result.gnss_gaps) + _imu_gaps(log)
+    w = _Writer(rec, np.asarray(gaps, float).reshape(-1, 2))
+    options = _loose_options(result, config)
+    probability = options.gate_probability if options is not None else ReplayConfig.gate_probability
     with atomic_path(path) as tmp:
         rec.save(str(tmp))
-        rec.send_blueprint(blueprint(result), make_active=True, make_default=True)
         rec.send_recording_name(Path(result.log).name or "insreplay")
         try:
             _tracks(w, result, log)
             _heights(w, result, log)
+            _outages(w, result, log)
+            gate_s = gate_variances(result, log, config)
             for key, s in result.schemes.items():
                 _errors(w, key, s)
                 _sensors(w, key, s)
-                _innovations(w, key, s)
+                _innovations(w, key, s, gate_s if key == "loose" else {}, probability)
             _sensor_truth(w, log)
             _events(w, result, log)
+            _verdicts(w, result)
+            rec.send_blueprint(blueprint(result, w), make_active=True, make_default=True)
         finally:
             rec.flush()
             rec.disconnect()

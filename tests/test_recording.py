@@ -1,0 +1,339 @@
+"""The rerun recording reads like a real log: events, gate bands, NIS per kind with the gate's
+threshold, no line across a gap, outage bands, datums, track sizes, verdicts, determinism."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import shutil
+import subprocess
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pytest
+from scipy.stats import chi2
+
+from replay import recording
+from replay.logs import read_log
+from replay.pipeline import ReplayConfig, SchemeResult, replay_log
+from replay.recording import gate_threshold, gate_variances, line_breaks, write_recording
+from replay.specs import load_spec
+
+SAMPLE = "sample_logs/paper_exp2.mcap"
+RID = "00000000-0000-4000-8000-000000000012"
+
+
+@pytest.fixture(scope="module")
+def sample():
+    """The sample log, its config and its replay (loose and separate, no smoother)."""
+    log = read_log(SAMPLE)
+    config = ReplayConfig(spec=load_spec("vn100"))
+    return log, config, replay_log(log, config, name=SAMPLE)
+
+
+@pytest.fixture(scope="module")
+def written(sample, tmp_path_factory):
+    log, config, result = sample
+    path = tmp_path_factory.mktemp("rec") / "exp2.rrd"
+    write_recording(result, log, path, RID, config)
+    return path
+
+
+def _rows(path):
+    """Per entity: (time s, number of scalars, value or NaN) of its Scalars rows, by time."""
+    from rerun.chunk import RrdReader
+
+    parts = defaultdict(list)
+    for chunk in RrdReader(str(path)).stream():
+        if chunk.is_static:
+            continue
+        batch = chunk.to_record_batch()
+        if "Scalars:scalars" not in batch.schema.names:
+            continue
+        col = batch.column("Scalars:scalars")
+        n = pc.list_value_length(col).to_numpy(zero_copy_only=False)
+        v = np.full(n.size, np.nan)
+        v[n > 0] = pc.list_flatten(col).to_numpy(zero_copy_only=False)  # one scalar a row
+        t = batch.column("time").cast(pa.int64()).to_numpy() / 1e9
+        parts[str(chunk.entity_path)].append((t, n, v))
+    out = {}
+    for entity, p in parts.items():
+        t, n, v = (np.concatenate([a[i] for a in p]) for i in range(3))
+        order = np.argsort(t, kind="stable")
+        out[entity] = (t[order], n[order], v[order])
+    return out
+
+
+def _values_at(rows, entity):
+    """(times, values) of an entity's rows that hold a scalar."""
+    t, n, v = rows[entity]
+    return t[n > 0], v[n > 0]
+
+
+def _texts(path, entity="/events"):
+    from rerun.chunk import RrdReader
+
+    out = []
+    for chunk in RrdReader(str(path)).stream().filter(content=entity):
+        batch = chunk.to_record_batch()
+        if "TextLog:text" in batch.schema.names:
+            out += pc.list_flatten(batch.column("TextLog:text")).to_pylist()
+    return out
+
+
+def test_line_breaks_at_own_gaps_and_known_gaps():
+    t = np.array([0.0, 0.1, 0.2, 5.0, 5.1, 5.2])
+    np.testing.assert_array_equal(line_breaks(t), [2])
+    # a sparse series (1 s apart) across a known gap of 0.8 s breaks there, not elsewhere
+    sparse = np.arange(6.0)
+    np.testing.assert_array_equal(line_breaks(sparse, np.array([[2.1, 2.9]])), [2])
+    # a series sampled through the gap is not broken by it
+    dense = np.arange(0, 6, 0.1)
+    assert line_breaks(dense, np.array([[2.0, 3.0]])).size == 0
+
+
+def test_gate_threshold_per_rows():
+    inn = np.array([[1.0, 2.0, np.nan], [1.0, 2.0, 3.0], [1.0, np.nan, np.nan]])
+    np.testing.assert_allclose(gate_threshold(inn, 0.999), chi2.ppf(0.999, [2, 3, 1]))
+
+
+def test_recording_holds_the_new_entities(sample, written):
+    _, config, result = sample
+    rows = _rows(written)
+    kinds = result.schemes["loose"].diagnostics.innovations
+    assert set(kinds) >= {"baro", "gnss_position", "gnss_velocity"}
+    for kind, inn in kinds.items():
+        assert f"/loose/nis/{kind}" in rows
+        t, thr = _values_at(rows, f"/loose/nis/{kind}/threshold")
+        rows_offered = np.isfinite(inn.innovation).sum(axis=1)
+        expected = chi2.ppf(config.gate_probability, np.unique(rows_offered))
+        np.testing.assert_allclose(np.unique(thr), expected)
+        for axis in ("north", "height"):
+            base = f"/loose/innovation/{kind}/{axis}"
+            if base in rows:
+                for band in ("plus3sigma", "minus3sigma", "gate_plus3sigma", "gate_minus3sigma"):
+                    assert f"{base}/{band}" in rows, f"{base}/{band}"
+    assert "/outages/gnss" in rows
+    t, n, _ = rows["/outages/gnss"]
+    # each gap from its start to its end at zero, a break row between gaps
+    gaps = np.asarray(result.gnss_gaps)
+    np.testing.assert_allclose(t[n > 0], gaps.reshape(-1), atol=1e-9)
+    assert (n == 0).sum() == len(gaps) - 1
+    texts = _texts(written)
+    assert any(x.startswith("GNSS gap begins") for x in texts)
+    assert any(x.startswith("start (") for x in texts)
+    # the baro is gated out at a few epochs, not in bursts on this log; no resets
+    assert not any("resets" in x or "reset to" in x for x in texts)
+
+
+def test_no_line_spans_a_gnss_outage(sample, written):
+    _, _, result = sample
+    from rerun.chunk import RrdReader
+
+    rows = _rows(written)
+    points = {  # drawn as points: no line to break
+        str(c.entity_path)
+        for c in RrdReader(str(written)).stream()
+        if c.is_static
+        and any(n.startswith("SeriesPoints:") for n in c.to_record_batch().schema.names)
+    }
+    assert "/height/gnss" in points
+    checked = 0
+    for entity, (t, n, _) in rows.items():
+        if entity in points or entity.startswith("/outages"):
+            continue
+        tv = t[n > 0]
+        for a, b in result.gnss_gaps:
+            before, after = tv[tv <= a], tv[tv >= b]
+            inside = tv[(tv > a) & (tv < b)]
+            if before.size and after.size and inside.size == 0:
+                # the series has nothing in the outage: an empty row must break its line
+                breaks = t[(n == 0) & (t > before[-1]) & (t < after[0])]
+                assert breaks.size, f"{entity} drawn across {a}-{b} s"
+                checked += 1
+    assert checked >= 4 * 5  # the GNSS height, innovations and NIS across all four outages
+
+
+def test_the_gate_band_is_the_one_the_gate_uses(sample, written):
+    log, config, result = sample
+    rows = _rows(written)
+    inn = result.schemes["loose"].diagnostics.innovations["baro"]
+    assert (~inn.accepted).any()  # the sample's baro has a few gated-out samples
+    t_rej, _ = _values_at(rows, "/loose/rejected/baro")
+    t_y, y = _values_at(rows, "/loose/innovation/baro/height")
+    t_g, g = _values_at(rows, "/loose/innovation/baro/height/gate_plus3sigma")
+    for t in t_rej:
+        i, j = np.searchsorted(t_y, t), np.searchsorted(t_g, t)
+        if i < t_y.size and t_y[i] == t and j < t_g.size and t_g[j] == t:
+            assert abs(y[i]) > g[j]  # rejected: outside the gate's 3 sigma (3.29 sigma at 0.999)
+    # the GNSS gate bands: the update's S with the gate's R, narrower than the inflated one
+    gate = gate_variances(result, log, config)
+    for kind in ("gnss_position", "gnss_velocity"):
+        s_update = result.schemes["loose"].diagnostics.innovations[kind].s_diag
+        assert gate[kind].shape == s_update.shape
+        assert np.all(gate[kind] > 0) and np.all(gate[kind] < s_update)
+    # the same without the config: read back from the result's notes
+    again = gate_variances(result, log)
+    for kind, s in gate.items():
+        np.testing.assert_allclose(again[kind], s, equal_nan=True)
+
+
+def test_a_rejected_gnss_fix_lies_outside_the_gate_band():
+    """A position glitch between the gate's and the update's 3 sigma: the gate rejects it, the
+    gate band shows why, and the update band (inflated) would have it inside."""
+    log = read_log(SAMPLE)
+    config = ReplayConfig(spec=load_spec("vn100"), schemes=("loose",))
+    clean = replay_log(log, config, name=SAMPLE)
+    gate = gate_variances(clean, log, config)["gnss_position"]
+    inn = clean.schemes["loose"].diagnostics.innovations["gnss_position"]
+    k = np.nonzero((inn.t > 10.0) & (inn.t < 10.5))[0]
+    sg, su = np.sqrt(gate[k, 0]).max(), np.sqrt(inn.s_diag[k, 0]).min()
+    assert 3 * sg < 3 * su / 2
+    glitch_m = 0.5 * (3 * sg + 3 * su)  # between the two bands
+    g = log.gnss
+    bad = (g.t > 10.0) & (g.t < 10.5)
+    lat = g.lat.copy()
+    lat[bad] += glitch_m / 6.371e6
+    glitched = dataclasses.replace(log, gnss=dataclasses.replace(g, lat=lat))
+    result = replay_log(glitched, config, name=SAMPLE)
+    inn = result.schemes["loose"].diagnostics.innovations["gnss_position"]
+    gate = gate_variances(result, glitched, config)["gnss_position"]
+    rejected = ~inn.accepted
+    assert rejected.any()
+    y = inn.innovation[rejected, 0]
+    assert np.all(np.abs(y) > 3 * np.sqrt(gate[rejected, 0]))
+    assert np.any(np.abs(y) < 3 * np.sqrt(inn.s_diag[rejected, 0]))
+
+
+def test_white_noise_gate_band_is_the_update_band(sample):
+    log, _, _ = sample
+    config = ReplayConfig(spec=load_spec("vn100"), schemes=("loose",), coloured_noise="white")
+    result = replay_log(log, config, name=SAMPLE)
+    gate = gate_variances(result, log, config)
+    for kind in ("gnss_position", "gnss_velocity", "baro"):
+        s_update = result.schemes["loose"].diagnostics.innovations[kind].s_diag
+        np.testing.assert_allclose(gate[kind], s_update, rtol=1e-6)
+
+
+def test_heights_name_their_datum_and_tracks_suit_the_scale(sample, written):
+    _, _, result = sample
+    assert recording.height_datum(result) == "ellipsoid"
+    from rerun.chunk import RrdReader
+
+    radii, extent = None, None
+    for chunk in RrdReader(str(written)).stream().filter(content="/world/gnss"):
+        batch = chunk.to_record_batch()
+        if "Points3D:radii" in batch.schema.names:
+            radii = pc.list_flatten(batch.column("Points3D:radii")).to_numpy()
+            pos = pc.list_flatten(batch.column("Points3D:positions")).to_pylist()
+            extent = float(np.ptp(np.array(pos, float), axis=0).max())
+    assert radii is not None and extent > 1000.0
+    assert np.all(radii < extent / 200.0)  # a point is a small fraction of the flight
+
+
+def test_legends_go_where_the_data_is_not():
+    import rerun as rr
+    import rerun.blueprint as rrb
+
+    w = recording._Writer(rr.RecordingStream("test", recording_id=RID, send_properties=False))
+    t = np.linspace(0.0, 100.0, 200)
+    w.series["/a"] = ("rising", t, t)  # fills the bottom left and the top right
+    w.series["/b"] = ("rising too", t, t + 1.0)
+    w.series["/c"] = ("alone", t, t)
+    assert w.legend_corner(["/a", "/b"]) in (rrb.Corner2D.LeftTop, rrb.Corner2D.RightBottom)
+    w.series["/d"] = ("falling", t, 100.0 - t)
+    w.series["/e"] = ("low", t, np.full(t.size, 0.0))
+    # both diagonals and the bottom edge: the top corners tie, the first of them is taken
+    assert w.legend_corner(["/a", "/d", "/e"]) == rrb.Corner2D.RightTop
+    assert w.legend_corner(["/c"]) is None
+
+
+def test_verdicts_are_drawn_when_the_result_has_them(sample, tmp_path):
+    log, config, result = sample
+    names = {f.name for f in dataclasses.fields(SchemeResult)}
+    if {"verdict", "verdict_reasons"} <= names:
+        loose = dataclasses.replace(
+            result.schemes["loose"], verdict="overconfident", verdict_reasons=("NIS 9 > 2",)
+        )
+    else:
+
+        @dataclasses.dataclass(frozen=True)
+        class WithVerdict(SchemeResult):
+            verdict: str = ""
+            verdict_reasons: tuple[str, ...] = ()
+
+        base = result.schemes["loose"]
+        loose = WithVerdict(
+            **{f: getattr(base, f) for f in names},
+            verdict="overconfident",
+            verdict_reasons=("NIS 9 > 2",),
+        )
+    judged = dataclasses.replace(result, schemes=dict(result.schemes, loose=loose))
+    path = tmp_path / "v.rrd"
+    write_recording(judged, log, path, RID, config)
+    doc = _texts_doc(path)
+    assert "overconfident" in doc and "NIS 9 > 2" in doc
+    assert any("overconfident" in x for x in _texts(path))
+
+
+def _texts_doc(path):
+    from rerun.chunk import RrdReader
+
+    out = []
+    for chunk in RrdReader(str(path)).stream().filter(content="/verdicts"):
+        batch = chunk.to_record_batch()
+        if "TextDocument:text" in batch.schema.names:
+            out += pc.list_flatten(batch.column("TextDocument:text")).to_pylist()
+    return "\n".join(out)
+
+
+def test_imu_gaps_are_events_and_breaks(tmp_path):
+    """IMU samples missing for 3 s: the gap and the segments in /events, and the band."""
+    log = read_log(SAMPLE)
+    imu = log.imu
+    keep = (imu.t < 100.0) | (imu.t > 103.0)
+    columns = {
+        f.name: getattr(imu, f.name)[keep]
+        for f in dataclasses.fields(imu)
+        if isinstance(getattr(imu, f.name), np.ndarray)
+        and getattr(imu, f.name).shape[:1] == imu.t.shape
+    }
+    gapped = dataclasses.replace(log, imu=dataclasses.replace(imu, **columns))
+    config = ReplayConfig(spec=load_spec("vn100"), schemes=("loose",))
+    result = replay_log(gapped, config, name=SAMPLE)
+    path = tmp_path / "gap.rrd"
+    write_recording(result, gapped, path, RID, config)
+    texts = _texts(path)
+    assert any(x.startswith("IMU gap begins (3.0 s") for x in texts)
+    assert sum(x.startswith("IMU segment") for x in texts) == 2
+    assert "/outages/imu" in _rows(path)
+
+
+def _rerun_command() -> str:
+    beside = Path(sys.executable).parent / "rerun"
+    if beside.is_file() and os.access(beside, os.X_OK):
+        return str(beside)
+    found = shutil.which("rerun")
+    if found is None:
+        pytest.fail(f"no rerun command beside {sys.executable} nor on PATH")
+    return found
+
+
+def test_recordings_stay_deterministic(sample, written, tmp_path):
+    log, config, result = sample
+    again = tmp_path / "again.rrd"
+    write_recording(result, log, again, RID, config)
+    env = dict(os.environ, HOME=str(tmp_path))
+    same = subprocess.run(
+        [_rerun_command(), "rrd", "compare", "--unordered", str(written), str(again)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+        timeout=300,
+    )
+    assert same.returncode == 0, same.stderr[-4000:]
