@@ -23,6 +23,13 @@ The limits (:class:`Limits`, SI; the defaults are :data:`DEFAULT_LIMITS`) and wh
   for a receiver's noise and a first fix settling. A lasting step (a glitch that stays, an EKF
   reset) is kept: which side of it is right the samples alone cannot tell, and the filter's
   gate sees it.
+- *attitude jump beyond 90 deg*: an isolated attitude (reference, truth) that the vehicle would
+  have to turn away to and back from: the rotations to it from its neighbours sum to more than
+  90° beyond the rotation between the neighbours. A smooth turn makes no such detour at any
+  rate (770 °/s logged at 10 Hz with its axis turning by 90° in between detours by ~50°), and
+  a step (an EKF yaw reset) makes none; a corrupted quaternion (one SIM.Q4 of 3.8e4 reads as a
+  yaw of 180°) does. The rate limit of the gyro says nothing here: at 10 Hz, 2000 °/s allows
+  any attitude.
 - *latitude outside -90..90 deg*, *longitude outside -180..180 deg*.
 - *magnetic field beyond 10 G*: the norm, 1e-3 T. The Earth's field is 0.22-0.67 G and a
   magnetometer's range 2-16 G (the VN-100's 2.5 G).
@@ -100,6 +107,8 @@ class Limits:
         Static pressure, Pa.
     baro_altitude_max_m : float
         Magnitude of a baro altitude about arming, m.
+    attitude_detour_deg : float
+        Turn away and back an isolated attitude sample may make beyond its neighbours', °.
     """
 
     accel_full_scale_g: float = 16.0
@@ -113,6 +122,7 @@ class Limits:
     pressure_min_pa: float = 5e3
     pressure_max_pa: float = 1.2e5
     baro_altitude_max_m: float = 20_500.0
+    attitude_detour_deg: float = 90.0
 
     @property
     def accel_max_mps2(self) -> float:
@@ -140,6 +150,7 @@ class Limits:
             ),
             "baro_altitude": f"baro altitude beyond {self.baro_altitude_max_m:g} m",
             "jump": f"position jump faster than {self.speed_max_mps:g} m/s",
+            "attitude": f"attitude jump beyond {self.attitude_detour_deg:g} deg",
         }[quantity]
 
 
@@ -287,6 +298,50 @@ def position_jumps(
     jump[1:-1] = step[:-1] & step[1:] & ~skip
     jump[0] = step[0] & ~step[1]
     jump[-1] = step[-1] & ~step[-2]
+    out[idx[jump]] = True
+    return out
+
+
+#: column names of attitude quaternions (scalar first, any norm), as the readers name them
+QUATERNION_COLUMNS = ("q", "quat_nb")
+
+
+def attitude_jumps(q: FloatArray, limits: Limits = DEFAULT_LIMITS) -> BoolArray:
+    """Isolated attitudes the vehicle would have to turn away to and back from.
+
+    Sample i is a jump when angle(i-1, i) + angle(i, i+1) - angle(i-1, i+1) exceeds
+    ``attitude_detour_deg`` (at the ends: when the turn to the one neighbour exceeds that
+    neighbour's turn to its next by as much).
+
+    Parameters
+    ----------
+    q : (n, 4) float64
+        Quaternions, scalar first, normalised here; rows with NaN or zero norm take no part.
+    limits : Limits
+
+    Returns
+    -------
+    (n,) bool
+    """
+    q = np.asarray(q, dtype=np.float64)
+    out = np.zeros(q.shape[0], dtype=bool)
+    norm = np.linalg.norm(q, axis=1)
+    idx = np.flatnonzero(np.isfinite(norm) & (norm > 0.0))
+    if idx.size < 3:
+        return out
+    u = q[idx] / norm[idx, None]
+
+    def angle(i: slice, j: slice) -> FloatArray:
+        dot = np.abs(np.einsum("ij,ij->i", u[i], u[j]))
+        return 2.0 * np.arccos(np.minimum(dot, 1.0))
+
+    step = angle(slice(None, -1), slice(1, None))  # i to i + 1
+    skip = angle(slice(None, -2), slice(2, None))  # i to i + 2
+    limit = math.radians(limits.attitude_detour_deg)
+    jump = np.zeros(idx.size, dtype=bool)
+    jump[1:-1] = step[:-1] + step[1:] - skip > limit
+    jump[0] = step[0] - step[1] > limit
+    jump[-1] = step[-1] - step[-2] > limit
     out[idx[jump]] = True
     return out
 

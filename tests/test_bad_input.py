@@ -2,11 +2,17 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
+import json
+import warnings
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from replay.cli import main
 from replay.flightlog import FlightLog
 from replay.formats.common import LogFormatError
 from replay.formats.mavlink_bulk import MavBatch, encode_tlog
@@ -253,3 +259,113 @@ def test_non_positive_pressure_is_dropped_and_counted(tmp_path):
     log = read_log(path)
     assert log.baro.t.size == n - 3 and np.all(log.baro.pressure_pa == 100_000.0)
     assert log.metadata["skipped"]["baro"] == {"non-finite value": 1, "non-positive pressure_pa": 2}
+
+
+# --- a real DataFlash log corrupted every 4 KiB (issue 12's target) ------------------------------
+
+#: messages that define the others: a corrupted one loses (or garbles) a whole message type, which
+#: no check on values can bring back, so the corruption spares them
+_DEFINITIONS = ("FMT", "FMTU", "UNIT", "MULT")
+
+
+def _message_spans(data: bytes) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(offset, length, is a definition) of every message of a clean DataFlash log, in order."""
+    from replay.formats.dataflash_bulk import scan_dataflash
+
+    scan = scan_dataflash(data)
+    offsets, lengths, defs = [], [], []
+    for name, m in scan.messages.items():
+        offsets.append(m["_offset"])
+        lengths.append(np.full(m.size, scan.formats[name].length))
+        defs.append(np.full(m.size, name in _DEFINITIONS))
+    order = np.argsort(np.concatenate(offsets), kind="stable")
+    return tuple(np.concatenate(a)[order] for a in (offsets, lengths, defs))
+
+
+def corrupt_every_4k(data: bytes, seed: int, n_bad: int = 44, block: int = 4096):
+    """The log with ``n_bad`` random bytes at a random place in every ``block`` bytes (from the
+    second block on; a window that would touch an FMT / FMTU / UNIT / MULT message is left out),
+    and the same log with every message those bytes touch removed (the bad records removed).
+
+    Returns
+    -------
+    corrupted, removed : bytes
+    n_windows, n_touched : int
+        Corrupted windows, and messages they touch.
+    """
+    offsets, lengths, defs = _message_spans(data)
+    ends = offsets + lengths
+    rng = np.random.default_rng(seed)
+    bad = bytearray(data)
+    touched = np.zeros(offsets.size, dtype=bool)
+    n_windows = 0
+    for start in range(block, len(data) - n_bad, block):
+        at = start + int(rng.integers(0, min(block, len(data) - start) - n_bad))
+        noise = rng.integers(0, 256, n_bad, dtype=np.uint8).tobytes()
+        hit = (offsets < at + n_bad) & (ends > at)
+        if (hit & defs).any():
+            continue
+        bad[at : at + n_bad] = noise
+        touched |= hit
+        n_windows += 1
+    view = memoryview(data)
+    removed = b"".join(view[o:e] for o, e in zip(offsets[~touched], ends[~touched], strict=True))
+    return bytes(bad), removed, n_windows, int(touched.sum())
+
+
+_REASONS = (
+    "accelerometer beyond",
+    "gyro beyond",
+    "speed above",
+    "height outside",
+    "latitude outside",
+    "longitude outside",
+    "magnetic field beyond",
+    "pressure outside",
+    "position jump",
+)
+
+
+def _loose_figures(path) -> tuple[dict, str]:
+    """insreplay --json on ``path``: the loose filter's RMS figures, and its stderr."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = main([str(path), "--json"])
+    assert code == 0, err.getvalue()
+    return json.loads(out.getvalue().splitlines()[0])["schemes"]["loose"]["rms"], err.getvalue()
+
+
+#: slack for figures near zero, beside the factor 2 (the issue's d): m, m, m/s, deg
+_SLACK = {"horizontal_m": 0.05, "height_m": 0.1, "velocity_mps": 0.05, "attitude_deg": 0.5}
+
+
+@pytest.mark.parametrize("name", ["sitl_copter_loiter.BIN", "plane40_box_pilot.BIN"])
+def test_a_log_corrupted_every_4k_replays_as_the_log_without_its_bad_records(
+    tmp_path, realdata, name
+):
+    """Every 4 KiB, 44 seeded random bytes (the definitions spared). The corrupted file exits 0,
+    counts what it drops per reason, raises no Python warning while read and prints none from
+    numpy, and its loose figures are within 2x of the same log with every touched message
+    removed (written as a DataFlash file of the untouched messages)."""
+    data = (realdata / name).read_bytes()
+    corrupted, removed, n_windows, n_touched = corrupt_every_4k(data, seed=12)
+    assert n_windows > 0.8 * len(data) / 4096 and n_touched >= n_windows
+    bad_path = _write(tmp_path / f"corrupted_{name}", corrupted)
+    ref_path = _write(tmp_path / f"removed_{name}", removed)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        log = read_log(bad_path)
+    skipped = log.metadata["skipped"]
+    reasons = {r for per in skipped.values() for r in per}
+    assert any(r.startswith(_REASONS) for r in reasons), skipped
+    got, err = _loose_figures(bad_path)
+    assert "skipped records" in err and "encountered" not in err, err
+    for reason in (r for r in reasons if r.startswith(_REASONS)):
+        assert reason in err
+    want, _ = _loose_figures(ref_path)
+    for key, ref in want.items():
+        if ref is None:
+            continue
+        assert got[key] is not None, key
+        slack = _SLACK[key]
+        assert got[key] <= 2 * ref + slack and ref <= 2 * got[key] + slack, (key, got, want)

@@ -18,10 +18,12 @@ from replay.logs import read_log
 from replay.plausibility import (
     DEFAULT_LIMITS,
     Limits,
+    attitude_jumps,
     implausible,
     position_jumps,
     quiet_nans,
 )
+from replay.rotation import quat_from_euler
 from replay.specs import G0, load_spec
 from synth.scenario import load_scenario
 from synth.simulate import SimulationConfig, simulate
@@ -149,6 +151,45 @@ def test_clean_columns_counts_jumps_after_the_time_faults():
     assert counts == {"time going backwards": 1, "position jump faster than 150 m/s": 1}
     assert t_out.size == 98 and np.all(np.diff(t_out) > 0)
     assert kept["lat"].size == 98
+
+
+def _tumble(n: int, rate_dps: float, dt: float, seed: int):
+    """Quaternions of a vehicle turning at ``rate_dps`` about an axis that wanders (90° per
+    sample at most), sampled every ``dt`` s."""
+    rng = np.random.default_rng(seed)
+    roll = np.cumsum(rng.uniform(-1, 1, n)) * math.radians(rate_dps) * dt / 2
+    pitch = np.clip(np.cumsum(rng.uniform(-1, 1, n)) * 0.05, -1.2, 1.2)
+    yaw = np.cumsum(np.full(n, math.radians(rate_dps) * dt / 2))
+    return quat_from_euler(roll, pitch, yaw)
+
+
+def test_attitude_jumps_find_an_isolated_corrupted_quaternion_only():
+    q = _tumble(200, rate_dps=300.0, dt=0.1, seed=7)
+    assert not attitude_jumps(q).any()
+    # a turn with its axis turned by 90° between two 77° steps detours by 49.5°
+    c, h = math.cos(math.radians(38.5)), math.sin(math.radians(38.5))
+    steps = np.array(
+        [
+            [1.0, 0.0, 0.0, 0.0],
+            [c, h, 0.0, 0.0],  # 77° about x
+            [c * c, h * c, c * h, h * h],  # then 77° about the new y
+            [c * c, h * c, c * h, h * h],
+        ]
+    )
+    assert not attitude_jumps(steps).any()
+    bad = q.copy()
+    bad[50] = [0.0, 0.0, 0.0, 1.0]  # a SIM.Q4 of 3.8e4, normalised: yaw 180° off
+    bad[120] = [0.0, 0.0, 0.0, 3.8e4]  # the same, unnormalised
+    bad[0] = [0.0, 1.0, 0.0, 0.0]
+    assert np.flatnonzero(attitude_jumps(bad)).tolist() == [0, 50, 120]
+
+
+def test_an_attitude_step_is_kept():
+    yaw = np.where(np.arange(100) < 60, 0.1, 1.9)  # an EKF yaw reset of 103°
+    q = quat_from_euler(np.zeros(100), np.zeros(100), yaw)
+    assert not attitude_jumps(q).any()
+    t, _, counts = _counts("reference", np.arange(100) * 0.1, {"q": q})
+    assert t.size == 100 and counts == {}
 
 
 def test_quiet_nans_makes_signalling_nans_quiet_and_leaves_the_rest():

@@ -77,7 +77,8 @@ def clean_columns(
 
     Each dropped sample is counted once, under the first reason it meets, in this order:
     non-finite time, non-finite value, non-positive column, a plausibility limit (in column
-    order), a time fault (:func:`replay.timebase.clean_times`), a position jump.
+    order), a time fault (:func:`replay.timebase.clean_times`), a position jump, an attitude
+    jump.
 
     Parameters
     ----------
@@ -97,7 +98,8 @@ def clean_columns(
         Plausibility limits (:mod:`replay.plausibility`), applied to the columns it knows by
         name (``accel_b``, ``gyro_b``, ``lat``, ``lon``, ``height_m``, ``velocity_n``,
         ``field_b``, ``pressure_pa``, ...), and position jumps between consecutive kept samples
-        where there are ``lat`` and ``lon``. None applies none.
+        where there are ``lat`` and ``lon``, and attitude jumps where there is a quaternion
+        (``q``, ``quat_nb``). None applies none.
 
     Returns
     -------
@@ -134,6 +136,12 @@ def clean_columns(
         jumps = plausibility.position_jumps(t[k], *(c[k] for c in position), limits=limits)
         skipped.add(stream, limits.reason("jump"), int(jumps.sum()))
         keep[k[jumps]] = False
+    for name in plausibility.QUATERNION_COLUMNS if limits is not None else ():
+        if name in columns:
+            k = np.flatnonzero(keep)
+            jumps = plausibility.attitude_jumps(np.asarray(columns[name])[k], limits=limits)
+            skipped.add(stream, limits.reason("attitude"), int(jumps.sum()))
+            keep[k[jumps]] = False
     if keep.all():  # the usual case: no copies
         return t, {name: np.asarray(col) for name, col in columns.items()}
     return t[keep], {name: np.asarray(col)[keep] for name, col in columns.items()}
