@@ -76,7 +76,6 @@ COLUMN_QUANTITY: Mapping[str, str] = MappingProxyType(
         "v": "velocity",
         "geo": "geo",  # (n, 3) lat rad, lon rad, height m
         "field_b": "field",  # (n, 3) T
-        "mag": "field",
         "pressure_pa": "pressure",  # (n,) Pa
         "altitude_m": "baro_altitude",  # (n,) m about arming
     }

@@ -14,6 +14,7 @@ import pytest
 from replay.cli import main
 from replay.formats.common import Skipped, clean_columns, describe_skipped
 from replay.formats.mcap_log import write_mcap
+from replay.formats.tlog import write_tlog
 from replay.logs import read_log
 from replay.plausibility import (
     DEFAULT_LIMITS,
@@ -245,27 +246,37 @@ def _with_impossible_records(log):
     return bad, (i, g, m)
 
 
-@pytest.fixture(scope="module")
-def synthetic_pair(tmp_path_factory):
+@pytest.fixture(scope="module", params=["mcap", "tlog"])
+def synthetic_pair(tmp_path_factory, request):
+    """The clean and the crafted flight as one of our formats; the crafted samples' indices."""
+    fmt = request.param
     folder = tmp_path_factory.mktemp("plausible")
     bad, where = _with_impossible_records(FLIGHT)
-    write_mcap(folder / "clean.mcap", FLIGHT)
-    write_mcap(folder / "bad.mcap", bad)
-    return folder / "clean.mcap", folder / "bad.mcap", where
+    write = {"mcap": write_mcap, "tlog": write_tlog}[fmt]
+    write(folder / f"clean.{fmt}", FLIGHT)
+    write(folder / f"bad.{fmt}", bad)
+    return folder / f"clean.{fmt}", folder / f"bad.{fmt}", where
 
 
 def test_crafted_impossible_records_are_dropped_with_their_reasons(synthetic_pair):
     clean_path, bad_path, (i, g, m) = synthetic_pair
     clean, bad = read_log(clean_path), read_log(bad_path)
-    assert "skipped" not in clean.metadata or not clean.metadata["skipped"]
+    assert not clean.metadata.get("skipped")
+    # a tlog carries the field in HIGHRES_IMU, each sample repeated until the next one
+    t0, t1 = FLIGHT.mag.t[m] - 1e-6, FLIGHT.mag.t[m + 1] - 1e-6
+    is_bad = (clean.mag.t >= t0) & (clean.mag.t < t1)
+    n_mag = int(is_bad.sum())
+    assert n_mag == (1 if bad_path.suffix == ".mcap" else 8)
     assert bad.metadata["skipped"] == {
         "imu": {"accelerometer beyond 16 g": 1},
         "gnss": {"speed above 150 m/s": 1},
-        "mag": {"magnetic field beyond 10 G": 1},
+        "mag": {"magnetic field beyond 10 G": n_mag},
     }
     np.testing.assert_array_equal(bad.imu.t, np.delete(clean.imu.t, i))
     np.testing.assert_array_equal(bad.gnss.t, np.delete(clean.gnss.t, g))
-    np.testing.assert_array_equal(bad.mag.t, np.delete(clean.mag.t, m))
+    if bad_path.suffix == ".tlog":  # and the field of the dropped IMU sample goes with it
+        is_bad |= clean.mag.t == clean.imu.t[i]
+    np.testing.assert_array_equal(bad.mag.t, clean.mag.t[~is_bad])
     np.testing.assert_array_equal(bad.imu.accel_b, np.delete(clean.imu.accel_b, i, axis=0))
 
 
@@ -282,7 +293,7 @@ def test_the_replay_of_the_crafted_log_is_the_clean_one(synthetic_pair, capsys):
     clean_path, bad_path, _ = synthetic_pair
     clean, _ = _replay_json(capsys, clean_path)
     bad, err = _replay_json(capsys, bad_path)
-    assert "1 accelerometer beyond 16 g" in err and "1 magnetic field beyond 10 G" in err
+    assert "1 accelerometer beyond 16 g" in err and "magnetic field beyond 10 G" in err
     assert "1 speed above 150 m/s" in err
     for scheme in ("loose", "separate"):
         for stat in ("rms", "max"):

@@ -795,7 +795,10 @@ def _imu(msgs, options: ReadOptions, clock: _Clock, skipped: Skipped, meta: dict
         meta["selected"]["imu"] = f"{name} (instance {options.imu})"
         kind = "interval_average" if meta.get("imu_sample_kind") == "interval_average" else "point"
         imu = ImuStream(t=t, gyro_b=cols["gyro_b"], accel_b=cols["accel_b"], sample_kind=kind)
-        mag_stream = MagStream(t=t, field_b=cols["mag"]) if np.any(cols["mag"]) else None
+        mag_stream = None
+        if np.any(cols["mag"]):  # its own limits: an impossible field drops no IMU sample
+            t_mag, c_mag = clean_columns("mag", t, {"field_b": cols["mag"]}, skipped)
+            mag_stream = MagStream(t=t_mag, field_b=c_mag["field_b"])
         return imu, mag_stream
     return None, None
 
