@@ -395,7 +395,7 @@ def replay_one(
 def _recording(result: Any, log: Any, path: Path, config: Any, rrd: Path) -> None:
     from replay.recording import recording_id, write_recording
 
-    write_recording(result, log, rrd, recording_id(path, repr(config)))
+    write_recording(result, log, rrd, recording_id(path, repr(config)), config=config)
 
 
 def _write(path: Path, target: Path, write: Any) -> int:

@@ -45,6 +45,7 @@ from replay.separate import SeparateOptions, StartSigma, baro_sigma, receiver_fi
 from replay.solution import Solution
 from replay.specs import PRESETS, SensorSpec, SpecSource, load_spec
 from replay.strapdown import NavState
+from replay.verdict import Verdict, filter_variances, verdict_of
 
 FloatArray = NDArray[np.float64]
 SCHEMES = ("loose", "separate")
@@ -256,6 +257,9 @@ class SchemeResult:
         On the judging grid's rows.
     judged : (n,) bool
         The solution's rows on the judging grid (all of them unless ``full_rate``).
+    verdict : Verdict or None
+        ``consistent``, ``overconfident``, ``underconfident``, ``diverged`` or ``unjudged``,
+        from the scheme's own statistics (``replay.verdict``).
     """
 
     key: str
@@ -268,6 +272,7 @@ class SchemeResult:
     errors: StateErrors
     accuracy: Accuracy
     judged: NDArray[np.bool_]
+    verdict: Verdict | None = None
 
 
 @dataclass(frozen=True)
@@ -402,6 +407,8 @@ def imu_segments(log: FlightLog, min_gap_s: float = 1.0) -> list[tuple[float, fl
     return [(float(t[a]), float(t[b])) for a, b in zip(starts, ends, strict=True)]
 
 
+#: verdicts from best to worst (a merged result takes its worst segment's)
+VERDICT_ORDER = ("unjudged", "consistent", "underconfident", "overconfident", "diverged")
 #: the shortest IMU stretch replayed as a segment of its own, s
 MIN_SEGMENT_S = 10.0
 
@@ -485,6 +492,15 @@ def _merge_scheme(parts: list[SchemeResult]) -> SchemeResult:
         *(np.concatenate([getattr(e, f) for e in errs]) for f in StateErrors.__dataclass_fields__)
     )
     judged = np.concatenate([p.judged for p in parts])
+    verdicts = [p.verdict for p in parts if p.verdict is not None]
+    worst = None
+    if verdicts:  # the worst segment's, with each segment's reasons
+        worst_v = max(verdicts, key=lambda v: VERDICT_ORDER.index(v.value))
+        reasons = tuple(
+            f"segment {i + 1}: {v.value}" + (f" ({'; '.join(v.reasons)})" if v.reasons else "")
+            for i, v in enumerate(verdicts)
+        )
+        worst = dataclasses.replace(worst_v, reasons=reasons)
     return SchemeResult(
         parts[0].key,
         parts[0].name,
@@ -496,6 +512,7 @@ def _merge_scheme(parts: list[SchemeResult]) -> SchemeResult:
         errors,
         accuracy(errors, judged),
         judged,
+        worst,
     )
 
 
@@ -806,8 +823,11 @@ def _replay_span(
             ),
             baro_offset_m=baro_offset,
         )
-        schemes["separate"] = _judged(
+        separate = _judged(
             "separate", sol, None, None, None, None, reference, undulation, config.full_rate
+        )
+        schemes["separate"] = dataclasses.replace(
+            separate, verdict=verdict_of(separate, reference.kind)
         )
     if "loose" in schemes:  # what the loose filter made of the receiver and the magnetometer
         for key in ("GNSS accuracy", "magnetometer"):
@@ -888,8 +908,9 @@ def _run_loose(
         gnss_height_offset_m=gnss_offset,
         store_smoother=config.smooth,
         full_rate=config.full_rate,
-        mag=_magnetometer(log, start, config, undulation),
+        mag=(mag := _magnetometer(log, start, config, undulation)),
     )
+    variances = filter_variances(log, config.spec, options, mag.r if mag is not None else None)
     sol, diag = result.solution, result.diagnostics
     rows = diag.solution_rows
     sigma, sensors = diag.sigma[rows], diag.sensor_errors[rows]
@@ -932,6 +953,9 @@ def _run_loose(
             undulation,
             config.full_rate,
         )
+    for key, res in out.items():  # the smoother has no innovations: judged on its NEES
+        v = verdict_of(res, reference.kind, variances if key == "loose" else None)
+        out[key] = dataclasses.replace(res, verdict=v)
     return out
 
 
@@ -993,6 +1017,7 @@ def replay_without_ins(
     label = f"gnss+{'baro' if baro_height else 'gnss'}/no-INS"
     sol = Solution(label, nav, sigma_p, sig_v[fix], {"scheme": "receiver filter, no INS"})
     result = _judged("gnss_only", sol, None, None, None, None, reference, undulation, True)
+    result = dataclasses.replace(result, verdict=verdict_of(result, reference.kind))
     notes["judged on"] = "the GNSS epochs (no INS between them)"
     init = InitReport("none", "no INS to start", math.nan, math.nan, math.nan, math.nan)
     return ReplayResult(

@@ -821,9 +821,9 @@ def _events(w: _Writer, result: ReplayResult, log: FlightLog) -> None:
                         f"{s.name}: {kind} rejected {n} times in a row ({a:.1f}-{b:.1f} s)",
                         "WARN",
                     )
-        verdict = getattr(s, "verdict", None)
+        verdict, reason_list = _verdict_of(s)
         if verdict:
-            reasons = "; ".join(getattr(s, "verdict_reasons", ()) or ())
+            reasons = "; ".join(reason_list)
             add(
                 result.start_t,
                 f"{s.name}: {verdict}" + (f" ({reasons})" if reasons else ""),
@@ -841,15 +841,25 @@ def _events(w: _Writer, result: ReplayResult, log: FlightLog) -> None:
     w.scalar("/gnss/fix", g.t, g.fix.astype(float), "fix type", COLORS["gnss"], 1.0, breaks=False)
 
 
+def _verdict_of(s) -> tuple[str | None, tuple[str, ...]]:
+    """(value, reasons) of a scheme's ``replay.verdict.Verdict`` (or of a plain string)."""
+    v = getattr(s, "verdict", None)
+    if v is None:
+        return None, ()
+    if isinstance(v, str):
+        return v, tuple(getattr(s, "verdict_reasons", ()) or ())
+    return v.value, tuple(v.reasons)
+
+
 def verdict_markdown(result: ReplayResult) -> str | None:
     """Each scheme's verdict and reasons as markdown, or None when the result has none."""
     parts = []
     for s in result.schemes.values():
-        verdict = getattr(s, "verdict", None)
+        verdict, reasons = _verdict_of(s)
         if not verdict:
             continue
         parts.append(f"### {s.name}: **{verdict}**")
-        parts += [f"- {reason}" for reason in getattr(s, "verdict_reasons", ()) or ()]
+        parts += [f"- {reason}" for reason in reasons]
         parts.append("")
     return "\n".join(parts).strip() + "\n" if parts else None
 

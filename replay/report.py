@@ -36,6 +36,10 @@ def summary(result: ReplayResult) -> dict[str, Any]:
             "rms": {k: _finite(s.accuracy.rms[k]) for k in ACCURACY_KEYS},
             "max": {k: _finite(s.accuracy.max[k]) for k in ACCURACY_KEYS},
         }
+        if s.verdict is not None:
+            judged = s.verdict.as_dict()
+            entry["verdict"], entry["reasons"] = judged["verdict"], judged["reasons"]
+            entry["verdict_statistics"] = judged["statistics"]
         if s.diagnostics is not None:
             entry["rejected"] = dict(s.diagnostics.rejected)
             entry["resets"] = s.diagnostics.resets
@@ -78,18 +82,21 @@ def format_table(result: ReplayResult) -> str:
         gaps = ", ".join(f"{a:.1f}-{b:.1f}" for a, b in result.gnss_gaps)
         lines.append(f"  GNSS gaps (s): {gaps}")
     width = max([len(s.name) for s in result.schemes.values()] + [6])
-    head = f"  {'scheme':{width}s} {'samples':>8s}"
-    sub = f"  {'':{width}s} {'':>8s}"
+    head = f"  {'scheme':{width}s} {'verdict':14s} {'samples':>8s}"
+    sub = f"  {'':{width}s} {'':14s} {'':>8s}"
     for k in ACCURACY_KEYS:
         head += f" | {_HEADINGS[k]:^15s}"
         sub += f" | {'rms':>7s} {'max':>7s}"
     lines += [head, sub]
     for s in result.schemes.values():
-        row = f"  {s.name:{width}s} {s.accuracy.samples:8d}"
+        verdict = s.verdict.value if s.verdict is not None else "-"
+        row = f"  {s.name:{width}s} {verdict.upper():14s} {s.accuracy.samples:8d}"
         for k in ACCURACY_KEYS:
             d = 3 if k in ("height_m", "velocity_mps", "attitude_deg") else 2
             row += f" | {_cell(s.accuracy.rms[k], d):>7s} {_cell(s.accuracy.max[k], d):>7s}"
         lines.append(row)
+        if s.verdict is not None and s.verdict.reasons:
+            lines.append(f"  {'':{width}s} {'; '.join(s.verdict.reasons)}")
         if s.diagnostics is not None and (s.diagnostics.rejected or s.diagnostics.resets):
             lines.append(
                 f"  {'':{width}s} gated out: {s.diagnostics.rejected}, "

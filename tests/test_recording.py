@@ -19,7 +19,7 @@ from scipy.stats import chi2
 
 from replay import recording
 from replay.logs import read_log
-from replay.pipeline import ReplayConfig, SchemeResult, replay_log
+from replay.pipeline import ReplayConfig, replay_log
 from replay.recording import gate_threshold, gate_variances, line_breaks, write_recording
 from replay.specs import load_spec
 
@@ -253,25 +253,12 @@ def test_legends_go_where_the_data_is_not():
 
 
 def test_verdicts_are_drawn_when_the_result_has_them(sample, tmp_path):
+    from replay.verdict import Verdict
+
     log, config, result = sample
-    names = {f.name for f in dataclasses.fields(SchemeResult)}
-    if {"verdict", "verdict_reasons"} <= names:
-        loose = dataclasses.replace(
-            result.schemes["loose"], verdict="overconfident", verdict_reasons=("NIS 9 > 2",)
-        )
-    else:
-
-        @dataclasses.dataclass(frozen=True)
-        class WithVerdict(SchemeResult):
-            verdict: str = ""
-            verdict_reasons: tuple[str, ...] = ()
-
-        base = result.schemes["loose"]
-        loose = WithVerdict(
-            **{f: getattr(base, f) for f in names},
-            verdict="overconfident",
-            verdict_reasons=("NIS 9 > 2",),
-        )
+    loose = dataclasses.replace(
+        result.schemes["loose"], verdict=Verdict("overconfident", ("NIS 9 > 2",))
+    )
     judged = dataclasses.replace(result, schemes=dict(result.schemes, loose=loose))
     path = tmp_path / "v.rrd"
     write_recording(judged, log, path, RID, config)
