@@ -32,7 +32,7 @@ from numpy.typing import NDArray
 from replay import earth, heights
 from replay.error_model import ATT, POS, SENSORS, VEL, position_error_n
 from replay.errors import ReplayError
-from replay.flightlog import FIX_3D, FlightLog, NavStream, usable_epochs
+from replay.flightlog import FIX_3D, FlightLog, GnssStream, NavStream, usable_epochs
 from replay.formats.common import lever_arm_from_params
 from replay.gnss_noise import MODES as GNSS_ACCURACY_MODES
 from replay.initial import METHODS as INIT_METHODS
@@ -184,6 +184,19 @@ class Reference:
 HOLD_BACK_S, HOLD_BACK_PERIOD_S = 1.0, 10.0
 
 
+def fixes_as_nav(g: GnssStream, index: NDArray[np.int64]) -> NavStream:
+    """The fixes ``index`` of a GNSS stream as a NavStream without attitude."""
+    return NavStream(
+        t=g.t[index],
+        lat=g.lat[index],
+        lon=g.lon[index],
+        height_m=g.height_m[index],
+        velocity_n=g.velocity_n[index],
+        quat_nb=np.full((index.size, 4), np.nan),
+        height_datum=g.height_datum,
+    )
+
+
 def hold_back_fixes(
     log: FlightLog, hold_s: float = HOLD_BACK_S, period_s: float = HOLD_BACK_PERIOD_S
 ) -> tuple[FlightLog, Reference]:
@@ -205,15 +218,7 @@ def hold_back_fixes(
     held = np.nonzero(held_mask)[0]
     fix = g.fix.copy()
     fix[held] = 0
-    nav = NavStream(
-        t=g.t[held],
-        lat=g.lat[held],
-        lon=g.lon[held],
-        height_m=g.height_m[held],
-        velocity_n=g.velocity_n[held],
-        quat_nb=np.full((held.size, 4), np.nan),
-        height_datum=g.height_datum,
-    )
+    nav = fixes_as_nav(g, held)
     label = (
         f"GNSS fixes held back from the schemes: the last {hold_s:g} s of every {period_s:g} s "
         f"({held.size} of {int(usable.sum())} fixes); errors are drift from the receiver's "
@@ -313,17 +318,7 @@ def _autopilot_reference(log: FlightLog) -> Reference | None:
 
 
 def _gnss_reference(log: FlightLog) -> Reference:
-    g = log.gnss
-    fix = usable_epochs(g)
-    nav = NavStream(
-        t=g.t[fix],
-        lat=g.lat[fix],
-        lon=g.lon[fix],
-        height_m=g.height_m[fix],
-        velocity_n=g.velocity_n[fix],
-        quat_nb=np.full((int(fix.sum()), 4), np.nan),
-        height_datum=g.height_datum,
-    )
+    nav = fixes_as_nav(log.gnss, np.nonzero(usable_epochs(log.gnss))[0])
     return Reference("gnss", "GNSS fixes (no attitude; outages not compared)", nav)
 
 

@@ -50,15 +50,20 @@ def test_gnss_gaps_are_the_outages(flight):
     assert a == pytest.approx(19.9, abs=0.11) and b == pytest.approx(30.0, abs=0.11)
 
 
-def test_an_imu_gap_splits_the_replay(flight):
-    keep = (flight.imu.t < 15.0) | (flight.imu.t > 18.0)
+def _without_imu(flight, t0, t1):
+    """The flight with no IMU samples in (t0, t1)."""
+    keep = (flight.imu.t < t0) | (flight.imu.t > t1)
     imu = dataclasses.replace(
         flight.imu,
         t=flight.imu.t[keep],
         gyro_b=flight.imu.gyro_b[keep],
         accel_b=flight.imu.accel_b[keep],
     )
-    gapped = dataclasses.replace(flight, imu=imu)
+    return dataclasses.replace(flight, imu=imu)
+
+
+def test_an_imu_gap_splits_the_replay(flight):
+    gapped = _without_imu(flight, 15.0, 18.0)
     segments = imu_segments(gapped)
     assert len(segments) == 2 and segments[0][1] < 15.0 and segments[1][0] > 18.0
     t0, t1, note = replay_span(gapped)
@@ -79,14 +84,7 @@ def test_an_imu_gap_splits_the_replay(flight):
 
 def test_a_short_imu_gap_is_bridged_with_the_covariance_growing(flight):
     """0.5 s without IMU samples: one segment, propagated through, its sigma grown."""
-    keep = (flight.imu.t < 40.0) | (flight.imu.t > 40.5)
-    imu = dataclasses.replace(
-        flight.imu,
-        t=flight.imu.t[keep],
-        gyro_b=flight.imu.gyro_b[keep],
-        accel_b=flight.imu.accel_b[keep],
-    )
-    gapped = dataclasses.replace(flight, imu=imu)
+    gapped = _without_imu(flight, 40.0, 40.5)
     assert len(imu_segments(gapped)) == 1
     result = replay_log(gapped, ReplayConfig.for_log(gapped, schemes=("loose",)))
     assert "segments" not in result.notes
