@@ -41,6 +41,7 @@ from replay.loose import Diagnostics, InitialUncertainty, LooseOptions, LooseRes
 from replay.magnetic import MODES as MAG_MODES
 from replay.magnetic import mag_input
 from replay.metrics import StateErrors, grid_rows, scalar_errors, state_errors
+from replay.plausibility import despiked
 from replay.separate import SeparateOptions, StartSigma, baro_sigma, receiver_filter, run_separate
 from replay.solution import Solution
 from replay.specs import PRESETS, SensorSpec, SpecSource, load_spec
@@ -727,6 +728,18 @@ def replay_log(log: FlightLog, config: ReplayConfig | None = None, name: str = "
 
         spec, notes["imu noise"] = with_log_noise(config.spec, estimate_imu_noise(log.imu))
         config = dataclasses.replace(config, spec=spec)
+    if log.imu.sample_kind == "point":  # shocks shorter than a sample, caught by one
+        accel, gyro, rows = despiked(log.imu.accel_b, log.imu.gyro_b)
+        if rows.size:
+            log = dataclasses.replace(
+                log, imu=dataclasses.replace(log.imu, accel_b=accel, gyro_b=gyro)
+            )
+            when = ", ".join(f"{t:.2f}" for t in log.imu.t[rows[:5]])
+            notes["imu spikes"] = (
+                f"{rows.size} one-sample IMU spikes (beyond 3 g or 200 deg/s of both "
+                f"neighbours, at {when}{' ...' if rows.size > 5 else ''} s) replaced by their "
+                "neighbours' mean: a shock shorter than the sample period"
+            )
     latency = log.gnss.latency_s
     if latency:  # the receiver's fixes are valid that long before they were logged
         log = dataclasses.replace(

@@ -379,3 +379,43 @@ def quiet_nans(records: np.ndarray) -> None:
         snan = ((bits & exponent) == exponent) & ((bits & mantissa) != 0) & ((bits & quiet) == 0)
         if snan.any():
             bits[snan] |= uint(quiet)
+
+
+#: a point sample further than this from the mean of its two neighbours, while they agree, is
+#: a shock shorter than the sample period (m/s^2, rad/s)
+SPIKE_ACCEL_MPS2 = 3.0 * 9.80665
+SPIKE_GYRO_RADPS = np.radians(200.0)
+
+
+def isolated_spikes(x: FloatArray, threshold: float) -> NDArray[np.int64]:
+    """Rows of ``x`` (n, 3) further than ``threshold`` from the mean of their neighbours, whose
+    own difference is less than half that: a one-sample spike, not a step or a manoeuvre."""
+    if x.shape[0] < 3:
+        return np.zeros(0, np.int64)
+    mean = 0.5 * (x[:-2] + x[2:])
+    dev = np.linalg.norm(x[1:-1] - mean, axis=1)
+    spread = np.linalg.norm(x[:-2] - x[2:], axis=1)
+    return np.nonzero((dev > threshold) & (spread < 0.5 * dev))[0] + 1
+
+
+def despiked(
+    accel: FloatArray, gyro: FloatArray
+) -> tuple[FloatArray, FloatArray, NDArray[np.int64]]:
+    """Point samples of a decimated IMU stream with one-sample spikes replaced by the mean of
+    their neighbours, and the rows replaced.
+
+    A logged point sample holds the sensor's value at one instant; a shock shorter than the
+    sample period (a touchdown, a knock) that one sample caught would be integrated as if it
+    lasted the whole period: one 25 Hz sample of 5.5 g is a 1.5 m/s velocity error no other
+    sensor shows. Its true integral is unknowable from the log; the neighbours' mean is the
+    smooth motion around it.
+    """
+    rows = np.union1d(
+        isolated_spikes(accel, SPIKE_ACCEL_MPS2), isolated_spikes(gyro, SPIKE_GYRO_RADPS)
+    )
+    if not rows.size:
+        return accel, gyro, rows
+    accel, gyro = accel.copy(), gyro.copy()
+    for x in (accel, gyro):
+        x[rows] = 0.5 * (x[rows - 1] + x[rows + 1])
+    return accel, gyro, rows

@@ -249,10 +249,9 @@ def test_real_logs(realdata, capsys, tmp_path):
         assert obj["log"].endswith(name) and obj["reference_kind"] == kind
         assert (rrd / f"{name.rsplit('.', 1)[0]}.rrd").is_file()
     loiter = objs[0]["schemes"]["loose"]["rms"]
-    # SITL, near-perfect GNSS; a 5.5 g one-sample shock at 307.19 s sets the filter off by
-    # 2.5 m for the rest of the log (test_the_sitl_loiter_is_on_its_truth_until_its_shock):
-    # achieved 1.43 m horizontal, 1.57 m height
-    assert loiter["horizontal_m"] < 4.5 and loiter["height_m"] < 4.5
+    # SITL, near-perfect GNSS (test_the_sitl_loiter_against_its_own_ekf3): achieved 0.017 m
+    # horizontal, 0.17 m height
+    assert loiter["horizontal_m"] < 0.05 and loiter["height_m"] < 0.5
     # copter 3.3: ATT and no position; the attitude is compared, the position is not
     rms313 = objs[2]["schemes"]["loose"]["rms"]
     assert rms313["attitude_deg"] is not None and rms313["horizontal_m"] is None
@@ -278,25 +277,34 @@ def test_a_truncated_log_is_replayed_and_says_so(tmp_path, capsys):
     assert float(row.split("|")[2].split()[0]) < 0.6  # height RMS as on the whole log
 
 
-def test_the_sitl_loiter_is_on_its_truth_until_its_shock(realdata):
-    """On the SITL loiter the loose filter holds SIM truth to centimetres (GNSS is near-perfect
-    there) until 307.19 s, where one 25 Hz IMU sample reads -53.7 m/s^2 down (a shock the 10 Hz
-    truth and the GNSS do not show). Integrated as a point sample it is a 1.5 m/s velocity error
-    that the velocity gate then refuses to see corrected until the glitch reset."""
+def test_the_sitl_loiter_against_its_own_ekf3(realdata):
+    """SITL loiter, three IMU segments, against SIM truth: the loose filter is within
+    max(2x, EKF3's + d) of the log's own EKF3 (XKF1 core 0 at the nearest sample to each judged
+    row, SIM interpolated linearly) in horizontal position, velocity and attitude. One 25 Hz
+    IMU sample at 307.19 s reads -53.7 m/s^2 down, a shock no other sensor shows: the replay
+    replaces it by its neighbours' mean and says so (integrated as a 40 ms sample it set the
+    filter 2.5 m off for the rest of the log)."""
+    import dataclasses
+
     from replay.logs import read_log
-    from replay.metrics import scalar_errors
-    from replay.pipeline import ReplayConfig, replay_log
+    from replay.metrics import state_errors
+    from replay.pipeline import ReplayConfig, accuracy, replay_log
 
     log = read_log(realdata / "sitl_copter_loiter.BIN")
     k = np.searchsorted(log.imu.t, 307.18)
     assert log.imu.accel_b[k, 2] < -50.0  # the shock is in the log
-    result = replay_log(log, ReplayConfig.for_log(log, schemes=("loose",))).schemes["loose"]
-    err = scalar_errors(result.errors)
-    before = err.t < 307.1
-    assert before.sum() > 100
-    # achieved before it: 0.017 m horizontal RMS (max 0.033), 0.026 m height RMS
-    assert np.sqrt(np.mean(err.horizontal_m[before] ** 2)) < 0.05
-    assert np.sqrt(np.mean(err.height_m[before] ** 2)) < 0.08
+    result = replay_log(log, ReplayConfig.for_log(log, schemes=("loose",)))
+    assert "307.19" in result.notes["imu spikes"]
+    assert result.notes["segments"].startswith("3 IMU segments")
+    loose = result.schemes["loose"]
+    nav = loose.solution.nav.rows(loose.judged)
+    ref = dataclasses.replace(log.reference, height_datum=log.truth.height_datum)
+    near = ref.rows(np.clip(np.searchsorted(ref.t, nav.t), 0, ref.t.size - 1))
+    ekf = accuracy(state_errors(dataclasses.replace(near, t=nav.t), log.truth)).rms
+    ours = loose.accuracy.rms
+    # achieved: loose 0.017 m, 0.12 m/s, 0.56 deg; EKF3 0.024 m, 0.064 m/s, 0.72 deg
+    for key, d in (("horizontal_m", 0.05), ("velocity_mps", 0.05), ("attitude_deg", 0.5)):
+        assert ours[key] <= max(2.0 * ekf[key], ekf[key] + d), key
 
 
 def test_a_telemetry_rate_tlog_gives_gnss_and_baro_only(tmp_path, capsys):

@@ -303,3 +303,23 @@ def test_the_replay_of_the_crafted_log_is_the_clean_one(synthetic_pair, capsys):
                     continue
                 got = bad["schemes"][scheme][stat][key]
                 assert got == pytest.approx(value, rel=0.05, abs=1e-3), (scheme, stat, key)
+
+
+def test_one_sample_imu_spikes_are_replaced_and_steps_are_not():
+    """A 5 g one-sample spike on a smooth accelerometer goes (its neighbours' mean), a 5 g
+    step stays, and so does a fast but smooth manoeuvre."""
+    from replay.plausibility import despiked
+
+    rng = np.random.default_rng(3)
+    n = 200
+    accel = np.tile([0.0, 0.0, -9.81], (n, 1)) + rng.normal(0, 0.05, (n, 3))
+    gyro = np.zeros((n, 3))
+    spiked = accel.copy()
+    spiked[50, 2] -= 5 * 9.81
+    spiked[120:, 0] += 5 * 9.81  # a step: stays
+    gyro[150:160, 2] = np.radians(np.linspace(0, 300, 10))  # a fast smooth turn: stays
+    a, g, rows = despiked(spiked, gyro)
+    assert rows.tolist() == [50]
+    np.testing.assert_allclose(a[50], 0.5 * (spiked[49] + spiked[51]))
+    np.testing.assert_array_equal(a[120:], spiked[120:])
+    np.testing.assert_array_equal(g, gyro)
