@@ -403,6 +403,31 @@ def imu_segments(log: FlightLog, min_gap_s: float = 1.0) -> list[tuple[float, fl
     return [(float(t[a]), float(t[b])) for a, b in zip(starts, ends, strict=True)]
 
 
+#: above this body rate a logged IMU's strapdown integration is not judged (at 50 Hz it
+#: turns 4 deg a sample), rad/s; FAST_MARGIN_S is left out on each side
+FAST_RATE_RADPS = math.radians(200.0)
+FAST_MARGIN_S = 0.5
+
+
+def fast_rotation(imu) -> tuple[list[tuple[float, float]], float] | None:
+    """The spans where the body turns faster than ``FAST_RATE_RADPS`` (widened by
+    ``FAST_MARGIN_S``, merged) and the largest rotation in one sample (deg); None if none."""
+    rate = np.linalg.norm(imu.gyro_b, axis=1)
+    fast = rate > FAST_RATE_RADPS
+    if not fast.any():
+        return None
+    dt = np.diff(imu.t, prepend=imu.t[0])
+    per_sample = float(np.degrees(np.max(rate[fast] * dt[fast])))
+    spans: list[tuple[float, float]] = []
+    for t in imu.t[fast]:
+        a, b = t - FAST_MARGIN_S, t + FAST_MARGIN_S
+        if spans and a <= spans[-1][1]:
+            spans[-1] = (spans[-1][0], b)
+        else:
+            spans.append((a, b))
+    return spans, per_sample
+
+
 #: verdicts from best to worst (a merged result takes its worst segment's)
 VERDICT_ORDER = ("unjudged", "consistent", "underconfident", "overconfident", "diverged")
 #: the shortest IMU stretch replayed as a segment of its own, s
@@ -837,6 +862,26 @@ def _replay_span(
         schemes["separate"] = dataclasses.replace(
             separate, verdict=verdict_of(separate, reference.kind)
         )
+    if (fast := fast_rotation(log.imu)) is not None:  # not judged where it cannot follow
+        spans, per_sample = fast
+        for key, res in schemes.items():
+            t = res.solution.nav.t
+            inside = np.zeros(t.size, bool)
+            for a, b in spans:
+                inside |= (t >= a) & (t <= b)
+            judged = res.judged & ~inside
+            schemes[key] = dataclasses.replace(
+                res, judged=judged, accuracy=accuracy(res.errors, judged)
+            )
+        total = sum(b - a for a, b in spans)
+        message = (
+            f"the IMU turns up to {per_sample:.1f} deg a sample: faster than "
+            f"{math.degrees(FAST_RATE_RADPS):g} deg/s for {total:.1f} s, where strapdown "
+            f"integration cannot follow; the figures leave those spans out (+-{FAST_MARGIN_S:g} s)"
+            "; the verdict is on the whole"
+        )
+        notes["fast rotation"] = message
+        warnings.warn(message, stacklevel=2)
     if "loose" in schemes:  # what the loose filter made of the receiver and the magnetometer
         for key in ("GNSS accuracy", "magnetometer"):
             if key in schemes["loose"].solution.notes:

@@ -369,3 +369,17 @@ def test_outputs_of_logs_with_the_same_name_do_not_overwrite_each_other(tmp_path
         main([str(logs[0]), str(logs[0]), "-o", str(out)])
     assert usage.value.code == 2
     assert "would both write" in capsys.readouterr().err
+
+
+def test_the_soaring_plane_is_judged_where_its_imu_can_follow(realdata):
+    """sitl_plane_soaring rolls at up to 770 deg/s on a 50 Hz IMU (15 deg a sample): those
+    spans are left out of the figures, with a warning; the verdict is on the whole."""
+    from replay.logs import read_log
+    from replay.pipeline import ReplayConfig, replay_log
+
+    log = read_log(realdata / "sitl_plane_soaring.bin")
+    with pytest.warns(UserWarning, match="deg a sample"):
+        result = replay_log(log, ReplayConfig.for_log(log))
+    assert "fast rotation" in result.notes
+    for s in result.schemes.values():
+        assert s.accuracy.samples < s.judged.size and s.verdict is not None

@@ -218,3 +218,22 @@ def test_against_gnss_the_schemes_are_judged_on_fixes_they_did_not_use(flight):
         assert acc.samples >= 0.9 * held_t.size
         assert acc.rms["horizontal_m"] > 0.1  # coasting 1 s, against a 2-10 m receiver
         assert np.isnan(acc.rms["attitude_deg"])
+
+
+def test_fast_rotation_spans():
+    """Rates above 200 deg/s are found, widened by 0.5 s and merged; the largest rotation in one
+    sample is reported."""
+    from replay.flightlog import ImuStream
+    from replay.pipeline import FAST_MARGIN_S, fast_rotation
+
+    t = np.arange(1, 501) * 0.02  # 50 Hz, 10 s
+    gyro = np.zeros((t.size, 3))
+    gyro[(t > 2.0) & (t < 2.5), 0] = np.radians(400.0)  # a roll at 400 deg/s: 8 deg a sample
+    gyro[(t > 2.8) & (t < 3.0), 0] = np.radians(300.0)  # close enough to merge
+    gyro[(t > 7.0) & (t < 7.1), 2] = np.radians(100.0)  # slow: not fast
+    imu = ImuStream(t=t, gyro_b=gyro, accel_b=np.tile([0, 0, -9.8], (t.size, 1)))
+    spans, per_sample = fast_rotation(imu)
+    assert len(spans) == 1
+    assert spans[0][0] == pytest.approx(2.02 - FAST_MARGIN_S) and spans[0][1] < 3.5
+    assert per_sample == pytest.approx(8.0)
+    assert fast_rotation(dataclasses.replace(imu, gyro_b=np.zeros_like(gyro))) is None
