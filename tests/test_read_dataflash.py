@@ -212,3 +212,18 @@ def test_ekf_core_missing_fails_naming_the_cores(realdata):
     second = read_log(realdata / "plane40_box_pilot.BIN", ReadOptions(ekf_core=1))
     assert second.metadata["selected"]["reference"].startswith("XKF6")
     assert "XKF9.SS" in second.metadata["reference_valid"]["how"]
+
+
+def test_a_sim_record_with_impossible_values_gives_no_truth():
+    """A real flight has no SIM; corrupted bytes can make one record that looks like it. When
+    the plausibility limits drop it, the log has no truth (it used to fail to read)."""
+    from replay.formats.common import Skipped
+    from replay.formats.dataflash import _truth
+
+    dtype = [(n, "f8") for n in ("Roll", "Pitch", "Yaw", "Lat", "Lng", "Alt")]
+    sim = np.zeros(1, dtype=[("TimeUS", "u8"), *dtype])
+    sim["TimeUS"], sim["Lat"], sim["Lng"], sim["Alt"] = 10_000_000, 412.0, 30.0, 50.0
+    skipped = Skipped()
+    meta = {"selected": {}}
+    assert _truth({"SIM": sim}, skipped, meta) is None
+    assert skipped.as_dict()["truth"]

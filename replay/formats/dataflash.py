@@ -580,6 +580,8 @@ def _truth(msgs, skipped: Skipped, meta: dict) -> NavStream | None:
         },
         skipped,
     )
+    if t.size == 0:  # every SIM record dropped (e.g. one record made of corrupted bytes)
+        return None
     velocity = None
     sim2 = msgs.get("SIM2")
     if sim2 is not None and sim2.size:
