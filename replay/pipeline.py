@@ -119,6 +119,17 @@ class ReplayConfig:
     reference: str | None = None
     full_rate: bool = False
 
+    def loose_options(self) -> LooseOptions:
+        """The loose filter's options this configuration makes."""
+        return LooseOptions(
+            height_source=self.height_source,
+            coloured_noise=self.coloured_noise,
+            gate_probability=self.gate_probability,
+            update_interval_s=self.update_interval_s,
+            lever_arm_b=self.lever_arm_b,
+            gnss_accuracy=self.gnss_accuracy,
+        )
+
     @classmethod
     def for_log(
         cls, log: FlightLog, spec: SpecSource | SensorSpec | None = None, **overrides: object
@@ -942,15 +953,7 @@ def _run_loose(
     """The loose filter (and its smoother): {key: SchemeResult}."""
     from replay.smoother import smooth
 
-    height_source = config.height_source
-    options = LooseOptions(
-        height_source=height_source,
-        coloured_noise=config.coloured_noise,
-        gate_probability=config.gate_probability,
-        update_interval_s=config.update_interval_s,
-        lever_arm_b=config.lever_arm_b,
-        gnss_accuracy=config.gnss_accuracy,
-    )
+    options = config.loose_options()
     result = run_loose(
         log,
         start,

@@ -580,14 +580,7 @@ def _loose_options(result: ReplayResult, config: ReplayConfig | None) -> Any:
     from replay.loose import LooseOptions
 
     if config is not None:
-        return LooseOptions(
-            height_source=config.height_source,
-            coloured_noise=config.coloured_noise,
-            gate_probability=config.gate_probability,
-            update_interval_s=config.update_interval_s,
-            lever_arm_b=config.lever_arm_b,
-            gnss_accuracy=config.gnss_accuracy,
-        )
+        return config.loose_options()
     loose = result.schemes.get("loose")
     text = loose.solution.notes.get("options", "") if loose is not None else ""
     try:
