@@ -94,6 +94,59 @@ class LooseOptions:
 
 
 @dataclass(frozen=True)
+class Shocks:
+    """Motion the IMU log did not resolve: the filter's covariance grows by it.
+
+    A point-sampled IMU that caught a shock shorter than its period in one sample (a
+    touchdown, a knock) has had that sample replaced (``replay.plausibility.despiked``). The
+    velocity and attitude change the shock really made lie somewhere between none and the
+    spike integrated over the whole period; the filter takes it as a step of that size
+    (1-sigma), so that the next fixes correct the INS at once instead of being outweighed.
+
+    Attributes
+    ----------
+    t : (k,) float64
+        Times of the shocks, s.
+    var_velocity : (k,) float64
+        Variance of the velocity step per NED axis, m^2/s^2.
+    var_tilt : (k,) float64
+        Variance of the attitude step per NED axis, rad^2.
+    """
+
+    t: FloatArray
+    var_velocity: FloatArray
+    var_tilt: FloatArray
+
+    @classmethod
+    def from_despiked(
+        cls,
+        t: FloatArray,
+        accel_b: FloatArray,
+        gyro_b: FloatArray,
+        accel_kept: FloatArray,
+        gyro_kept: FloatArray,
+        rows: NDArray[np.int64],
+    ) -> Shocks:
+        """The shocks of the replaced ``rows`` of a point-sampled stream.
+
+        Parameters
+        ----------
+        t : (n,) float64
+            Sample times, s.
+        accel_b, gyro_b : (n, 3) float64
+            The logged samples (m/s^2, rad/s).
+        accel_kept, gyro_kept : (n, 3) float64
+            The same with the spikes replaced.
+        rows : (k,) int64
+            The replaced rows (none at either end).
+        """
+        period = 0.5 * (t[rows + 1] - t[rows - 1])
+        dv = np.linalg.norm(accel_b[rows] - accel_kept[rows], axis=1) * period
+        dtheta = np.linalg.norm(gyro_b[rows] - gyro_kept[rows], axis=1) * period
+        return cls(np.asarray(t[rows], float), dv**2, dtheta**2)
+
+
+@dataclass(frozen=True)
 class InitialUncertainty:
     """1-sigma of the initial state errors."""
 
@@ -293,6 +346,7 @@ def run_loose(
     store_smoother: bool = False,
     full_rate: bool = False,
     mag: MagInput | None = None,
+    shocks: Shocks | None = None,
 ) -> LooseResult:
     """Run the loosely coupled filter on a log from ``start``.
 
@@ -315,6 +369,8 @@ def run_loose(
     full_rate : bool
         Also keep the corrected INS at every IMU sample (``LooseResult.full_rate``; 80 bytes a
         sample: 0.12 GB per hour at 400 Hz).
+    shocks : Shocks, optional
+        Shocks the IMU did not resolve: the covariance grows by each at the epoch after it.
 
     Raises
     ------
@@ -355,6 +411,12 @@ def run_loose(
     g_val = np.column_stack(
         [gnss.lat, gnss.lon, gnss.height_m + gnss_height_offset_m, gnss.velocity_n]
     )
+    if shocks is not None:
+        after = shocks.t > start.t
+        shock_t = np.ascontiguousarray(shocks.t[after])
+        shock_var = np.column_stack([shocks.var_velocity[after], shocks.var_tilt[after]])
+    else:
+        shock_t, shock_var = np.zeros(0), np.zeros((0, 2))
     raw = _Raw(
         *run(
             imu.t,
@@ -388,6 +450,8 @@ def run_loose(
             np.asarray(options.lever_arm_b, float),
             store_smoother,
             full_rate,
+            shock_t,
+            shock_var,
         )
     )
     if raw.status[0] != OK:

@@ -106,6 +106,19 @@ def _zero_state(x, p, i, variance):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
+def _add_shock(p, age, var_v, var_tilt):  # pragma: no cover - compiled
+    """Add to ``p`` a velocity step of variance ``var_v`` per NED axis made ``age`` s ago
+    (the position carries it since: variance age^2 var_v, covariance age var_v) and a tilt
+    step of variance ``var_tilt``."""
+    for a in range(3):
+        p[VEL0 + a, VEL0 + a] += var_v
+        p[POS0 + a, POS0 + a] += age * age * var_v
+        p[POS0 + a, VEL0 + a] += age * var_v
+        p[VEL0 + a, POS0 + a] += age * var_v
+        p[ATT0 + a, ATT0 + a] += var_tilt
+
+
+@njit(cache=True)
 def _measure(kind, x, p, nav, c, meas, lever, n_pos, tables, work):  # pragma: no cover
     """One scheduled measurement of ``kind`` through the one gated sequential update, in place.
 
@@ -172,6 +185,8 @@ def run(
     lever,
     store,
     full,
+    shock_t,
+    shock_var,
 ):  # pragma: no cover
     """The loosely coupled filter over all events; see ``replay.loose.run_loose``.
 
@@ -184,12 +199,16 @@ def run(
     ``PROCESS_FIELDS``. With ``store`` the smoother's nodes (x+, P+, P-, Phi per epoch) are
     kept; with ``full`` the corrected INS at every IMU sample. The 22nd output, ``status``
     (3,), is ``(OK, nan, -1)`` or a ``replay.kalman.check_covariance`` verdict with the epoch
-    time and the state, at which the loop stopped.
+    time and the state, at which the loop stopped. ``shock_t`` (n_shock,) are the times of
+    shocks the IMU did not resolve (``replay.loose.Shocks``) and ``shock_var`` (n_shock, 2)
+    their velocity (m^2/s^2) and tilt (rad^2) variance per NED axis, added to P at the epoch
+    that follows each (its position by the time since the shock).
     """
     glitch_s, tau_a, tau_g, tau_b = prm[P_GLITCH], prm[P_TAU_A], prm[P_TAU_G], prm[P_TAU_B]
     n = p0.shape[0]  # 22, or 25 with the magnetometer's hard iron
     use_mag = n > N and m_t.shape[0] > 0
     j_mag = 0  # the next magnetometer sample not yet looked at
+    j_shock = 0  # the next shock not yet added to P
     m = events.shape[0]
     n_out = 0
     for e in range(m):
@@ -368,6 +387,9 @@ def run(
         # P = Phi P Phi' + Qd
         kalman.predict_into(p, phi, qd, N_NAV if structured else n, p_next)
         p, p_next = p_next, p
+        while j_shock < shock_t.shape[0] and shock_t[j_shock] <= t_e:
+            _add_shock(p, t_e - shock_t[j_shock], shock_var[j_shock, 0], shock_var[j_shock, 1])
+            j_shock += 1
         if store:
             st_pm[o] = p
             st_phi[o] = phi

@@ -37,7 +37,14 @@ from replay.formats.common import lever_arm_from_params
 from replay.gnss_noise import MODES as GNSS_ACCURACY_MODES
 from replay.initial import METHODS as INIT_METHODS
 from replay.initial import InitReport, initial_state, start_from_truth, start_rng
-from replay.loose import Diagnostics, InitialUncertainty, LooseOptions, LooseResult, run_loose
+from replay.loose import (
+    Diagnostics,
+    InitialUncertainty,
+    LooseOptions,
+    LooseResult,
+    Shocks,
+    run_loose,
+)
 from replay.magnetic import MODES as MAG_MODES
 from replay.magnetic import mag_input
 from replay.metrics import StateErrors, grid_rows, scalar_errors, state_errors
@@ -764,9 +771,13 @@ def replay_log(log: FlightLog, config: ReplayConfig | None = None, name: str = "
 
         spec, notes["imu noise"] = with_log_noise(config.spec, estimate_imu_noise(log.imu))
         config = dataclasses.replace(config, spec=spec)
+    shocks = None
     if log.imu.sample_kind == "point":  # shocks shorter than a sample, caught by one
         accel, gyro, rows = despiked(log.imu.accel_b, log.imu.gyro_b)
         if rows.size:
+            shocks = Shocks.from_despiked(
+                log.imu.t, log.imu.accel_b, log.imu.gyro_b, accel, gyro, rows
+            )
             log = dataclasses.replace(
                 log, imu=dataclasses.replace(log.imu, accel_b=accel, gyro_b=gyro)
             )
@@ -774,7 +785,10 @@ def replay_log(log: FlightLog, config: ReplayConfig | None = None, name: str = "
             notes["imu spikes"] = (
                 f"{rows.size} one-sample IMU spikes (beyond 3 g or 200 deg/s of both "
                 f"neighbours, at {when}{' ...' if rows.size > 5 else ''} s) replaced by their "
-                "neighbours' mean: a shock shorter than the sample period"
+                "neighbours' mean: a shock shorter than the sample period; the loose filter "
+                "takes the velocity and attitude change it may have made as uncertain (up to "
+                f"{math.sqrt(shocks.var_velocity.max()):.2g} m/s, "
+                f"{math.degrees(math.sqrt(shocks.var_tilt.max())):.2g} deg 1-sigma)"
             )
     latency = log.gnss.latency_s
     if latency:  # the receiver's fixes are valid that long before they were logged
@@ -787,7 +801,7 @@ def replay_log(log: FlightLog, config: ReplayConfig | None = None, name: str = "
         results, failed = [], []
         for a, b in spans:
             try:
-                results.append(_replay_span(log.between(a, b), config, dict(notes), name))
+                results.append(_replay_span(log.between(a, b), config, dict(notes), name, shocks))
             except ReplayError as exc:
                 failed.append(f"{a:.1f}-{b:.1f} s ({exc})")
         if not results:
@@ -801,13 +815,18 @@ def replay_log(log: FlightLog, config: ReplayConfig | None = None, name: str = "
         log = log.between(t0, t1)
         if not np.any(log.gnss.fix >= FIX_3D):
             raise ReplayError(f"no GNSS fix in the replayed span {t0:.1f}-{t1:.1f} s")
-    return _replay_span(log, config, notes, name)
+    return _replay_span(log, config, notes, name, shocks)
 
 
 def _replay_span(
-    log: FlightLog, config: ReplayConfig, notes: dict[str, str], name: str
+    log: FlightLog,
+    config: ReplayConfig,
+    notes: dict[str, str],
+    name: str,
+    shocks: Shocks | None = None,
 ) -> ReplayResult:
-    """``replay_log`` on one stretch of continuous IMU data (``notes`` so far)."""
+    """``replay_log`` on one stretch of continuous IMU data (``notes`` so far; ``shocks`` the
+    IMU did not resolve, for the loose filter)."""
     height_source = config.height_source
     if height_source == "baro" and log.baro is None:
         raise ReplayError("--height baro: the log has no barometer (use --height gnss)")
@@ -842,7 +861,9 @@ def _replay_span(
     schemes: dict[str, SchemeResult] = {}
     if "loose" in config.schemes:
         schemes.update(
-            _run_loose(log, start, report, config, reference, undulation, gnss_offset, baro_offset)
+            _run_loose(
+                log, start, report, config, reference, undulation, gnss_offset, baro_offset, shocks
+            )
         )
     if "separate" in config.schemes:
         options = SeparateOptions(
@@ -949,6 +970,7 @@ def _run_loose(
     undulation: float | None,
     gnss_offset: float,
     baro_offset: float | None,
+    shocks: Shocks | None = None,
 ) -> dict[str, SchemeResult]:
     """The loose filter (and its smoother): {key: SchemeResult}."""
     from replay.smoother import smooth
@@ -965,6 +987,7 @@ def _run_loose(
         store_smoother=config.smooth,
         full_rate=config.full_rate,
         mag=(mag := _magnetometer(log, start, config, undulation)),
+        shocks=shocks,
     )
     variances = filter_variances(log, config.spec, options, mag.r if mag is not None else None)
     sol, diag = result.solution, result.diagnostics

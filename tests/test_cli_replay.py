@@ -280,31 +280,49 @@ def test_a_truncated_log_is_replayed_and_says_so(tmp_path, capsys):
 def test_the_sitl_loiter_against_its_own_ekf3(realdata):
     """SITL loiter, three IMU segments, against SIM truth: the loose filter is within
     max(2x, EKF3's + d) of the log's own EKF3 (XKF1 core 0 at the nearest sample to each judged
-    row, SIM interpolated linearly) in horizontal position, velocity and attitude. One 25 Hz
-    IMU sample at 307.19 s reads -53.7 m/s^2 down, a shock no other sensor shows: the replay
-    replaces it by its neighbours' mean and says so (integrated as a 40 ms sample it set the
-    filter 2.5 m off for the rest of the log)."""
+    row, SIM interpolated linearly) in every channel, and its smoother no worse than the filter
+    and within EKF3's + 0.02 m / 0.02 m/s in position and velocity.
+
+    The vehicle lands at 307.19 s: one 25 Hz IMU sample reads -53.7 m/s^2 down, a shock
+    shorter than the sample period. The replay replaces it by its neighbours' mean and takes
+    the velocity change it may have made as uncertain: integrated as a 40 ms sample it set the
+    filter 2.5 m off, replaced without that uncertainty the filter kept descending through the
+    ground (height 0.17 m RMS, smoother 0.31 m)."""
     import dataclasses
 
+    from replay.earth import radii
     from replay.logs import read_log
     from replay.metrics import state_errors
     from replay.pipeline import ReplayConfig, accuracy, replay_log
 
     log = read_log(realdata / "sitl_copter_loiter.BIN")
     k = np.searchsorted(log.imu.t, 307.18)
-    assert log.imu.accel_b[k, 2] < -50.0  # the shock is in the log
-    result = replay_log(log, ReplayConfig.for_log(log, schemes=("loose",)))
-    assert "307.19" in result.notes["imu spikes"]
+    assert log.imu.accel_b[k, 2] < -50.0  # the touchdown is in the log
+    config = dataclasses.replace(ReplayConfig.for_log(log, schemes=("loose",)), smooth=True)
+    result = replay_log(log, config)
+    assert "307.19" in result.notes["imu spikes"] and "uncertain" in result.notes["imu spikes"]
     assert result.notes["segments"].startswith("3 IMU segments")
-    loose = result.schemes["loose"]
+    loose, smoothed = result.schemes["loose"], result.schemes["loose_smoothed"]
     nav = loose.solution.nav.rows(loose.judged)
     ref = dataclasses.replace(log.reference, height_datum=log.truth.height_datum)
     near = ref.rows(np.clip(np.searchsorted(ref.t, nav.t), 0, ref.t.size - 1))
     ekf = accuracy(state_errors(dataclasses.replace(near, t=nav.t), log.truth)).rms
-    ours = loose.accuracy.rms
-    # achieved: loose 0.017 m, 0.12 m/s, 0.56 deg; EKF3 0.024 m, 0.064 m/s, 0.72 deg
-    for key, d in (("horizontal_m", 0.05), ("velocity_mps", 0.05), ("attitude_deg", 0.5)):
+    ours, smo = loose.accuracy.rms, smoothed.accuracy.rms
+    # achieved: loose 0.012 m, 0.015 m, 0.021 m/s, 0.56 deg; smoother 0.022 m, 0.013 m,
+    # 0.006 m/s, 0.49 deg; EKF3 0.024 m, 0.068 m, 0.064 m/s, 0.72 deg
+    margins = {"horizontal_m": 0.05, "height_m": 0.1, "velocity_mps": 0.05, "attitude_deg": 0.5}
+    for key, d in margins.items():
         assert ours[key] <= max(2.0 * ekf[key], ekf[key] + d), key
+    for key, d in (("horizontal_m", 0.02), ("height_m", 0.02), ("velocity_mps", 0.02)):
+        assert smo[key] <= ekf[key] + d, key
+    # SIM logs latitude in 1e-7 deg steps: horizontal figures closer than one step (1.1 cm)
+    # are below what the truth resolves
+    steps = np.diff(np.unique(log.truth.lat))
+    quantum = float(steps[steps > 0].min() * radii(float(log.truth.lat[0]))[0])
+    assert 0.005 < quantum < 0.02
+    assert smo["horizontal_m"] <= ours["horizontal_m"] + quantum
+    for key in ("height_m", "velocity_mps", "attitude_deg"):
+        assert smo[key] <= ours[key], key
 
 
 def test_a_telemetry_rate_tlog_gives_gnss_and_baro_only(tmp_path, capsys):

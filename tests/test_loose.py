@@ -369,3 +369,42 @@ def test_a_baro_step_is_rejected_then_reset_to():
     assert accepted[after & (t > 27.0)].mean() > 0.99  # ...and followed after the reset
     late = err.t > 27.0
     np.testing.assert_allclose(err.height_m[late], 100.0, atol=3.0)  # on the baro's new datum
+
+
+def test_a_shock_the_imu_missed_is_corrected_at_the_next_fixes():
+    """A 1.5 m/s velocity step no IMU sample shows (a touchdown between samples) leaves the
+    INS that far off. Told of the shock (``Shocks``: its velocity variance added to P), the
+    filter takes the next fixes' word for it and recovers at once; not told, it takes many
+    seconds, its velocity errors far outside its own 3-sigma."""
+    from replay.loose import Shocks
+
+    flight = simulate(load_scenario("paper"), SPEC, SimulationConfig(seed=18, duration_s=40.0))
+    start, init = loose_start(flight, SPEC, "baro", np.random.default_rng(18))
+    imu = flight.imu
+    k = int(np.searchsorted(imu.t, 25.0))
+    accel = imu.accel_b.copy()
+    step = 1.5  # m/s, along body z
+    accel[k, 2] += step / (imu.t[k] - imu.t[k - 1])  # the INS gets a step the truth lacks
+    shocked = dataclasses.replace(flight, imu=dataclasses.replace(imu, accel_b=accel))
+    shock = Shocks(imu.t[k : k + 1], np.array([step**2]), np.zeros(1))
+    after = {}
+    for told in (False, True):
+        result = run_loose(
+            shocked,
+            start,
+            SPEC,
+            init,
+            LooseOptions(),
+            baro_offset_m=17.0,
+            shocks=shock if told else None,
+        )
+        sol = result.solution
+        e = errors(sol.nav, flight.truth)
+        window = (sol.nav.t > 25.5) & (sol.nav.t < 30.0)
+        after[told] = float(np.sqrt(np.mean(e.velocity_mps[window] ** 2)))
+        within = np.abs(e.velocity_mps[window]) < 3 * np.linalg.norm(
+            sol.sigma_velocity_n[window], axis=1
+        )
+        assert within.mean() > 0.95 if told else within.mean() < 0.05
+    # achieved: 0.07 m/s told, 1.46 m/s not (until the gate's reset 5 s on)
+    assert after[True] < 0.3 * after[False]
