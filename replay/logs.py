@@ -27,7 +27,10 @@ RATE_SLACK = 0.02
 
 
 def detect_format(path: str | os.PathLike[str]) -> str:
-    """``"mcap"``, ``"dataflash"`` or ``"tlog"`` from the first bytes (then the extension)."""
+    """``"mcap"``, ``"dataflash"``, ``"ulog"`` or ``"tlog"`` from the first bytes (then the
+    extension)."""
+    from replay.formats.ulog import ULOG_MAGIC
+
     path = Path(path)
     try:
         with open(path, "rb") as f:
@@ -40,14 +43,16 @@ def detect_format(path: str | os.PathLike[str]) -> str:
         return "mcap"
     if head.startswith(DATAFLASH_HEAD):
         return "dataflash"
+    if head.startswith(ULOG_MAGIC):
+        return "ulog"
     if len(head) > 8 and head[8] in (0xFD, 0xFE):
         return "tlog"
-    by_suffix = {".mcap": "mcap", ".bin": "dataflash", ".tlog": "tlog"}
+    by_suffix = {".mcap": "mcap", ".bin": "dataflash", ".tlog": "tlog", ".ulg": "ulog"}
     fmt = by_suffix.get(path.suffix.lower())
     if fmt is None:
         raise LogFormatError(
-            f"{path}: not a log insreplay reads (MCAP, MAVLink tlog, DataFlash .bin): "
-            f"starts with {head[:8].hex(' ')}"
+            f"{path}: not a log insreplay reads (MCAP, MAVLink tlog, DataFlash .bin, PX4 ULog "
+            f".ulg): starts with {head[:8].hex(' ')}"
         )
     return fmt
 
@@ -69,6 +74,10 @@ def read_log(path: str | os.PathLike[str], options: ReadOptions | None = None) -
         from replay.formats.dataflash import read_dataflash
 
         return read_dataflash(path, options)
+    if fmt == "ulog":
+        from replay.formats.ulog import read_ulog
+
+        return read_ulog(path, options)
     from replay.formats.tlog import read_tlog
 
     return read_tlog(path, options)
