@@ -49,6 +49,7 @@ from replay.magnetic import MODES as MAG_MODES
 from replay.magnetic import mag_input
 from replay.metrics import StateErrors, grid_rows, scalar_errors, state_errors
 from replay.plausibility import despiked
+from replay.reference_check import check_heading, without_attitude
 from replay.separate import SeparateOptions, StartSigma, baro_sigma, receiver_filter, run_separate
 from replay.solution import Solution
 from replay.specs import PRESETS, SensorSpec, SpecSource, load_spec
@@ -312,6 +313,9 @@ class ReplayResult:
     notes: dict[str, str]
     baro_offset_m: float | None = None
     gnss_height_offset_m: float = 0.0
+    #: spans (s) where the reference's attitude is not used: its heading leaves the log's gyros
+    #: (``replay.reference_check``)
+    reference_unused: list[tuple[float, float]] = field(default_factory=list)
 
 
 REFERENCE_KINDS = ("truth", "autopilot", "gnss", "none")
@@ -595,6 +599,7 @@ def merge_segments(results: list[ReplayResult], failed: list[str]) -> ReplayResu
         schemes=schemes,
         notes=notes,
         gnss_gaps=[g for r in results for g in r.gnss_gaps],
+        reference_unused=[u for r in results for u in r.reference_unused],
     )
 
 
@@ -841,6 +846,15 @@ def _replay_span(
             notes["reference trim"] = (
                 f"{trim['how']}: roll {trim['roll_deg']:+.2f}, pitch {trim['pitch_deg']:+.2f} deg"
             )
+    unused: list[tuple[float, float]] = []
+    if reference.kind == "autopilot":  # does its heading follow the vehicle?
+        check = check_heading(log.imu, reference.nav, config.spec.imu.gyro.bias_sigma, log.gnss)
+        if check.spans:
+            reference = dataclasses.replace(
+                reference, nav=without_attitude(reference.nav, check.unused)
+            )
+            notes["reference heading"] = check.note()
+            unused = check.unused
     if reference.kind == "gnss":  # never judge a scheme against the fixes it used
         log, reference = hold_back_fixes(log)
     undulation = heights.gnss_undulation(log)
@@ -958,6 +972,7 @@ def _replay_span(
         notes=notes,
         baro_offset_m=baro_offset,
         gnss_height_offset_m=gnss_offset,
+        reference_unused=unused,
     )
 
 

@@ -772,6 +772,9 @@ def _events(w: _Writer, result: ReplayResult, log: FlightLog) -> None:
     for a, b in result.gnss_gaps:
         add(a, f"GNSS gap begins ({b - a:.1f} s without a fix)", "WARN")
         add(b, "GNSS fix again", "INFO")
+    for a, b in result.reference_unused:
+        add(a, "reference attitude not used: its heading leaves the log's gyros", "WARN")
+        add(b, "reference attitude used again", "INFO")
     if log.imu is not None:
         segments = imu_segments(log)
         replayed_spans = _replayed_spans(log)

@@ -24,9 +24,10 @@ def summary(result: ReplayResult) -> dict[str, Any]:
     """The run as a JSON-ready dict with stable keys.
 
     ``{"log", "reference_kind", "reference", "init": {"method", "note", "t_s"},
-    "gnss_gaps_s", "notes", "schemes": {key: {"label", "samples", "rms": {...}, "max": {...},
-    "rejected", "resets", "consistency"}}}``; RMS and max keys are ``horizontal_m``,
-    ``height_m``, ``velocity_mps``, ``attitude_deg``; a value with nothing to compare is null.
+    "gnss_gaps_s", "reference_attitude_unused_s", "notes", "schemes": {key: {"label",
+    "samples", "rms": {...}, "max": {...}, "rejected", "resets", "consistency"}}}``;
+    RMS and max keys are ``horizontal_m``, ``height_m``, ``velocity_mps``, ``attitude_deg``;
+    a value with nothing to compare is null.
     """
     schemes: dict[str, Any] = {}
     for key, s in result.schemes.items():
@@ -61,6 +62,9 @@ def summary(result: ReplayResult) -> dict[str, Any]:
             "t_s": result.start_t,
         },
         "gnss_gaps_s": [[round(a, 3), round(b, 3)] for a, b in result.gnss_gaps],
+        "reference_attitude_unused_s": [
+            [round(a, 3), round(b, 3)] for a, b in result.reference_unused
+        ],
         "notes": dict(result.notes),
         "schemes": schemes,
     }

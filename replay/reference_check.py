@@ -1,0 +1,182 @@
+"""Does the autopilot's heading follow the vehicle? A check of the reference against the gyros.
+
+An autopilot's EKF is a good reference for tilt once aligned, but its heading can wander: a
+disturbed compass, a learned gyro bias that swings by degrees per second, a yaw reset. Its
+heading is then judged against ours as if it were right. The log's own gyros tell: over any
+window, the heading change they integrate (projected on the vertical with the reference's own
+roll and pitch) differs from the true change by at most the gyro bias times the window, plus
+the scale-factor error on the turn. Where the reference's heading change leaves that bound, the
+reference is not following the vehicle, whatever our filter did. Either side of such a window
+its heading differs by that much from the gyros' account, and only one side can be right: its
+attitude is used only over the longest stretch between such windows (an EKF that follows the
+gyros longest is the likeliest to have converged), and nowhere else.
+
+The bound is the spec's: ``3 bias_sigma T + 2 % |turn| + 3 deg``, with ``T`` the window; at rest
+(GNSS speed under ``REST_SPEED_MPS`` throughout and the gyros turning less than the bound), the
+vehicle's heading does not change, and the bound is the gyros' own turn plus 3 deg.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from replay.flightlog import GnssStream, ImuStream, NavStream
+from replay.rotation import euler_from_quat
+
+FloatArray = NDArray[np.float64]
+
+WINDOW_S = 10.0  #: the comparison window, s (stepped by half of it)
+SCALE_FACTOR = 0.02  #: the gyros' scale-factor and misalignment error on a turn, fraction
+FLOOR_RAD = math.radians(3.0)  #: what the bound always allows, rad
+REST_SPEED_MPS = 0.5  #: GNSS speed under which (throughout a window) the vehicle is at rest
+#: windows where the body turns faster are not compared: a logged IMU cannot be integrated there
+MAX_RATE_RADPS = math.radians(200.0)
+
+
+@dataclass(frozen=True)
+class HeadingCheck:
+    """The windows where the reference's heading leaves the gyros' bound.
+
+    Attributes
+    ----------
+    spans : list of (float, float)
+        Merged windows (s) where the reference's heading leaves the gyros' bound.
+    kept : tuple of float
+        ``(t0, t1)``, s: the longest stretch between those windows, where the reference's
+        attitude is used; empty when no window left the bound.
+    unused : list of (float, float)
+        Where the reference's attitude is not used (s): everything outside ``kept``.
+    worst : tuple of float
+        ``(t0, t1, difference_rad, bound_rad)`` of the window furthest beyond its bound, or empty.
+    windows : int
+        How many windows were compared.
+    """
+
+    spans: list[tuple[float, float]]
+    kept: tuple[float, ...]
+    unused: list[tuple[float, float]]
+    worst: tuple[float, ...]
+    windows: int
+
+    def note(self) -> str:
+        """One line for the notes, or empty when the reference follows the gyros."""
+        if not self.spans:
+            return ""
+        t0, t1, diff, bound = self.worst
+        total = sum(b - a for a, b in self.spans)
+        return (
+            f"the reference's heading leaves the log's gyros over {total:.0f} s "
+            f"({', '.join(f'{a:.0f}-{b:.0f}' for a, b in self.spans[:4])}"
+            f"{' ...' if len(self.spans) > 4 else ''} s): up to {math.degrees(diff):.0f} deg in "
+            f"{t1 - t0:.0f} s at {t0:.0f}-{t1:.0f} s where the gyros allow "
+            f"{math.degrees(bound):.0f} deg; its attitude is used only over "
+            f"{self.kept[0]:.0f}-{self.kept[1]:.0f} s, the longest stretch where it follows them"
+        )
+
+
+def _heading_rate(w: FloatArray, roll: FloatArray, pitch: FloatArray) -> FloatArray:
+    """d(yaw)/dt (rad/s) from the body rates ``w`` (n, 3) rad/s, with the reference's roll and
+    pitch (n,) rad."""
+    cos_p = np.maximum(np.cos(pitch), 0.1)  # near the vertical the heading rate is undefined
+    return (w[:, 1] * np.sin(roll) + w[:, 2] * np.cos(roll)) / cos_p
+
+
+def check_heading(
+    imu: ImuStream,
+    reference: NavStream,
+    gyro_bias_sigma_radps: float,
+    gnss: GnssStream | None = None,
+    window_s: float = WINDOW_S,
+    max_rate_radps: float = MAX_RATE_RADPS,
+) -> HeadingCheck:
+    """Compare the reference's heading change with the gyros' over sliding windows.
+
+    Parameters
+    ----------
+    imu : ImuStream
+        The log's IMU (gyro rates, rad/s, body FRD).
+    reference : NavStream
+        The reference; rows with a NaN quaternion are not compared.
+    gyro_bias_sigma_radps : float
+        The spec's gyro bias, 1-sigma per axis (rad/s).
+    gnss : GnssStream, optional
+        For telling rest (speed under ``REST_SPEED_MPS``).
+    window_s : float
+        Window length, s.
+    max_rate_radps : float
+        Windows where the body turns faster than this (rad/s) are not compared.
+    """
+    have = np.all(np.isfinite(reference.quat_nb), axis=1)
+    empty = HeadingCheck([], (), [], (), 0)
+    if have.sum() < 2 or imu.t.size < 2:
+        return empty
+    t_ref = reference.t[have]
+    roll, pitch, yaw = euler_from_quat(reference.quat_nb[have])
+    yaw = np.unwrap(yaw)
+    inside = (imu.t >= t_ref[0]) & (imu.t <= t_ref[-1])
+    t_imu = imu.t[inside]
+    if t_imu.size < 2:
+        return empty
+    rate = _heading_rate(
+        imu.gyro_b[inside], np.interp(t_imu, t_ref, roll), np.interp(t_imu, t_ref, pitch)
+    )
+    fast = t_imu[np.linalg.norm(imu.gyro_b[inside], axis=1) > max_rate_radps]
+    turned = np.concatenate([[0.0], np.cumsum(0.5 * (rate[1:] + rate[:-1]) * np.diff(t_imu))])
+    speed = None
+    if gnss is not None and gnss.t.size:
+        speed = np.linalg.norm(gnss.velocity_n[:, :2], axis=1)
+    starts = np.arange(t_ref[0], t_ref[-1] - window_s + 1e-9, 0.5 * window_s)
+    flagged: list[tuple[float, float]] = []
+    worst: tuple[float, ...] = ()
+    excess_worst = 0.0
+    for a in starts:
+        b = a + window_s
+        # a window with a hole in the reference (blanked rows) is not compared
+        k0, k1 = np.searchsorted(t_ref, [a, b])
+        if k1 - k0 < 2 or np.max(np.diff(t_ref[k0:k1]), initial=0.0) > 0.25 * window_s:
+            continue
+        if np.any((fast >= a) & (fast <= b)):
+            continue
+        d_ref = float(np.interp(b, t_ref, yaw) - np.interp(a, t_ref, yaw))
+        d_gyro = float(np.interp(b, t_imu, turned) - np.interp(a, t_imu, turned))
+        bound = 3.0 * gyro_bias_sigma_radps * window_s + SCALE_FACTOR * abs(d_gyro) + FLOOR_RAD
+        diff = abs(d_ref - d_gyro)
+        if speed is not None and abs(d_gyro) < bound:
+            m = (gnss.t >= a) & (gnss.t <= b)
+            if m.sum() >= 2 and np.all(speed[m] < REST_SPEED_MPS):  # at rest: no true turn
+                bound, diff = abs(d_gyro) + FLOOR_RAD, abs(d_ref)
+        if diff > bound:
+            flagged.append((float(a), float(b)))
+            if diff - bound > excess_worst:
+                excess_worst, worst = diff - bound, (float(a), float(b), diff, bound)
+    spans: list[tuple[float, float]] = []
+    for a, b in flagged:
+        if spans and a <= spans[-1][1]:
+            spans[-1] = (spans[-1][0], b)
+        else:
+            spans.append((a, b))
+    if not spans:
+        return HeadingCheck([], (), [], (), int(starts.size))
+    edges = [float(t_ref[0])] + [x for ab in spans for x in ab] + [float(t_ref[-1])]
+    between = [(edges[i], edges[i + 1]) for i in range(0, len(edges), 2)]
+    kept = max(between, key=lambda ab: ab[1] - ab[0])
+    unused = [(float(t_ref[0]), kept[0]), (kept[1], float(t_ref[-1]))]
+    unused = [(a, b) for a, b in unused if b > a]
+    return HeadingCheck(spans, kept, unused, worst, int(starts.size))
+
+
+def without_attitude(reference: NavStream, spans: list[tuple[float, float]]) -> NavStream:
+    """The reference with its attitude blanked (NaN) inside ``spans`` (s)."""
+    if not spans:
+        return reference
+    out = np.zeros(reference.t.size, bool)
+    for a, b in spans:
+        out |= (reference.t >= a) & (reference.t <= b)
+    quat = reference.quat_nb.copy()
+    quat[out] = np.nan
+    return dataclasses.replace(reference, quat_nb=quat)
