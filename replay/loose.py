@@ -39,7 +39,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
@@ -173,6 +173,9 @@ class Innovations:
         Normalised innovation squared with the gating R.
     accepted : (k,) bool
         The gate's decision.
+    r_update, r_gate : (k, m) float64
+        The update's R (inflated for coloured noise, ``replay.gnss_noise``) and the gate's, per
+        row; the gate's S is ``s_diag - r_update + r_gate``.
     """
 
     t: FloatArray
@@ -180,6 +183,13 @@ class Innovations:
     s_diag: FloatArray
     nis: FloatArray
     accepted: NDArray[np.bool_]
+    r_update: FloatArray
+    r_gate: FloatArray
+
+    @property
+    def s_gate_diag(self) -> FloatArray:
+        """The diagonal of the gate's ``H P H' + R_gate``, (k, m)."""
+        return self.s_diag - self.r_update + self.r_gate
 
 
 @dataclass(frozen=True)
@@ -239,6 +249,8 @@ class Diagnostics:
     mag_hard_iron : (n, 3) float64 or None
         With a magnetometer: the estimated hard iron after each epoch, body FRD, T (its sigma
         is ``sigma[:, MAG]``).
+    reset_t : (r,) float64
+        The epochs with a GLITCH-style reset, s.
     """
 
     t: FloatArray
@@ -250,6 +262,7 @@ class Diagnostics:
     solution_rows: NDArray[np.bool_]
     smoother: SmootherNodes | None = None
     mag_hard_iron: FloatArray | None = None
+    reset_t: FloatArray = field(default_factory=lambda: np.zeros(0))
 
     def arrays(
         self, kind: str
@@ -606,8 +619,9 @@ class _Raw(NamedTuple):
     (time, lat/lon/height, velocity, quaternion, sigmas, compensation), the GNSS innovations
     (position 3, velocity 3), their S, NIS and gate decisions, the GLITCH resets, per baro
     sample (time, innovation, S, NIS, accepted), the smoother's nodes (empty unless stored),
-    the status, and per IMU sample the corrected INS and the epoch it follows (empty unless
-    ``full_rate``)."""
+    the status, per IMU sample the corrected INS and the epoch it follows (empty unless
+    ``full_rate``), then the update's and the gate's R per GNSS / mag row and per baro sample,
+    and the epochs with a reset."""
 
     t: FloatArray
     geo: FloatArray
@@ -635,6 +649,11 @@ class _Raw(NamedTuple):
     full_velocity_n: FloatArray
     full_quat_nb: FloatArray
     full_epoch: NDArray[np.int64]
+    r_update: FloatArray
+    r_gate: FloatArray
+    baro_r_update: FloatArray
+    baro_r_gate: FloatArray
+    reset_at: NDArray[np.bool_]
 
 
 def _event_lookups(
@@ -670,6 +689,8 @@ def _assemble(
             raw.baro_s[:, None],
             raw.baro_nis,
             raw.baro_accepted,
+            raw.baro_r_update[:, None],
+            raw.baro_r_gate[:, None],
         )
         if n_rej := int((~raw.baro_accepted).sum()):
             rejected["baro"] = n_rej
@@ -688,6 +709,8 @@ def _assemble(
                 raw.s_diag[rows, cols],
                 raw.nis[rows, col],
                 ok,
+                raw.r_update[rows, cols],
+                raw.r_gate[rows, cols],
             )
             if n_rej := int((~ok).sum()):
                 rejected[kind] = n_rej
@@ -720,6 +743,7 @@ def _assemble(
         keep,
         nodes,
         hard_iron,
+        t_epochs[raw.reset_at],
     )
     nav = NavStream(
         t=raw.t[keep],

@@ -223,6 +223,9 @@ def run(
     out_comp = np.empty((n_out, n - N_NAV))
     inn = np.full((n_out, 9), np.nan)  # gnss position y (3), gnss velocity y (3), mag y (3)
     inn_s = np.full((n_out, 9), np.nan)
+    inn_r = np.full((n_out, 9), np.nan)  # the update's R and the gate's, per row
+    inn_rg = np.full((n_out, 9), np.nan)
+    reset_at = np.zeros(n_out, np.bool_)  # a GLITCH reset at the epoch
     nis = np.full((n_out, 3), np.nan)  # position, velocity, mag
     ok = np.zeros((n_out, 3), np.bool_)
     n_bs = 0
@@ -235,6 +238,8 @@ def run(
     b_s = np.full(n_bs, np.nan)
     b_nis = np.full(n_bs, np.nan)
     b_ok = np.zeros(n_bs, np.bool_)
+    b_r = np.full(n_bs, np.nan)
+    b_rg = np.full(n_bs, np.nan)
     st_x = np.zeros((n_st, n))
     st_r = np.zeros(n_st, np.bool_)  # a reset at the epoch: the smoother must not cross it
     st_pp = np.empty((n_st, n, n))
@@ -409,6 +414,7 @@ def run(
             meas[0], meas[1] = b_y[j], t_e - b_t[j]
             _, n_b, acc = _measure(BARO_HEIGHT, x, p, nav, c, meas, lever, n_pos, tables, work)
             b_y[j], b_s[j], b_nis[j], b_ok[j] = y_out[0], s_out[0], n_b, acc
+            b_r[j], b_rg[j] = r[0], r_gate[0]
             if acc:
                 last_ok[BARO_HEIGHT] = b_t[j]
             elif b_t[j] - last_ok[BARO_HEIGHT] > glitch_s:
@@ -428,6 +434,7 @@ def run(
             k, n_p, acc_p = _measure(GNSS_POSITION, x, p, nav, c, meas, lever, n_pos, tables, work)
             for i in range(k):
                 inn[o, axis[i]], inn_s[o, axis[i]] = y_out[i], s_out[i]
+                inn_r[o, axis[i]], inn_rg[o, axis[i]] = r[i], r_gate[i]
             nis[o, 0], ok[o, 0] = n_p, acc_p
             for i in range(3):
                 meas[MEAS_VALUE + i] = g_val[gi, 3 + i]
@@ -437,6 +444,7 @@ def run(
             )
             for i in range(k_v):
                 inn[o, 3 + axis[i]], inn_s[o, 3 + axis[i]] = y_out[i], s_out[i]
+                inn_r[o, 3 + axis[i]], inn_rg[o, 3 + axis[i]] = r[i], r_gate[i]
             nis[o, 1], ok[o, 1] = n_v, acc_v
             # GLITCH_RAD-style: a kind rejected for longer than glitch_s is reset to the receiver
             if acc_p:
@@ -489,12 +497,14 @@ def run(
                 )
                 for i in range(k_m):
                     inn[o, 6 + axis[i]], inn_s[o, 6 + axis[i]] = y_out[i], s_out[i]
+                    inn_r[o, 6 + axis[i]], inn_rg[o, 6 + axis[i]] = r[i], r_gate[i]
                 nis[o, 2], ok[o, 2] = n_m, acc_m
                 j_mag += 1  # used
         verdict, state = kalman.check_covariance(p)
         if verdict != kalman.COV_OK:
             status[0], status[1], status[2] = verdict, t_e, state
             break
+        reset_at[o] = reset_here
         if store:
             st_x[o] = x
             st_r[o] = reset_here
@@ -570,4 +580,9 @@ def run(
         fr_v,
         fr_q,
         fr_epoch,
+        inn_r,
+        inn_rg,
+        b_r,
+        b_rg,
+        reset_at,
     )

@@ -54,7 +54,7 @@ from replay.separate import SeparateOptions, StartSigma, baro_sigma, receiver_fi
 from replay.solution import Solution
 from replay.specs import PRESETS, SensorSpec, SpecSource, load_spec
 from replay.strapdown import NavState
-from replay.verdict import Verdict, filter_variances, verdict_of
+from replay.verdict import Verdict, verdict_of
 
 FloatArray = NDArray[np.float64]
 SCHEMES = ("loose", "separate")
@@ -507,6 +507,7 @@ def _merge_diagnostics(parts: list[Diagnostics | None]) -> Diagnostics | None:
         np.concatenate([d.solution_rows for d in parts]),
         None,
         None if any(i is None for i in iron) else np.concatenate(iron),
+        np.concatenate([d.reset_t for d in parts]),
     )
 
 
@@ -1001,10 +1002,9 @@ def _run_loose(
         gnss_height_offset_m=gnss_offset,
         store_smoother=config.smooth,
         full_rate=config.full_rate,
-        mag=(mag := _magnetometer(log, start, config, undulation)),
+        mag=_magnetometer(log, start, config, undulation),
         shocks=shocks,
     )
-    variances = filter_variances(log, config.spec, options, mag.r if mag is not None else None)
     sol, diag = result.solution, result.diagnostics
     rows = diag.solution_rows
     sigma, sensors = diag.sigma[rows], diag.sensor_errors[rows]
@@ -1048,7 +1048,7 @@ def _run_loose(
             config.full_rate,
         )
     for key, res in out.items():  # the smoother has no innovations: judged on its NEES
-        v = verdict_of(res, reference.kind, variances if key == "loose" else None)
+        v = verdict_of(res, reference.kind)
         out[key] = dataclasses.replace(res, verdict=v)
     return out
 

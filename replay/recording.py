@@ -59,7 +59,7 @@ from scipy.stats import chi2
 
 from replay import earth, heights
 from replay.error_model import SE_ACC_BIAS, SE_ACC_DRIFT, SE_BARO, SE_GYRO_BIAS, SE_GYRO_DRIFT
-from replay.flightlog import FIX_3D, FlightLog, NavStream, usable_epochs
+from replay.flightlog import FIX_3D, FlightLog, NavStream
 from replay.formats.atomic import atomic_path
 from replay.pipeline import ReplayConfig, ReplayResult, SchemeResult, imu_segments, replay_span
 
@@ -535,8 +535,6 @@ _INNOVATION_AXES = {
 _INNOVATION_UNITS = {"baro": "m", "gnss_position": "m", "gnss_velocity": "m/s", "mag": "µT"}
 #: what a kind's innovations are multiplied by in the recording (the magnetometer's T to uT)
 _INNOVATION_SCALE = {"mag": 1e6}
-#: the columns of replay.gnss_noise's (n, 6) variances per GNSS kind
-_GNSS_NOISE_COLUMNS = {"gnss_position": slice(0, 3), "gnss_velocity": slice(3, 6)}
 
 
 def _shifted(log: FlightLog) -> FlightLog:
@@ -561,19 +559,6 @@ def _replayed_spans(log: FlightLog) -> list[tuple[float, float]]:
     return [(t0, t1)]
 
 
-def _replayed(log: FlightLog) -> FlightLog:
-    """The stretch of ``log`` that ``replay.pipeline.replay_log`` replays (its cut: the IMU
-    span of ``replay_span``, when the IMU stops or starts after the first fix)."""
-    log = _shifted(log)
-    if len(_replayed_spans(log)) > 1:
-        return log  # several segments: the fixes of all of them
-    t0, t1, note = replay_span(log)
-    fix_t = log.gnss.t[log.gnss.fix >= FIX_3D]
-    if note or (fix_t.size and fix_t[0] < t0):
-        log = log.between(t0, t1)
-    return log
-
-
 def _loose_options(result: ReplayResult, config: ReplayConfig | None) -> Any:
     """The loose filter's options (``replay.loose.LooseOptions``): from the config when given,
     else read back from the solution's ``options`` note (its repr); None if neither works."""
@@ -592,72 +577,15 @@ def _loose_options(result: ReplayResult, config: ReplayConfig | None) -> Any:
         return None
 
 
-def gate_variances(
-    result: ReplayResult, log: FlightLog, config: ReplayConfig | None = None
-) -> dict[str, FloatArray]:
-    """Per measurement kind, the diagonal of the S the loose filter's gate used, (k, m).
-
-    - A scalar kind (baro): ``S = y^2 / NIS``, from the innovations alone (exact).
-    - GNSS position and velocity: the update's S with the update's R swapped for the gate's,
-      ``S_gate = S_update - R_update + R_gate`` per axis, with the per-fix variances of
-      ``replay.gnss_noise`` as the filter's ``FilterParameters`` sets them. This needs the
-      spec and the options: from ``config``, else from the result (the ``spec`` note names a
-      preset, the solution's ``options`` note the options). Left out when they cannot be had,
-      or when the result fails the check every gate S must pass: no axis alone exceeds the
-      NIS, ``y_i^2 / S_ii <= NIS``.
-    - The magnetometer: the filter gates it with its update's R, so its update S.
-    """
-    from replay.loose import FilterParameters, fix_interval_s
-    from replay.specs import load_spec
-
+def gate_variances(result: ReplayResult) -> dict[str, FloatArray]:
+    """Per measurement kind, the diagonal of the S the loose filter's gate used, (k, m): the
+    update's S with the update's R swapped for the gate's, as the filter kept them per row
+    (``replay.loose.Innovations.s_gate_diag``)."""
     loose = result.schemes.get("loose")
     d = loose.diagnostics if loose is not None else None
     if d is None:
         return {}
-    out: dict[str, FloatArray] = {}
-    noise = None
-    options = _loose_options(result, config)
-    for kind, inn in d.innovations.items():
-        y, s_update = inn.innovation, inn.s_diag
-        if y.shape[1] == 1:
-            with np.errstate(divide="ignore", invalid="ignore"):
-                s = y[:, 0] ** 2 / inn.nis
-            out[kind] = np.where((inn.nis > 0) & np.isfinite(s), s, np.nan)[:, None]
-            continue
-        if kind == "mag":
-            out[kind] = s_update
-            continue
-        if kind not in _GNSS_NOISE_COLUMNS or options is None:
-            continue
-        if noise is None:
-            try:
-                spec = config.spec if config is not None else load_spec(result.notes["spec"])
-            except (KeyError, ValueError, OSError):
-                return out
-            cut = _replayed(log)
-            gnss = cut.gnss
-            usable = usable_epochs(gnss)
-            n_pos = 3 if options.height_source == "gnss" else 2
-            prm = FilterParameters.from_spec(
-                spec, options, fix_interval_s(gnss, usable, spec), n_pos
-            )
-            noise = (gnss.t, prm.gnss_noise(gnss, options.gnss_accuracy))
-        t_fix, gn = noise
-        k = np.clip(np.searchsorted(t_fix, inn.t), 0, max(t_fix.size - 1, 0))
-        if t_fix.size == 0 or not np.array_equal(t_fix[k], inn.t):
-            continue  # the epochs are not this log's fixes: nothing exact to draw
-        cols = _GNSS_NOISE_COLUMNS[kind]
-        m = y.shape[1]
-        r_update = gn.r_update[k, cols][:, :m]
-        r_gate = gn.r_gate[k, cols][:, :m]
-        s = s_update - r_update + r_gate
-        with np.errstate(divide="ignore", invalid="ignore"):
-            alone = y**2 / s
-        alone = np.where(np.isfinite(alone), alone, 0.0)
-        if np.any(s <= 0) or np.any(alone > inn.nis[:, None] * (1 + 1e-6) + 1e-9):
-            continue
-        out[kind] = s
-    return out
+    return {kind: inn.s_gate_diag for kind, inn in d.innovations.items()}
 
 
 def gate_threshold(innovation: FloatArray, probability: float) -> FloatArray:
@@ -793,21 +721,10 @@ def _events(w: _Writer, result: ReplayResult, log: FlightLog) -> None:
     for s in result.schemes.values():
         d = s.diagnostics
         if d is not None:
-            reset_t = getattr(d, "reset_t", None)
-            if reset_t is None and d.smoother is not None:
-                reset_t = d.smoother.t[d.smoother.reset]
-            if reset_t is not None:
-                for t in np.asarray(reset_t, float):
-                    add(
-                        t,
-                        f"{s.name}: reset to the receiver (a measurement gated out too long)",
-                        "WARN",
-                    )
-            elif d.resets:
+            for t in d.reset_t:
                 add(
-                    result.start_t,
-                    f"{s.name}: {d.resets} resets to the receiver (their times are kept only "
-                    "with --smooth)",
+                    t,
+                    f"{s.name}: reset to the receiver (a measurement gated out too long)",
                     "WARN",
                 )
             for kind, inn in d.innovations.items():
@@ -1010,9 +927,8 @@ def write_recording(
     recording_id : str
         :func:`recording_id` of the log and the settings.
     config : ReplayConfig, optional
-        The replay's configuration: the gate's probability and the GNSS noise the gate used
-        (the innovations' gate bands). Without it they are read back from the result's notes
-        (a preset spec), else the GNSS gate bands are left out and the gate probability is
+        The replay's configuration, for the gate's probability (the gate thresholds drawn
+        with the NIS). Without it, it is read back from the result's notes, else
         ``ReplayConfig``'s default.
     """
     import rerun as rr
@@ -1031,7 +947,7 @@ def write_recording(
             _tracks(w, result, log)
             _heights(w, result, log)
             _outages(w, result, log)
-            gate_s = gate_variances(result, log, config)
+            gate_s = gate_variances(result)
             for key, s in result.schemes.items():
                 _errors(w, key, s)
                 _sensors(w, key, s)

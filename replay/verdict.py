@@ -34,8 +34,8 @@ the velocity on the paper flight (measured 1.89 and 2.54), 1.00 of 1 for the bar
 not inflated). The NIS with the update's S (``y_i^2 / s_diag_i``) would be smaller still, by
 about the inflation (20 at 10 Hz with tau = 1 s: 0.11 of 2 for the position): that is the
 "well below the degrees of freedom by design"; the gate's NIS is the one with a
-dimensionless expectation that does not depend on the inflation. Without the variances
-(``variances=None``) the expectation is the number of rows, its upper bound (``C = S_g``).
+dimensionless expectation that does not depend on the inflation. The filter keeps both R per
+row (``Innovations.r_update``, ``r_gate``).
 The magnetometer's R holds the field model's own error (``replay.magnetic.MODEL_SIGMA_T``), a
 margin that a log's field may not need (a synthetic flight's has none: its NIS is 0.3 of its
 expectation): a low magnetometer NIS is not judged, a high one is.
@@ -48,13 +48,12 @@ expectation): a low magnetometer NIS is not judged, a high one is.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
 
-from replay.loose import Diagnostics, FilterParameters, LooseOptions, fix_interval_s
+from replay.loose import Diagnostics
 
 FloatArray = NDArray[np.float64]
 VALUES = ("consistent", "overconfident", "underconfident", "diverged", "unjudged")
@@ -127,32 +126,6 @@ class Thresholds:
 
 
 DEFAULT_THRESHOLDS = Thresholds()
-
-
-@dataclass(frozen=True)
-class KindVariances:
-    """The update's and the gate's R of one measurement kind.
-
-    Attributes
-    ----------
-    t : (n,) float64 or None
-        The fix times the rows belong to (None: the same R at every epoch).
-    r_update, r_gate : (n, m) or (m,) float64
-        Per row of the kind (position N, E[, D]; velocity N, E, D; baro; mag x, y, z).
-    """
-
-    t: FloatArray | None
-    r_update: FloatArray
-    r_gate: FloatArray
-
-    def at(self, t: FloatArray, m: int) -> tuple[FloatArray, FloatArray]:
-        """(r_update, r_gate) at the epochs ``t``, (k, m) each (the nearest fix's)."""
-        ru, rg = np.atleast_2d(self.r_update)[:, :m], np.atleast_2d(self.r_gate)[:, :m]
-        if self.t is None or ru.shape[0] == 1:
-            return np.broadcast_to(ru[0], (t.size, m)), np.broadcast_to(rg[0], (t.size, m))
-        k = np.clip(np.searchsorted(self.t, t), 1, self.t.size - 1)
-        k = np.where(np.abs(self.t[k - 1] - t) <= np.abs(self.t[k] - t), k - 1, k)
-        return ru[k], rg[k]
 
 
 @dataclass(frozen=True)
@@ -266,9 +239,7 @@ def expected_nis(s_diag: FloatArray, r_update: FloatArray, r_gate: FloatArray) -
     return np.sum(np.where(np.isfinite(s) & np.isfinite(terms), terms, 0.0), axis=1)
 
 
-def kind_statistics(
-    diagnostics: Diagnostics, variances: Mapping[str, KindVariances] | None = None
-) -> tuple[KindStatistics, ...]:
+def kind_statistics(diagnostics: Diagnostics) -> tuple[KindStatistics, ...]:
     """The NIS statistics of each measurement kind the filter was offered."""
     out = []
     for kind, inn in diagnostics.innovations.items():
@@ -278,12 +249,10 @@ def kind_statistics(
         if not ok.any():
             out.append(KindStatistics(kind, 0, 0.0, math.nan, math.nan, 0))
             continue
-        var = (variances or {}).get(kind)
-        if var is None:
-            expected = rows.astype(float)
-        else:
-            ru, rg = var.at(inn.t[ok], s.shape[1])
-            expected = expected_nis(s, ru, rg)
+        m = s.shape[1]
+        ru = np.atleast_2d(inn.r_update.reshape(inn.r_update.shape[0], -1))[ok][:, :m]
+        rg = np.atleast_2d(inn.r_gate.reshape(inn.r_gate.shape[0], -1))[ok][:, :m]
+        expected = expected_nis(s, ru, rg)
         out.append(
             KindStatistics(
                 kind,
@@ -297,44 +266,9 @@ def kind_statistics(
     return tuple(out)
 
 
-def filter_variances(
-    log, spec, options: LooseOptions | None = None, mag_r: float | None = None
-) -> dict[str, KindVariances]:
-    """The loose filter's R per kind on ``log`` (the log ``replay.loose.run_loose`` was given:
-    after the pipeline's latency shift and span cut), as the filter builds them
-    (``FilterParameters``, ``replay.gnss_noise``).
-
-    Parameters
-    ----------
-    log : FlightLog
-    spec : SensorSpec
-        The spec the filter believed.
-    options : LooseOptions
-    mag_r : float, optional
-        The magnetometer's R per axis (``replay.magnetic.MagInput.r``), T^2.
-    """
-    from replay.flightlog import usable_epochs
-
-    options = options or LooseOptions()
-    gnss = log.gnss
-    n_pos = 2 if options.height_source == "baro" else 3
-    fix = usable_epochs(gnss)
-    prm = FilterParameters.from_spec(spec, options, fix_interval_s(gnss, fix, spec), n_pos)
-    noise = prm.gnss_noise(gnss, options.gnss_accuracy)
-    out = {
-        "baro": KindVariances(None, np.array([prm.r_baro]), np.array([prm.r_baro])),
-        "gnss_position": KindVariances(gnss.t, noise.r_update[:, :n_pos], noise.r_gate[:, :n_pos]),
-        "gnss_velocity": KindVariances(gnss.t, noise.r_update[:, 3:], noise.r_gate[:, 3:]),
-    }
-    if mag_r is not None:
-        out["mag"] = KindVariances(None, np.full(3, mag_r), np.full(3, mag_r))
-    return out
-
-
 def verdict(
     diagnostics: Diagnostics | None,
     nees: float | None = None,
-    variances: Mapping[str, KindVariances] | None = None,
     thresholds: Thresholds = DEFAULT_THRESHOLDS,
     nees_median: float | None = None,
 ) -> Verdict:
@@ -347,9 +281,6 @@ def verdict(
     nees : float or None
         Position NEES against truth (``replay.metrics.consistency(...).nees``), None without a
         truth (or not finite).
-    variances : mapping, optional
-        The filter's R per kind (:func:`filter_variances`) for the NIS expectation; without
-        it the expectation is the number of rows (an upper bound).
     thresholds : Thresholds
     nees_median : float or None
         The median of the per-sample position NEES, for divergence (default: ``nees``).
@@ -357,7 +288,7 @@ def verdict(
     th = thresholds
     if nees is not None and not math.isfinite(nees):
         nees = None
-    kinds = kind_statistics(diagnostics, variances) if diagnostics is not None else ()
+    kinds = kind_statistics(diagnostics) if diagnostics is not None else ()
     resets = diagnostics.resets if diagnostics is not None else None
     judged = [k for k in kinds if k.epochs >= th.min_epochs and math.isfinite(k.ratio)]
     if not judged and nees is None:
@@ -408,7 +339,6 @@ def verdict(
 def verdict_of(
     result,
     reference_kind: str,
-    variances: Mapping[str, KindVariances] | None = None,
     thresholds: Thresholds = DEFAULT_THRESHOLDS,
 ) -> Verdict:
     """The verdict of a ``replay.pipeline.SchemeResult``: its diagnostics, and its position
@@ -423,4 +353,4 @@ def verdict_of(
         ok = np.all(np.isfinite(e) & np.isfinite(sigma) & (sigma > 0), axis=1)
         if ok.any():
             median = float(np.median(np.sum((e[ok] / sigma[ok]) ** 2, axis=1)))
-    return verdict(result.diagnostics, nees, variances, thresholds, median)
+    return verdict(result.diagnostics, nees, thresholds, median)

@@ -32,11 +32,9 @@ from collections.abc import Sequence
 import numpy as np
 
 from replay.flightlog import FlightLog
-from replay.loose import LooseOptions
-from replay.magnetic import MODEL_SIGMA_T
 from replay.pipeline import ReplayConfig, replay_log
 from replay.specs import GaussMarkovSpec, SensorSpec, load_spec
-from replay.verdict import DEFAULT_THRESHOLDS, Thresholds, Verdict, filter_variances, verdict_of
+from replay.verdict import DEFAULT_THRESHOLDS, Thresholds, Verdict, verdict_of
 from synth.scenario import load_scenario
 from synth.simulate import EXPERIMENTS, SimulationConfig, simulate
 
@@ -127,16 +125,8 @@ def run_case(
     accuracy = "spec" if case == "over_spec" else "max"
     config = ReplayConfig.for_log(seen, spec=believed, height_source=height, gnss_accuracy=accuracy)
     result = replay_log(seen, config)
-    mag_r = (
-        believed.mag.noise_sigma**2 + MODEL_SIGMA_T**2
-        if believed.mag is not None and seen.mag is not None
-        else None
-    )
-    options = LooseOptions(height_source=height, gnss_accuracy=accuracy)
-    variances = filter_variances(seen, believed, options, mag_r)
     return {
-        key: verdict_of(s, result.reference.kind, variances if key == "loose" else None, thresholds)
-        for key, s in result.schemes.items()
+        key: verdict_of(s, result.reference.kind, thresholds) for key, s in result.schemes.items()
     }
 
 

@@ -364,6 +364,9 @@ def test_a_baro_step_is_rejected_then_reset_to():
     _, result, err = _run(22, duration=40.0, edit=step)
     t, _, _, _, accepted = result.diagnostics.arrays("baro")
     assert result.diagnostics.resets >= 1
+    # when: glitch_reset_s (5 s) after the step was first gated out, at 20 s
+    reset_t = result.diagnostics.reset_t
+    assert reset_t.size == result.diagnostics.resets and 25.0 <= reset_t[0] <= 26.0
     after = t > 20.0
     assert not accepted[after & (t < 21.0)].any()  # the step is gated out first...
     assert accepted[after & (t > 27.0)].mean() > 0.99  # ...and followed after the reset

@@ -159,7 +159,7 @@ def test_no_line_spans_a_gnss_outage(sample, written):
 
 
 def test_the_gate_band_is_the_one_the_gate_uses(sample, written):
-    log, config, result = sample
+    _, _, result = sample
     rows = _rows(written)
     inn = result.schemes["loose"].diagnostics.innovations["baro"]
     assert (~inn.accepted).any()  # the sample's baro has a few gated-out samples
@@ -171,15 +171,14 @@ def test_the_gate_band_is_the_one_the_gate_uses(sample, written):
         if i < t_y.size and t_y[i] == t and j < t_g.size and t_g[j] == t:
             assert abs(y[i]) > g[j]  # rejected: outside the gate's 3 sigma (3.29 sigma at 0.999)
     # the GNSS gate bands: the update's S with the gate's R, narrower than the inflated one
-    gate = gate_variances(result, log, config)
+    gate = gate_variances(result)
     for kind in ("gnss_position", "gnss_velocity"):
-        s_update = result.schemes["loose"].diagnostics.innovations[kind].s_diag
-        assert gate[kind].shape == s_update.shape
-        assert np.all(gate[kind] > 0) and np.all(gate[kind] < s_update)
-    # the same without the config: read back from the result's notes
-    again = gate_variances(result, log)
-    for kind, s in gate.items():
-        np.testing.assert_allclose(again[kind], s, equal_nan=True)
+        inn = result.schemes["loose"].diagnostics.innovations[kind]
+        assert gate[kind].shape == inn.s_diag.shape
+        assert np.all(gate[kind] > 0) and np.all(gate[kind] < inn.s_diag)
+        # the NIS is y' S_gate^-1 y: no axis alone can exceed it
+        alone = inn.innovation**2 / gate[kind]
+        assert np.all(alone <= inn.nis[:, None] * (1 + 1e-9) + 1e-12)
 
 
 def test_a_rejected_gnss_fix_lies_outside_the_gate_band():
@@ -188,7 +187,7 @@ def test_a_rejected_gnss_fix_lies_outside_the_gate_band():
     log = read_log(SAMPLE)
     config = ReplayConfig(spec=load_spec("vn100"), schemes=("loose",))
     clean = replay_log(log, config, name=SAMPLE)
-    gate = gate_variances(clean, log, config)["gnss_position"]
+    gate = gate_variances(clean)["gnss_position"]
     inn = clean.schemes["loose"].diagnostics.innovations["gnss_position"]
     k = np.nonzero((inn.t > 10.0) & (inn.t < 10.5))[0]
     sg, su = np.sqrt(gate[k, 0]).max(), np.sqrt(inn.s_diag[k, 0]).min()
@@ -201,7 +200,7 @@ def test_a_rejected_gnss_fix_lies_outside_the_gate_band():
     glitched = dataclasses.replace(log, gnss=dataclasses.replace(g, lat=lat))
     result = replay_log(glitched, config, name=SAMPLE)
     inn = result.schemes["loose"].diagnostics.innovations["gnss_position"]
-    gate = gate_variances(result, glitched, config)["gnss_position"]
+    gate = gate_variances(result)["gnss_position"]
     rejected = ~inn.accepted
     assert rejected.any()
     y = inn.innovation[rejected, 0]
@@ -213,7 +212,7 @@ def test_white_noise_gate_band_is_the_update_band(sample):
     log, _, _ = sample
     config = ReplayConfig(spec=load_spec("vn100"), schemes=("loose",), coloured_noise="white")
     result = replay_log(log, config, name=SAMPLE)
-    gate = gate_variances(result, log, config)
+    gate = gate_variances(result)
     for kind in ("gnss_position", "gnss_velocity", "baro"):
         s_update = result.schemes["loose"].diagnostics.innovations[kind].s_diag
         np.testing.assert_allclose(gate[kind], s_update, rtol=1e-6)

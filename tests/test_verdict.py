@@ -9,7 +9,6 @@ import pytest
 from replay.loose import Diagnostics, Innovations
 from replay.specs import load_spec
 from replay.verdict import (
-    KindVariances,
     expected_nis,
     kind_statistics,
     verdict,
@@ -40,7 +39,15 @@ def _diagnostics(rng, scale=1.0, hph=10.0, n=1500, resets=0, rejected_from=None)
     accepted = nis < 13.8
     if rejected_from is not None:
         accepted[rejected_from:] = False
-    inn = Innovations(np.arange(n) * 0.1, y, np.full((n, 2), hph + R_U), nis, accepted)
+    inn = Innovations(
+        np.arange(n) * 0.1,
+        y,
+        np.full((n, 2), hph + R_U),
+        nis,
+        accepted,
+        np.full((n, 2), R_U),
+        np.full((n, 2), R_G),
+    )
     return Diagnostics(
         t=inn.t,
         sigma=np.zeros((n, 22)),
@@ -52,17 +59,14 @@ def _diagnostics(rng, scale=1.0, hph=10.0, n=1500, resets=0, rejected_from=None)
     )
 
 
-VAR = {"gnss_position": KindVariances(None, np.full(2, R_U), np.full(2, R_G))}
-
-
 def test_drawn_innovations_as_the_model_says_are_consistent():
     rng = np.random.default_rng(12)
     for _ in range(20):
         diag = _diagnostics(rng)
-        (k,) = kind_statistics(diag, VAR)
+        (k,) = kind_statistics(diag)
         assert k.expected_nis == pytest.approx(2 * R_G / (R_G + 10.0))
         assert k.ratio == pytest.approx(1.0, abs=0.12)  # 1500 chi-square(2) draws: 2.6 % sigma
-        assert verdict(diag, 3.0, VAR).value == "consistent"
+        assert verdict(diag, 3.0).value == "consistent"
 
 
 @pytest.mark.parametrize(
@@ -71,26 +75,26 @@ def test_drawn_innovations_as_the_model_says_are_consistent():
 )
 def test_scaled_innovations_or_nees(scale, nees, value):
     rng = np.random.default_rng(7)
-    v = verdict(_diagnostics(rng, scale), nees, VAR)
+    v = verdict(_diagnostics(rng, scale), nees)
     assert v.value == value
     assert any("NIS of gnss_position" in r or "NEES" in r for r in v.reasons)
 
 
 def test_resets_and_rejections():
     rng = np.random.default_rng(3)
-    v = verdict(_diagnostics(rng, resets=25), None, VAR)
+    v = verdict(_diagnostics(rng, resets=25), None)
     assert v.value == "diverged" and "25 resets" in v.reasons[0]
-    v = verdict(_diagnostics(rng, resets=2), None, VAR)
+    v = verdict(_diagnostics(rng, resets=2), None)
     assert v.value == "overconfident" and v.reasons == ("2 resets to the receiver",)
-    v = verdict(_diagnostics(rng, rejected_from=1200), None, VAR)
+    v = verdict(_diagnostics(rng, rejected_from=1200), None)
     assert v.value == "overconfident" and any("gnss_position gated out" in r for r in v.reasons)
 
 
 def test_divergence_on_the_median_nees():
     rng = np.random.default_rng(5)
     diag = _diagnostics(rng)
-    assert verdict(diag, 30.0, VAR, nees_median=9.0).value == "overconfident"
-    v = verdict(diag, 800.0, VAR, nees_median=600.0)
+    assert verdict(diag, 30.0, nees_median=9.0).value == "overconfident"
+    v = verdict(diag, 800.0, nees_median=600.0)
     assert v.value == "diverged" and v.reasons[0].startswith("median position NEES 600")
 
 
