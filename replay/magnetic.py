@@ -15,6 +15,12 @@ read there, turned to the declination the log states.
   varies by 0.8 uT (plane 4.0) and 3 uT (copter 3.6) over the flight, by 3-12 uT with the
   offsets added or removed once more. What is left of the calibration is the filter's hard iron.
 - **R** per axis: the spec's noise per sample and the model's own error (:data:`MODEL_SIGMA_T`).
+- **A field the Earth does not have** (:func:`field_problem`): before the filter uses it, the
+  measured field is checked against the model in the two figures no attitude is needed for,
+  its intensity and its component along gravity (the accelerometer's down, where the body is
+  not accelerating). A compass calibrated badly, mounted upside down or reading another
+  vehicle's field (a simulator's sign error) is off by tens of microtesla in one of them, far
+  beyond what a hard iron the filter could learn explains.
 """
 
 from __future__ import annotations
@@ -94,6 +100,53 @@ def declination(
         return float(params["COMPASS_DEC"]), "the log's COMPASS_DEC"
     d = float(geomag.declination_rad(lat, lon, height_m, year)[0])
     return d, "the model's (the log states none)"
+
+
+#: how far the measured field's median intensity or down component may be from the model's, T:
+#: a calibrated compass with the hard iron the filter learns (a few uT) and a local anomaly
+FIELD_TOLERANCE_T = 10e-6
+#: samples with the specific force within this fraction of g give the down direction
+STILL_FRACTION = 0.1
+
+
+def field_problem(mag: MagInput, imu_t: FloatArray, accel_b: FloatArray) -> str:
+    """Why the measured field cannot be the Earth's, or ``""``.
+
+    Parameters
+    ----------
+    mag : MagInput
+        The samples and the model field at each.
+    imu_t : (n,) float64
+        IMU sample times, s.
+    accel_b : (n, 3) float64
+        Specific force, body FRD, m/s^2 (about -g on the down axis when level and still).
+    """
+    measured = np.linalg.norm(mag.field_b, axis=1)
+    model = np.linalg.norm(mag.earth_n, axis=1)
+    problems = []
+    got, want = float(np.median(measured)), float(np.median(model))
+    if abs(got - want) > FIELD_TOLERANCE_T:
+        problems.append(f"its intensity is {got * 1e6:.1f} uT where the model has {want * 1e6:.1f}")
+    if imu_t.size >= 2:
+        f = np.column_stack([np.interp(mag.t, imu_t, accel_b[:, a]) for a in range(3)])
+        norm = np.linalg.norm(f, axis=1)
+        still = np.abs(norm - 9.80665) < STILL_FRACTION * 9.80665
+        if still.sum() >= 10:
+            down_b = -f[still] / norm[still, None]
+            got_d = float(np.median(np.sum(mag.field_b[still] * down_b, axis=1)))
+            want_d = float(np.median(mag.earth_n[still, 2]))
+            if abs(got_d - want_d) > FIELD_TOLERANCE_T:
+                problems.append(
+                    f"its component along gravity is {got_d * 1e6:+.1f} uT where the model has "
+                    f"{want_d * 1e6:+.1f}"
+                )
+    if not problems:
+        return ""
+    return (
+        "the magnetometer does not read the Earth's field: "
+        + "; ".join(problems)
+        + f" (more than {FIELD_TOLERANCE_T * 1e6:.0f} uT off)"
+    )
 
 
 def mag_input(

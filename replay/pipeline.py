@@ -46,7 +46,7 @@ from replay.loose import (
     run_loose,
 )
 from replay.magnetic import MODES as MAG_MODES
-from replay.magnetic import mag_input
+from replay.magnetic import MagInput, field_problem, mag_input
 from replay.metrics import StateErrors, grid_rows, scalar_errors, state_errors
 from replay.plausibility import despiked
 from replay.reference_check import check_heading, without_attitude
@@ -992,6 +992,7 @@ def _run_loose(
     from replay.smoother import smooth
 
     options = config.loose_options()
+    mag, mag_problem = _magnetometer(log, start, config, undulation)
     result = run_loose(
         log,
         start,
@@ -1002,9 +1003,14 @@ def _run_loose(
         gnss_height_offset_m=gnss_offset,
         store_smoother=config.smooth,
         full_rate=config.full_rate,
-        mag=_magnetometer(log, start, config, undulation),
+        mag=mag,
         shocks=shocks,
     )
+    if mag_problem:
+        result.solution.notes["magnetometer"] = mag_problem + (
+            ": not used (--mag on uses it anyway)" if mag is None else ": used (--mag on)"
+        )
+        warnings.warn(result.solution.notes["magnetometer"], stacklevel=2)
     sol, diag = result.solution, result.diagnostics
     rows = diag.solution_rows
     sigma, sensors = diag.sigma[rows], diag.sensor_errors[rows]
@@ -1053,14 +1059,20 @@ def _run_loose(
     return out
 
 
-def _magnetometer(log: FlightLog, start: NavState, config: ReplayConfig, undulation: float | None):
-    """The loose filter's magnetometer input, or None (``config.mag``)."""
+def _magnetometer(
+    log: FlightLog, start: NavState, config: ReplayConfig, undulation: float | None
+) -> tuple[MagInput | None, str]:
+    """The loose filter's magnetometer input or None (``config.mag``), and why a field that is
+    not the Earth's was left out (``--mag auto``) or used (``--mag on``), or ``""``."""
     if config.mag == "off":
-        return None
+        return None, ""
     mag = mag_input(log, config.spec.mag, float(start.t), undulation or 0.0)
     if mag is None and config.mag == "on":
         raise ReplayError("--mag on: the log has no magnetometer samples after the start")
-    return mag
+    problem = field_problem(mag, log.imu.t, log.imu.accel_b) if mag is not None else ""
+    if problem and config.mag == "auto":
+        return None, problem
+    return mag, problem
 
 
 def replay_without_ins(

@@ -131,3 +131,33 @@ def test_compass_dec_zero_is_unset_and_the_params_are_read():
         log = dataclasses.replace(flight, metadata=dict(meta, params=params))
         assert mag_input(log, MEMS.mag, 0.0).declination_rad == pytest.approx(expected, abs=1e-6)
     assert mag_input(dataclasses.replace(flight, mag=None), MEMS.mag, 0.0) is None
+
+
+def test_a_field_the_earth_does_not_have_is_left_out():
+    """A simulated magnetometer passes the field check; the same with its down axis reversed
+    (PX4 1.9's SITL reads -42 uT along gravity where Zurich has +43), or scaled by 1.4 (a
+    compass never calibrated), does not: --mag auto leaves it out and says why, --mag on uses
+    it and says so."""
+    from replay.magnetic import FIELD_TOLERANCE_T, field_problem
+
+    flight = simulate(load_scenario("paper"), MEMS, SimulationConfig(seed=5, duration_s=60.0))
+    mag = mag_input(flight, MEMS.mag, float(flight.imu.t[0]))
+    assert field_problem(mag, flight.imu.t, flight.imu.accel_b) == ""
+    # the check's own margin: the simulated field is within a fraction of it
+    excess = np.linalg.norm(mag.field_b, axis=1) - np.linalg.norm(mag.earth_n, axis=1)
+    assert np.abs(np.median(excess)) < 0.3 * FIELD_TOLERANCE_T
+    flipped = flight.mag.field_b * np.array([1.0, 1.0, -1.0])
+    scaled = flight.mag.field_b * 1.4
+    for field, what in ((flipped, "along gravity"), (scaled, "intensity")):
+        bad = dataclasses.replace(flight, mag=dataclasses.replace(flight.mag, field_b=field))
+        problem = field_problem(
+            mag_input(bad, MEMS.mag, float(bad.imu.t[0])), bad.imu.t, bad.imu.accel_b
+        )
+        assert what in problem, problem
+        for mode, used in (("auto", False), ("on", True)):
+            config = ReplayConfig.for_log(bad, schemes=("loose",), mag=mode)
+            with pytest.warns(UserWarning, match="does not read the Earth's field"):
+                result = replay_log(bad, config)
+            note = result.notes["magnetometer"]
+            assert ("used (--mag on)" in note) == used and ("not used" in note) != used
+            assert ("mag" in result.schemes["loose"].diagnostics.innovations) == used
