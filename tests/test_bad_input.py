@@ -19,6 +19,7 @@ from replay.formats.mavlink_bulk import MavBatch, encode_tlog
 from replay.formats.mcap_log import write_mcap
 from replay.formats.tlog import EPOCH_BASE_US, write_tlog
 from replay.logs import read_log, usability
+from replay.plausibility import DEFAULT_LIMITS
 from replay.specs import load_spec
 from synth.scenario import load_scenario
 from synth.simulate import SimulationConfig, simulate
@@ -282,10 +283,13 @@ def _message_spans(data: bytes) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return tuple(np.concatenate(a)[order] for a in (offsets, lengths, defs))
 
 
-def corrupt_every_4k(data: bytes, seed: int, n_bad: int = 44, block: int = 4096):
+def corrupt_every_4k(
+    data: bytes, seed: int, n_bad: int = 44, block: int = 4096, spare_definitions: bool = True
+):
     """The log with ``n_bad`` random bytes at a random place in every ``block`` bytes (from the
-    second block on; a window that would touch an FMT / FMTU / UNIT / MULT message is left out),
-    and the same log with every message those bytes touch removed (the bad records removed).
+    second block on; with ``spare_definitions``, a window that would touch an FMT / FMTU / UNIT
+    / MULT message is left out), and the same log with every message those bytes touch removed
+    (the bad records removed).
 
     Returns
     -------
@@ -303,7 +307,7 @@ def corrupt_every_4k(data: bytes, seed: int, n_bad: int = 44, block: int = 4096)
         at = start + int(rng.integers(0, min(block, len(data) - start) - n_bad))
         noise = rng.integers(0, 256, n_bad, dtype=np.uint8).tobytes()
         hit = (offsets < at + n_bad) & (ends > at)
-        if (hit & defs).any():
+        if spare_definitions and (hit & defs).any():
             continue
         bad[at : at + n_bad] = noise
         touched |= hit
@@ -369,3 +373,75 @@ def test_a_log_corrupted_every_4k_replays_as_the_log_without_its_bad_records(
         assert got[key] is not None, key
         slack = _SLACK[key]
         assert got[key] <= 2 * ref + slack and ref <= 2 * got[key] + slack, (key, got, want)
+
+
+# --- the same corruption, definitions included: a garbled FMT loses its type, nothing else --------
+
+
+@pytest.fixture(scope="module")
+def synth_bin(tmp_path_factory) -> bytes:
+    """A synthetic ArduPilot 4.x log: its FMT / FMTU / UNIT / MULT fill the first ~25 KiB."""
+    from replay.formats.dataflash_write import write_dataflash
+    from synth.ardupilot import ArdupilotConfig, autopilot_view
+
+    flight = simulate(
+        load_scenario("paper"), load_spec("mems"), SimulationConfig(seed=7, duration_s=30.0)
+    )
+    path = tmp_path_factory.mktemp("synth_bin") / "s.bin"
+    write_dataflash(path, autopilot_view(flight, ArdupilotConfig(imu_rate_hz=50.0)))
+    return path.read_bytes()
+
+
+def _reads_plausibly_or_says_why(path) -> FlightLog | None:
+    """Read ``path`` with every warning an error: a one-line LogFormatError naming the file
+    (None), or a log whose streams hold only plausible values."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        try:
+            log = read_log(path)
+        except LogFormatError as exc:
+            assert str(path) in str(exc) and "\n" not in str(exc)
+            return None
+    limit = DEFAULT_LIMITS
+    if log.imu is not None:
+        assert np.all(np.diff(log.imu.t) > 0)
+        assert np.abs(log.imu.accel_b).max() <= limit.accel_max_mps2
+        assert np.abs(log.imu.gyro_b).max() <= limit.gyro_max_rps
+    for nav in (log.gnss, log.reference, log.truth):
+        if nav is not None:
+            h = nav.height_m[np.isfinite(nav.height_m)]
+            assert np.all((h >= limit.height_min_m) & (h <= limit.height_max_m))
+            assert np.nanmax(np.abs(nav.lat), initial=0.0) <= np.pi / 2
+    return log
+
+
+def test_each_fmt_of_a_synthetic_log_corrupted_in_turn(tmp_path, synth_bin):
+    """44 seeded random bytes at a random place in one FMT message at a time (a synthetic log
+    has all its FMTs in its first block, which the 4 KiB corruption spares): the log reads with
+    that type left out and counted (it used to fail with "no field of name ..."), or says in
+    one line why not."""
+    from replay.formats.dataflash_bulk import scan_dataflash
+
+    fmts = scan_dataflash(synth_bin, ["FMT"]).messages["FMT"]
+    rng = np.random.default_rng(16)
+    n_read = 0
+    for offset in fmts["_offset"].tolist():
+        at = offset + int(rng.integers(3, 89))
+        bad = bytearray(synth_bin)
+        bad[at : at + 44] = rng.integers(0, 256, 44, dtype=np.uint8).tobytes()
+        log = _reads_plausibly_or_says_why(_write(tmp_path / "c.bin", bytes(bad)))
+        if log is not None:
+            n_read += 1
+            assert log.metadata["skipped"].get("file")  # what was lost is counted
+    assert n_read >= fmts.size - 2  # the IMU's (and FMT's own) may leave nothing to read
+
+
+@pytest.mark.parametrize("seed", [3, 4, 5])
+@pytest.mark.parametrize("name", ["sitl_copter_loiter.BIN", "plane40_box_pilot.BIN"])
+def test_a_real_log_corrupted_every_4k_fmts_included(tmp_path, realdata, name, seed):
+    """As above on real logs, whose FMTs are spread through the file (plane40 seed 5 garbles the
+    XKF1 FMT: it used to fail with "no field of name VE")."""
+    data = (realdata / name).read_bytes()
+    corrupted, _, _, _ = corrupt_every_4k(data, seed=seed, spare_definitions=False)
+    log = _reads_plausibly_or_says_why(_write(tmp_path / f"c_{name}", corrupted))
+    assert log is not None and log.imu is not None and log.gnss is not None

@@ -1,6 +1,8 @@
 """Reading real DataFlash logs, ArduPilot 3.1 to 4.5: the streams and rates their README states,
 SI units in FRD / NED, one boot clock across messages."""
 
+import warnings
+
 import numpy as np
 import pytest
 
@@ -227,3 +229,131 @@ def test_a_sim_record_with_impossible_values_gives_no_truth():
     meta = {"selected": {}}
     assert _truth({"SIM": sim}, skipped, meta) is None
     assert skipped.as_dict()["truth"]
+
+
+# --- garbled FMT messages: the type is left out, counted, never a raw error ----------------------
+
+#: byte offset of the Columns string (char[64]) in an FMT message: header 3, Type, Length, Name 4,
+#: Format 16
+_FMT_COLUMNS_AT = 3 + 1 + 1 + 4 + 16
+
+
+@pytest.fixture(scope="module")
+def synth_bin(tmp_path_factory):
+    """A synthetic ArduPilot 4.x log (all FMTs at the start) and its clean reading."""
+    from replay.formats.dataflash_write import write_dataflash
+    from replay.specs import load_spec
+    from synth.ardupilot import ArdupilotConfig, autopilot_view
+    from synth.scenario import load_scenario
+    from synth.simulate import SimulationConfig, simulate
+
+    flight = simulate(
+        load_scenario("paper"),
+        load_spec("mems"),
+        SimulationConfig(seed=31, duration_s=20.0, truth_rate_hz=50.0),
+    )
+    path = tmp_path_factory.mktemp("garbled") / "clean.bin"
+    write_dataflash(path, autopilot_view(flight, ArdupilotConfig(imu_rate_hz=50.0)))
+    return path.read_bytes(), read_log(path)
+
+
+def _fmt_of(data: bytes, name: str) -> int:
+    """Offset of the FMT message that defines ``name``."""
+    from replay.formats.dataflash_bulk import scan_dataflash
+
+    fmt = scan_dataflash(data, ["FMT"]).messages["FMT"]
+    return int(fmt["_offset"][np.flatnonzero(fmt["Name"] == name.encode())[0]])
+
+
+def _garbled(fmt_message: bytes, how: str) -> bytes:
+    """An FMT message with its column names garbled: ``"case"`` swaps the case of every letter
+    (still identifiers, but not the names read), ``"bytes"`` sets the top bit of a few bytes."""
+    out = bytearray(fmt_message)
+    columns = out[_FMT_COLUMNS_AT:].split(b"\0", 1)[0]
+    if how == "case":
+        out[_FMT_COLUMNS_AT : _FMT_COLUMNS_AT + len(columns)] = columns.swapcase()
+    else:
+        for k in range(0, len(columns), 5):
+            out[_FMT_COLUMNS_AT + k] |= 0x80
+    return bytes(out)
+
+
+def _read_bytes(path, data: bytes):
+    path.write_bytes(data)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        return read_log(path)
+
+
+@pytest.mark.parametrize("how", ["case", "bytes"])
+@pytest.mark.parametrize(
+    ("name", "stream"), [("GPS", "gnss"), ("BARO", "baro"), ("MAG", "mag"), ("SIM", "truth")]
+)
+def test_a_garbled_fmt_leaves_its_stream_out(tmp_path, synth_bin, name, stream, how):
+    """Corrupted column names of one FMT (it used to fail: "no field of name Status"): that
+    stream is absent, its messages are counted under the type's name, the rest is as read
+    from the clean log."""
+    from replay.formats.dataflash_bulk import scan_dataflash
+
+    data, clean = synth_bin
+    at = _fmt_of(data, name)
+    bad = data[:at] + _garbled(data[at : at + 89], how) + data[at + 89 :]
+    log = _read_bytes(tmp_path / "garbled.bin", bad)
+    assert getattr(log, stream) is None and getattr(clean, stream) is not None
+    file_skips = log.metadata["skipped"]["file"]
+    counted = {k: v for k, v in file_skips.items() if k.startswith(f"{name} messages of a garbled")}
+    assert list(counted.values()) == [scan_dataflash(data, [name]).messages[name].size], file_skips
+    assert "skipped" not in clean.metadata or "file" not in clean.metadata["skipped"]
+    for other in ("imu", "baro", "gnss", "mag"):
+        if other != stream:
+            np.testing.assert_array_equal(getattr(log, other).t, getattr(clean, other).t)
+
+
+@pytest.mark.parametrize("how", ["case", "bytes"])
+def test_a_garbled_imu_fmt_is_one_line_naming_the_file_and_the_type(tmp_path, synth_bin, how):
+    from replay.formats.common import LogFormatError
+
+    data, _ = synth_bin
+    at = _fmt_of(data, "IMU")
+    path = tmp_path / "garbled_imu.bin"
+    path.write_bytes(data[:at] + _garbled(data[at : at + 89], how) + data[at + 89 :])
+    with pytest.raises(LogFormatError, match="IMU messages cannot be read") as info:
+        read_log(path)
+    assert str(path) in str(info.value) and "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize("how", ["case", "bytes"])
+def test_a_garbled_repeat_of_an_fmt_keeps_the_first(tmp_path, synth_bin, how):
+    """The GPS FMT repeated mid-log with its column names garbled: the first FMT's names
+    decode every GPS message, before and after the repeat, and the repeat is counted."""
+    from replay.formats.dataflash_bulk import scan_dataflash
+
+    data, clean = synth_bin
+    at = _fmt_of(data, "GPS")
+    gps = scan_dataflash(data, ["GPS"]).messages["GPS"]
+    where = int(gps["_offset"][gps.size // 2])  # a message boundary mid-log
+    bad = data[:where] + _garbled(data[at : at + 89], how) + data[where:]
+    scan = scan_dataflash(bad, ["GPS"])
+    assert scan.messages["GPS"].dtype == gps.dtype and scan.messages["GPS"].size == gps.size
+    assert scan.n_garbled_formats == 1 and scan.n_format_errors == 0
+    log = _read_bytes(tmp_path / "repeat.bin", bad)
+    np.testing.assert_array_equal(log.gnss.t, clean.gnss.t)
+    np.testing.assert_array_equal(log.gnss.lat, clean.gnss.lat)
+    assert log.metadata["skipped"]["file"] == {"garbled FMT definitions": 1}
+
+
+def test_a_garbled_instance_column_is_not_read_as_one_instance(tmp_path, synth_bin):
+    """The IMU FMT's ``I`` (the instance FMTU marks) garbled into ``i``: reading every IMU
+    message as instance 0 would mix the instances, so the IMU is unreadable instead."""
+    from replay.formats.common import LogFormatError
+
+    data, _ = synth_bin
+    at = _fmt_of(data, "IMU")
+    fmt = bytearray(data[at : at + 89])
+    columns = bytes(fmt[_FMT_COLUMNS_AT:]).split(b"\0", 1)[0]
+    assert columns.startswith(b"TimeUS,I,")
+    fmt[_FMT_COLUMNS_AT + len("TimeUS,")] = ord("i")
+    path = tmp_path / "instance.bin"
+    path.write_bytes(data[:at] + bytes(fmt) + data[at + 89 :])
+    with pytest.raises(LogFormatError, match=r"IMU .*instance column 'i', not 'I'"):
+        read_log(path)

@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import dataclasses
+import warnings
+
 import numpy as np
 import pytest
 from mcap_ros2.writer import Writer as Ros2Writer
 
 from replay.formats import ros2_cdr
 from replay.formats.common import LogFormatError, ReadOptions
+from replay.formats.mcap_log import write_mcap
 from replay.logs import read_log
 
 T0_UNIX_NS = 1_700_000_000_123_000_000
@@ -141,3 +145,92 @@ def test_bag_without_known_messages(tmp_path):
         w.finish()
     with pytest.raises(LogFormatError, match="no sensor_msgs"):
         read_log(path)
+
+
+def _raw_imu_bag(path, datas, stamps):
+    """An MCAP of raw CDR ``sensor_msgs/msg/Imu`` messages on ``/imu``."""
+    from mcap.writer import Writer
+
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start(profile="ros2")
+        sid = w.register_schema(
+            "sensor_msgs/msg/Imu", "ros2msg", ros2_cdr.MSGDEFS["sensor_msgs/msg/Imu"].encode()
+        )
+        cid = w.register_channel("/imu", "cdr", sid)
+        for data, stamp in zip(datas, stamps.tolist(), strict=True):
+            w.add_message(cid, log_time=stamp, data=data, publish_time=stamp)
+        w.finish()
+    return path
+
+
+def test_signalling_nan_in_a_message_is_dropped_without_a_warning(tmp_path):
+    """A corrupted float that is a signalling NaN: counted as non-finite, and no numpy
+    "invalid value encountered" RuntimeWarning reaches the user."""
+    n = 400
+    stamps = (np.arange(n) + 1) * 2_500_000  # 400 Hz, ns since boot
+    gyro_x = np.full(n, 0.01)
+    datas = ros2_cdr.encode(
+        "sensor_msgs/msg/Imu",
+        "imu_link",
+        stamps,
+        {
+            "orientation.w": 1.0,
+            "angular_velocity.x": gyro_x,
+            "linear_acceleration.z": np.full(n, 9.81),
+        },
+    )
+    value = np.float64(0.01).tobytes()
+    snan = np.uint64(0x7FF0000000000001).tobytes()
+    for k in (50, 51, 300):
+        assert datas[k].count(value) == 1
+        datas[k] = datas[k].replace(value, snan)
+    path = _raw_imu_bag(tmp_path / "snan.mcap", datas, stamps)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        log = read_log(path)
+        _ = log.imu.gyro_b * 2.0
+    assert log.imu.t.size == n - 3 and np.all(np.isfinite(log.imu.gyro_b))
+    assert log.metadata["skipped"]["imu"] == {"non-finite value": 3}
+
+
+@pytest.fixture(scope="module")
+def short_flight():
+    from replay.specs import load_spec
+    from synth.scenario import load_scenario
+    from synth.simulate import SimulationConfig, simulate
+
+    return simulate(
+        load_scenario("paper"), load_spec("vn100"), SimulationConfig(seed=21, duration_s=3.0)
+    )
+
+
+def test_truth_goes_through_the_plausibility_limits(tmp_path, short_flight):
+    """Impossible truth positions and velocities (corrupted records) are dropped and counted
+    under "truth", as the sensors' are; the truth keeps its attitude times."""
+    truth = short_flight.truth
+    lat, height, vel = truth.lat.copy(), truth.height_m.copy(), truth.velocity_n.copy()
+    lat[20] = 2.0  # rad: beyond the pole
+    height[50] = 1e6  # m
+    vel[80] = [3e4, 0.0, 0.0]  # m/s
+    lat[110] += 1e-3  # a 6 km jump for one record
+    bad = dataclasses.replace(truth, lat=lat, height_m=height, velocity_n=vel)
+    path = tmp_path / "bad_truth.mcap"
+    write_mcap(path, dataclasses.replace(short_flight, truth=bad))
+    write_mcap(tmp_path / "clean.mcap", short_flight)
+    clean, log = read_log(tmp_path / "clean.mcap"), read_log(path)
+    assert log.metadata["skipped"]["truth"] == {
+        "latitude outside -90..90 deg": 1,
+        "height outside -500..20000 m": 1,
+        "speed above 150 m/s": 1,
+        "position jump faster than 150 m/s": 1,
+    }
+    assert "truth" not in clean.metadata.get("skipped", {})
+    got = log.truth
+    np.testing.assert_array_equal(got.t, clean.truth.t)
+    assert np.abs(got.lat).max() < np.pi / 2 and got.height_m.max() < 20_000.0
+    assert np.linalg.norm(got.velocity_n, axis=1).max() < 150.0
+    # the dropped records are interpolated from their neighbours: metres from the clean truth
+    dn = (got.lat - clean.truth.lat) * 6.4e6
+    assert np.abs(dn).max() < 1.0 and np.abs(got.height_m - clean.truth.height_m).max() < 1.0
+    assert np.abs(got.velocity_n - clean.truth.velocity_n).max() < 0.5

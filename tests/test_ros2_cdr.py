@@ -21,6 +21,7 @@ from mcap_ros2.writer import Writer as Ros2Writer
 
 from replay.formats import ros2_cdr
 from replay.formats.ros2_cdr import COLUMNS, MSG_TYPES, MSGDEFS, decode, decode_buffer, encode
+from replay.plausibility import quiet_nans
 
 with warnings.catch_warnings():
     # mcap_ros2.reader warns about its own import (a docstring copied from mcap_ros1.reader)
@@ -524,6 +525,44 @@ def test_other_corruptions() -> None:
         decode("sensor_msgs/Imu", datas)
 
 
+#: a signalling NaN (exponent all ones, quiet bit clear, mantissa 1): what corrupted bytes can be
+_SNAN_BITS = 0x7FF0000000000001
+_QUIET_BIT = 1 << 51
+_SENTINEL = 1234.5678
+
+
+@pytest.mark.parametrize("msg_type", MSG_TYPES)
+def test_signalling_nans_decode_quiet(msg_type: str) -> None:
+    """Every float of message 1 a signalling NaN: it decodes to a NaN with its quiet bit set,
+    so that neither decoding nor arithmetic on the columns warns "invalid value encountered"."""
+    names = JOINT_NAMES if msg_type == JOINT_STATE else ()
+    n = 3
+    columns: dict[str, Any] = {}
+    for path in COLUMNS[msg_type]:
+        if path in INT_RANGES:
+            columns[path] = np.zeros(n, dtype=INT_RANGES[path][0])
+        elif msg_type == JOINT_STATE:
+            if path == "position":
+                columns[path] = np.full((n, len(names)), _SENTINEL)
+        elif path.endswith("covariance"):
+            columns[path] = np.full((n, 9), _SENTINEL)
+        else:
+            columns[path] = np.full(n, _SENTINEL)
+    datas = encode(msg_type, "imu_link", np.arange(n) * 10**7, columns, names)
+    sentinel = struct.pack("<d", _SENTINEL)
+    assert sentinel in datas[1]
+    datas[1] = datas[1].replace(sentinel, struct.pack("<Q", _SNAN_BITS))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for got in (decode(msg_type, datas), decode_buffer(msg_type, *_as_buffer(datas))):
+            floats = [got[path] for path in COLUMNS[msg_type] if got[path].dtype == np.float64]
+            assert floats
+            for col in floats:
+                assert np.isnan(col[1]).all() and not np.isnan(col[[0, 2]]).any()
+                assert (np.atleast_1d(col[1]).view(np.uint64) & _QUIET_BIT).all()
+                _ = col * 2.0 + 1.0  # would warn on a signalling NaN
+
+
 _FUZZ = settings(deadline=None, max_examples=150, suppress_health_check=[HealthCheck.too_slow])
 
 
@@ -578,7 +617,10 @@ def test_mutated_messages_decode_like_mcap_ros2_or_raise_value_error(
     stamp = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
     assert decoded["header.stamp_ns"][1] == stamp
     for path in COLUMNS[msg_type]:
-        _assert_exact(decoded[path][1], _getpath(msg, path), path)
+        expected = np.array(_getpath(msg, path))
+        if expected.dtype == np.float64:
+            quiet_nans(expected)  # a mutated float may be a signalling NaN, which we make quiet
+        _assert_exact(decoded[path][1], expected, path)
     if msg_type == JOINT_STATE:
         assert list(decoded["name"][1]) == msg.name
 

@@ -24,6 +24,12 @@ truth           SIM (attitude, position, MSL altitude) + SIM2 velocity (SITL)
 
 Time is ``TimeUS`` (µs since boot) or, in old logs, ``TimeMS`` (ms since boot). The receiver latency
 is reported when the parameters state it (GPS_DELAY_MS > 0, else EK3_GPS_DELAY / EK2_GPS_DELAY).
+
+A message type whose FMT is garbled (corrupted bytes in its names: the scan drops it, or it lacks
+a column read here, or its FMTU marks another instance column) is left out as if absent, its
+messages counted in ``metadata["skipped"]["file"]`` under ``"<name> messages of a garbled FMT
+(<why>)"``; the streams it would give are absent, except the IMU, which nothing stands in for:
+then the read fails with a :class:`LogFormatError` naming the file and the message.
 """
 
 from __future__ import annotations
@@ -32,6 +38,7 @@ import math
 import os
 from collections.abc import Mapping
 from pathlib import Path
+from types import MappingProxyType
 from typing import Any
 
 import numpy as np
@@ -58,7 +65,7 @@ from replay.formats.common import (
     nav_from_sources,
     nav_params,
 )
-from replay.formats.dataflash_bulk import scan_dataflash
+from replay.formats.dataflash_bulk import DataflashScan, scan_dataflash
 from replay.formats.reference import Validity
 from replay.rotation import quat_from_euler
 
@@ -99,6 +106,44 @@ _NAMES = (
     "MSG",
     "VER",
 )
+_GYRO_ACCEL = ("GyrX", "GyrY", "GyrZ", "AccX", "AccY", "AccZ")
+_BARO_COLS = ("Press", "Alt")
+_GPS_COLS = ("Status", "Lat", "Lng", "Alt", "Spd", "GCrs", "VZ")
+_GPA_COLS = ("HAcc", "VAcc", "SAcc")
+_MAG_COLS = ("MagX", "MagY", "MagZ")
+_EKF_COLS = ("Roll", "Pitch", "Yaw", "VN", "VE", "VD", "PN", "PE", "PD")
+_TIME = "(time)"
+#: the columns read from each message type (``_TIME``: TimeUS or TimeMS, for GPS also T); a
+#: type whose FMT lacks one (its column names garbled) is left out, counted in the skipped
+#: summary. Columns read only when present (VER.FWS, CTUN.BarAlt, SIM.Q1..Q4) are not listed.
+_READ_COLUMNS: Mapping[str, tuple[str, ...]] = MappingProxyType(
+    {
+        **dict.fromkeys(("IMU", "IMU2", "IMU3"), (_TIME, *_GYRO_ACCEL)),
+        **dict.fromkeys(("BARO", "BAR2", "BAR3"), (_TIME, *_BARO_COLS)),
+        "CTUN": (_TIME,),
+        **dict.fromkeys(("GPS", "GPS2"), (_TIME, *_GPS_COLS)),
+        **dict.fromkeys(("GPA", "GPA2"), (_TIME, *_GPA_COLS)),
+        **dict.fromkeys(("MAG", "MAG2", "MAG3"), (_TIME, *_MAG_COLS)),
+        **dict.fromkeys(("XKF1", "XKF6", "NKF1", "NKF6", "EKF1"), (_TIME, *_EKF_COLS)),
+        **dict.fromkeys(("XKF4", "XKF9", "NKF4", "NKF9", "EKF4"), (_TIME, "SS")),
+        "ATT": (_TIME, "Roll", "Pitch", "Yaw"),
+        "POS": (_TIME, "Lat", "Lng", "Alt"),
+        "SIM": (_TIME, "Roll", "Pitch", "Yaw", "Lat", "Lng", "Alt"),
+        "SIM2": (_TIME, "VN", "VE", "VD"),
+        "ORGN": (_TIME, "Lat", "Lng", "Alt"),
+        "PARM": ("Name", "Value"),
+        "MSG": ("Message",),
+    }
+)
+#: the instance column (FMTU ``#``) each base type is filtered on; an FMTU that marks another
+#: column (a garbled name) would mix the instances, so such a type is left out too
+_INSTANCE_COLUMN: Mapping[str, str] = MappingProxyType(
+    {
+        **dict.fromkeys(("IMU", "BARO", "GPS", "GPA", "MAG"), "I"),
+        **dict.fromkeys(("XKF1", "XKF4", "XKF6", "XKF9", "NKF1", "NKF4", "NKF6", "NKF9"), "C"),
+        "ORGN": "Type",
+    }
+)
 _EKF_BY_TYPE = {3: "XKF1", 2: "NKF1", 1: "EKF1"}
 _SECOND_CORE = {"XKF1": "XKF6", "NKF1": "NKF6"}
 #: the solution-status message of each EKF output message (4.0: XKF6..XKF10 are core 1's)
@@ -128,6 +173,53 @@ def _time_s(m: np.ndarray, name: str) -> FloatArray:
     if "TimeMS" in fields:
         return m["TimeMS"].astype(np.int64) / 1e3
     raise KeyError(f"{name} has no time column")
+
+
+def _unreadable(name: str, columns: tuple[str, ...], instance_column: str | None) -> str:
+    """Why the messages ``name`` cannot be read with these decoded columns and FMTU instance
+    column (e.g. ``"no column GyrX"``), or ``""`` when they can."""
+    have = set(columns)
+    times = ("TimeUS", "TimeMS", "T") if name.startswith("GPS") else ("TimeUS", "TimeMS")
+    for col in _READ_COLUMNS.get(name, ()):
+        if col == _TIME and not have.intersection(times):
+            return "no time column"
+        if col != _TIME and col not in have:
+            return f"no column {col}"
+    if name.startswith("GPS") and "TimeUS" not in have and "Week" in have and "T" not in have:
+        return "no column T"  # 3.1: TimeMS is the GPS time of week, not the boot clock
+    expected = _INSTANCE_COLUMN.get(name)
+    if expected is not None and instance_column not in (None, expected):
+        return f"instance column {instance_column!r}, not {expected!r}"
+    return ""
+
+
+def _readable(
+    scan: DataflashScan, skipped: Skipped
+) -> tuple[dict[str, np.ndarray], dict[str, str]]:
+    """The messages with the columns this reader reads, and why each other type is left out.
+
+    A message type whose FMT lacks a column read from it (corrupted bytes in its column names)
+    is left out as if absent, its messages counted in ``skipped["file"]`` as
+    ``"<name> messages of a garbled FMT (<why>)"``; so are the messages that the scan dropped
+    with an FMT whose names are not identifiers (``DataflashScan.garbled_formats``).
+    """
+    msgs: dict[str, np.ndarray] = {}
+    unusable: dict[str, str] = {}
+    for name, n_dropped in scan.garbled_formats.items():
+        if n_dropped:
+            why = "names that are not identifiers"
+            unusable.setdefault(name, why)
+            skipped.add("file", f"{name} messages of a garbled FMT ({why})", n_dropped)
+    for name, m in scan.messages.items():
+        if not m.size:
+            continue
+        why = _unreadable(name, m.dtype.names[1:], scan.formats[name].instance_column)
+        if why:
+            unusable[name] = why
+            skipped.add("file", f"{name} messages of a garbled FMT ({why})", m.size)
+        else:
+            msgs[name] = m
+    return msgs, unusable
 
 
 def _instance(
@@ -176,9 +268,22 @@ def _firmware(msgs: Mapping[str, np.ndarray]) -> tuple[str, str]:
     return "", ""
 
 
-def _imu(msgs, options: ReadOptions, skipped: Skipped, meta: dict):
+def _imu(msgs, options: ReadOptions, skipped: Skipped, meta: dict, unusable: Mapping[str, str]):
+    """The IMU stream of instance ``options.imu``, or None when the log has none.
+
+    Raises
+    ------
+    LogFormatError
+        The log has the instance's messages, but they cannot be read (a garbled FMT): nothing
+        stands in for the IMU.
+    """
     found = _instance(msgs, "IMU", options.imu)
     if found is None:
+        for name in ("IMU",) if options.imu == 0 else ("IMU", f"IMU{options.imu + 1}"):
+            if name in unusable:
+                raise LogFormatError(
+                    f"the {name} messages cannot be read: their FMT is garbled ({unusable[name]})"
+                )
         return None
     label, m = found
     t, cols = clean_columns(
@@ -610,7 +715,6 @@ def read_dataflash(path: str | os.PathLike[str], options: ReadOptions | None = N
     except OSError as exc:
         raise LogFormatError(f"{path}: cannot read: {exc.strerror}") from None
     scan = scan_dataflash(data, _NAMES)
-    msgs = {k: v for k, v in scan.messages.items() if v.size}
     if scan.n_messages == 0:
         raise LogFormatError(
             f"{path}: no DataFlash messages found in {len(data)} bytes "
@@ -618,9 +722,12 @@ def read_dataflash(path: str | os.PathLike[str], options: ReadOptions | None = N
         )
     skipped = Skipped()
     skipped.add("file", "bytes of garbage", scan.n_bad_bytes)
-    skipped.add("file", "messages of unknown type", scan.n_unknown_type)
+    n_garbled = sum(scan.garbled_formats.values())
+    skipped.add("file", "messages of unknown type", scan.n_unknown_type - n_garbled)
     skipped.add("file", "truncated message at the end", scan.n_truncated)
     skipped.add("file", "inconsistent FMT definitions", scan.n_format_errors)
+    skipped.add("file", "garbled FMT definitions", scan.n_garbled_formats)
+    msgs, unusable = _readable(scan, skipped)
     meta: dict[str, Any] = metadata_base(path, "dataflash")
     meta["vehicle"], meta["firmware"] = _firmware(msgs)
     meta["clock"] = "TimeUS / TimeMS: time since boot (GPS.T in 3.1 logs)"
@@ -633,7 +740,7 @@ def read_dataflash(path: str | os.PathLike[str], options: ReadOptions | None = N
     try:
         gnss = _gnss(msgs, options, skipped, meta, params)
         log = FlightLog(
-            imu=_imu(msgs, options, skipped, meta),
+            imu=_imu(msgs, options, skipped, meta, unusable),
             baro=_baro(msgs, options, skipped, meta),
             gnss=gnss,
             mag=_mag(msgs, options, skipped, meta),

@@ -52,9 +52,10 @@ corruption, and then views the payloads of each layout as one numpy structured a
 from __future__ import annotations
 
 import math
+import re
 import struct
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from types import MappingProxyType
 
 import numpy as np
@@ -121,6 +122,8 @@ _CHAR_FORMATS = frozenset("nNZ")
 _FMT_FORMAT = "BBnNZ"
 _FMT_COLUMNS = ("Type", "Length", "Name", "Format", "Columns")
 _FMT_STRUCT = struct.Struct("<BB4s16s64s")
+#: what a message or column name of a sane FMT is made of
+_IDENTIFIER = re.compile(r"[A-Za-z0-9_]+")
 
 
 def _size_table() -> NDArray[np.int64]:
@@ -166,13 +169,13 @@ class DataflashFormat:
         Format string, one char per column (see the module docstring).
     columns : tuple[str, ...]
         Field names of the decoded array, one per format char, in wire order (``_offset`` not
-        included). They are the FMT's column names, made unique: a repeated name gets a suffix
-        ``_2``, ``_3``, ... (the first occurrence keeps the plain name, and a suffixed name
-        never takes a name that the FMT lists itself); an empty name, a format char without a
-        name and a column called ``_offset`` are named ``_col{k}`` (k = 0-based column index)
-        resp. ``_offset_2``. Names beyond the format chars are dropped.
+        included). They are the column names of the layout's first sane FMT, made unique: a
+        repeated name gets a suffix ``_2``, ``_3``, ... (the first occurrence keeps the plain
+        name, and a suffixed name never takes a name that the FMT lists itself); the columns of
+        an FMT that lists no names and a column called ``_offset`` are named ``_col{k}``
+        (k = 0-based column index) resp. ``_offset_2``.
     fmt_columns : tuple[str, ...]
-        The column names exactly as listed by the FMT message.
+        The column names exactly as listed by that FMT message.
     dtype : numpy.dtype
         Packed structured dtype of the decoded array: ``_offset`` (<i8) and ``columns``.
     units : tuple[str, ...] or None
@@ -223,14 +226,22 @@ class DataflashScan:
     n_unknown_type : int
         Messages skipped for want of a usable layout: headers ``A3 95 <id>`` met while
         resynchronising whose id has no FMT (yet), plus whole messages whose id has only
-        inconsistent FMTs, plus messages of a layout dropped for a name clash (see
-        :func:`scan_dataflash`).
+        inconsistent FMTs, plus messages of a layout dropped for a name clash, plus messages
+        of a garbled FMT that no sane FMT stands in for (see :func:`scan_dataflash`).
     n_truncated : int
         0 or 1: the data ends inside a message (or inside its header).
     n_format_errors : int
         FMT messages ignored: their length does not match their format string (or the format
         has an unknown char, or it redefines FMT itself), plus one per layout dropped for a
         name clash.
+    n_garbled_formats : int
+        Consistent FMT messages ignored because their name or column names are garbled, or
+        that only rename the columns of an earlier FMT of the same name and layout (see
+        :func:`scan_dataflash`); not counted in ``n_format_errors``.
+    garbled_formats : dict[str, int]
+        The name of each garbled FMT (as decoded, non-printable chars escaped as by
+        :func:`ascii`) -> the messages dropped with it (0 when a sane FMT decodes them; the
+        others are counted in ``n_unknown_type`` too).
     """
 
     messages: dict[str, np.ndarray]
@@ -240,6 +251,8 @@ class DataflashScan:
     n_unknown_type: int
     n_truncated: int
     n_format_errors: int
+    n_garbled_formats: int = 0
+    garbled_formats: dict[str, int] = field(default_factory=dict)
 
 
 # --------------------------------------------------------------------------------------------
@@ -520,9 +533,19 @@ class _FmtDef:
     fmt_columns: tuple[str, ...]
 
     @property
-    def key(self) -> tuple[int, str, tuple[str, ...]]:
+    def key(self) -> tuple[int, str]:
         """What two definitions must share to merge their messages under one name."""
-        return (self.length, self.format, self.fmt_columns)
+        return (self.length, self.format)
+
+    @property
+    def sane(self) -> bool:
+        """Whether the name and column names can be ArduPilot's: identifiers
+        (``[A-Za-z0-9_]``), as many names as format chars (or none at all)."""
+        return (
+            _IDENTIFIER.fullmatch(self.name) is not None
+            and all(_IDENTIFIER.fullmatch(c) for c in self.fmt_columns)
+            and (not self.fmt_columns or len(self.fmt_columns) == len(self.format))
+        )
 
 
 @dataclass(frozen=True, eq=False)
@@ -727,11 +750,21 @@ def scan_dataflash(
     and ignored (their length still frames messages of an id that has no consistent FMT, which
     are then counted in ``n_unknown_type``). An FMT for type 128 must describe FMT's own fixed
     layout and is never used. A later consistent FMT that changes an id's layout applies to
-    the messages after it. Layouts are kept per FMT definition and merged by name when they
-    agree (same length, format and column names, even across type ids); when one name has
-    different layouts, the latest FMT's layout is kept and every other one is dropped: one
-    format error per dropped layout and its messages in ``n_unknown_type``. FMT messages are
-    themselves decoded (name ``"FMT"``, FMT's fixed column names).
+    the messages after it.
+
+    A consistent FMT is *garbled* when its name or a column name is not an identifier
+    (``[A-Za-z0-9_]``) or it lists names but not one per format char: corrupted bytes in its
+    strings (``n_garbled_formats``). Its messages are decoded with the first sane FMT of the
+    same type id, length and format (the FMT it was a corrupted repeat of), or else dropped
+    (``n_unknown_type``).
+
+    Sane layouts are kept per FMT definition and merged by name when they agree (same length
+    and format, even across type ids), with the column names of the first of them (a later
+    repeat that only renames columns is taken for a corrupted one, and counted in
+    ``n_garbled_formats``); when one name has different layouts, the latest FMT's layout is
+    kept and every other one is dropped: one format error per dropped layout and its messages
+    in ``n_unknown_type``. FMT messages are themselves decoded (name ``"FMT"``, FMT's fixed
+    column names).
 
     Parameters
     ----------
@@ -766,30 +799,64 @@ def scan_dataflash(
     n_in_slot = np.diff(bounds)
     defs = _slot_defs(buf, slot_fmt)
 
-    # merge the slots by name; the latest layout of a name wins (slots are in file order)
+    # a garbled FMT lends its messages to the first sane FMT of its type id and layout (a
+    # repeat of it whose names were corrupted), or they are dropped
+    sane = [s == 0 or definition.sane for s, definition in enumerate(defs)]
+    first_sane: dict[tuple[int, int, str], int] = {}
+    for s, definition in enumerate(defs):
+        if sane[s]:
+            first_sane.setdefault((definition.type_id, *definition.key), s)
+    home = [
+        s if sane[s] else first_sane.get((definition.type_id, *definition.key), -1)
+        for s, definition in enumerate(defs)
+    ]
+    n_garbled = sane.count(False)
+
+    # merge the sane slots by name; the latest layout (length and format) of a name wins
+    # (slots are in file order), with the column names of its first sane FMT
     by_name: dict[str, list[int]] = {}
     for s, definition in enumerate(defs):
-        by_name.setdefault(definition.name, []).append(s)
+        if sane[s]:
+            by_name.setdefault(definition.name, []).append(s)
     n_format_errors = int(counts[_C_FORMAT_ERRORS])
-    n_dropped_msgs = 0
+    n_renamed = 0
+    garbled: dict[str, int] = {}
     kept: dict[str, list[int]] = {}
     for name, members in by_name.items():
         # FMT's fixed layout (slot 0) beats any FMT definition that claims its name
         key = defs[0 if name == "FMT" else members[-1]].key
         kept[name] = [s for s in members if defs[s].key == key and (name != "FMT" or s == 0)]
-        for s in set(members) - set(kept[name]):
-            n_format_errors += 1
-            n_dropped_msgs += int(n_in_slot[s])
-    layouts = {name: _layout(defs[members[-1]]) for name, members in kept.items()}
+        n_format_errors += len(members) - len(kept[name])
+        # a repeat that only renames columns is taken for a corrupted one
+        renamed = [s for s in kept[name] if defs[s].fmt_columns != defs[kept[name][0]].fmt_columns]
+        n_renamed += len(renamed)
+        if renamed:
+            garbled[name] = garbled.get(name, 0)
+    layouts = {
+        name: _layout(replace(defs[members[0]], type_id=defs[members[-1]].type_id))
+        for name, members in kept.items()
+    }
     formats = {name: layout.fmt for name, layout in layouts.items()}
-    kept_slots = {s for members in kept.values() for s in members}
-    tid_name = {defs[s].type_id: defs[s].name for s in sorted(kept_slots)}
+    name_of = {s: name for name, members in kept.items() for s in members}
+    tid_name = {defs[s].type_id: defs[s].name for s in sorted(name_of)}
+    # every slot's messages go under the name of the slot that decodes them, if that was kept
+    sources: dict[str, list[int]] = {name: [] for name in kept}
+    n_dropped_msgs = 0
+    for s in range(len(defs)):
+        name = name_of.get(home[s])
+        dropped = int(n_in_slot[s]) if name is None else 0
+        n_dropped_msgs += dropped
+        if name is not None and n_in_slot[s]:
+            sources[name].append(s)
+        if not sane[s]:
+            printable = ascii(defs[s].name)[1:-1]
+            garbled[printable] = garbled.get(printable, 0) + dropped
 
     decoded: dict[str, np.ndarray] = {}
-    for name, members in kept.items():
+    for name, members in sources.items():
         if wanted is not None and name not in wanted and name not in ("FMTU", "UNIT", "MULT"):
             continue
-        parts = [grouped[bounds[s] : bounds[s + 1]] for s in members if n_in_slot[s]]
+        parts = [grouped[bounds[s] : bounds[s + 1]] for s in members]
         if not parts:
             continue
         rows = parts[0] if len(parts) == 1 else np.sort(np.concatenate(parts), kind="stable")
@@ -808,4 +875,6 @@ def scan_dataflash(
         n_unknown_type=int(counts[_C_UNKNOWN] + counts[_C_UNDECODABLE]) + n_dropped_msgs,
         n_truncated=int(counts[_C_TRUNCATED]),
         n_format_errors=n_format_errors,
+        n_garbled_formats=n_garbled + n_renamed,
+        garbled_formats=dict(sorted(garbled.items())),
     )

@@ -613,22 +613,35 @@ def _gnss(decoded, origin: int, skipped: Skipped, meta: dict) -> GnssStream | No
 
 
 def _truth(decoded, origin: int, skipped: Skipped, path: Path) -> NavStream | None:
+    """The truth from ``/truth/attitude``, ``/truth/fix`` and ``/truth/vel`` (optional), each
+    through the plausibility limits (:func:`clean_columns`, counted under ``"truth"``); None
+    without attitude or position, or when the limits drop all of either."""
     fix, vel, att = (decoded.get(k) for k in ("/truth/fix", "/truth/vel", "/truth/attitude"))
     if fix is None or att is None:
         return None
-    t = _stamp_s(att, origin)
     q = quat_nb_from_quat_enu_flu(
         np.column_stack([att[f"quaternion.{ax}"] for ax in "wxyz"]).astype(float)
     )
-    t, cq = clean_columns("truth", t, {"q": q}, skipped)
-    tf = _stamp_s(fix, origin)
-    position = (
-        tf,
-        np.radians(fix["latitude"]),
-        np.radians(fix["longitude"]),
-        fix["altitude"].astype(float),
+    t, cq = clean_columns("truth", _stamp_s(att, origin), {"q": q}, skipped)
+    tf, cf = clean_columns(
+        "truth",
+        _stamp_s(fix, origin),
+        {
+            "lat": np.radians(fix["latitude"].astype(float)),
+            "lon": np.radians(fix["longitude"].astype(float)),
+            "h": fix["altitude"].astype(float),
+        },
+        skipped,
     )
-    velocity = None if vel is None else (_stamp_s(vel, origin), _ned(_vec(vel, "twist.linear")))
+    if t.size == 0 or tf.size == 0:  # every record dropped (corrupted bytes)
+        return None
+    position = (tf, cf["lat"], cf["lon"], cf["h"])
+    velocity = None
+    if vel is not None:
+        tv, cv = clean_columns(
+            "truth", _stamp_s(vel, origin), {"v": _ned(_vec(vel, "twist.linear"))}, skipped
+        )
+        velocity = (tv, cv["v"]) if tv.size else None
     same = np.array_equal(tf, t) and (velocity is None or np.array_equal(velocity[0], t))
     if same:  # our own logs: one stamp per record, no interpolation
         v = velocity[1] if velocity is not None else np.full((t.size, 3), np.nan)

@@ -31,6 +31,8 @@ from types import MappingProxyType
 import numpy as np
 from numpy.typing import ArrayLike
 
+from replay.plausibility import quiet_nans
+
 __all__ = ["COLUMNS", "MSGDEFS", "MSG_TYPES", "decode", "decode_buffer", "encode"]
 
 IMU = "sensor_msgs/msg/Imu"
@@ -675,6 +677,9 @@ class _Decoder:
         if self.out is None:  # no messages: shapes of a message without strings and arrays
             self.allocate(_walk(self.fields, lambda _pos, _unit: 0))
         assert self.out is not None
+        for column in self.out.values():
+            # corrupted bytes can make a signalling NaN, which raises at its first arithmetic
+            quiet_nans(column)
         return self.out
 
 
@@ -698,7 +703,9 @@ def decode(msg_type: str, datas: Sequence[bytes]) -> dict[str, np.ndarray]:
         :data:`COLUMNS` (float64 ``(n,)`` or ``(n, 9)``; ``status.status`` int8,
         ``status.service`` uint16, ``position_covariance_type`` uint8; JointState ``"name"``
         ``(n, k)`` object array of str and ``"position"``/``"velocity"``/``"effort"``
-        ``(n, k_i)`` float64), in message order.
+        ``(n, k_i)`` float64), in message order. Every NaN is quiet: a signalling NaN (which
+        corrupted bytes can make) gets its quiet bit set (:func:`replay.plausibility.quiet_nans`),
+        so no arithmetic on the columns raises numpy's "invalid value encountered" warning.
 
     Raises
     ------
