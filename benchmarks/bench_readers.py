@@ -9,7 +9,8 @@ For MCAP and tlog a synthetic flight (default 1 h) is written once into a tempor
   ``read_ros2_messages`` and pymavlink's ``recv_match`` loop, in messages/s.
 For DataFlash: each real log in ../shared/realdata (when present) and one large log made by
 repeating a real log's messages, ``read_log`` and ``scan_dataflash`` against pymavlink's
-``DFReader`` ``recv_msg`` loop.
+``DFReader`` ``recv_msg`` loop. For ULog: each real log's ``read_log`` against pyulog reading
+every topic.
 """
 
 from __future__ import annotations
@@ -139,6 +140,27 @@ def bench_dataflash(folder: Path) -> None:
     _row("pymavlink DFReader loop", *_dfreader_rate(big))
 
 
+def bench_ulog() -> None:
+    """Each PX4 ULog in ../shared/realdata: ``read_log`` (pyulog underneath, on the topics the
+    reader maps) against pyulog decoding every topic, and the time an hour of such log takes."""
+    if not REALDATA.is_dir():
+        print(f"ulog: {REALDATA} absent, skipped")
+        return
+    from pyulog import ULog
+
+    print("ULog (pyulog underneath):")
+    for path in sorted(REALDATA.glob("*.ulg")):
+        seconds = best(lambda p=path: read_log(p))
+        log = read_log(path)
+        span = log.imu.t[-1] - log.imu.t[0]
+        everything = best(lambda p=path: ULog(str(p)))
+        n = sum(len(d.data["timestamp"]) for d in ULog(str(path)).data_list)
+        print(
+            f"  {path.name:36s} read_log {seconds:6.3f} s ({seconds / span * 3600:5.1f} s an hour)"
+            f"; pyulog, all {n:8d} msgs {everything:6.3f} s ({n / everything:10,.0f} msg/s)"
+        )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=3600.0)
@@ -146,6 +168,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         bench_synthetic(args.duration, Path(tmp))
         bench_dataflash(Path(tmp))
+    bench_ulog()
 
 
 if __name__ == "__main__":

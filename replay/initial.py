@@ -263,9 +263,10 @@ def start_from_truth(
     if log.truth is None:
         raise ValueError("the log has no truth to start from")
     g = log.gnss
-    usable = usable_epochs(g)
+    # the first fix the truth covers (a simulator's truth topics can start after the receiver)
+    usable = usable_epochs(g) & (g.t >= log.truth.t[0]) & (g.t <= log.truth.t[-1])
     if not usable.any():
-        raise ValueError("no GNSS fix to start from")
+        raise ValueError("no GNSS fix to start from while the truth runs")
     i = int(np.argmax(usable))
     t0 = float(g.t[i])
     fix_sigma = gnss_noise(g, spec.gnss, gnss_accuracy).sigma[i]  # N, E, D, vN, vE, vD

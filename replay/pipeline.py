@@ -53,7 +53,7 @@ from replay.reference_check import check_heading, without_attitude
 from replay.separate import SeparateOptions, StartSigma, baro_sigma, receiver_filter, run_separate
 from replay.solution import Solution
 from replay.specs import PRESETS, SensorSpec, SpecSource, load_spec
-from replay.strapdown import NavState
+from replay.strapdown import MAX_STEP_ANGLE_RAD, NavState, step_angles
 from replay.verdict import Verdict, verdict_of
 
 FloatArray = NDArray[np.float64]
@@ -425,21 +425,19 @@ def imu_segments(log: FlightLog, min_gap_s: float = 1.0) -> list[tuple[float, fl
     return [(float(t[a]), float(t[b])) for a, b in zip(starts, ends, strict=True)]
 
 
-#: above this body rate a logged IMU's strapdown integration is not judged (at 50 Hz it
-#: turns 4 deg a sample), rad/s; FAST_MARGIN_S is left out on each side
-FAST_RATE_RADPS = math.radians(200.0)
+#: left out of the figures on each side of a sample that turns more than MAX_STEP_ANGLE_RAD, s
 FAST_MARGIN_S = 0.5
 
 
 def fast_rotation(imu) -> tuple[list[tuple[float, float]], float] | None:
-    """The spans where the body turns faster than ``FAST_RATE_RADPS`` (widened by
-    ``FAST_MARGIN_S``, merged) and the largest rotation in one sample (deg); None if none."""
-    rate = np.linalg.norm(imu.gyro_b, axis=1)
-    fast = rate > FAST_RATE_RADPS
+    """The spans where the body turns more than ``strapdown.MAX_STEP_ANGLE_RAD`` in one sample
+    (widened by ``FAST_MARGIN_S``, merged) and the largest rotation in one sample (deg); None if
+    none."""
+    angle = step_angles(imu.t, imu.gyro_b)
+    fast = angle > MAX_STEP_ANGLE_RAD
     if not fast.any():
         return None
-    dt = np.diff(imu.t, prepend=imu.t[0])
-    per_sample = float(np.degrees(np.max(rate[fast] * dt[fast])))
+    per_sample = float(np.degrees(np.max(angle[fast])))
     spans: list[tuple[float, float]] = []
     for t in imu.t[fast]:
         a, b = t - FAST_MARGIN_S, t + FAST_MARGIN_S
@@ -922,8 +920,8 @@ def _replay_span(
             )
         total = sum(b - a for a, b in spans)
         message = (
-            f"the IMU turns up to {per_sample:.1f} deg a sample: faster than "
-            f"{math.degrees(FAST_RATE_RADPS):g} deg/s for {total:.1f} s, where strapdown "
+            f"the IMU turns up to {per_sample:.1f} deg a sample: more than "
+            f"{math.degrees(MAX_STEP_ANGLE_RAD):g} deg for {total:.1f} s, where strapdown "
             f"integration cannot follow; the figures leave those spans out (+-{FAST_MARGIN_S:g} s)"
             "; the verdict is on the whole"
         )

@@ -27,6 +27,7 @@ from numpy.typing import NDArray
 
 from replay.flightlog import GnssStream, ImuStream, NavStream
 from replay.rotation import euler_from_quat
+from replay.strapdown import MAX_STEP_ANGLE_RAD, step_angles
 
 FloatArray = NDArray[np.float64]
 
@@ -34,8 +35,6 @@ WINDOW_S = 10.0  #: the comparison window, s (stepped by half of it)
 SCALE_FACTOR = 0.02  #: the gyros' scale-factor and misalignment error on a turn, fraction
 FLOOR_RAD = math.radians(3.0)  #: what the bound always allows, rad
 REST_SPEED_MPS = 0.5  #: GNSS speed under which (throughout a window) the vehicle is at rest
-#: windows where the body turns faster are not compared: a logged IMU cannot be integrated there
-MAX_RATE_RADPS = math.radians(200.0)
 
 
 @dataclass(frozen=True)
@@ -92,7 +91,7 @@ def check_heading(
     gyro_bias_sigma_radps: float,
     gnss: GnssStream | None = None,
     window_s: float = WINDOW_S,
-    max_rate_radps: float = MAX_RATE_RADPS,
+    max_step_rad: float = MAX_STEP_ANGLE_RAD,
 ) -> HeadingCheck:
     """Compare the reference's heading change with the gyros' over sliding windows.
 
@@ -108,8 +107,9 @@ def check_heading(
         For telling rest (speed under ``REST_SPEED_MPS``).
     window_s : float
         Window length, s.
-    max_rate_radps : float
-        Windows where the body turns faster than this (rad/s) are not compared.
+    max_step_rad : float
+        Windows with a sample that turns more than this (rad) are not compared: strapdown
+        integration of the log is not judged there.
     """
     have = np.all(np.isfinite(reference.quat_nb), axis=1)
     empty = HeadingCheck([], (), [], (), 0)
@@ -125,7 +125,7 @@ def check_heading(
     rate = _heading_rate(
         imu.gyro_b[inside], np.interp(t_imu, t_ref, roll), np.interp(t_imu, t_ref, pitch)
     )
-    fast = t_imu[np.linalg.norm(imu.gyro_b[inside], axis=1) > max_rate_radps]
+    fast = t_imu[step_angles(t_imu, imu.gyro_b[inside]) > max_step_rad]
     turned = np.concatenate([[0.0], np.cumsum(0.5 * (rate[1:] + rate[:-1]) * np.diff(t_imu))])
     speed = None
     if gnss is not None and gnss.t.size:

@@ -21,6 +21,7 @@ leaving the compiled loop.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -36,6 +37,27 @@ FloatArray = NDArray[np.float64]
 #: reset flags (bits), per reset
 RESET_HORIZONTAL, RESET_HEIGHT, RESET_VELOCITY_NE, RESET_VELOCITY_DOWN = 1, 2, 4, 8
 RESET_VELOCITY = RESET_VELOCITY_NE | RESET_VELOCITY_DOWN
+#: the largest rotation in one logged IMU sample that strapdown integration of the log is
+#: judged on, rad: 4 deg, a 50 Hz IMU at 200 deg/s (a 400 Hz one at 1600 deg/s); beyond it
+#: the coning of one sample is more than its terms follow and a point sample misses the motion
+MAX_STEP_ANGLE_RAD = math.radians(4.0)
+
+
+def step_angles(t: FloatArray, gyro_b: FloatArray) -> FloatArray:
+    """The rotation in each IMU sample, ``|w| dt`` (rad), (n,); the first sample's interval is
+    taken as the second's.
+
+    Parameters
+    ----------
+    t : (n,) float64
+        Sample times, s.
+    gyro_b : (n, 3) float64
+        Body rates, rad/s.
+    """
+    dt = np.diff(t, prepend=t[0] - (t[1] - t[0]) if t.size > 1 else t[0])
+    return np.linalg.norm(gyro_b, axis=1) * dt
+
+
 _REGULAR = 0.1  # relative interval mismatch up to which the two-sample corrections apply
 
 _W = earth.RATE

@@ -221,8 +221,9 @@ def test_against_gnss_the_schemes_are_judged_on_fixes_they_did_not_use(flight):
 
 
 def test_fast_rotation_spans():
-    """Rates above 200 deg/s are found, widened by 0.5 s and merged; the largest rotation in one
-    sample is reported."""
+    """Samples turning more than 4 deg (at 50 Hz, above 200 deg/s) are found, widened by 0.5 s
+    and merged; the largest rotation in one sample is reported. At 400 Hz the same rates are
+    1 deg a sample: nothing is left out."""
     from replay.flightlog import ImuStream
     from replay.pipeline import FAST_MARGIN_S, fast_rotation
 
@@ -237,3 +238,8 @@ def test_fast_rotation_spans():
     assert spans[0][0] == pytest.approx(2.02 - FAST_MARGIN_S) and spans[0][1] < 3.5
     assert per_sample == pytest.approx(8.0)
     assert fast_rotation(dataclasses.replace(imu, gyro_b=np.zeros_like(gyro))) is None
+    t_fast = np.arange(1, 4001) * 0.0025
+    gyro_fast = np.zeros((t_fast.size, 3))
+    gyro_fast[(t_fast > 2.0) & (t_fast < 2.5), 0] = np.radians(400.0)
+    accel = np.tile([0, 0, -9.8], (t_fast.size, 1))
+    assert fast_rotation(ImuStream(t=t_fast, gyro_b=gyro_fast, accel_b=accel)) is None

@@ -8,7 +8,6 @@ never from the reader under test.
 from __future__ import annotations
 
 import functools
-import math
 from pathlib import Path
 
 import numpy as np
@@ -375,20 +374,6 @@ def test_no_mapped_topics_is_an_error(realdata: Path, tmp_path: Path) -> None:
     assert "\n" not in str(err.value)
 
 
-def test_reading_an_hour_takes_seconds(realdata: Path) -> None:
-    """pyulog's speed on the mapped topics, scaled to an hour of the busiest log: under 30 s
-    (measured 5-16 s an hour on this machine). A regression guard, not a benchmark."""
-    import time
-
-    path = realdata / IRIS
-    start = time.perf_counter()
-    log = read_ulog(path)
-    elapsed = time.perf_counter() - start
-    duration = log.imu.t[-1] - log.imu.t[0]
-    assert elapsed / duration * 3600.0 < 30.0
-    assert math.isfinite(elapsed)
-
-
 def test_full_rate_vehicle_imu_is_read_as_increments(realdata: Path, tmp_path: Path) -> None:
     """A copy of the 1.13 SITL log whose vehicle_imu[1] is logged at the sensor_combined rate
     (made from sensor_combined: delta = average x integral dt) and whose EKF uses that IMU's
@@ -420,3 +405,31 @@ def test_full_rate_vehicle_imu_is_read_as_increments(realdata: Path, tmp_path: P
     assert log.imu.t.size == n
     np.testing.assert_allclose(log.imu.gyro_b, _vec(sc, "gyro_rad"), rtol=1e-5, atol=1e-7)
     np.testing.assert_allclose(log.imu.accel_b, _vec(sc, "accelerometer_m_s2"), rtol=1e-5)
+
+
+def test_a_velocity_never_marked_valid_is_used_when_it_agrees_with_the_fixes(realdata: Path):
+    """PX4 1.9's SITL never sets vel_ned_valid, yet its velocities are right: they agree with
+    the fixes' own displacement (0.06 m/s RMS), so they are used, and the metadata says so;
+    against the truth, 0.05-0.08 m/s per axis with the receiver's delay taken out."""
+    from replay.flightlog import NavStream
+    from replay.metrics import state_errors
+    from replay.pipeline import choose_reference
+
+    log = _read(str(realdata / IRIS))
+    assert "vel_ned_valid is 0 on every fix" in log.metadata["gnss_velocity_note"]
+    assert "used" in log.metadata["gnss_velocity_note"]
+    g = log.gnss
+    fixed = g.fix >= FIX_3D
+    assert np.isfinite(g.velocity_n[fixed]).all()
+    truth = choose_reference(log, "truth").nav
+    raw = NavStream(
+        g.t - g.latency_s,
+        g.lat,
+        g.lon,
+        g.height_m,
+        g.velocity_n,
+        np.full((g.t.size, 4), np.nan),
+        height_datum=truth.height_datum,
+    )
+    e = state_errors(raw, truth)
+    assert np.all(np.sqrt(np.nanmean(e.velocity_n**2, axis=0)) < 0.15)

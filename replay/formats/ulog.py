@@ -416,6 +416,35 @@ def _gnss_topic(topics: Topics, options: ReadOptions) -> tuple[str, Mapping[str,
     return f"{name}[0]", d
 
 
+#: a receiver velocity that disagrees with its fixes' own displacement by more (RMS, horizontal,
+#: between consecutive fixes) is not used when the receiver does not mark it valid, m/s
+VELOCITY_AGREEMENT_MPS = 0.5
+
+
+def _velocity_agreement(
+    t: FloatArray, lat_deg: FloatArray, lon_deg: FloatArray, vel: FloatArray, ok: NDArray
+) -> float | None:
+    """RMS (m/s) of the horizontal velocity (mean of two consecutive fixes) against their
+    displacement over the interval; None with fewer than 10 pairs or no motion."""
+    k = np.nonzero(ok)[0]
+    if k.size < 11:
+        return None
+    a, b = k[:-1], k[1:]
+    dt = t[b] - t[a]
+    good = (dt > 0) & (dt < 1.0)
+    a, b, dt = a[good], b[good], dt[good]
+    if a.size < 10:
+        return None
+    radius = 6_371_000.0
+    lat = np.radians(lat_deg)
+    d_n = np.radians(lat_deg[b] - lat_deg[a]) * radius / dt
+    d_e = np.radians(lon_deg[b] - lon_deg[a]) * radius * np.cos(lat[a]) / dt
+    mean = 0.5 * (vel[a, :2] + vel[b, :2])
+    if np.max(np.hypot(mean[:, 0], mean[:, 1])) < 1.0:
+        return None  # no motion to tell a velocity from a zero
+    return float(np.sqrt(np.mean((mean[:, 0] - d_n) ** 2 + (mean[:, 1] - d_e) ** 2)))
+
+
 def _gnss(
     topics: Topics, options: ReadOptions, skipped: Skipped, meta: dict, params: Mapping
 ) -> GnssStream | None:
@@ -433,8 +462,22 @@ def _gnss(
         meta["gnss_layout"] = "lat, lon deg x 1e7, alt mm (PX4 before 1.15)"
     fix = _fix(d["fix_type"])
     nan = np.where(fix >= FIX_3D, 1.0, np.nan)
-    vel_ok = np.where(d["vel_ned_valid"] != 0, 1.0, np.nan) if "vel_ned_valid" in d else 1.0
     vel = np.column_stack([d[f"vel_{a}_m_s"] for a in "ned"]).astype(float)
+    vel_ok = np.ones(fix.size)
+    if "vel_ned_valid" in d:
+        valid = d["vel_ned_valid"] != 0
+        if not valid[fix >= FIX_3D].any():  # PX4 1.9's SITL never sets it
+            t_s = d["timestamp"].astype(np.float64) / 1e6
+            agree = _velocity_agreement(t_s, lat_deg, lon_deg, vel, fix >= FIX_3D)
+            if agree is not None and agree < VELOCITY_AGREEMENT_MPS:
+                valid[:] = True
+                meta["gnss_velocity_note"] = (
+                    f"vel_ned_valid is 0 on every fix, but the velocities agree with the fixes' "
+                    f"own displacement to {agree:.2f} m/s RMS: used"
+                )
+            else:
+                meta["gnss_velocity_note"] = "vel_ned_valid is 0 on every fix: no velocity"
+        vel_ok = np.where(valid, 1.0, np.nan)
     vel *= (nan * vel_ok)[:, None]
 
     def accuracy(col: str) -> FloatArray:  # 0 (and below) means "not reported"
