@@ -788,7 +788,8 @@ def replay_log(log: FlightLog, config: ReplayConfig | None = None, name: str = "
             when = ", ".join(f"{t:.2f}" for t in log.imu.t[rows[:5]])
             notes["imu spikes"] = (
                 f"{rows.size} one-sample IMU spikes (beyond 3 g or 200 deg/s of both "
-                f"neighbours, at {when}{' ...' if rows.size > 5 else ''} s) replaced by their "
+                "neighbours, or on a quiet stream 20x its typical deviation and at least 0.5 g "
+                f"or 20 deg/s, at {when}{' ...' if rows.size > 5 else ''} s) replaced by their "
                 "neighbours' mean: a shock shorter than the sample period; the loose filter "
                 "takes the velocity and attitude change it may have made as uncertain (up to "
                 f"{math.sqrt(shocks.var_velocity.max()):.2g} m/s, "

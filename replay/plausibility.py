@@ -387,14 +387,32 @@ SPIKE_ACCEL_MPS2 = 3.0 * 9.80665
 SPIKE_GYRO_RADPS = np.radians(200.0)
 
 
-def isolated_spikes(x: FloatArray, threshold: float) -> NDArray[np.int64]:
-    """Rows of ``x`` (n, 3) further than ``threshold`` from the mean of their neighbours, whose
-    own difference is less than half that: a one-sample spike, not a step or a manoeuvre."""
+#: on a quiet stream a spike is smaller: beyond SPIKE_NOISE_MULTIPLE times the median deviation
+#: of a sample from its neighbours' mean, but never below the floors (m/s^2, rad/s)
+SPIKE_NOISE_MULTIPLE = 20.0
+SPIKE_FLOOR_ACCEL_MPS2 = 0.5 * 9.80665
+SPIKE_FLOOR_GYRO_RADPS = np.radians(20.0)
+
+
+def isolated_spikes(
+    x: FloatArray, threshold: float, floor: float | None = None
+) -> NDArray[np.int64]:
+    """Rows of ``x`` (n, 3) further from the mean of their neighbours than the threshold, whose
+    own difference is less than half that: a one-sample spike, not a step or a manoeuvre.
+
+    The threshold is ``threshold``, or with ``floor`` the smaller of it and
+    ``max(floor, SPIKE_NOISE_MULTIPLE * median deviation)``: on a stream whose samples follow
+    their neighbours to millimetres per second squared (a simulator's, a still vehicle's), a
+    corrupted sample reading 0 where its neighbours read -g is a spike, though under 3 g.
+    """
     if x.shape[0] < 3:
         return np.zeros(0, np.int64)
     mean = 0.5 * (x[:-2] + x[2:])
     dev = np.linalg.norm(x[1:-1] - mean, axis=1)
     spread = np.linalg.norm(x[:-2] - x[2:], axis=1)
+    if floor is not None:
+        typical = float(np.median(dev[np.isfinite(dev)])) if np.isfinite(dev).any() else 0.0
+        threshold = min(threshold, max(floor, SPIKE_NOISE_MULTIPLE * typical))
     return np.nonzero((dev > threshold) & (spread < 0.5 * dev))[0] + 1
 
 
@@ -411,7 +429,8 @@ def despiked(
     smooth motion around it.
     """
     rows = np.union1d(
-        isolated_spikes(accel, SPIKE_ACCEL_MPS2), isolated_spikes(gyro, SPIKE_GYRO_RADPS)
+        isolated_spikes(accel, SPIKE_ACCEL_MPS2, SPIKE_FLOOR_ACCEL_MPS2),
+        isolated_spikes(gyro, SPIKE_GYRO_RADPS, SPIKE_FLOOR_GYRO_RADPS),
     )
     if not rows.size:
         return accel, gyro, rows

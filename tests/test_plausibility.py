@@ -323,3 +323,20 @@ def test_one_sample_imu_spikes_are_replaced_and_steps_are_not():
     np.testing.assert_allclose(a[50], 0.5 * (spiked[49] + spiked[51]))
     np.testing.assert_array_equal(a[120:], spiked[120:])
     np.testing.assert_array_equal(g, gyro)
+
+
+def test_a_quiet_stream_has_smaller_spikes_than_a_vibrating_one():
+    """A sample reading 0 where its neighbours read -g (a corrupted record) is a spike on a
+    quiet accelerometer (a simulator's: 0.01 m/s^2 noise), though under 3 g; on one vibrating
+    at 2 m/s^2 the same 1 g is not (20x the typical deviation), and 4 g still is."""
+    from replay.plausibility import despiked
+
+    rng = np.random.default_rng(41)
+    n = 2000
+    gyro = rng.normal(0.0, 1e-4, (n, 3))
+    for noise, found in ((0.01, {300, 900}), (2.0, {900})):
+        accel = np.tile([0.0, 0.0, -9.81], (n, 1)) + rng.normal(0.0, noise, (n, 3))
+        accel[300] = 0.0  # 1 g off its neighbours
+        accel[900, 2] -= 4 * 9.81
+        _, _, rows = despiked(accel, gyro)
+        assert set(rows.tolist()) == found, (noise, rows)
