@@ -134,7 +134,13 @@ def build_parser() -> argparse.ArgumentParser:
     inp.add_argument("--imu-instance", type=int, default=0, help="IMU instance (default: 0)")
     inp.add_argument("--baro-instance", type=int, default=0, help="barometer instance (0)")
     inp.add_argument("--gnss-instance", type=int, default=0, help="GNSS instance (default: 0)")
-    inp.add_argument("--ekf-core", type=int, default=0, help="EKF core of the reference (0)")
+    inp.add_argument(
+        "--ekf-core",
+        type=int,
+        default=None,
+        help="EKF core of the reference (default: the estimator the autopilot flew on; a core "
+        "named is taken even where it flew on DCM or a simulator's truth)",
+    )
     inp.add_argument(
         "--topic",
         action="append",

@@ -214,6 +214,24 @@ def test_ekf_core_missing_fails_naming_the_cores(realdata):
     second = read_log(realdata / "plane40_box_pilot.BIN", ReadOptions(ekf_core=1))
     assert second.metadata["selected"]["reference"].startswith("XKF6")
     assert "XKF9.SS" in second.metadata["reference_valid"]["how"]
+    # POS is the primary core's: another core's position is its own PN/PE/PD
+    assert "PN/PE/PD about the origin" in second.metadata["selected"]["reference"]
+
+
+def test_an_ekf_core_named_is_taken_where_the_simulators_truth_flew(realdata):
+    """sitl_plane_soaring flies on AHRS_EKF_TYPE=10 (ATT and POS are the simulator's state);
+    EKF2 ran beside it. By default the reference is what it flew on; --ekf-core 0 takes NKF1,
+    with its own status bits and its own PN/PE/PD (POS is not EKF2's)."""
+    flown = read_log(realdata / "sitl_plane_soaring.bin")
+    assert flown.metadata["selected"]["reference"].startswith("ATT + POS")
+    ekf2 = read_log(realdata / "sitl_plane_soaring.bin", ReadOptions(ekf_core=0))
+    assert ekf2.metadata["selected"]["reference"] == "NKF1 C=0 PN/PE/PD about the origin"
+    assert "NKF4.SS" in ekf2.metadata["reference_valid"]["how"]
+    # NKF1 is EKF2's: its attitude is not the simulator's
+    both = np.isfinite(ekf2.reference.quat_nb[:, 0])
+    assert both.any() and not np.allclose(
+        ekf2.reference.quat_nb[both][-50:], flown.reference.quat_nb[-50:], atol=1e-3
+    )
 
 
 def test_a_sim_record_with_impossible_values_gives_no_truth():

@@ -33,8 +33,11 @@ class ReadOptions:
     ----------
     imu, baro, gnss, mag : int
         Sensor instance (0 = first), as the autopilot numbers them.
-    ekf_core : int
-        EKF core of the reference estimate (DataFlash XKF1 ``C``).
+    ekf_core : int or None
+        EKF core of the reference estimate (DataFlash XKF1 ``C``, PX4's EKF2 instance); None:
+        the estimator the autopilot flew on (ArduPilot's ``AHRS_EKF_TYPE``, its first core).
+        A core named explicitly is taken even where the autopilot flew on another estimator
+        (DCM, or a simulator's truth).
     topics : mapping
         MCAP topic overrides by stream name (``{"imu": "/my/imu"}``).
     """
@@ -43,7 +46,7 @@ class ReadOptions:
     baro: int = 0
     gnss: int = 0
     mag: int = 0
-    ekf_core: int = 0
+    ekf_core: int | None = None
     topics: Mapping[str, str] = field(default_factory=dict)
 
 

@@ -558,14 +558,15 @@ def _reference(
     Raises
     ------
     LogFormatError
-        ``options.ekf_core`` (when not 0) is not in the log.
+        ``options.ekf_core`` (when given) is not in the log.
     """
     ekf_type = int(params.get("AHRS_EKF_TYPE", -1))
     order = ("XKF1", "NKF1", "EKF1")
     if ekf_type in _EKF_BY_TYPE:  # the EKF the autopilot flew on first
         order = (_EKF_BY_TYPE[ekf_type], *(n for n in order if n != _EKF_BY_TYPE[ekf_type]))
-    found = _ekf(msgs, options.ekf_core, order)
-    if found is None and options.ekf_core != 0:
+    core = 0 if options.ekf_core is None else options.ekf_core
+    found = _ekf(msgs, core, order)
+    if found is None and options.ekf_core is not None:
         cores = _ekf_cores(msgs, order)
         have = "; ".join(f"{n} cores {', '.join(map(str, c))}" for n, c in cores.items())
         raise LogFormatError(
@@ -573,7 +574,7 @@ def _reference(
             + (f"it has {have}" if have else "it has no EKF output")
             + ")"
         )
-    if ekf_type in (0, 10) and options.ekf_core == 0:
+    if ekf_type in (0, 10) and options.ekf_core is None:
         found = None  # DCM or the simulator's truth flew: ATT + POS is what it flew on
     texts = _texts(msgs)
     trim = reference.trim_rad(params)
@@ -583,7 +584,7 @@ def _reference(
         label, name, m = found
         t_raw = _time_s(m, name)
         euler = _euler(m)
-        status, by_text = _ekf_validity(msgs, name, options.ekf_core, texts)
+        status, by_text = _ekf_validity(msgs, name, core, texts)
         q = quat_from_euler(*reference.untrim(euler, trim).T)
         cols_in = {"q": q, "v": _cols(m, "VN", "VE", "VD"), "e": euler}
         cols_in["ned"] = _cols(m, "PN", "PE", "PD")
@@ -591,6 +592,10 @@ def _reference(
         validity = reference.combine(
             status, by_text, t, cols["e"], first_fix, "the first 3-D GNSS fix"
         )
+        # POS is what the autopilot flew on: its primary core's, not another core's, and not
+        # an EKF's at all when DCM or the simulator's truth flew
+        if core != 0 or ekf_type in (0, 10):
+            position = None
         source = label + (" + POS" if position is not None else "")
         if position is None:
             position = _ned_position(cols["ned"], t, msgs, gnss, validity.position_from_s, meta)

@@ -676,7 +676,7 @@ def _reference(
     ekf: tuple[int, str],
 ) -> NavStream | None:
     """EKF2's estimate, valid where it is (module docstring), with its datum stated."""
-    k = options.ekf_core
+    k = options.ekf_core or 0
     if k:
         have = _instances(topics, "estimator_attitude")
         if k not in have:
