@@ -1,6 +1,6 @@
 """``inssynth``: write a simulated flight (VN-100 sensors by default) with truth as MCAP, tlog
-(insreplay's own messages or the telemetry an ArduPilot vehicle streams) or an ArduPilot
-DataFlash ``.bin``.
+(insreplay's own messages or the telemetry an ArduPilot vehicle streams), an ArduPilot
+DataFlash ``.bin`` or a PX4 ULog ``.ulg``.
 
 Exit codes: 0 written; 2 bad arguments, scenario or spec; 3 the output cannot be written.
 """
@@ -11,21 +11,26 @@ import argparse
 import sys
 import time
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 
+from replay.flightlog import NavStream
 from replay.formats.dataflash_write import write_dataflash
 from replay.formats.mcap_log import write_mcap
 from replay.formats.tlog import write_tlog, write_tlog_ardupilot
+from replay.formats.ulog_write import Px4LogConfig, write_ulog_px4
 from replay.specs import PRESETS, SpecError, load_spec, with_imu_rate
-from synth.ardupilot import IMU_RATE_RANGE_HZ, ArdupilotConfig, autopilot_view
+from synth.ardupilot import IMU_RATE_RANGE_HZ, ArdupilotConfig, _estimate, autopilot_view
 from synth.scenario import BUILTIN, ScenarioError, load_scenario
 from synth.simulate import EXPERIMENTS, SimulationConfig, format_outages, parse_outages, simulate
 
 EXIT_OK, EXIT_USAGE, EXIT_OUTPUT = 0, 2, 3
-WRITERS = {".mcap": "mcap", ".tlog": "tlog", ".bin": "bin"}
+WRITERS = {".mcap": "mcap", ".tlog": "tlog", ".bin": "bin", ".ulg": "ulg"}
 #: the truth rate by default: this, or the IMU rate when that is lower
 TRUTH_RATE_HZ = 50.0
 STREAM_RATE_HZ = 50.0
+#: what the PX4 ULog holds (PX4's default logging profile)
+PX4_LOG = Px4LogConfig()
 #: what each preset spec is, for ``--help``
 SPEC_LABELS = {
     "vn100": "the paper's VN-100, the default",
@@ -39,8 +44,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="inssynth",
         description="Simulate the IMU, baro and GNSS of a flight, with truth, at the rates of the "
-        "sensor spec (vn100: 400, 100 and 10 Hz), and write it as MCAP (ROS 2 messages) or a "
-        "MAVLink 2 tlog.",
+        "sensor spec (vn100: 400, 100 and 10 Hz), and write it as MCAP (ROS 2 messages), a "
+        "MAVLink 2 tlog, an ArduPilot DataFlash .bin or a PX4 ULog .ulg.",
         epilog="Example: inssynth -o paper_exp2.mcap --experiment 2 --seed 1",
     )
     p.add_argument(
@@ -48,15 +53,16 @@ def build_parser() -> argparse.ArgumentParser:
         "--output",
         required=True,
         type=Path,
-        help="output file; the format follows the extension (.mcap, .tlog, .bin) unless "
+        help="output file; the format follows the extension (.mcap, .tlog, .bin, .ulg) unless "
         "--format says it",
     )
     p.add_argument(
         "--format",
         choices=sorted(set(WRITERS.values())),
         default=None,
-        help="mcap (ROS 2 messages), tlog (MAVLink 2) or bin (ArduPilot DataFlash); it must "
-        "agree with the extension (default: from the extension)",
+        help="mcap (ROS 2 messages), tlog (MAVLink 2), bin (ArduPilot DataFlash) or ulg (PX4 "
+        "ULog: sensor_combined at the IMU rate, EKF2-like estimate, ground truth topics); it "
+        "must agree with the extension (default: from the extension)",
     )
     p.add_argument(
         "--dialect",
@@ -77,9 +83,10 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=None,
         metavar="HZ",
-        help="IMU rate: the simulated rate for mcap and insreplay tlogs; for bin and ardupilot "
-        "tlogs the logged rate (25 to 400 Hz, a divisor of the simulated rate: the spec's, or "
-        "this when higher) of the 20 Hz low-passed samples (default: the spec's, at most 400)",
+        help="IMU rate: the simulated rate for mcap, ulg and insreplay tlogs; for bin and "
+        "ardupilot tlogs the logged rate (25 to 400 Hz, a divisor of the simulated rate: the "
+        "spec's, or this when higher) of the 20 Hz low-passed samples (default: the spec's, at "
+        "most 400)",
     )
     p.add_argument(
         "--ardupilot-layout",
@@ -156,7 +163,7 @@ def _output_format(parser: argparse.ArgumentParser, args: argparse.Namespace) ->
     if args.format is None:
         if by_extension is None:
             parser.error(
-                f"output {args.output} must end in .mcap, .tlog or .bin (or give --format)"
+                f"output {args.output} must end in .mcap, .tlog or .bin (or .ulg; or give --format)"
             )
         return by_extension
     if by_extension is not None and by_extension != args.format:
@@ -193,6 +200,18 @@ def _rates(spec, ardupilot: bool, args) -> tuple[object, float, float | None]:
             f"--truth-rate {truth_rate:g} must divide the IMU rate {spec.imu.rate_hz:g} Hz"
         )
     return spec, truth_rate, log_rate
+
+
+def px4_estimate(log) -> tuple[NavStream, float]:
+    """EKF2's estimate for a ULog, and when it aligns (s): made as the ArduPilot view makes
+    XKF1's (:mod:`synth.ardupilot`: the truth plus its stated constant error, unaligned before
+    ``align_s``), without the AHRS trim, which PX4 does not have."""
+    truth = log.truth
+    if truth.height_datum == "ellipsoid":
+        undulation = float(log.metadata.get("geoid_undulation_m", 0.0))
+        truth = replace(truth, height_m=truth.height_m - undulation, height_datum="msl")
+    estimate, _, origin = _estimate(truth, ArdupilotConfig(trim_rad=(0.0, 0.0)))
+    return estimate, float(origin[0])
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -241,6 +260,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             if ardupilot
             else None
         )
+        estimate = px4_estimate(log) if fmt == "ulg" else None
     except (ScenarioError, ValueError) as exc:
         print(f"inssynth: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
@@ -258,6 +278,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             n_messages = write_mcap(args.output, log, variances)
         elif fmt == "bin":
             n_messages = write_dataflash(args.output, view, layout=args.ardupilot_layout)
+        elif fmt == "ulg":
+            n_messages = write_ulog_px4(args.output, log, *estimate, PX4_LOG)
         elif view is not None:
             n_messages = write_tlog_ardupilot(args.output, view, stream_rate)
         else:
@@ -280,6 +302,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             text += (
                 f"\n  {what}: IMU logged at {imu_hz:g} Hz after a "
                 f"{view.params['INS_GYRO_FILTER']:g} Hz low-pass"
+            )
+        elif estimate is not None:
+            text += (
+                f"\n  PX4 {PX4_LOG.version} ULog: sensor_combined at the IMU rate, fixes stamped "
+                f"EKF2_GPS_DELAY = {PX4_LOG.gps_delay_ms:g} ms late, EKF2 aligned from "
+                f"{estimate[1]:g} s"
             )
         print(text)
     return EXIT_OK
