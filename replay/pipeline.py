@@ -49,7 +49,13 @@ from replay.magnetic import MODES as MAG_MODES
 from replay.magnetic import MagInput, field_problem, mag_input
 from replay.metrics import StateErrors, grid_rows, scalar_errors, state_errors
 from replay.plausibility import despiked
-from replay.reference_check import check_heading, without_attitude
+from replay.reference_check import (
+    PositionCheck,
+    check_heading,
+    check_position,
+    without_attitude,
+    without_spans,
+)
 from replay.separate import SeparateOptions, StartSigma, baro_sigma, receiver_filter, run_separate
 from replay.solution import Solution
 from replay.specs import PRESETS, SensorSpec, SpecSource, load_spec
@@ -316,6 +322,9 @@ class ReplayResult:
     #: spans (s) where the reference's attitude is not used: its heading leaves the log's gyros
     #: (``replay.reference_check``)
     reference_unused: list[tuple[float, float]] = field(default_factory=list)
+    #: spans (s) where the reference is not used at all: its position leaves the receiver's
+    #: track (``replay.reference_check.check_position``)
+    reference_unusable: list[tuple[float, float]] = field(default_factory=list)
 
 
 REFERENCE_KINDS = ("truth", "autopilot", "gnss", "none")
@@ -599,6 +608,7 @@ def merge_segments(results: list[ReplayResult], failed: list[str]) -> ReplayResu
         notes=notes,
         gnss_gaps=[g for r in results for g in r.gnss_gaps],
         reference_unused=[u for r in results for u in r.reference_unused],
+        reference_unusable=[u for r in results for u in r.reference_unusable],
     )
 
 
@@ -855,6 +865,20 @@ def _replay_span(
             )
             notes["reference heading"] = check.note()
             unused = check.unused
+    unusable: list[tuple[float, float]] = []
+    if reference.kind == "autopilot":  # does its position follow the receiver?
+        off = check_position(reference.nav, log.gnss)
+        if off.spans:
+            unusable = off.spans
+            reference = dataclasses.replace(
+                reference,
+                nav=without_spans(reference.nav, unusable),
+                label=reference.label
+                + "; NOT USABLE over "
+                + ", ".join(f"{a:.1f}-{b:.1f}" for a, b in unusable)
+                + " s (its position leaves the GNSS fixes)",
+            )
+            notes["reference position"] = off.note()
     if reference.kind == "gnss":  # never judge a scheme against the fixes it used
         log, reference = hold_back_fixes(log)
     undulation = heights.gnss_undulation(log)
@@ -944,6 +968,8 @@ def _replay_span(
         if message := gnss_use_warning(key, res, int(usable.sum())):
             notes[f"GNSS use ({key})"] = message
             warnings.warn(message, stacklevel=2)
+    if unusable and "loose" in schemes:  # where the estimate fails, does our filter hold?
+        notes["reference position"] += "; " + _holds_note(schemes["loose"], unusable, off)
     if reference.kind == "truth":
         missing = [
             name
@@ -973,6 +999,7 @@ def _replay_span(
         baro_offset_m=baro_offset,
         gnss_height_offset_m=gnss_offset,
         reference_unused=unused,
+        reference_unusable=unusable,
     )
 
 
@@ -1056,6 +1083,26 @@ def _run_loose(
         v = verdict_of(res, reference.kind)
         out[key] = dataclasses.replace(res, verdict=v)
     return out
+
+
+def _holds_note(loose: SchemeResult, spans: list[tuple[float, float]], off: PositionCheck) -> str:
+    """How closely the loose filter predicts the fixes where the reference fails: its GNSS
+    position innovations (each fix against the INS before the update) inside ``spans``."""
+    inn = loose.diagnostics.innovations.get("gnss_position") if loose.diagnostics else None
+    if inn is None:
+        return f"{loose.solution.scheme} has no GNSS position innovations there"
+    inside = np.zeros(inn.t.size, bool)
+    for a, b in spans:
+        inside |= (inn.t >= a) & (inn.t <= b)
+    if not inside.any():
+        return f"{loose.solution.scheme} was offered no fix there"
+    hor = np.hypot(inn.innovation[inside, 0], inn.innovation[inside, 1])
+    used = float(inn.accepted[inside].mean())
+    return (
+        f"there {loose.solution.scheme} predicts each fix within {np.sqrt(np.mean(hor**2)):.2f} m "
+        f"RMS ({np.max(hor):.2f} m at most; its GNSS position innovations, {100 * used:.0f} % of "
+        f"the fixes accepted), where the estimate is up to {off.worst[1]:.1f} m off them"
+    )
 
 
 def _magnetometer(

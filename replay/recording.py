@@ -703,6 +703,9 @@ def _events(w: _Writer, result: ReplayResult, log: FlightLog) -> None:
     for a, b in result.reference_unused:
         add(a, "reference attitude not used: its heading leaves the log's gyros", "WARN")
         add(b, "reference attitude used again", "INFO")
+    for a, b in result.reference_unusable:
+        add(a, "reference not usable: its position leaves the GNSS fixes", "WARN")
+        add(b, "reference usable again", "INFO")
     if log.imu is not None:
         segments = imu_segments(log)
         replayed_spans = _replayed_spans(log)

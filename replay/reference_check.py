@@ -180,3 +180,117 @@ def without_attitude(reference: NavStream, spans: list[tuple[float, float]]) -> 
     quat = reference.quat_nb.copy()
     quat[out] = np.nan
     return dataclasses.replace(reference, quat_nb=quat)
+
+
+#: a reference position further from a GNSS fix than the larger of this and
+#: POSITION_SIGMAS times the fix's reported accuracy is off the receiver's track, m
+POSITION_FLOOR_M = 3.0
+POSITION_SIGMAS = 5.0
+#: plus the distance flown in this long: a receiver's unstated latency (a simulator's GPS lags
+#: 0.1-0.2 s) and the time between fix and reference sample, s
+POSITION_LAG_S = 0.25
+#: off-track fixes closer together than this are one span; shorter spans are not reported, s
+POSITION_MERGE_S = 2.0
+POSITION_MIN_SPAN_S = 1.0
+
+
+@dataclass(frozen=True)
+class PositionCheck:
+    """Where the reference's position leaves the receiver's track.
+
+    Attributes
+    ----------
+    spans : list of (float, float)
+        Where the reference is not used (s).
+    worst : tuple of float
+        ``(t, distance_m, bound_m)`` of the fix furthest beyond its bound, or empty.
+    fixes : int
+        How many fixes were compared.
+    """
+
+    spans: list[tuple[float, float]]
+    worst: tuple[float, ...]
+    fixes: int
+
+    def note(self) -> str:
+        """One line for the notes, or empty when the reference follows the receiver."""
+        if not self.spans:
+            return ""
+        t, distance, bound = self.worst
+        total = sum(b - a for a, b in self.spans)
+        return (
+            f"the reference is not usable over {total:.0f} s "
+            f"({', '.join(f'{a:.1f}-{b:.1f}' for a, b in self.spans[:4])}"
+            f"{' ...' if len(self.spans) > 4 else ''} s): its position leaves the GNSS fixes, "
+            f"up to {distance:.1f} m at {t:.1f} s where the fix's accuracy and speed allow "
+            f"{bound:.1f} m; it is not compared there"
+        )
+
+
+def check_position(reference: NavStream, gnss: GnssStream) -> PositionCheck:
+    """Compare the reference's horizontal position with each usable GNSS fix.
+
+    A fix is off the reference when their distance exceeds ``max(POSITION_FLOOR_M,
+    POSITION_SIGMAS * h_acc) + POSITION_LAG_S * speed`` (the receiver's horizontal accuracy,
+    the floor alone where it reports none; its horizontal speed). Off fixes within
+    ``POSITION_MERGE_S`` of each other form a span; spans of at least ``POSITION_MIN_SPAN_S``
+    are returned. A good EKF stays within a metre or two of its receiver; one that has lost
+    its position, or fuses a glitch the receiver does not have, does not.
+
+    Parameters
+    ----------
+    reference : NavStream
+        The reference; rows with NaN latitude are not compared.
+    gnss : GnssStream
+        The fixes (times as the reference's clock has them: latency already taken out).
+    """
+    from replay.earth import radii
+    from replay.flightlog import usable_epochs
+
+    have = np.isfinite(reference.lat) & np.isfinite(reference.lon)
+    ok = usable_epochs(gnss)
+    if have.sum() < 2 or not ok.any():
+        return PositionCheck([], (), 0)
+    t_ref = reference.t[have]
+    inside = ok & (gnss.t >= t_ref[0]) & (gnss.t <= t_ref[-1])
+    t = gnss.t[inside]
+    if not t.size:
+        return PositionCheck([], (), 0)
+    lat = np.interp(t, t_ref, reference.lat[have])
+    lon = np.interp(t, t_ref, reference.lon[have])
+    r_m, r_n = radii(gnss.lat[inside])
+    d_n = (lat - gnss.lat[inside]) * r_m
+    d_e = (lon - gnss.lon[inside]) * r_n * np.cos(gnss.lat[inside])
+    distance = np.hypot(d_n, d_e)
+    acc = np.nan_to_num(gnss.h_acc_m[inside], nan=0.0)
+    speed = np.nan_to_num(np.hypot(gnss.velocity_n[inside, 0], gnss.velocity_n[inside, 1]))
+    bound = np.maximum(POSITION_FLOOR_M, POSITION_SIGMAS * acc) + POSITION_LAG_S * speed
+    off = distance > bound
+    if not off.any():
+        return PositionCheck([], (), int(t.size))
+    k = int(np.argmax(np.where(off, distance - bound, -np.inf)))
+    spans: list[tuple[float, float]] = []
+    for x in t[off]:
+        if spans and x - spans[-1][1] <= POSITION_MERGE_S:
+            spans[-1] = (spans[-1][0], float(x))
+        else:
+            spans.append((float(x), float(x)))
+    spans = [(a, b) for a, b in spans if b - a >= POSITION_MIN_SPAN_S]
+    if not spans:
+        return PositionCheck([], (), int(t.size))
+    return PositionCheck(spans, (float(t[k]), float(distance[k]), float(bound[k])), int(t.size))
+
+
+def without_spans(reference: NavStream, spans: list[tuple[float, float]]) -> NavStream:
+    """The reference with every field blanked (NaN) inside ``spans`` (s)."""
+    if not spans:
+        return reference
+    out = np.zeros(reference.t.size, bool)
+    for a, b in spans:
+        out |= (reference.t >= a) & (reference.t <= b)
+    fields = {
+        name: np.where(out.reshape((-1,) + (1,) * (col.ndim - 1)), np.nan, col)
+        for name in ("lat", "lon", "height_m", "velocity_n", "quat_nb")
+        if (col := getattr(reference, name)) is not None
+    }
+    return dataclasses.replace(reference, **fields)

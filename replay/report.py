@@ -24,7 +24,8 @@ def summary(result: ReplayResult) -> dict[str, Any]:
     """The run as a JSON-ready dict with stable keys.
 
     ``{"log", "reference_kind", "reference", "init": {"method", "note", "t_s"},
-    "gnss_gaps_s", "reference_attitude_unused_s", "notes", "schemes": {key: {"label",
+    "gnss_gaps_s", "reference_attitude_unused_s", "reference_unusable_s", "notes", "schemes":
+    {key: {"label",
     "samples", "rms": {...}, "max": {...}, "rejected", "resets", "consistency"}}}``;
     RMS and max keys are ``horizontal_m``, ``height_m``, ``velocity_mps``, ``attitude_deg``;
     a value with nothing to compare is null.
@@ -65,6 +66,7 @@ def summary(result: ReplayResult) -> dict[str, Any]:
         "reference_attitude_unused_s": [
             [round(a, 3), round(b, 3)] for a, b in result.reference_unused
         ],
+        "reference_unusable_s": [[round(a, 3), round(b, 3)] for a, b in result.reference_unusable],
         "notes": dict(result.notes),
         "schemes": schemes,
     }

@@ -102,3 +102,56 @@ def test_the_real_logs(realdata):
     loiter = read_log(realdata / "sitl_copter_loiter.BIN")
     check = check_heading(loiter.imu, loiter.reference, SPEC.imu.gyro.bias_sigma, loiter.gnss)
     assert check.windows > 10 and check.spans == []
+
+
+def test_a_reference_that_leaves_the_receiver_is_not_used_there(flight):
+    """The truth as a reference passes against its own fixes; pulled 30 m east for 20 s (an
+    EKF fusing a glitch; the receiver reports 2.1 m and the flight is at 20 m/s: the bound is
+    15 m), those 20 s are not used, and nothing else is."""
+    from replay.earth import radii
+    from replay.reference_check import check_position, without_spans
+
+    nav = _truth_nav(flight)
+    assert check_position(nav, flight.gnss).spans == []
+    pulled = (nav.t > 50.0) & (nav.t < 70.0)
+    r_n = radii(nav.lat)[1]
+    lon = nav.lon + np.where(pulled, 30.0 / (r_n * np.cos(nav.lat)), 0.0)
+    check = check_position(dataclasses.replace(nav, lon=lon), flight.gnss)
+    assert len(check.spans) == 1
+    a, b = check.spans[0]
+    assert 50.0 <= a <= 51.5 and 68.5 <= b <= 70.0
+    assert check.worst[1] == pytest.approx(30.0, abs=6.0)  # the pull and the receiver's error
+    assert "not usable" in check.note()
+    blanked = without_spans(nav, check.spans)
+    gone = (nav.t >= a) & (nav.t <= b)
+    assert np.isnan(blanked.lat[gone]).all() and np.isnan(blanked.quat_nb[gone]).all()
+    assert np.isfinite(blanked.lat[~gone]).all()
+
+
+def test_the_failing_px4_flight_says_its_ekf2_is_not_a_reference(realdata):
+    """px4_real_quad_ekf_failure: EKF2 leaves its receiver by up to 9.6 m (accuracy 0.6 m)
+    from 116.6 s on: the table, the JSON and the recording say it is not usable there, and
+    both schemes still get a verdict."""
+    from replay.logs import read_log
+    from replay.pipeline import ReplayConfig, replay_log
+    from replay.report import summary
+
+    log = read_log(realdata / "px4_real_quad_ekf_failure.ulg")
+    result = replay_log(log, ReplayConfig.for_log(log))
+    assert result.reference.kind == "autopilot" and "NOT USABLE" in result.reference.label
+    (a, b), *_ = result.reference_unusable
+    assert 110.0 < a < 118.0 and b > 124.0
+    assert "predicts each fix within" in result.notes["reference position"]
+    obj = summary(result)
+    assert obj["reference_unusable_s"] and obj["reference_unusable_s"][0][0] == pytest.approx(
+        a, abs=1e-3
+    )
+    for key in ("loose", "separate"):
+        assert result.schemes[key].verdict.value in (
+            "consistent",
+            "overconfident",
+            "underconfident",
+            "diverged",
+            "unjudged",
+        )
+    assert result.schemes["loose"].verdict.value != "consistent"
