@@ -60,6 +60,7 @@ from replay.separate import SeparateOptions, StartSigma, baro_sigma, receiver_fi
 from replay.solution import Solution
 from replay.specs import PRESETS, SensorSpec, SpecSource, load_spec
 from replay.strapdown import MAX_STEP_ANGLE_RAD, NavState, step_angles
+from replay.timebase import shifted
 from replay.verdict import Verdict, verdict_of
 
 FloatArray = NDArray[np.float64]
@@ -808,7 +809,7 @@ def replay_log(log: FlightLog, config: ReplayConfig | None = None, name: str = "
     latency = log.gnss.latency_s
     if latency:  # the receiver's fixes are valid that long before they were logged
         log = dataclasses.replace(
-            log, gnss=dataclasses.replace(log.gnss, t=log.gnss.t - latency, latency_s=0.0)
+            log, gnss=dataclasses.replace(log.gnss, t=shifted(log.gnss.t, latency), latency_s=0.0)
         )
         notes["gnss latency"] = f"fixes taken as valid {latency:g} s before they were logged"
     spans = replay_segments(log)

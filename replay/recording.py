@@ -62,6 +62,7 @@ from replay.error_model import SE_ACC_BIAS, SE_ACC_DRIFT, SE_BARO, SE_GYRO_BIAS,
 from replay.flightlog import FIX_3D, FlightLog, NavStream
 from replay.formats.atomic import atomic_path
 from replay.pipeline import ReplayConfig, ReplayResult, SchemeResult, imu_segments, replay_span
+from replay.timebase import shifted
 
 FloatArray = NDArray[np.float64]
 APP_ID = "insreplay"
@@ -543,7 +544,8 @@ def _shifted(log: FlightLog) -> FlightLog:
     g = log.gnss
     if g is None or not g.latency_s:
         return log
-    return dataclasses.replace(log, gnss=dataclasses.replace(g, t=g.t - g.latency_s, latency_s=0.0))
+    gnss = dataclasses.replace(g, t=shifted(g.t, g.latency_s), latency_s=0.0)
+    return dataclasses.replace(log, gnss=gnss)
 
 
 def _replayed_spans(log: FlightLog) -> list[tuple[float, float]]:

@@ -99,6 +99,17 @@ def clean_times(t: FloatArray, max_jump_s: float = DEFAULT_MAX_JUMP_S) -> TimeCl
     return TimeCleaning(keep, int(counts[0]), int(counts[1]), int(counts[2]), int(counts[3]))
 
 
+#: times shifted by a stated offset are rounded to this (s): a fix stamped 110 ms after its
+#: validity, on a microsecond clock, lands on its IMU sample exactly, not 1e-15 s beside it
+SHIFT_RESOLUTION_DECIMALS = 9
+
+
+def shifted(t: FloatArray, offset_s: float) -> FloatArray:
+    """``t - offset_s`` (s), rounded to the nanosecond, so that a stream whose stamps were
+    ``offset_s`` late falls on the clock's own instants (a ULog's microseconds)."""
+    return np.round(np.asarray(t, float) - offset_s, SHIFT_RESOLUTION_DECIMALS)
+
+
 def unwrap_counter(ticks: NDArray[np.integer], bits: int) -> NDArray[np.int64]:
     """Unwrap an unsigned counter of ``bits`` bits that rolls over (e.g. ``time_boot_ms``)."""
     x = np.asarray(ticks, dtype=np.int64)

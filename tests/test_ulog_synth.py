@@ -7,7 +7,6 @@ One 40 s paper flight with the ``mems`` spec (IMU 400 Hz, baro 10 Hz, GNSS 5 Hz,
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import numpy as np
@@ -211,16 +210,6 @@ def test_the_flights_metadata_is_carried_in_info_messages(flight, ulg):
     )
 
 
-def _with_synth_metadata(path):
-    """read_ulog's log with the flight's metadata, as read_ulog should carry it (reported)."""
-    log = read_ulog(path)
-    ulog, _ = parse_ulog(path, ())
-    return dataclasses.replace(log, metadata=synth_metadata(ulog.msg_info_dict) | log.metadata)
-
-
-@pytest.mark.xfail(
-    strict=True, reason="read_ulog does not carry the insreplay_* info messages yet (reported)"
-)
 def test_insreplay_takes_the_spec_and_seed_the_ulog_was_made_with(ulg):
     meta = read_log(ulg).metadata
     assert meta.get("spec") == "mems" and meta.get("seed") == str(SEED)
@@ -265,18 +254,14 @@ def test_its_replay_matches_the_same_flight_as_mcap(flight, estimate, mcap, tmp_
     0.800 m height, 0.129 m/s, 1.82 deg in both; separate 2.90 m, 0.63 m, 0.210 m/s, 10.4 deg."""
     path = tmp_path / "f.ulg"
     write_ulog_px4(path, flight, *estimate, Px4LogConfig(gps_delay_ms=0.0))
-    assert not _figures_apart(mcap, _with_synth_metadata(path))
+    assert not _figures_apart(mcap, read_ulog(path))
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="the replay takes EKF2_GPS_DELAY out in floating point (t - 0.11): 46 of 201 fix "
-    "times land 1e-15 s off their IMU sample, 12 of them before it, and the loose filter's "
-    "velocity RMS moves 3 %, its attitude RMS 1.8 % (reported)",
-)
 def test_its_replay_matches_mcap_with_the_default_gps_delay(mcap, ulg):
-    """The same with PX4's default EKF2_GPS_DELAY of 110 ms, which the replay takes out."""
-    assert not _figures_apart(mcap, _with_synth_metadata(ulg))
+    """The same with PX4's default EKF2_GPS_DELAY of 110 ms, which the replay takes out
+    (rounded to the nanosecond: in plain floating point 46 of 201 fix times landed 1e-15 s
+    off their IMU sample and the loose velocity RMS moved 3 %)."""
+    assert not _figures_apart(mcap, read_ulog(ulg))
 
 
 def test_inssynth_writes_a_ulog_that_insreplay_reads(tmp_path, capsys):

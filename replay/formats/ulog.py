@@ -826,6 +826,23 @@ def _dropouts(ulog: Any, skipped: Skipped, meta: dict) -> None:
     }
 
 
+#: info keys carrying a synthesized flight's metadata (``replay.formats.ulog_write``):
+#: ``insreplay_seed`` ...
+INFO_PREFIX = "insreplay_"
+
+
+def synth_metadata(info: Mapping[str, Any]) -> dict[str, str]:
+    """The flight metadata an insreplay-written ULog carries in its info messages
+    (``insreplay_<key>``), by key; empty for any other ULog.
+
+    Parameters
+    ----------
+    info : mapping
+        pyulog's ``ULog.msg_info_dict``.
+    """
+    return {k[len(INFO_PREFIX) :]: str(v) for k, v in info.items() if k.startswith(INFO_PREFIX)}
+
+
 def read_ulog(path: str | os.PathLike[str], options: ReadOptions | None = None) -> FlightLog:
     """Read a PX4 ULog ``.ulg`` into a :class:`FlightLog` (module docstring for sources).
 
@@ -867,6 +884,7 @@ def read_ulog(path: str | os.PathLike[str], options: ReadOptions | None = None) 
     skipped.add("file", "corrupted data (pyulog resynchronised)", int(ulog.file_corruption))
     meta: dict[str, Any] = metadata_base(path, "ulog")
     info = ulog.msg_info_dict
+    meta |= synth_metadata(info)  # a synthesized flight's seed, spec, undulation, date
     params = dict(ulog.initial_parameters)
     meta["vehicle"] = _VEHICLES.get(int(params.get("MAV_TYPE", -1)), "")
     meta["firmware"] = _firmware(info)

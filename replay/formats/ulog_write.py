@@ -69,7 +69,14 @@ from numpy.typing import NDArray
 from replay import __version__, atmosphere, earth
 from replay.flightlog import FIX_3D, FlightLog, NavStream
 from replay.formats.atomic import atomic_output
-from replay.formats.ulog import CS_GNSS_POS, CS_TILT_ALIGN, CS_YAW_ALIGN, ULOG_MAGIC
+from replay.formats.ulog import (
+    CS_GNSS_POS,
+    CS_TILT_ALIGN,
+    CS_YAW_ALIGN,
+    INFO_PREFIX,
+    ULOG_MAGIC,
+    synth_metadata,
+)
 from replay.rotation import euler_from_quat
 
 __all__ = [
@@ -90,8 +97,6 @@ Px4Version = Literal["1.15", "1.14"]
 
 #: ULog file version in the header
 FILE_VERSION = 1
-#: info keys carrying the flight's metadata: ``insreplay_seed`` ...
-INFO_PREFIX = "insreplay_"
 #: ``ver_sw_release`` (0xAABBCCTT: major, minor, patch, type 255 = release)
 VER_SW_RELEASE = MappingProxyType({"1.15": 0x010F00FF, "1.14": 0x010E00FF})
 #: estimator_status.control_mode_flags bits besides the reader's (EKF2 filter_control_status)
@@ -915,18 +920,6 @@ def px4_log(
     }
     starts = [int(np.asarray(tp.columns["timestamp"]).min()) for tp in topics if tp.size]
     return Px4Log(tuple(topics), formats, params, info, start_us=max(0, min(starts)))
-
-
-def synth_metadata(info: Mapping[str, Any]) -> dict[str, str]:
-    """The flight metadata a ULog of :func:`write_ulog_px4` carries in its info messages
-    (``insreplay_<key>``), by key; empty for any other ULog.
-
-    Parameters
-    ----------
-    info : mapping
-        pyulog's ``ULog.msg_info_dict``.
-    """
-    return {k[len(INFO_PREFIX) :]: str(v) for k, v in info.items() if k.startswith(INFO_PREFIX)}
 
 
 def write_ulog_px4(
