@@ -71,3 +71,15 @@ def test_interpolation_with_gaps_and_quaternions():
     q[1] *= -1  # the same attitude with the other sign
     mid = interp_quaternions(np.array([1.5]), np.arange(3.0), q)
     np.testing.assert_allclose(abs(mid[0, 0]), abs(np.cos(np.radians(183.5) / 2)), atol=1e-4)
+
+
+def test_a_shifted_stamp_lands_on_the_clocks_own_instant():
+    """Fixes stamped 110 ms after their validity on a microsecond clock: shifted back, each is
+    the IMU sample time it was taken at, exactly (plain subtraction misses by 1e-15 s)."""
+    from replay.timebase import shifted
+
+    us = np.arange(1_000_000, 60_000_000, 200_011, dtype=np.int64)
+    imu_t = us / 1e6
+    stamped = (us + 110_000) / 1e6
+    assert np.any(stamped - 0.11 != imu_t)  # what rounding is for
+    np.testing.assert_array_equal(shifted(stamped, 0.11), imu_t)
