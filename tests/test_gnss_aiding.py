@@ -153,6 +153,11 @@ def test_the_lever_arm_comes_from_the_log_parameters(flight):
     result = replay_log(log, dataclasses.replace(config, schemes=("loose",)))
     assert "GPS_POS1_*" in result.notes["lever arm"]
     assert math.isfinite(result.schemes["loose"].accuracy.rms["horizontal_m"])
+    px4 = {"EKF2_GPS_POS_X": 0.15, "EKF2_GPS_POS_Z": -0.2, "EKF2_IMU_POS_X": 0.05}
+    px4_log = dataclasses.replace(flight, metadata=dict(flight.metadata, params=px4))
+    config = ReplayConfig.for_log(px4_log)
+    assert config.lever_arm_b == pytest.approx((0.10, 0.0, -0.2))
+    assert "EKF2_GPS_POS_* - EKF2_IMU_POS_*" in config.lever_arm_source
 
 
 def test_a_receiver_slower_than_the_spec_is_named(flight):

@@ -206,15 +206,21 @@ def nav_params(params: Mapping[str, float]) -> dict[str, float]:
 def lever_arm_from_params(
     params: Mapping[str, float], instance: int = 0
 ) -> tuple[tuple[float, float, float] | None, str]:
-    """The IMU-to-antenna lever arm (body FRD, m) that ArduPilot's parameters state, and how:
-    ``GPS_POSn_*`` (the antenna about the body origin) minus ``INS_POS1_*`` (the IMU's).
-    ``(None, "")`` when no antenna position is set."""
-    gps = [params.get(f"GPS_POS{instance + 1}_{a}", 0.0) for a in "XYZ"]
-    ins = [params.get(f"INS_POS1_{a}", 0.0) for a in "XYZ"]
-    if not any(gps) and not any(ins):
-        return None, ""
-    arm = tuple(float(g - i) for g, i in zip(gps, ins, strict=True))
-    return arm, f"GPS_POS{instance + 1}_* - INS_POS1_* = ({arm[0]:g}, {arm[1]:g}, {arm[2]:g}) m"
+    """The IMU-to-antenna lever arm (body FRD, m) that the autopilot's parameters state, and
+    how: ArduPilot's ``GPS_POSn_*`` (the antenna about the body origin) minus ``INS_POS1_*``
+    (the IMU's), or PX4's ``EKF2_GPS_POS_*`` minus ``EKF2_IMU_POS_*``. ``(None, "")`` when no
+    antenna or IMU position is set."""
+    for gps_name, ins_name in (
+        (f"GPS_POS{instance + 1}_{{}}", "INS_POS1_{}"),
+        ("EKF2_GPS_POS_{}", "EKF2_IMU_POS_{}"),
+    ):
+        gps = [params.get(gps_name.format(a), 0.0) for a in "XYZ"]
+        ins = [params.get(ins_name.format(a), 0.0) for a in "XYZ"]
+        if any(gps) or any(ins):
+            arm = tuple(float(g - i) for g, i in zip(gps, ins, strict=True))
+            how = f"{gps_name.format('*')} - {ins_name.format('*')}"
+            return arm, f"{how} = ({arm[0]:g}, {arm[1]:g}, {arm[2]:g}) m"
+    return None, ""
 
 
 def metadata_base(path: Any, fmt: str) -> dict[str, Any]:
