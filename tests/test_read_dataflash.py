@@ -375,3 +375,17 @@ def test_a_garbled_instance_column_is_not_read_as_one_instance(tmp_path, synth_b
     path.write_bytes(data[:at] + bytes(fmt) + data[at + 89 :])
     with pytest.raises(LogFormatError, match=r"IMU .*instance column 'i', not 'I'"):
         read_log(path)
+
+
+def test_the_flight_date_comes_from_the_receivers_week(realdata):
+    """GPS week and time of week (GWk / GMS; 3.1's Week / TimeMS) date the flight for the
+    magnetic model: the copter 3.1 log named 2014-10-18_20-04-24 (local time) flew on
+    2014-10-19 UTC; a week of 0 (no fix yet) dates nothing."""
+    from replay.formats.common import flight_date_from_gps_week
+
+    assert flight_date_from_gps_week([0, 2232], [0, 86_400_000]) == "2022-10-17"
+    assert flight_date_from_gps_week([0], [5]) == ""
+    old = read_log(realdata / "copter313_2014-10-18_20-04-24.bin").metadata
+    assert old["flight_date"] == "2014-10-19" and "Week / TimeMS" in old["flight_date_source"]
+    plane = read_log(realdata / "plane40_box_pilot.BIN").metadata
+    assert plane["flight_date"] == "2022-01-26"

@@ -433,3 +433,14 @@ def test_a_velocity_never_marked_valid_is_used_when_it_agrees_with_the_fixes(rea
     )
     e = state_errors(raw, truth)
     assert np.all(np.sqrt(np.nanmean(e.velocity_n**2, axis=0)) < 0.15)
+
+
+def test_the_flight_date_comes_from_the_receivers_utc(realdata: Path) -> None:
+    """time_utc_usec of the fixes dates the flight for the magnetic model; PX4 1.9's SITL
+    logs 0 there, and gets no date."""
+    from replay.formats.common import flight_date_from_unix_us
+
+    assert flight_date_from_unix_us([0.0, 1_700_000_000e6]) == "2023-11-14"
+    real = _read(str(realdata / "px4_real_quad_pixhawk6c.ulg")).metadata
+    assert real["flight_date"] == "2023-06-26" and "time_utc_usec" in real["flight_date_source"]
+    assert "flight_date" not in _read(str(realdata / IRIS)).metadata

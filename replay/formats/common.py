@@ -8,12 +8,13 @@ stream and reason in ``metadata["skipped"]``; it raises
 
 from __future__ import annotations
 
+import datetime
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from replay import plausibility
 from replay.flightlog import NavStream
@@ -221,6 +222,36 @@ def lever_arm_from_params(
             how = f"{gps_name.format('*')} - {ins_name.format('*')}"
             return arm, f"{how} = ({arm[0]:g}, {arm[1]:g}, {arm[2]:g}) m"
     return None, ""
+
+
+#: the GPS epoch (week 0, day 0), for a receiver's week number
+GPS_EPOCH = datetime.date(1980, 1, 6)
+#: a plausible flight date: after the GPS epoch, before the next century
+_DATE_RANGE = (datetime.date(1990, 1, 1), datetime.date(2100, 1, 1))
+
+
+def flight_date_from_gps_week(week: ArrayLike, ms_of_week: ArrayLike) -> str:
+    """The date (ISO, UTC to within the leap seconds) of the first plausible GPS week and
+    millisecond of week, or ``""``."""
+    week, ms = np.asarray(week, float).ravel(), np.asarray(ms_of_week, float).ravel()
+    for w, t in zip(week, ms, strict=False):
+        if not (np.isfinite(w) and np.isfinite(t)) or w <= 0 or not 0 <= t < 604_800_000:
+            continue
+        date = GPS_EPOCH + datetime.timedelta(weeks=int(w), milliseconds=float(t))
+        if _DATE_RANGE[0] <= date < _DATE_RANGE[1]:
+            return date.isoformat()
+    return ""
+
+
+def flight_date_from_unix_us(unix_us: ArrayLike) -> str:
+    """The date (ISO, UTC) of the first plausible Unix time in microseconds, or ``""``."""
+    for us in np.asarray(unix_us, float).ravel():
+        if not np.isfinite(us) or us <= 0:
+            continue
+        date = datetime.datetime.fromtimestamp(us / 1e6, tz=datetime.UTC).date()
+        if _DATE_RANGE[0] <= date < _DATE_RANGE[1]:
+            return date.isoformat()
+    return ""
 
 
 def metadata_base(path: Any, fmt: str) -> dict[str, Any]:

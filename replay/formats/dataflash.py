@@ -60,6 +60,7 @@ from replay.formats.common import (
     ReadOptions,
     Skipped,
     clean_columns,
+    flight_date_from_gps_week,
     gnss_latency_from_params,
     metadata_base,
     nav_from_sources,
@@ -375,6 +376,13 @@ def _gnss(msgs, options: ReadOptions, skipped: Skipped, meta: dict, params: dict
     if source:
         meta["gnss_latency_source"] = f"parameter {source}"
     meta["selected"]["gnss"] = label + (" + GPA" if gpa is not None else "")
+    names = m.dtype.names or ()
+    # the receiver's GPS week and time of week: GWk / GMS, in 3.1 Week / TimeMS
+    week_cols = ("GWk", "GMS") if "GWk" in names else ("Week", "TimeMS")
+    if set(week_cols) <= set(names) and "flight_date" not in meta:
+        if date := flight_date_from_gps_week(m[week_cols[0]][ok], m[week_cols[1]][ok]):
+            meta["flight_date"] = date
+            meta["flight_date_source"] = f"{label} {' / '.join(week_cols)}"
     return GnssStream(t=t, height_datum="msl", latency_s=latency, **cols)
 
 

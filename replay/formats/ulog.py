@@ -84,6 +84,7 @@ from replay.formats.common import (
     ReadOptions,
     Skipped,
     clean_columns,
+    flight_date_from_unix_us,
     metadata_base,
     nav_from_sources,
 )
@@ -512,6 +513,10 @@ def _gnss(
         latency = float(params["EKF2_GPS_DELAY"]) / 1e3
         meta["gnss_latency_source"] = "parameter EKF2_GPS_DELAY"
     meta["selected"]["gnss"] = label
+    if "time_utc_usec" in d and "flight_date" not in meta:
+        if date := flight_date_from_unix_us(d["time_utc_usec"][fix >= FIX_3D]):
+            meta["flight_date"] = date
+            meta["flight_date_source"] = f"{label} time_utc_usec"
     return GnssStream(t=t, height_datum="msl", latency_s=latency, **cols)
 
 
