@@ -77,13 +77,24 @@ class MagInput:
 
 
 def flight_year(log: FlightLog) -> tuple[float, str]:
-    """The flight's decimal year, and where it came from."""
+    """The decimal year the field model is evaluated at, and where it came from: the flight's
+    date, held to the model's validity (``geomag.VALID_FROM`` to ``VALID_UNTIL``; the field
+    changes by about 0.1 deg and 0.1 uT a year, which the note states), else today's."""
     date = str(log.metadata.get("flight_date", ""))
     if date:
         try:
-            return geomag.decimal_year(dt.date.fromisoformat(date)), f"the flight date {date}"
+            year = geomag.decimal_year(dt.date.fromisoformat(date))
         except ValueError:
-            pass
+            year = None
+        if year is not None:
+            held = min(max(year, geomag.VALID_FROM), geomag.VALID_UNTIL - 1e-6)
+            if held == year:
+                return year, f"the flight date {date}"
+            return held, (
+                f"{held:.2f}, the nearest date of the model's validity (the flight date {date} "
+                f"is {abs(held - year):.1f} years outside it: about 0.1 deg of declination and "
+                "0.1 uT a year)"
+            )
     today = dt.date.today()
     return geomag.decimal_year(today), f"today's date, {today.isoformat()} (the log has none)"
 

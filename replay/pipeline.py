@@ -552,6 +552,8 @@ def _merge_scheme(parts: list[SchemeResult]) -> SchemeResult:
             f"segment {i + 1}: {v.value}" + (f" ({'; '.join(v.reasons)})" if v.reasons else "")
             for i, v in enumerate(verdicts)
         )
+        if all((v.value, v.reasons) == (worst_v.value, worst_v.reasons) for v in verdicts):
+            reasons = worst_v.reasons  # the same in every segment: said once
         worst = dataclasses.replace(worst_v, reasons=reasons)
     return SchemeResult(
         parts[0].key,
@@ -933,6 +935,10 @@ def _replay_span(
         schemes["separate"] = dataclasses.replace(
             separate, verdict=verdict_of(separate, reference.kind)
         )
+    if reference.kind == "truth" and schemes and (own := _autopilot_reference(log)) is not None:
+        schemes[AUTOPILOT_KEY] = _autopilot_row(
+            own, next(iter(schemes.values())), reference, undulation
+        )
     if (fast := fast_rotation(log.imu)) is not None:  # not judged where it cannot follow
         spans, per_sample = fast
         for key, res in schemes.items():
@@ -1184,10 +1190,59 @@ def replay_without_ins(
     )
 
 
+#: the autopilot's own estimate, judged beside the schemes where the log has a truth
+AUTOPILOT_KEY = "autopilot"
+
+
+def _autopilot_row(
+    own: Reference, grid_from: SchemeResult, truth: Reference, undulation: float | None
+) -> SchemeResult:
+    """The autopilot's estimate judged against the truth as a scheme is: at each judged row of
+    ``grid_from`` its sample nearest in time (within 0.25 s, NaN where it has none or is not
+    valid), on the same rows."""
+    t = grid_from.solution.nav.t[grid_from.judged]
+    nav = own.nav
+    if nav.t.size:
+        k = np.clip(np.searchsorted(nav.t, t), 1, max(nav.t.size - 1, 1))
+        k = np.where(
+            np.abs(nav.t[k - 1] - t) <= np.abs(nav.t[np.minimum(k, nav.t.size - 1)] - t), k - 1, k
+        )
+        k = np.minimum(k, nav.t.size - 1)
+        near = np.abs(nav.t[k] - t) <= 0.25
+        rows = nav.rows(k)
+        blank = lambda a: np.where(near.reshape((-1,) + (1,) * (a.ndim - 1)), a, np.nan)  # noqa: E731
+        nav = NavStream(
+            t=t,
+            lat=blank(rows.lat),
+            lon=blank(rows.lon),
+            height_m=blank(rows.height_m),
+            velocity_n=blank(rows.velocity_n),
+            quat_nb=blank(rows.quat_nb),
+            height_datum=rows.height_datum,
+        )
+    nan3 = np.full((t.size, 3), np.nan)
+    sol = Solution(scheme=own.label, nav=nav, sigma_position_n=nan3, sigma_velocity_n=nan3)
+    err = _errors(sol.nav, truth, undulation)
+    row = SchemeResult(
+        AUTOPILOT_KEY,
+        own.label,
+        sol,
+        None,
+        None,
+        None,
+        None,
+        err,
+        accuracy(err),
+        np.ones(t.size, bool),
+    )
+    why = "the autopilot's own estimate, judged on the same rows for comparison"
+    return dataclasses.replace(row, verdict=Verdict("unjudged", (why,)))
+
+
 def gnss_use_warning(key: str, result: SchemeResult, n_fixes: int) -> str:
     """A warning when a scheme used fewer than half of the ``n_fixes`` usable fix epochs after
     the start, saying why; '' otherwise."""
-    if n_fixes == 0 or key == "loose_smoothed":
+    if n_fixes == 0 or key in ("loose_smoothed", AUTOPILOT_KEY):
         return ""
     diag = result.diagnostics
     if diag is not None:  # the loose filter: every fix is offered; the gate decides

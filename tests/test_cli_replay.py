@@ -308,6 +308,11 @@ def test_the_sitl_loiter_against_its_own_ekf3(realdata):
     near = ref.rows(np.clip(np.searchsorted(ref.t, nav.t), 0, ref.t.size - 1))
     ekf = accuracy(state_errors(dataclasses.replace(near, t=nav.t), log.truth)).rms
     ours, smo = loose.accuracy.rms, smoothed.accuracy.rms
+    # the table's own autopilot row: the same EKF3 error, on the same rows
+    row = result.schemes["autopilot"]
+    assert row.verdict.value == "unjudged" and row.name.startswith("autopilot estimate (XKF1")
+    for key, value in ekf.items():
+        assert row.accuracy.rms[key] == pytest.approx(value, rel=0.05), key
     # achieved: loose 0.012 m, 0.015 m, 0.021 m/s, 0.56 deg; smoother 0.022 m, 0.013 m,
     # 0.006 m/s, 0.49 deg; EKF3 0.024 m, 0.068 m, 0.064 m/s, 0.72 deg
     margins = {"horizontal_m": 0.05, "height_m": 0.1, "velocity_mps": 0.05, "attitude_deg": 0.5}

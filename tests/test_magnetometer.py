@@ -161,3 +161,18 @@ def test_a_field_the_earth_does_not_have_is_left_out():
             note = result.notes["magnetometer"]
             assert ("used (--mag on)" in note) == used and ("not used" in note) != used
             assert ("mag" in result.schemes["loose"].diagnostics.innovations) == used
+
+
+def test_a_flight_before_the_model_is_held_to_its_first_valid_date():
+    """WMM2025 is valid from 2024-11-13: a 2014 flight is evaluated there, and the note says
+    how far outside it is (the field drifts about 0.1 deg a year); a 2026 one at its date."""
+    from replay import geomag
+    from replay.magnetic import flight_year
+
+    flight = simulate(load_scenario("paper"), MEMS, SimulationConfig(seed=1, duration_s=3.0))
+    old = dataclasses.replace(flight, metadata=dict(flight.metadata, flight_date="2014-10-19"))
+    year, note = flight_year(old)
+    assert year == geomag.VALID_FROM and "10.1 years outside" in note
+    new = dataclasses.replace(flight, metadata=dict(flight.metadata, flight_date="2026-03-01"))
+    year, note = flight_year(new)
+    assert 2026.1 < year < 2026.2 and note == "the flight date 2026-03-01"
