@@ -76,8 +76,11 @@ COLORS = {
     "truth": (40, 40, 40),
     "gnss": (220, 40, 60),
     "baro": (150, 80, 200),
+    "autopilot": (120, 120, 120),
 }
 AXIS_COLORS = ((220, 50, 50), (40, 160, 60), (50, 80, 220))
+#: a legend is drawn in a corner holding at most this share of a plot's samples, else hidden
+LEGEND_MAX_COVER = 0.01
 #: one colour per measurement kind (NIS, rejections, bursts)
 KIND_COLORS = {
     "baro": (150, 80, 200),
@@ -212,7 +215,11 @@ class _Writer:
         style = (
             rr.SeriesPoints(colors=[color], names=name, markers="circle", marker_sizes=3.0)
             if points
-            else rr.SeriesLines(colors=[color], names=name, widths=width)
+            # MinMax: where a pixel holds many samples it spans them all; the default average
+            # of min and max would draw noise about a third of its size against its bands
+            else rr.SeriesLines(
+                colors=[color], names=name, widths=width, aggregation_policy="MinMax"
+            )
         )
         self.rec.log(path, style, static=True)
         cuts = line_breaks(t_ok, self.gaps) if breaks and not points else np.zeros(0, np.int64)
@@ -251,7 +258,8 @@ class _Writer:
     def legend_corner(self, contents: list[str]) -> Any:  # rerun.blueprint.Corner2D or None
         """The corner of a plot of ``contents`` with the fewest samples under it (the first
         of equals: right top, left top, right bottom, left bottom); None when the plot would
-        name one series only."""
+        name one series only, or when every corner holds more than ``LEGEND_MAX_COVER`` of
+        the samples."""
         import rerun.blueprint as rrb
 
         found = [v for p, v in self.series.items() if any(_matches(c, p) for c in contents)]
@@ -272,17 +280,25 @@ class _Writer:
             (rrb.Corner2D.RightBottom, right & bottom),
             (rrb.Corner2D.LeftBottom, left & bottom),
         )
-        return min(corners, key=lambda c: int(c[1].sum()))[0]
+        corner, under = min(corners, key=lambda c: int(c[1].sum()))
+        if under.mean() > LEGEND_MAX_COVER:
+            return None  # every corner holds data: the series are named on hover instead
+        return corner
 
     def legend(self, contents: list[str]) -> Any:  # rerun.blueprint.PlotLegend
         """A legend for a view of ``contents``: in :meth:`legend_corner`, or hidden where the
-        view's title names the only series."""
+        view's title names the only series or every corner holds data."""
         import rerun.blueprint as rrb
 
         corner = self.legend_corner(contents)
         if corner is None:
             return rrb.PlotLegend(visible=False)
         return rrb.PlotLegend(corner=corner, visible=True)
+
+
+def _finite(a: FloatArray | None) -> bool:
+    """Whether ``a`` holds any finite value."""
+    return a is not None and bool(np.isfinite(a).any())
 
 
 def _local_ned(nav: NavStream, origin: tuple[float, float, float]) -> FloatArray:
@@ -617,7 +633,7 @@ def _innovations(
                 inn.t,
                 scale * inn.innovation[:, i],
                 None,
-                f"{axis} {unit}",
+                f"{axis.split('_')[0]} {unit}",
                 AXIS_COLORS[i % 3],
             )
             sigma_update = scale * np.sqrt(inn.s_diag[:, i])
@@ -848,16 +864,32 @@ def blueprint(result: ReplayResult, writer: _Writer | None = None) -> Any:
     overview = rrb.Grid(*overview_views, grid_columns=2, name="Overview")
     tabs = [overview]
     for k in keys:
+        s = result.schemes[k]
+        bands = {  # "±3σ" in a title only where the scheme has that sigma
+            "position": _finite(s.solution.sigma_position_n),
+            "velocity": _finite(s.solution.sigma_velocity_n),
+            "attitude": _finite(s.sigma_attitude_n),
+        }
+
+        def title(what: str, unit: str, kind: str, k: str = k, bands: dict = bands) -> str:
+            return f"{k}: {what} ({unit})" + (", ±3σ" if bands[kind] else "")
+
         views = [
-            series(f"{k}: {a} error (m), ±3σ", [f"/{k}/error/{a}/**", *outages])
+            series(title(f"{a} error", "m", "position"), [f"/{k}/error/{a}/**", *outages])
             for a in ("north", "east", "down")
         ]
         views += [
-            series(f"{k}: velocity {a} error (m/s), ±3σ", [f"/{k}/error/velocity/{a}/**", *outages])
+            series(
+                title(f"velocity {a} error", "m/s", "velocity"),
+                [f"/{k}/error/velocity/{a}/**", *outages],
+            )
             for a in "ned"
         ]
         views += [
-            series(f"{k}: misalignment {a} (deg), ±3σ", [f"/{k}/error/attitude/{a}/**", *outages])
+            series(
+                title(f"misalignment {a}", "deg", "attitude"),
+                [f"/{k}/error/attitude/{a}/**", *outages],
+            )
             for a in "ned"
         ]
         tabs.append(rrb.Grid(*views, grid_columns=3, name=f"Errors: {k}"))

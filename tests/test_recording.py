@@ -246,8 +246,12 @@ def test_legends_go_where_the_data_is_not():
     assert w.legend_corner(["/a", "/b"]) in (rrb.Corner2D.LeftTop, rrb.Corner2D.RightBottom)
     w.series["/d"] = ("falling", t, 100.0 - t)
     w.series["/e"] = ("low", t, np.full(t.size, 0.0))
-    # both diagonals and the bottom edge: the top corners tie, the first of them is taken
-    assert w.legend_corner(["/a", "/d", "/e"]) == rrb.Corner2D.RightTop
+    # both diagonals and the bottom edge: every corner holds data, and no legend is drawn
+    assert w.legend_corner(["/a", "/d", "/e"]) is None
+    w.series["/f"] = ("low too", t, np.full(t.size, 1.0))
+    w.series["/g"] = ("a spike", np.array([50.0]), np.array([10.0]))
+    # two flat lines along the bottom: the top corners are free and tie, the first is taken
+    assert w.legend_corner(["/e", "/f", "/g"]) == rrb.Corner2D.RightTop
     assert w.legend_corner(["/c"]) is None
 
 
@@ -323,3 +327,22 @@ def test_recordings_stay_deterministic(sample, written, tmp_path):
         timeout=300,
     )
     assert same.returncode == 0, same.stderr[-4000:]
+
+
+def test_noisy_lines_are_drawn_to_their_full_spread(written):
+    """Every line is aggregated min-max where a pixel holds many samples: the viewer's default
+    (the average of min and max) drew the baro innovations at about a third of their spread,
+    against bands of the right size."""
+    from rerun.chunk import RrdReader
+
+    policies = {}
+    for chunk in RrdReader(str(written)).stream():
+        batch = chunk.to_record_batch()
+        if chunk.is_static and "SeriesLines:aggregation_policy" in batch.schema.names:
+            col = pc.list_flatten(batch.column("SeriesLines:aggregation_policy")).to_pylist()
+            policies[str(chunk.entity_path)] = col
+    assert "/loose/innovation/baro/height" in policies
+    import rerun as rr
+
+    minmax = int(rr.components.AggregationPolicy.MinMax.value)
+    assert all(v == [minmax] for v in policies.values()), policies
