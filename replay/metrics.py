@@ -178,9 +178,10 @@ def grid_rows(t: FloatArray, rate_hz: float = 10.0) -> NDArray[np.bool_]:
     """The rows judged on the grid ``k / rate_hz``, (n,) bool.
 
     For each grid time inside the span of ``t`` (s, increasing), the last row at or before it
-    (within 1 us), when that row is less than half a grid step earlier. A solution sampled on
+    (within 1 us), when that row is less than one grid step earlier. A solution sampled on
     the grid keeps exactly its grid rows; a faster one is thinned to one row per grid time; a
-    slower one keeps all its rows (each judged once).
+    slower or irregular one keeps all its rows (each judged once): a filter whose epochs fall
+    on a 25 Hz IMU's samples, up to 40 ms before each 0.1 s, is judged at every epoch.
     """
     rows = np.zeros(t.size, bool)
     if t.size == 0:
@@ -189,6 +190,6 @@ def grid_rows(t: FloatArray, rate_hz: float = 10.0) -> NDArray[np.bool_]:
     k = np.arange(math.ceil(t[0] * rate_hz - tol), math.floor(t[-1] * rate_hz + tol) + 1)
     g = k / rate_hz
     i = np.searchsorted(t, g + tol, side="right") - 1
-    ok = (i >= 0) & (g - t[np.maximum(i, 0)] < 0.5 / rate_hz)
+    ok = (i >= 0) & (g - t[np.maximum(i, 0)] < 1.0 / rate_hz)
     rows[i[ok]] = True
     return rows

@@ -59,7 +59,13 @@ from replay.reference_check import (
 from replay.separate import SeparateOptions, StartSigma, baro_sigma, receiver_filter, run_separate
 from replay.solution import Solution
 from replay.specs import PRESETS, SensorSpec, SpecSource, load_spec
-from replay.strapdown import MAX_STEP_ANGLE_RAD, NavState, step_angles
+from replay.strapdown import (
+    FAST_RATE_RADPS,
+    MAX_STEP_ANGLE_RAD,
+    NavState,
+    step_angles,
+    too_fast,
+)
 from replay.timebase import shifted
 from replay.verdict import Verdict, verdict_of
 
@@ -435,16 +441,16 @@ def imu_segments(log: FlightLog, min_gap_s: float = 1.0) -> list[tuple[float, fl
     return [(float(t[a]), float(t[b])) for a, b in zip(starts, ends, strict=True)]
 
 
-#: left out of the figures on each side of a sample that turns more than MAX_STEP_ANGLE_RAD, s
+#: left out of the figures on each side of a sample too fast to integrate (strapdown.too_fast), s
 FAST_MARGIN_S = 0.5
 
 
 def fast_rotation(imu) -> tuple[list[tuple[float, float]], float] | None:
-    """The spans where the body turns more than ``strapdown.MAX_STEP_ANGLE_RAD`` in one sample
+    """The spans where the body turns too fast for the log's IMU (``strapdown.too_fast``)
     (widened by ``FAST_MARGIN_S``, merged) and the largest rotation in one sample (deg); None if
     none."""
     angle = step_angles(imu.t, imu.gyro_b)
-    fast = angle > MAX_STEP_ANGLE_RAD
+    fast = too_fast(imu.t, imu.gyro_b)
     if not fast.any():
         return None
     per_sample = float(np.degrees(np.max(angle[fast])))
@@ -952,8 +958,9 @@ def _replay_span(
             )
         total = sum(b - a for a, b in spans)
         message = (
-            f"the IMU turns up to {per_sample:.1f} deg a sample: more than "
-            f"{math.degrees(MAX_STEP_ANGLE_RAD):g} deg for {total:.1f} s, where strapdown "
+            f"the IMU turns up to {per_sample:.1f} deg a sample: faster than "
+            f"{math.degrees(FAST_RATE_RADPS):g} deg/s and more than "
+            f"{math.degrees(MAX_STEP_ANGLE_RAD):g} deg a sample for {total:.1f} s, where strapdown "
             f"integration cannot follow; the figures leave those spans out (+-{FAST_MARGIN_S:g} s)"
             "; the verdict is on the whole"
         )

@@ -27,7 +27,7 @@ from numpy.typing import NDArray
 
 from replay.flightlog import GnssStream, ImuStream, NavStream
 from replay.rotation import euler_from_quat
-from replay.strapdown import MAX_STEP_ANGLE_RAD, step_angles
+from replay.strapdown import too_fast
 
 FloatArray = NDArray[np.float64]
 
@@ -91,7 +91,6 @@ def check_heading(
     gyro_bias_sigma_radps: float,
     gnss: GnssStream | None = None,
     window_s: float = WINDOW_S,
-    max_step_rad: float = MAX_STEP_ANGLE_RAD,
 ) -> HeadingCheck:
     """Compare the reference's heading change with the gyros' over sliding windows.
 
@@ -107,9 +106,6 @@ def check_heading(
         For telling rest (speed under ``REST_SPEED_MPS``).
     window_s : float
         Window length, s.
-    max_step_rad : float
-        Windows with a sample that turns more than this (rad) are not compared: strapdown
-        integration of the log is not judged there.
     """
     have = np.all(np.isfinite(reference.quat_nb), axis=1)
     empty = HeadingCheck([], (), [], (), 0)
@@ -125,7 +121,7 @@ def check_heading(
     rate = _heading_rate(
         imu.gyro_b[inside], np.interp(t_imu, t_ref, roll), np.interp(t_imu, t_ref, pitch)
     )
-    fast = t_imu[step_angles(t_imu, imu.gyro_b[inside]) > max_step_rad]
+    fast = t_imu[too_fast(t_imu, imu.gyro_b[inside])]  # not integrable: not compared
     turned = np.concatenate([[0.0], np.cumsum(0.5 * (rate[1:] + rate[:-1]) * np.diff(t_imu))])
     speed = None
     if gnss is not None and gnss.t.size:

@@ -37,9 +37,11 @@ FloatArray = NDArray[np.float64]
 #: reset flags (bits), per reset
 RESET_HORIZONTAL, RESET_HEIGHT, RESET_VELOCITY_NE, RESET_VELOCITY_DOWN = 1, 2, 4, 8
 RESET_VELOCITY = RESET_VELOCITY_NE | RESET_VELOCITY_DOWN
-#: the largest rotation in one logged IMU sample that strapdown integration of the log is
-#: judged on, rad: 4 deg, a 50 Hz IMU at 200 deg/s (a 400 Hz one at 1600 deg/s); beyond it
-#: the coning of one sample is more than its terms follow and a point sample misses the motion
+#: where a logged IMU turns faster than FAST_RATE_RADPS and more than MAX_STEP_ANGLE_RAD in one
+#: sample (a 50 Hz IMU at 200 deg/s), its strapdown integration is not judged: the coning of a
+#: sample is more than its terms follow and a point sample misses the motion between samples.
+#: A 400 Hz IMU at 220 deg/s turns 0.55 deg a sample and is judged.
+FAST_RATE_RADPS = math.radians(200.0)
 MAX_STEP_ANGLE_RAD = math.radians(4.0)
 
 
@@ -56,6 +58,13 @@ def step_angles(t: FloatArray, gyro_b: FloatArray) -> FloatArray:
     """
     dt = np.diff(t, prepend=t[0] - (t[1] - t[0]) if t.size > 1 else t[0])
     return np.linalg.norm(gyro_b, axis=1) * dt
+
+
+def too_fast(t: FloatArray, gyro_b: FloatArray) -> NDArray[np.bool_]:
+    """The samples whose rotation strapdown integration of the log is not judged on
+    (:data:`FAST_RATE_RADPS` and :data:`MAX_STEP_ANGLE_RAD` both exceeded), (n,)."""
+    rate = np.linalg.norm(gyro_b, axis=1)
+    return (rate > FAST_RATE_RADPS) & (step_angles(t, gyro_b) > MAX_STEP_ANGLE_RAD)
 
 
 _REGULAR = 0.1  # relative interval mismatch up to which the two-sample corrections apply

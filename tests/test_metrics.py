@@ -54,3 +54,21 @@ def test_consistency_of_gaussian_errors():
     # a filter that claims half its real error is caught
     over = consistency(err, 0.5 * sigma)
     assert over.nees > 11.0 and np.all(over.within_3sigma < 0.94)
+
+
+def test_the_judging_grid_takes_each_row_once():
+    """On the grid: exactly its rows; 400 Hz: one row per 0.1 s; 5 Hz: every row once; a filter
+    whose epochs land on a 25 Hz IMU's samples up to 40 ms before each 0.1 s (alternating
+    80 / 120 ms apart): every epoch but the last (it used to be judged at one row in a
+    thousand)."""
+    from replay.metrics import grid_rows
+
+    on_grid = np.arange(0, 101) * 0.1
+    assert grid_rows(on_grid).all()
+    fast = np.arange(0, 4001) * 0.0025
+    assert grid_rows(fast).sum() == 101
+    slow = np.arange(0, 51) * 0.2 + 0.03
+    assert grid_rows(slow)[:-1].all()  # the last is after the last grid time of the span
+    epochs = 16.814 + np.cumsum(np.tile([0.0, 0.12, 0.08], 500)[:1000])
+    epochs = np.unique(np.round(epochs, 6))
+    assert grid_rows(epochs).mean() > 0.99

@@ -220,7 +220,8 @@ def _figures_apart(mcap, ulog) -> list[str]:
     a = replay_log(mcap, ReplayConfig.for_log(mcap))
     b = replay_log(ulog, ReplayConfig.for_log(ulog))
     assert a.reference.kind == b.reference.kind == "truth"
-    assert set(a.schemes) == set(b.schemes)
+    # the ULog has the autopilot's estimate too: judged beside the schemes
+    assert set(b.schemes) - set(a.schemes) == {"autopilot"}
     problems = []
     for key, sa in a.schemes.items():
         sb = b.schemes[key]
