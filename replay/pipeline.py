@@ -1204,45 +1204,17 @@ AUTOPILOT_KEY = "autopilot"
 def _autopilot_row(
     own: Reference, grid_from: SchemeResult, truth: Reference, undulation: float | None
 ) -> SchemeResult:
-    """The autopilot's estimate judged against the truth as a scheme is: at each judged row of
-    ``grid_from`` its sample nearest in time (within 0.25 s, NaN where it has none or is not
-    valid), on the same rows."""
+    """The autopilot's estimate judged against the truth as a scheme is: at its own samples
+    (the truth interpolated to them, never the estimate) on the judging grid, over the span
+    ``grid_from`` is judged on; NaN where it is not valid."""
     t = grid_from.solution.nav.t[grid_from.judged]
     nav = own.nav
-    if nav.t.size:
-        k = np.clip(np.searchsorted(nav.t, t), 1, max(nav.t.size - 1, 1))
-        k = np.where(
-            np.abs(nav.t[k - 1] - t) <= np.abs(nav.t[np.minimum(k, nav.t.size - 1)] - t), k - 1, k
-        )
-        k = np.minimum(k, nav.t.size - 1)
-        near = np.abs(nav.t[k] - t) <= 0.25
-        rows = nav.rows(k)
-        blank = lambda a: np.where(near.reshape((-1,) + (1,) * (a.ndim - 1)), a, np.nan)  # noqa: E731
-        nav = NavStream(
-            t=t,
-            lat=blank(rows.lat),
-            lon=blank(rows.lon),
-            height_m=blank(rows.height_m),
-            velocity_n=blank(rows.velocity_n),
-            quat_nb=blank(rows.quat_nb),
-            height_datum=rows.height_datum,
-        )
-    nan3 = np.full((t.size, 3), np.nan)
+    inside = (nav.t >= t[0] - 1e-9) & (nav.t <= t[-1] + 1e-9) if t.size else nav.t < -np.inf
+    nav = nav.rows(inside)
+    nan3 = np.full((nav.t.size, 3), np.nan)
     sol = Solution(scheme=own.label, nav=nav, sigma_position_n=nan3, sigma_velocity_n=nan3)
-    err = _errors(sol.nav, truth, undulation)
-    row = SchemeResult(
-        AUTOPILOT_KEY,
-        own.label,
-        sol,
-        None,
-        None,
-        None,
-        None,
-        err,
-        accuracy(err),
-        np.ones(t.size, bool),
-    )
-    why = "the autopilot's own estimate, judged on the same rows for comparison"
+    row = _judged(AUTOPILOT_KEY, sol, None, None, None, None, truth, undulation, False)
+    why = "the autopilot's own estimate, judged at its own samples over the same span"
     return dataclasses.replace(row, verdict=Verdict("unjudged", (why,)))
 
 

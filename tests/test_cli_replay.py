@@ -279,9 +279,10 @@ def test_a_truncated_log_is_replayed_and_says_so(tmp_path, capsys):
 
 def test_the_sitl_loiter_against_its_own_ekf3(realdata):
     """SITL loiter, three IMU segments, against SIM truth: the loose filter is within
-    max(2x, EKF3's + d) of the log's own EKF3 (XKF1 core 0 at the nearest sample to each judged
-    row, SIM interpolated linearly) in every channel, and its smoother no worse than the filter
-    and within EKF3's + 0.02 m / 0.02 m/s in position and velocity.
+    max(2x, EKF3's + d) of the log's own EKF3 (XKF1 core 0 at its own samples on the 10 Hz
+    grid over the same spans, SIM interpolated linearly to them) in every channel, and its
+    smoother no worse than the filter and within EKF3's + 0.02 m / 0.02 m/s in position and
+    velocity.
 
     The vehicle lands at 307.19 s: one 25 Hz IMU sample reads -53.7 m/s^2 down, a shock
     shorter than the sample period. The replay replaces it by its neighbours' mean and takes
@@ -303,10 +304,21 @@ def test_the_sitl_loiter_against_its_own_ekf3(realdata):
     assert "307.19" in result.notes["imu spikes"] and "uncertain" in result.notes["imu spikes"]
     assert result.notes["segments"].startswith("3 IMU segments")
     loose, smoothed = result.schemes["loose"], result.schemes["loose_smoothed"]
+    # EKF3 at its own samples on the 10 Hz grid over each segment's judged span, against SIM
+    # interpolated linearly to them
+    from replay.metrics import grid_rows
+
     nav = loose.solution.nav.rows(loose.judged)
     ref = dataclasses.replace(log.reference, height_datum=log.truth.height_datum)
-    near = ref.rows(np.clip(np.searchsorted(ref.t, nav.t), 0, ref.t.size - 1))
-    ekf = accuracy(state_errors(dataclasses.replace(near, t=nav.t), log.truth)).rms
+    spans = [
+        (float(np.min(x)), float(np.max(x)))
+        for x in np.split(nav.t, np.nonzero(np.diff(nav.t) > 5.0)[0] + 1)
+    ]
+    inside = np.zeros(ref.t.size, bool)
+    for a, b in spans:
+        seg = (ref.t >= a) & (ref.t <= b)
+        inside[np.nonzero(seg)[0][grid_rows(ref.t[seg])]] = True
+    ekf = accuracy(state_errors(ref.rows(inside), log.truth)).rms
     ours, smo = loose.accuracy.rms, smoothed.accuracy.rms
     # the table's own autopilot row: the same EKF3 error, on the same rows
     row = result.schemes["autopilot"]
