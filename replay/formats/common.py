@@ -11,6 +11,7 @@ from __future__ import annotations
 import datetime
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from types import MappingProxyType
 from typing import Any
 
 import numpy as np
@@ -252,6 +253,56 @@ def flight_date_from_unix_us(unix_us: ArrayLike) -> str:
         if _DATE_RANGE[0] <= date < _DATE_RANGE[1]:
             return date.isoformat()
     return ""
+
+
+#: C scalar type names (MAVLink XML, ULog formats) -> little-endian numpy dtypes
+C_TYPES: Mapping[str, str] = MappingProxyType(
+    {
+        "float": "<f4",
+        "double": "<f8",
+        "int8_t": "i1",
+        "uint8_t": "u1",
+        "int16_t": "<i2",
+        "uint16_t": "<u2",
+        "int32_t": "<i4",
+        "uint32_t": "<u4",
+        "int64_t": "<i8",
+        "uint64_t": "<u8",
+    }
+)
+
+
+def interleave_rows(blocks: list[np.ndarray], t: np.ndarray, priority: np.ndarray) -> bytes:
+    """Fixed-size records of several kinds as one byte string in time order (equal times by
+    priority, then by block and row): one lexsort and one bounded scatter of bytes, no Python
+    object per record. For the log writers (DataFlash, ULog).
+
+    Parameters
+    ----------
+    blocks : list of (n_i, size_i) uint8 arrays
+        Each kind's records, one row a record.
+    t, priority : (sum n_i,) arrays
+        Each record's time stamp and its priority at equal stamps, in block order.
+    """
+    if not blocks:
+        return b""
+    sizes = np.array([b.shape[0] for b in blocks])
+    total = int(sizes.sum())
+    order = np.lexsort((np.arange(total), priority, t))
+    position = np.empty(total, np.int64)
+    position[order] = np.arange(total)
+    lengths = np.repeat([b.shape[1] for b in blocks], sizes)
+    offsets = np.zeros(total + 1, np.int64)
+    offsets[1:] = np.cumsum(lengths[order])
+    out = np.empty(int(offsets[-1]), np.uint8)
+    start = 0
+    for b in blocks:
+        dest = offsets[position[start : start + b.shape[0]]]
+        for a in range(0, b.shape[0], 1 << 16):  # bounded index arrays
+            d = dest[a : a + (1 << 16)]
+            out[(d[:, None] + np.arange(b.shape[1])).ravel()] = b[a : a + (1 << 16)].ravel()
+        start += b.shape[0]
+    return out.tobytes()
 
 
 def metadata_base(path: Any, fmt: str) -> dict[str, Any]:

@@ -48,6 +48,7 @@ from numpy.typing import ArrayLike, NDArray
 from replay import earth
 from replay.flightlog import FIX_3D, BaroStream, GnssStream, ImuStream, MagStream, NavStream
 from replay.formats.atomic import atomic_output
+from replay.formats.common import interleave_rows
 from replay.rotation import euler_from_quat
 
 __all__ = [
@@ -451,24 +452,7 @@ def encode_dataflash(
     head_bytes = b"".join(h.tobytes() for h in head)
     if not parts:
         return head_bytes
-    sizes = np.array([p.shape[0] for p in parts])
-    t = np.concatenate(times)
-    total = int(sizes.sum())
-    order = np.lexsort((np.arange(total), np.concatenate(prio), t))
-    position = np.empty(total, np.int64)
-    position[order] = np.arange(total)
-    lengths = np.repeat([p.shape[1] for p in parts], sizes)
-    offsets = np.zeros(total + 1, np.int64)
-    offsets[1:] = np.cumsum(lengths[order])
-    out = np.empty(int(offsets[-1]), np.uint8)
-    start = 0
-    for p in parts:
-        dest = offsets[position[start : start + p.shape[0]]]
-        for a in range(0, p.shape[0], 1 << 16):  # bounded index arrays
-            d = dest[a : a + (1 << 16)]
-            out[(d[:, None] + np.arange(p.shape[1])).ravel()] = p[a : a + (1 << 16)].ravel()
-        start += p.shape[0]
-    return head_bytes + out.tobytes()
+    return head_bytes + interleave_rows(parts, np.concatenate(times), np.concatenate(prio))
 
 
 def gps_week_ms(t_s: FloatArray, epoch_base_us: int) -> tuple[NDArray[np.int64], NDArray[np.int64]]:

@@ -34,6 +34,7 @@ import numpy as np
 from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
+from replay.formats.common import C_TYPES
 from replay.plausibility import quiet_nans
 
 __all__ = ["MavBatch", "TlogScan", "decode_tlog", "encode_tlog"]
@@ -57,20 +58,7 @@ _ASSEMBLY_CHUNK_BYTES = 1 << 22
 #: rows per block of the encoder's row-wise work (keeps blocks in cache)
 _ROW_BLOCK = 8192
 
-_C_TYPES: Mapping[str, str] = MappingProxyType(
-    {
-        "float": "<f4",
-        "double": "<f8",
-        "int8_t": "i1",
-        "uint8_t": "u1",
-        "int16_t": "<i2",
-        "uint16_t": "<u2",
-        "int32_t": "<i4",
-        "uint32_t": "<u4",
-        "int64_t": "<i8",
-        "uint64_t": "<u8",
-    }
-)
+_C_TYPES = C_TYPES
 _HEADER_FIELDS = ("record_time_us", "sysid", "compid", "seq")
 
 # frame status codes of the scanner

@@ -69,6 +69,7 @@ from numpy.typing import NDArray
 from replay import __version__, atmosphere, earth
 from replay.flightlog import FIX_3D, FlightLog, NavStream
 from replay.formats.atomic import atomic_output
+from replay.formats.common import C_TYPES, interleave_rows
 from replay.formats.ulog import (
     CS_GNSS_POS,
     CS_TILT_ALIGN,
@@ -274,22 +275,7 @@ LAYOUTS: Mapping[str, Mapping[str, str]] = MappingProxyType(
 )
 
 #: ULog type name -> wire dtype (pyulog reads bool as int8)
-_WIRE = MappingProxyType(
-    {
-        "int8_t": "i1",
-        "uint8_t": "u1",
-        "int16_t": "<i2",
-        "uint16_t": "<u2",
-        "int32_t": "<i4",
-        "uint32_t": "<u4",
-        "int64_t": "<i8",
-        "uint64_t": "<u8",
-        "float": "<f4",
-        "double": "<f8",
-        "bool": "u1",
-        "char": "i1",
-    }
-)
+_WIRE = MappingProxyType({**C_TYPES, "bool": "u1", "char": "i1"})
 _STRUCT = MappingProxyType({"int32_t": "<i", "uint32_t": "<I", "float": "<f", "uint8_t": "<B"})
 
 
@@ -490,23 +476,7 @@ def _merge(parts: Sequence[np.ndarray], keys: Sequence[tuple[np.ndarray, int]]) 
     prio = np.concatenate(
         [np.full(p.size, k[1]) for k, p in zip(keys, parts, strict=True) if p.size]
     )
-    sizes = np.array([b.shape[0] for b in blocks])
-    total = int(sizes.sum())
-    order = np.lexsort((np.arange(total), prio, t))
-    position = np.empty(total, np.int64)
-    position[order] = np.arange(total)
-    lengths = np.repeat([b.shape[1] for b in blocks], sizes)
-    offsets = np.zeros(total + 1, np.int64)
-    offsets[1:] = np.cumsum(lengths[order])
-    out = np.empty(int(offsets[-1]), np.uint8)
-    start = 0
-    for b in blocks:
-        dest = offsets[position[start : start + b.shape[0]]]
-        for a in range(0, b.shape[0], 1 << 16):  # bounded index arrays
-            d = dest[a : a + (1 << 16)]
-            out[(d[:, None] + np.arange(b.shape[1])).ravel()] = b[a : a + (1 << 16)].ravel()
-        start += b.shape[0]
-    return out.tobytes()
+    return interleave_rows(blocks, t, prio)
 
 
 def encode_ulog(log: Px4Log) -> tuple[bytes, int]:
