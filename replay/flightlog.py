@@ -46,12 +46,16 @@ class ImuStream:
         Specific force, m/s^2 (reads about -g on the down axis when level and still).
     sample_kind : {"interval_average", "point"}
         Whether a sample is ``delta / dt`` over the preceding interval or a point sample.
+    clipped : (n,) bool or None
+        The accelerometer clipped in the sample's interval, as the autopilot counted it (PX4's
+        ``accelerometer_clipping``); None where the log does not say.
     """
 
     t: FloatArray
     gyro_b: FloatArray
     accel_b: FloatArray
     sample_kind: SampleKind = "point"
+    clipped: NDArray[np.bool_] | None = None
 
     def __post_init__(self) -> None:
         _check("imu", self.t, {"gyro_b": (self.gyro_b, 3), "accel_b": (self.accel_b, 3)})

@@ -75,6 +75,11 @@ from replay.strapdown import NavState
 
 FloatArray = NDArray[np.float64]
 F_REFRESH_S = 0.1  # how often F and Qd are rebuilt, s
+#: a clipping accelerometer's noise, 1-sigma per axis per sample, m/s^2: PX4 EKF2's
+#: BADACC_BIAS_PNOISE, the figure it switches to while its accelerometer clips
+CLIPPED_ACCEL_SIGMA_MPS2 = 4.9
+#: and keeps it this long after the last clipped sample, s
+CLIPPED_HOLD_S = 1.0
 
 
 @dataclass(frozen=True)
@@ -144,6 +149,45 @@ class Shocks:
         dv = np.linalg.norm(accel_b[rows] - accel_kept[rows], axis=1) * period
         dtheta = np.linalg.norm(gyro_b[rows] - gyro_kept[rows], axis=1) * period
         return cls(np.asarray(t[rows], float), dv**2, dtheta**2)
+
+    @classmethod
+    def from_clipping(cls, t: FloatArray, clipped: NDArray[np.bool_]) -> Shocks:
+        """The samples whose accelerometer clipped, and those up to ``CLIPPED_HOLD_S`` after:
+        their velocity increment is uncertain by ``CLIPPED_ACCEL_SIGMA_MPS2`` times the sample
+        period (1-sigma per axis), as PX4's EKF2 takes a clipping accelerometer's noise.
+
+        Parameters
+        ----------
+        t : (n,) float64
+            Sample times, s.
+        clipped : (n,) bool
+            ``ImuStream.clipped``.
+        """
+        # each clipped sample and those up to CLIPPED_HOLD_S after it (PX4's EKF2 keeps its
+        # clipping noise while its clip counter runs down)
+        hold = np.zeros(t.size, bool)
+        last = t[clipped]
+        k = np.searchsorted(last, t, side="right") - 1
+        hold[k >= 0] = t[k >= 0] - last[np.maximum(k, 0)][k >= 0] <= CLIPPED_HOLD_S
+        rows = np.nonzero(hold)[0]
+        rows = rows[rows > 0]
+        dt = t[rows] - t[rows - 1]
+        var = (CLIPPED_ACCEL_SIGMA_MPS2 * dt) ** 2
+        return cls(np.asarray(t[rows], float), var, np.zeros(rows.size))
+
+    @classmethod
+    def merged(cls, *parts: Shocks | None) -> Shocks | None:
+        """Several sets of shocks as one, in time order (None when there are none)."""
+        got = [p for p in parts if p is not None and p.t.size]
+        if not got:
+            return None
+        t = np.concatenate([p.t for p in got])
+        order = np.argsort(t, kind="stable")
+        return cls(
+            t[order],
+            np.concatenate([p.var_velocity for p in got])[order],
+            np.concatenate([p.var_tilt for p in got])[order],
+        )
 
 
 @dataclass(frozen=True)

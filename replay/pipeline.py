@@ -38,6 +38,7 @@ from replay.gnss_noise import MODES as GNSS_ACCURACY_MODES
 from replay.initial import METHODS as INIT_METHODS
 from replay.initial import InitReport, initial_state, start_from_truth, start_rng
 from replay.loose import (
+    CLIPPED_ACCEL_SIGMA_MPS2,
     Diagnostics,
     InitialUncertainty,
     LooseOptions,
@@ -814,6 +815,15 @@ def replay_log(log: FlightLog, config: ReplayConfig | None = None, name: str = "
                 f"{math.sqrt(shocks.var_velocity.max()):.2g} m/s, "
                 f"{math.degrees(math.sqrt(shocks.var_tilt.max())):.2g} deg 1-sigma)"
             )
+    clipped = log.imu.clipped
+    if clipped is not None and clipped.any():  # the autopilot counted its accelerometer clip
+        shocks = Shocks.merged(shocks, Shocks.from_clipping(log.imu.t, clipped))
+        notes["imu clipping"] = (
+            f"the accelerometer clipped in {int(clipped.sum())} samples "
+            f"({_spans_text(log.imu.t, clipped)}): the loose filter takes their velocity "
+            f"increments as uncertain by {CLIPPED_ACCEL_SIGMA_MPS2:g} m/s^2 a sample, as PX4's "
+            "EKF2 does"
+        )
     latency = log.gnss.latency_s
     if latency:  # the receiver's fixes are valid that long before they were logged
         log = dataclasses.replace(
@@ -1097,6 +1107,16 @@ def _run_loose(
         v = verdict_of(res, reference.kind)
         out[key] = dataclasses.replace(res, verdict=v)
     return out
+
+
+def _spans_text(t: FloatArray, mask: NDArray[np.bool_], gap_s: float = 1.0) -> str:
+    """``"72.1-77.3, 94.0-99.2 s"``: the spans of ``t`` where ``mask`` holds, samples closer
+    than ``gap_s`` joined; the first four."""
+    x = t[mask]
+    cuts = np.nonzero(np.diff(x) > gap_s)[0]
+    starts, ends = np.concatenate([[0], cuts + 1]), np.concatenate([cuts, [x.size - 1]])
+    spans = [f"{x[a]:.1f}-{x[b]:.1f}" for a, b in zip(starts, ends, strict=True)]
+    return ", ".join(spans[:4]) + (" ..." if len(spans) > 4 else "") + " s"
 
 
 def _holds_note(loose: SchemeResult, spans: list[tuple[float, float]], off: PositionCheck) -> str:

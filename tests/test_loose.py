@@ -411,3 +411,28 @@ def test_a_shock_the_imu_missed_is_corrected_at_the_next_fixes():
         assert within.mean() > 0.95 if told else within.mean() < 0.05
     # achieved: 0.07 m/s told, 1.46 m/s not (until the gate's reset 5 s on)
     assert after[True] < 0.3 * after[False]
+
+
+def test_a_clipping_accelerometer_grows_the_velocity_variance():
+    """Samples the autopilot marks clipped, and those up to 1 s after, each add
+    (4.9 m/s^2 x dt)^2 of velocity variance (PX4 EKF2's clipping noise); the filter's
+    velocity sigma after a second of clipping is larger by about that much, and nothing else
+    changes before it."""
+    from replay.loose import CLIPPED_ACCEL_SIGMA_MPS2, CLIPPED_HOLD_S, Shocks
+
+    flight = simulate(load_scenario("paper"), SPEC, SimulationConfig(seed=19, duration_s=30.0))
+    imu = flight.imu
+    clipped = (imu.t > 20.0) & (imu.t < 21.0) & (np.arange(imu.t.size) % 50 == 0)
+    shocks = Shocks.from_clipping(imu.t, clipped)
+    held = (imu.t > imu.t[clipped][0] - 1e-9) & (imu.t <= imu.t[clipped][-1] + CLIPPED_HOLD_S)
+    assert shocks.t.size == held.sum()
+    dt = np.median(np.diff(imu.t))
+    np.testing.assert_allclose(shocks.var_velocity, (CLIPPED_ACCEL_SIGMA_MPS2 * dt) ** 2, rtol=0.01)
+    start, init = loose_start(flight, SPEC, "baro", np.random.default_rng(19))
+    plain = run_loose(flight, start, SPEC, init, LooseOptions(), baro_offset_m=17.0)
+    told = run_loose(flight, start, SPEC, init, LooseOptions(), baro_offset_m=17.0, shocks=shocks)
+    t = plain.solution.nav.t
+    before, during = t < 19.9, (t > 21.5) & (t < 22.0)
+    s0, s1 = plain.solution.sigma_velocity_n, told.solution.sigma_velocity_n
+    np.testing.assert_array_equal(s0[before], s1[before])
+    assert np.all(s1[during] > s0[during])

@@ -444,3 +444,21 @@ def test_the_flight_date_comes_from_the_receivers_utc(realdata: Path) -> None:
     real = _read(str(realdata / "px4_real_quad_pixhawk6c.ulg")).metadata
     assert real["flight_date"] == "2023-06-26" and "time_utc_usec" in real["flight_date_source"]
     assert "flight_date" not in _read(str(realdata / IRIS)).metadata
+
+
+def test_accelerometer_clipping_is_read_per_sample(realdata: Path) -> None:
+    """sensor_combined's accelerometer_clipping bits mark the samples (the failing quad clips
+    in its 3.5-4.6 g manoeuvres from 71.9 s); the replay's notes say so."""
+    import pyulog
+
+    path = str(realdata / "px4_real_quad_ekf_failure.ulg")
+    log = _read(path)
+    sc = pyulog.ULog(path, ["sensor_combined"]).data_list[0].data
+    assert log.imu.clipped is not None
+    dropped = sum(log.metadata["skipped"]["imu"].values())  # beyond 2000 deg/s, 16 g
+    assert 0 <= int((sc["accelerometer_clipping"] != 0).sum()) - log.imu.clipped.sum() <= dropped
+    assert 70.0 < log.imu.t[log.imu.clipped][0] < 73.0
+    assert (
+        _read(str(realdata / IRIS)).imu.clipped is None
+        or not _read(str(realdata / IRIS)).imu.clipped.any()
+    )

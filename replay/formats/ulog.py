@@ -352,7 +352,10 @@ def _imu(
             accel = _vec(vi, "delta_velocity") / (
                 vi["delta_velocity_dt"].astype(float)[:, None] / 1e6
             )
-        t, cols = clean_columns("imu", _time_s(vi), {"gyro_b": gyro, "accel_b": accel}, skipped)
+        columns = {"gyro_b": gyro, "accel_b": accel}
+        if "delta_velocity_clipping" in vi:
+            columns["clipped"] = vi["delta_velocity_clipping"] != 0
+        t, cols = clean_columns("imu", _time_s(vi), columns, skipped)
         meta["selected"]["imu"] = f"vehicle_imu[{k}] delta_angle / delta_velocity"
         return ImuStream(t=t, sample_kind="interval_average", **cols)
     if options.imu:
@@ -367,9 +370,13 @@ def _imu(
     accel = _vec(sc, "accelerometer_m_s2")
     no_accel = sc["accelerometer_timestamp_relative"] == _RELATIVE_TIMESTAMP_INVALID
     skipped.add("imu", "no accelerometer sample", int(no_accel.sum()))
+    columns = {"gyro_b": gyro, "accel_b": accel}
+    if "accelerometer_clipping" in sc:  # per axis bits: the accelerometer clipped in the interval
+        columns["clipped"] = sc["accelerometer_clipping"] != 0
     if no_accel.any():
-        t_raw, gyro, accel = t_raw[~no_accel], gyro[~no_accel], accel[~no_accel]
-    t, cols = clean_columns("imu", t_raw, {"gyro_b": gyro, "accel_b": accel}, skipped)
+        t_raw = t_raw[~no_accel]
+        columns = {name: col[~no_accel] for name, col in columns.items()}
+    t, cols = clean_columns("imu", t_raw, columns, skipped)
     why = f"vehicle_imu at {vi_rate:.3g} Hz" if vi is not None else "no vehicle_imu"
     meta["selected"]["imu"] = f"sensor_combined (primary IMU; {why})"
     spacing = float(np.median(np.diff(t))) if t.size > 1 else math.nan
