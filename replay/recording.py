@@ -285,6 +285,17 @@ class _Writer:
             return None  # every corner holds data: the series are named on hover instead
         return corner
 
+    def value_range(self, contents: list[str]) -> tuple[float, float] | None:
+        """The range of the values of ``contents``' series, padded by 5 % (None without any):
+        a plot of heights 584-587 m is drawn over those 3 m, not from 0."""
+        found = [v for p, v in self.series.items() if any(_matches(c, p) for c in contents)]
+        if not found:
+            return None
+        v = np.concatenate([s[2] for s in found])
+        lo, hi = float(np.min(v)), float(np.max(v))
+        pad = 0.05 * max(hi - lo, 1e-3)
+        return lo - pad, hi + pad
+
     def legend(self, contents: list[str]) -> Any:  # rerun.blueprint.PlotLegend
         """A legend for a view of ``contents``: in :meth:`legend_corner`, or hidden where the
         view's title names the only series or every corner holds data."""
@@ -838,10 +849,17 @@ def blueprint(result: ReplayResult, writer: _Writer | None = None) -> Any:
     keys = list(result.schemes)
     outages = ["/outages/**"]
 
-    def series(name: str, contents: list[str]) -> rrb.TimeSeriesView:
+    def series(name: str, contents: list[str], fit: bool = False) -> rrb.TimeSeriesView:
         legend = writer.legend(contents) if writer is not None else None
+        span = writer.value_range(contents) if fit and writer is not None else None
+        axis_y = rrb.ScalarAxis(range=span, zoom_lock=False) if span is not None else None
         return rrb.TimeSeriesView(
-            origin="/", contents=contents, name=name, axis_x=full, plot_legend=legend
+            origin="/",
+            contents=contents,
+            name=name,
+            axis_x=full,
+            axis_y=axis_y,
+            plot_legend=legend,
         )
 
     main = "loose" if "loose" in keys else keys[0]
@@ -850,7 +868,7 @@ def blueprint(result: ReplayResult, writer: _Writer | None = None) -> Any:
     filtered = [k for k in keys if k.startswith("loose")] or [main]
     overview_views = [
         rrb.MapView(origin="/map", name="Map: GNSS fixes and tracks", zoom=_map_zoom(result)),
-        series(f"Height (m, {height_datum(result)})", ["/height/**"]),
+        series(f"Height (m, {height_datum(result)})", ["/height/**"], fit=True),
         series(
             f"Height error (m): {' and '.join(filtered)}, ±3σ",
             [f"/{k}/error/height" for k in filtered] + [f"/{main}/error/height/**"] + outages,

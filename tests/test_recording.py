@@ -346,3 +346,15 @@ def test_noisy_lines_are_drawn_to_their_full_spread(written):
 
     minmax = int(rr.components.AggregationPolicy.MinMax.value)
     assert all(v == [minmax] for v in policies.values()), policies
+
+
+def test_a_height_plot_spans_its_values_not_zero():
+    import rerun as rr
+
+    w = recording._Writer(rr.RecordingStream("test", recording_id=RID, send_properties=False))
+    t = np.linspace(0.0, 10.0, 50)
+    w.series["/height/gnss"] = ("gnss", t, 584.0 + 0.3 * t)
+    w.series["/height/loose"] = ("loose", t, 584.5 + 0.2 * t)
+    lo, hi = w.value_range(["/height/**"])
+    assert 583.8 < lo < 584.0 and 587.0 < hi < 587.2
+    assert w.value_range(["/nothing/**"]) is None
