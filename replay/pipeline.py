@@ -946,7 +946,15 @@ def _replay_span(
             baro_offset_m=baro_offset,
         )
         separate = _judged(
-            "separate", sol, None, None, None, None, reference, undulation, config.full_rate
+            "separate",
+            sol,
+            None,
+            None,
+            None,
+            restart_diagnostics(sol),
+            reference,
+            undulation,
+            config.full_rate,
         )
         schemes["separate"] = dataclasses.replace(
             separate, verdict=verdict_of(separate, reference.kind)
@@ -1109,6 +1117,24 @@ def _run_loose(
     return out
 
 
+def restart_diagnostics(sol: Solution) -> Diagnostics | None:
+    """The separate scheme's restart innovations (``Solution.innovations``) as diagnostics the
+    verdict and the recording read as they read the loose filter's: every fix is taken (a
+    restart refuses none), no resets, no per-epoch sigmas."""
+    if not sol.innovations:
+        return None
+    t = np.concatenate([inn.t for inn in sol.innovations.values()])
+    return Diagnostics(
+        t=np.unique(t),
+        sigma=np.zeros((0, 0)),
+        sensor_errors=np.zeros((0, 0)),
+        innovations=dict(sol.innovations),
+        rejected={},
+        resets=0,
+        solution_rows=np.zeros(0, bool),
+    )
+
+
 def _spans_text(t: FloatArray, mask: NDArray[np.bool_], gap_s: float = 1.0) -> str:
     """``"72.1-77.3, 94.0-99.2 s"``: the spans of ``t`` where ``mask`` holds, samples closer
     than ``gap_s`` joined; the first four."""
@@ -1244,7 +1270,7 @@ def gnss_use_warning(key: str, result: SchemeResult, n_fixes: int) -> str:
     if n_fixes == 0 or key in ("loose_smoothed", AUTOPILOT_KEY):
         return ""
     diag = result.diagnostics
-    if diag is not None:  # the loose filter: every fix is offered; the gate decides
+    if diag is not None and key == "loose":  # every fix is offered; the gate decides
         inn = diag.innovations.get("gnss_position")
         used = int(inn.accepted.sum()) if inn is not None else 0
         if used >= n_fixes / 2:

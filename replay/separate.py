@@ -40,6 +40,7 @@ from scipy.signal import lfilter
 from replay import earth, heights, kalman
 from replay.flightlog import FIX_3D, FlightLog, GnssStream, ImuStream, NavStream, usable_epochs
 from replay.gnss_noise import gnss_noise
+from replay.loose import Innovations
 from replay.solution import Solution
 from replay.specs import GnssSpec, ImuSpec, InertialSensorSpec, SensorSpec
 from replay.strapdown import (
@@ -536,13 +537,89 @@ def run_separate(
         f"heading {math.degrees(s0.heading_rad):g} deg"
         + (" (taken as exact)" if s0.tilt_rad == 0.0 and s0.heading_rad == 0.0 else "")
     )
+    innovations = restart_innovations(
+        nav, sigma, idx[pv], k[pv], values[pv], sig_p_fix, spec, gnss.t
+    )
     return Solution(
         scheme=options.label(),
         nav=nav,
         sigma_position_n=sigma.position_n,
         sigma_velocity_n=sigma.velocity_n,
         notes=notes,
+        innovations={"gnss_position": innovations} if innovations is not None else {},
     )
+
+
+def restart_innovations(
+    nav: NavStream,
+    sigma: FreeInsSigma,
+    rows: NDArray[np.int64],
+    fixes: NDArray[np.int64],
+    values: FloatArray,
+    sigma_fix: FloatArray,
+    receiver: GnssSpec,
+    t_fix: FloatArray,
+) -> Innovations | None:
+    """The fixes against the free INS just before each horizontal restart, north and east.
+
+    At restart ``j`` the INS has run free since restart ``j-1``; its position just before the
+    restart (the sample before, carried on by its velocity) minus the fix it restarts on is
+    ``y_j = e_{j-1} + d_j - e_j``: the previous fix's error, the INS drift since, and this
+    fix's error. Its variance per axis is the scheme's own sigma there (``e_{j-1}`` and the
+    drift: :func:`free_ins_sigma`) plus this fix's, less twice their covariance: the receiver's
+    Gauss-Markov part decorrelates over its ``tau`` (``2 rho sigma_gm^2``, ``rho =
+    exp(-dt / tau)``), a satellite-segment error held for the run is shared whole, and a
+    restart on the fix the previous one used shares all of it (variance: the drift alone).
+    NIS is ``sum y^2 / var``, 2 expected. None with fewer than two restarts.
+
+    Parameters
+    ----------
+    nav : NavStream
+        The restarted INS, one row per IMU sample.
+    sigma : FreeInsSigma
+        Its 1-sigma.
+    rows : (m,) int64
+        The IMU rows of the horizontal restarts (the state after each reset).
+    fixes : (m,) int64
+        The GNSS epoch each restarts on.
+    values : (m, 6) float64
+        The restart state (lat, lon, height, velocity): the fix carried to the sample.
+    sigma_fix : (n_fix, 3) float64
+        Each fix's 1-sigma per NED axis, m.
+    receiver : GnssSpec
+        The receiver's error model: its correlated parts.
+    t_fix : (n_fix,) float64
+        Fix times, s.
+    """
+    keep = rows > 0
+    rows, fixes, values = rows[keep], fixes[keep], values[keep]
+    if rows.size < 2:
+        return None
+    before = rows - 1
+    dt = nav.t[rows] - nav.t[before]
+    lat, lon, h = nav.lat[before], nav.lon[before], nav.height_m[before]
+    r_m, r_n = earth.radii(lat)
+    v = nav.velocity_n[before]
+    lat_pre = lat + v[:, 0] * dt / (r_m + h)
+    lon_pre = lon + v[:, 1] * dt / ((r_n + h) * np.cos(lat))
+    y = np.column_stack(
+        [(lat_pre - values[:, 0]) * (r_m + h), (lon_pre - values[:, 1]) * (r_n + h) * np.cos(lat)]
+    )
+    own = sigma.position_n[before, :2] ** 2  # the previous fix's error and the drift since
+    this = sigma_fix[fixes, :2] ** 2
+    same = np.concatenate([[False], fixes[1:] == fixes[:-1]])
+    gap = np.concatenate([[np.inf], t_fix[fixes[1:]] - t_fix[fixes[:-1]]])
+    gm = receiver.position_gm
+    rho = np.exp(-gap / gm.tau_s) if gm.tau_s > 0 else np.zeros(gap.size)
+    shared = rho * gm.sigma**2
+    if receiver.position_sv_mode == "run":  # drawn once: the same in every fix
+        shared = shared + np.where(np.isfinite(gap), receiver.position_sv_sigma_m**2, 0.0)
+    var = own + this - 2.0 * shared[:, None]
+    var = np.where(same[:, None], own - this, var)  # the same fix: the drift alone
+    var = np.maximum(var, 1e-6)
+    nis = np.sum(y**2 / var, axis=1)
+    t = nav.t[rows]
+    return Innovations(t, y, var, nis, np.ones(t.size, bool), var, var)
 
 
 def _or(value: float | None, default: float) -> float:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -27,6 +28,10 @@ class Solution:
         The scheme's own 1-sigma per NED axis (m, m/s).
     notes : dict
         How it was made (options, datum conversions, counts of restarts).
+    innovations : dict
+        Per measurement kind, what the scheme's aiding said against its own prediction
+        (``replay.loose.Innovations``): the separate scheme's fixes against its free INS
+        just before each restart. The loose filter keeps its own in its diagnostics.
     """
 
     scheme: str
@@ -34,6 +39,7 @@ class Solution:
     sigma_position_n: FloatArray
     sigma_velocity_n: FloatArray
     notes: dict[str, str] = field(default_factory=dict)
+    innovations: dict[str, Any] = field(default_factory=dict)
 
     def rows(self, index: NDArray[np.bool_] | NDArray[np.int64]) -> Solution:
         """The same solution at a subset of its rows."""
@@ -43,4 +49,5 @@ class Solution:
             self.sigma_position_n[index],
             self.sigma_velocity_n[index],
             dict(self.notes),
+            dict(self.innovations),
         )

@@ -10,9 +10,10 @@ diverged (or unjudged).
 - with a truth: the position NEES (``replay.metrics.consistency``: mean of
   ``sum_k (e_k / sigma_k)^2`` over the three NED axes on the judged rows; 3 when consistent).
 
-The separate scheme has no innovations: its verdict rests on the NEES alone, and without a
-truth it is ``unjudged`` ("no statistics"); its restarts are its design (every fix), not a
-sign of trouble, and do not enter.
+The separate scheme: against a truth, its NEES alone. Without one, the NIS of its restart
+innovations, the fixes against its free INS just before each restart
+(``replay.separate.restart_innovations``; 2 expected, judged with the same thresholds); its
+restarts are its design (every fix), not a sign of trouble, and do not enter.
 
 **The NIS expectation under the coloured-noise R inflation.** ``Innovations.nis`` is
 ``y' S_g^-1 y`` with the gate's ``S_g = H P H' + R_g`` (``R_g``: the per-fix variance the
@@ -84,6 +85,12 @@ step (GNSS 100 m north from 60 s): loose, experiment 1 (seeds 30-49) 40 / 40 div
 gyro (1 deg/s unmodelled bias): loose 120 / 120 diverged (velocity NIS 4e4-1e5 of its
   expectation, 17-56 resets); separate diverged in experiment 2 (NEES / 3 1400-4000),
   consistent in experiment 1 (restarted at 10 Hz, it never shows).
+separate, restart innovations (the fixes against the free INS before each restart; judged
+  only without a truth), seeds 0-9, both experiments and heights, 40 runs a case: NIS /
+  expected matched 0.93-1.08, over_spec 8.4-9.7 (overconfident 40 / 40), under 0.10-0.12
+  (underconfident 40 / 40); over (--gnss-accuracy max) 0.14-0.17: underconfident, where the
+  NEES is consistent, since the max rule takes the receiver's accuracy above the spec's as
+  white from fix to fix.
 """
 
 
@@ -342,9 +349,19 @@ def verdict_of(
     thresholds: Thresholds = DEFAULT_THRESHOLDS,
 ) -> Verdict:
     """The verdict of a ``replay.pipeline.SchemeResult``: its diagnostics, and its position
-    NEES on the judged rows when ``reference_kind`` is ``"truth"``."""
+    NEES on the judged rows when ``reference_kind`` is ``"truth"``.
+
+    The separate scheme's restart innovations (``replay.separate.restart_innovations``) judge
+    it only where there is no truth: against a truth its NEES says directly what they say
+    about its model of the receiver, which takes the receiver's reported accuracy above the
+    spec's as white from fix to fix (``--gnss-accuracy max``); 0.1 s apart it is not, and
+    their NIS reads underconfident in the campaign's ``over`` case, where the NEES is right.
+    """
     from replay.metrics import consistency
 
+    diagnostics = result.diagnostics
+    if reference_kind == "truth" and result.key == "separate":
+        diagnostics = None  # judged on the NEES, as the campaign fixed it
     nees = median = None
     if reference_kind == "truth" and result.solution.sigma_position_n is not None:
         rows = result.judged
@@ -353,4 +370,4 @@ def verdict_of(
         ok = np.all(np.isfinite(e) & np.isfinite(sigma) & (sigma > 0), axis=1)
         if ok.any():
             median = float(np.median(np.sum((e[ok] / sigma[ok]) ** 2, axis=1)))
-    return verdict(result.diagnostics, nees, thresholds, median)
+    return verdict(diagnostics, nees, thresholds, median)

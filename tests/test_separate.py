@@ -529,3 +529,33 @@ def test_align_levels_on_the_ground(realdata):
     roll, pitch, _ = euler_from_quat(state.quat_nb)
     roll_ref, pitch_ref, _ = euler_from_quat(q_ref)
     assert abs(np.degrees(roll - roll_ref)) < 1.0 and abs(np.degrees(pitch - pitch_ref)) < 1.0
+
+
+@pytest.mark.parametrize(("factor", "low", "high"), [(1.0, 1.8, 2.2), (1 / 3, 14.0, 22.0)])
+def test_the_restart_innovations_have_the_nis_they_should(factor, low, high):
+    """The fixes against the free INS just before each restart: with the data's spec their mean
+    NIS is 2 (two axes: measured 2.01-2.06 over seeds 0-2 of both experiments and heights);
+    told every noise is 1/3 of what it is, about 9 x 2 (measured 18.1-18.5)."""
+    from replay.pipeline import ReplayConfig, replay_log
+    from synth.verdict_campaign import scaled_noise
+
+    spec = load_spec("vn100")
+    flight = simulate(
+        load_scenario("paper"), spec, SimulationConfig(seed=4, outages=EXPERIMENTS[2])
+    )
+    config = ReplayConfig.for_log(
+        flight,
+        spec=scaled_noise(spec, factor),
+        schemes=("separate",),
+        gnss_accuracy="spec" if factor < 1 else "max",
+    )
+    sep = replay_log(flight, config).schemes["separate"]
+    inn = sep.solution.innovations["gnss_position"]
+    assert inn.t.size > 400 and low < float(np.mean(inn.nis)) < high
+    # what they say where there is no truth (against one the NEES judges the scheme)
+    from replay.pipeline import restart_diagnostics
+    from replay.verdict import verdict
+
+    v = verdict(restart_diagnostics(sep.solution))
+    assert v.kinds and v.kinds[0].kind == "gnss_position"
+    assert v.value == ("consistent" if factor == 1.0 else "overconfident"), v.reasons
