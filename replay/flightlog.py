@@ -49,6 +49,10 @@ class ImuStream:
     clipped : (n,) bool or None
         The accelerometer clipped in the sample's interval, as the autopilot counted it (PX4's
         ``accelerometer_clipping``); None where the log does not say.
+    covered_s : (n,) float64 or None
+        For interval averages, the part of the interval the average covers, s (PX4's
+        ``accelerometer_integral_dt``: a logger that keeps one sample in k of the sensor's
+        averages only the last one); None where it is the whole interval.
     """
 
     t: FloatArray
@@ -56,6 +60,7 @@ class ImuStream:
     accel_b: FloatArray
     sample_kind: SampleKind = "point"
     clipped: NDArray[np.bool_] | None = None
+    covered_s: FloatArray | None = None
 
     def __post_init__(self) -> None:
         _check("imu", self.t, {"gyro_b": (self.gyro_b, 3), "accel_b": (self.accel_b, 3)})

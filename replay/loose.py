@@ -80,6 +80,8 @@ F_REFRESH_S = 0.1  # how often F and Qd are rebuilt, s
 CLIPPED_ACCEL_SIGMA_MPS2 = 4.9
 #: and keeps it this long after the last clipped sample, s
 CLIPPED_HOLD_S = 1.0
+#: a sample's unobserved velocity change (``Shocks.from_coverage``) below this is not added, m/s
+COVERAGE_MIN_SIGMA_MPS = 1e-3
 
 
 @dataclass(frozen=True)
@@ -174,6 +176,34 @@ class Shocks:
         dt = t[rows] - t[rows - 1]
         var = (CLIPPED_ACCEL_SIGMA_MPS2 * dt) ** 2
         return cls(np.asarray(t[rows], float), var, np.zeros(rows.size))
+
+    @classmethod
+    def from_coverage(
+        cls, t: FloatArray, accel_b: FloatArray, covered_s: FloatArray
+    ) -> Shocks | None:
+        """Interval averages that cover only part of their interval (a decimating logger): the
+        velocity change over the part not covered is unknown; its 1-sigma is taken as the
+        change of the specific force from the sample before over that part, ``|f_k -
+        f_(k-1)| (dt - covered)``: nothing for smooth motion, the missing share of a
+        touchdown's impulse for a shock.
+
+        Parameters
+        ----------
+        t : (n,) float64
+            Sample times (interval ends), s.
+        accel_b : (n, 3) float64
+            Specific force, interval averages, m/s^2.
+        covered_s : (n,) float64
+            The part of each interval the average covers, s.
+        """
+        dt = np.diff(t)
+        gap = np.clip(dt - covered_s[1:], 0.0, None)
+        change = np.linalg.norm(np.diff(accel_b, axis=0), axis=1)
+        sd = change * gap
+        rows = np.nonzero(sd > COVERAGE_MIN_SIGMA_MPS)[0]
+        if not rows.size:
+            return None
+        return cls(np.asarray(t[rows + 1], float), sd[rows] ** 2, np.zeros(rows.size))
 
     @classmethod
     def merged(cls, *parts: Shocks | None) -> Shocks | None:

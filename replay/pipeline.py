@@ -824,6 +824,17 @@ def replay_log(log: FlightLog, config: ReplayConfig | None = None, name: str = "
             f"increments as uncertain by {CLIPPED_ACCEL_SIGMA_MPS2:g} m/s^2 a sample, as PX4's "
             "EKF2 does"
         )
+    covered, dt = log.imu.covered_s, np.diff(log.imu.t)
+    share = float(np.sum(np.minimum(covered[1:], dt)) / np.sum(dt)) if covered is not None else 1.0
+    part = Shocks.from_coverage(log.imu.t, log.imu.accel_b, covered) if share < 0.98 else None
+    if part is not None:  # a decimating logger: the averages miss part of the time
+        shocks = Shocks.merged(shocks, part)
+        notes["imu coverage"] = (
+            f"the IMU's interval averages cover {100 * share:.0f} % of the time (the logger keeps "
+            f"one sensor average in several): the loose filter takes the velocity change over the "
+            f"rest as uncertain by the change of the specific force over it ({part.t.size} "
+            f"samples, up to {math.sqrt(part.var_velocity.max()):.2g} m/s)"
+        )
     latency = log.gnss.latency_s
     if latency:  # the receiver's fixes are valid that long before they were logged
         log = dataclasses.replace(

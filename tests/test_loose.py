@@ -436,3 +436,19 @@ def test_a_clipping_accelerometer_grows_the_velocity_variance():
     s0, s1 = plain.solution.sigma_velocity_n, told.solution.sigma_velocity_n
     np.testing.assert_array_equal(s0[before], s1[before])
     assert np.all(s1[during] > s0[during])
+
+
+def test_averages_that_miss_part_of_their_interval_leave_a_shock_uncertain():
+    """A logger that keeps 4 ms averages of 5 ms intervals: a touchdown's 2.4 m/s impulse, in
+    one interval, is seen for 4/5 of it; the rest (0.48 m/s) is the 1-sigma taken, smooth
+    motion adds nothing."""
+    from replay.loose import Shocks
+
+    t = np.arange(1, 2001) * 0.005
+    accel = np.tile([0.0, 0.0, -9.81], (t.size, 1))
+    accel[1000, 2] -= 2.4 / 0.005  # the impulse in one interval
+    covered = np.full(t.size, 0.004)
+    shocks = Shocks.from_coverage(t, accel, covered)
+    assert shocks is not None and set(np.round(shocks.t, 3)) == {t[1000].round(3), t[1001].round(3)}
+    np.testing.assert_allclose(np.sqrt(shocks.var_velocity), 2.4 / 0.005 * 0.001, rtol=1e-9)
+    assert Shocks.from_coverage(t, np.tile([0.0, 0.0, -9.81], (t.size, 1)), covered) is None
