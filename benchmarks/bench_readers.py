@@ -9,8 +9,8 @@ For MCAP and tlog a synthetic flight (default 1 h) is written once into a tempor
   ``read_ros2_messages`` and pymavlink's ``recv_match`` loop, in messages/s.
 For DataFlash: each real log in ../shared/realdata (when present) and one large log made by
 repeating a real log's messages, ``read_log`` and ``scan_dataflash`` against pymavlink's
-``DFReader`` ``recv_msg`` loop. For ULog: each real log's ``read_log`` against pyulog reading
-every topic.
+``DFReader`` ``recv_msg`` loop. For ULog: each real log's ``read_log`` and ``decode_ulog``
+against pyulog reading every topic.
 """
 
 from __future__ import annotations
@@ -141,24 +141,57 @@ def bench_dataflash(folder: Path) -> None:
 
 
 def bench_ulog() -> None:
-    """Each PX4 ULog in ../shared/realdata: ``read_log`` (pyulog underneath, on the topics the
-    reader maps) against pyulog decoding every topic, and the time an hour of such log takes."""
+    """Each PX4 ULog in ../shared/realdata: ``read_log`` end to end (the bulk decoder
+    underneath), the bulk decoder alone on the reader's topics and on every topic, and pyulog
+    decoding every topic; with the time an hour of such log takes."""
     if not REALDATA.is_dir():
         print(f"ulog: {REALDATA} absent, skipped")
         return
     from pyulog import ULog
 
-    print("ULog (pyulog underneath):")
+    from replay.formats.ulog import TOPICS
+    from replay.formats.ulog_bulk import decode_ulog
+
+    print("ULog (replay.formats.ulog_bulk):")
     for path in sorted(REALDATA.glob("*.ulg")):
+        data = path.read_bytes()
         seconds = best(lambda p=path: read_log(p))
         log = read_log(path)
         span = log.imu.t[-1] - log.imu.t[0]
+        hot = sum(d.records.size for d in decode_ulog(data, TOPICS).datasets)
+        bulk_hot = best(lambda d=data: decode_ulog(d, TOPICS))
+        n = sum(d.records.size for d in decode_ulog(data).datasets)
+        bulk_all = best(lambda d=data: decode_ulog(d))
         everything = best(lambda p=path: ULog(str(p)))
-        n = sum(len(d.data["timestamp"]) for d in ULog(str(path)).data_list)
         print(
-            f"  {path.name:36s} read_log {seconds:6.3f} s ({seconds / span * 3600:5.1f} s an hour)"
-            f"; pyulog, all {n:8d} msgs {everything:6.3f} s ({n / everything:10,.0f} msg/s)"
+            f"  {path.name:32s} read_log {seconds:6.3f} s ({seconds / span * 3600:5.2f} s an hour)"
         )
+        _row("decode_ulog, the reader's topics", hot, bulk_hot)
+        _row("decode_ulog, every topic", n, bulk_all)
+        _row("pyulog ULog, every topic", n, everything)
+    _ulog_hour()
+
+
+def _ulog_hour() -> None:
+    """An hour of a simulated flight (IMU 400 Hz) as PX4 logs it: ``read_log``, the bulk
+    decoder, and pyulog on the reader's topics (the fixed costs of the short real logs above
+    weigh less here)."""
+    from replay.formats.ulog import TOPICS, parse_ulog
+    from replay.formats.ulog_bulk import decode_ulog
+    from replay.formats.ulog_write import encode_ulog, px4_log
+
+    flight = simulate(
+        load_scenario("paper"), load_spec("mems"), SimulationConfig(seed=1, duration_s=3600.0)
+    )
+    data, _ = encode_ulog(px4_log(flight))
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "hour.ulg"
+        path.write_bytes(data)
+        hot = sum(d.records.size for d in decode_ulog(data, TOPICS).datasets)
+        print(f"ULog: 1 h simulated, IMU 400 Hz, {len(data) / 1e6:.0f} MB")
+        _row("read_log (file -> FlightLog)", hot, best(lambda: read_log(path), 2))
+        _row("decode_ulog, the reader's topics", hot, best(lambda: decode_ulog(data, TOPICS), 2))
+        _row("pyulog (parse_ulog), the reader's topics", hot, best(lambda: parse_ulog(path), 1))
 
 
 def main() -> None:

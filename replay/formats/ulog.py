@@ -1,9 +1,11 @@
-"""PX4 ULog flight logs (``.ulg``), PX4 1.9 through 1.15: streams of a FlightLog, read with pyulog.
+"""PX4 ULog flight logs (``.ulg``), PX4 1.9 through 1.15: streams of a FlightLog.
 
-pyulog (PX4's own parser) decodes the file; this module only knows which topic and field carries
-what. Topics are ``name[multi_id]``; times are the topics' ``timestamp_sample`` where every sample
-has one (the sensor's time of validity), else ``timestamp``, both µs since boot on the autopilot's
-one clock (``hrt_absolute_time``), converted once to float64 seconds.
+:mod:`replay.formats.ulog_bulk` decodes the file (pyulog, PX4's own parser, for the header and
+definitions; the data messages in bulk, equal to pyulog's field for field); this module only
+knows which topic and field carries what. Topics are ``name[multi_id]``; times are the topics'
+``timestamp_sample`` where every sample has one (the sensor's time of validity), else
+``timestamp``, both µs since boot on the autopilot's one clock (``hrt_absolute_time``), converted
+once to float64 seconds.
 
 ==============  ==============================================================================
 stream          topics (instance chosen by :class:`ReadOptions`)
@@ -49,9 +51,8 @@ declination EKF2 states; with ``EKF2_DECL_TYPE`` bit 0 it is the last one its lo
 stretches pyulog resynchronised over.
 
 There is no satellite count in a :class:`GnssStream`: ``gnss_satellites`` gives its range over
-the 3-D fixes. pyulog decodes about 2e5 messages/s here: an hour of a default-profile log
-(~300 messages/s of the topics read) takes about 5 s, a SITL log with 100 Hz baro and
-magnetometer about 11 s.
+the 3-D fixes. :func:`parse_ulog` (pyulog's own parse, about 2e5 messages/s) is kept for the
+tests and tools that want pyulog's objects; :func:`read_ulog` uses the bulk decoder.
 """
 
 from __future__ import annotations
@@ -89,6 +90,7 @@ from replay.formats.common import (
     nav_from_sources,
 )
 from replay.formats.reference import Validity
+from replay.formats.ulog_bulk import decode_ulog
 
 FloatArray = NDArray[np.float64]
 Topics = Mapping[tuple[str, int], Mapping[str, np.ndarray]]
@@ -186,6 +188,20 @@ class _TrackedBytes(io.BytesIO):
         return asked > 0 and got < asked and not (asked == 3 and got == 0)
 
 
+def _ulog_bytes(path: Path) -> bytes:
+    """The file's bytes; LogFormatError when unreadable or without the ULog magic."""
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise LogFormatError(f"{path}: cannot read: {exc.strerror}") from None
+    if not data.startswith(ULOG_MAGIC):
+        raise LogFormatError(
+            f"{path}: not a ULog file (no ULog magic {ULOG_MAGIC.hex(' ')}): starts with "
+            f"{data[:8].hex(' ') or 'nothing (empty)'}"
+        )
+    return data
+
+
 def parse_ulog(path: str | os.PathLike[str], topics: tuple[str, ...] | None = TOPICS) -> Any:
     """Parse a ULog file with pyulog: ``(ULog, cut_off)``.
 
@@ -209,16 +225,7 @@ def parse_ulog(path: str | os.PathLike[str], topics: tuple[str, ...] | None = TO
     from pyulog import ULog
 
     path = Path(path)
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise LogFormatError(f"{path}: cannot read: {exc.strerror}") from None
-    if not data.startswith(ULOG_MAGIC):
-        raise LogFormatError(
-            f"{path}: not a ULog file (no ULog magic {ULOG_MAGIC.hex(' ')}): starts with "
-            f"{data[:8].hex(' ') or 'nothing (empty)'}"
-        )
-    stream = _TrackedBytes(data)
+    stream = _TrackedBytes(_ulog_bytes(path))
     try:
         with contextlib.redirect_stdout(io.StringIO()):  # pyulog prints its corruption notes
             ulog = ULog(stream, list(topics) if topics is not None else None)
@@ -826,13 +833,13 @@ def _truth(
     return nav
 
 
-def _dropouts(ulog: Any, skipped: Skipped, meta: dict) -> None:
-    """The logger's dropouts into ``skipped["file"]`` and ``metadata["logger_dropouts"]``."""
-    drops = list(ulog.dropouts)
-    skipped.add("file", "logger dropouts", len(drops))
-    ms = [float(d.duration) for d in drops]
+def _dropouts(durations_ms: np.ndarray, skipped: Skipped, meta: dict) -> None:
+    """The logger's dropouts (their durations, ms) into ``skipped["file"]`` and
+    ``metadata["logger_dropouts"]``."""
+    ms = [float(d) for d in durations_ms]
+    skipped.add("file", "logger dropouts", len(ms))
     meta["logger_dropouts"] = {
-        "count": len(drops),
+        "count": len(ms),
         "total_s": sum(ms) / 1e3,
         "longest_s": (max(ms) / 1e3) if ms else 0.0,
     }
@@ -879,23 +886,25 @@ def read_ulog(path: str | os.PathLike[str], options: ReadOptions | None = None) 
     """
     options = options or ReadOptions()
     path = Path(path)
-    ulog, cut_off = parse_ulog(path)
+    try:
+        ulog = decode_ulog(_ulog_bytes(path), TOPICS)
+    except LogFormatError as exc:
+        raise LogFormatError(f"{path}: {exc}") from None
+    cut_off = ulog.cut_off
     where = f"{path.stat().st_size} bytes" + (", cut off inside a message" if cut_off else "")
-    if not ulog.data_list:
-        corrupt = "corrupted, " if ulog.file_corruption else ""
+    if not ulog.datasets:
+        corrupt = "corrupted, " if ulog.corrupted else ""
         raise LogFormatError(
             f"{path}: a ULog without data messages of the topics insreplay reads ({corrupt}"
             f"{where}; it needs sensor_combined or vehicle_imu, vehicle_gps_position or "
             "sensor_gps, vehicle_air_data)"
         )
-    topics: dict[tuple[str, int], Mapping[str, np.ndarray]] = {
-        (d.name, int(d.multi_id)): d.data for d in ulog.data_list
-    }
+    topics = ulog.topics
     skipped = Skipped()
     skipped.add("file", "truncated message at the end", int(cut_off))
-    skipped.add("file", "corrupted data (pyulog resynchronised)", int(ulog.file_corruption))
+    skipped.add("file", "corrupted data (pyulog resynchronised)", int(ulog.corrupted))
     meta: dict[str, Any] = metadata_base(path, "ulog")
-    info = ulog.msg_info_dict
+    info = ulog.info
     meta |= synth_metadata(info)  # a synthesized flight's seed, spec, undulation, date
     params = dict(ulog.initial_parameters)
     meta["vehicle"] = _VEHICLES.get(int(params.get("MAV_TYPE", -1)), "")
@@ -913,7 +922,7 @@ def read_ulog(path: str | os.PathLike[str], options: ReadOptions | None = None) 
         meta["logging_profile"] = _profile(params["SDLOG_PROFILE"])
     if params.get("EKF2_MAG_DECL", 0.0) != 0.0:
         meta["compass_dec_deg"] = f"{float(params['EKF2_MAG_DECL']):.6f}"
-    _dropouts(ulog, skipped, meta)
+    _dropouts(ulog.dropout_ms, skipped, meta)
     ekf = _ekf_instance(topics)
     meta["ekf_instances"] = len(_instances(topics, "estimator_status")) or 1
     try:
