@@ -26,28 +26,28 @@ MARGINS = {"horizontal_m": 0.05, "height_m": 0.1, "velocity_mps": 0.05, "attitud
 def test_the_sitl_box_against_its_truth_beside_ekf2(iris):
     """PX4 1.9 SITL, a 12 x 10 m box: started from the truth at the first fix it covers,
     judged against the ground truth, with EKF2's own error at its own samples over the same
-    span (the table's autopilot row). Its magnetometer reads -42 uT along gravity where the
-    Earth has +43 (left out, said); EKF2 fused it, and its attitude is 1.9 deg off the truth
-    where the loose filter's is under 1 deg. Within max(2x, EKF2's + the real-log margins) in
-    horizontal position, height and attitude.
+    span (the table's autopilot row), within max(2x, EKF2's + the real-log margins) in every
+    channel. Its magnetometer reads -42 uT along gravity where the Earth has +43 (left out,
+    said); EKF2 fused it, and its attitude is 1.9 deg off the truth where the loose filter's
+    is under 1 deg. The logger keeps 4 ms averages of ~5 ms intervals (80 % of the time): the
+    touchdown's impulse, seen for 4/5 of its interval, is taken as uncertain for the rest.
 
-    Achieved: loose 0.118 m, 0.133 m, 0.185 m/s, 0.75 deg; EKF2 0.116 m, 0.148 m, 0.132 m/s,
-    1.93 deg. The velocity misses its 0.182 m/s by 3 mm/s (13 GNSS velocities gated out in
-    the box's corners); the truth's position and velocity topics disagree in timing by tens
-    of ms (position error falls and velocity error rises as the truth is shifted later)."""
+    Achieved: loose 0.119 m, 0.066 m, 0.143 m/s, 0.75 deg; EKF2 0.116 m, 0.148 m, 0.132 m/s,
+    1.93 deg (without the coverage rule the velocity was 0.185 m/s, over its 0.182)."""
     _, result = iris
     assert result.init.method == "truth" and result.reference.kind == "truth"
     assert "does not read the Earth's field" in result.notes["magnetometer"]
+    assert "cover 80 %" in result.notes["imu coverage"]
     loose, ekf2 = result.schemes["loose"].accuracy.rms, result.schemes["autopilot"].accuracy.rms
     assert result.schemes["autopilot"].accuracy.samples > 300
-    for key in ("horizontal_m", "height_m", "attitude_deg"):
-        assert loose[key] <= max(2 * ekf2[key], ekf2[key] + MARGINS[key]), key
+    for key, d in MARGINS.items():
+        assert loose[key] <= max(2 * ekf2[key], ekf2[key] + d), key
     assert loose["attitude_deg"] < 1.0 < ekf2["attitude_deg"]
 
 
 def test_the_sitl_box_smoother(iris):
     """The smoother: better than the filter in horizontal position, velocity and attitude;
-    its height wanders within its own sigma (0.36 m against the filter's 0.13: the spec's
+    its height wanders within its own sigma (0.27 m against the filter's 0.07: the spec's
     1 m Gauss-Markov baro against SITL's exact one, which a 0.1 m baro spec removes)."""
     _, result = iris
     loose, smo = result.schemes["loose"], result.schemes["loose_smoothed"]

@@ -380,6 +380,8 @@ def _imu(
     columns = {"gyro_b": gyro, "accel_b": accel}
     if "accelerometer_clipping" in sc:  # per axis bits: the accelerometer clipped in the interval
         columns["clipped"] = sc["accelerometer_clipping"] != 0
+    if "accelerometer_integral_dt" in sc:  # the part of its interval each average covers
+        columns["covered_s"] = sc["accelerometer_integral_dt"].astype(np.float64) / 1e6
     if no_accel.any():
         t_raw = t_raw[~no_accel]
         columns = {name: col[~no_accel] for name, col in columns.items()}
