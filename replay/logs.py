@@ -247,6 +247,11 @@ def format_info(info: dict[str, Any]) -> str:
             f"  GNSS: 3D fix {100 * info['gnss_fix_fraction']:.1f} % of epochs, heights "
             f"{info['gnss_height_datum']}, latency "
             f"{'not stated' if latency is None else f'{latency:g} s'}"
+            + (
+                f", satellites {sats['median']:g} (median; {sats['min']}-{sats['max']})"
+                if (sats := info["metadata"].get("gnss_satellites"))
+                else ""
+            )
         )
     if info["clock"]:
         lines.append(f"  clock: {info['clock']}")

@@ -389,3 +389,21 @@ def test_the_flight_date_comes_from_the_receivers_week(realdata):
     assert old["flight_date"] == "2014-10-19" and "Week / TimeMS" in old["flight_date_source"]
     plane = read_log(realdata / "plane40_box_pilot.BIN").metadata
     assert plane["flight_date"] == "2022-01-26"
+
+
+def test_the_satellites_are_summarised_over_the_fixes(realdata):
+    """GPS.NSats over the 3-D fixes, against pymavlink's own reading of the same messages."""
+    from pymavlink import mavutil
+
+    path = realdata / "plane40_box_pilot.BIN"
+    meta = read_log(path).metadata
+    conn = mavutil.mavlink_connection(str(path))
+    sats = []
+    while (m := conn.recv_match(type="GPS")) is not None:
+        if getattr(m, "I", 0) == 0 and m.Status >= 3:
+            sats.append(m.NSats)
+    assert meta["gnss_satellites"] == {
+        "min": min(sats),
+        "median": float(np.median(sats)),
+        "max": max(sats),
+    }

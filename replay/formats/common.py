@@ -272,6 +272,16 @@ C_TYPES: Mapping[str, str] = MappingProxyType(
 )
 
 
+def satellite_summary(satellites: ArrayLike) -> dict[str, float] | None:
+    """``{"min", "median", "max"}`` of the satellites used over the 3-D fixes given, or None
+    when there are none (``metadata["gnss_satellites"]``)."""
+    sats = np.asarray(satellites, float).ravel()
+    sats = sats[np.isfinite(sats)]
+    if not sats.size:
+        return None
+    return {"min": int(sats.min()), "median": float(np.median(sats)), "max": int(sats.max())}
+
+
 def interleave_rows(blocks: list[np.ndarray], t: np.ndarray, priority: np.ndarray) -> bytes:
     """Fixed-size records of several kinds as one byte string in time order (equal times by
     priority, then by block and row): one lexsort and one bounded scatter of bytes, no Python

@@ -65,6 +65,7 @@ from replay.formats.common import (
     metadata_base,
     nav_from_sources,
     nav_params,
+    satellite_summary,
 )
 from replay.formats.dataflash_bulk import DataflashScan, scan_dataflash
 from replay.formats.reference import Validity
@@ -377,6 +378,8 @@ def _gnss(msgs, options: ReadOptions, skipped: Skipped, meta: dict, params: dict
         meta["gnss_latency_source"] = f"parameter {source}"
     meta["selected"]["gnss"] = label + (" + GPA" if gpa is not None else "")
     names = m.dtype.names or ()
+    if "NSats" in names and (sats := satellite_summary(m["NSats"][ok])):
+        meta["gnss_satellites"] = sats
     # the receiver's GPS week and time of week: GWk / GMS, in 3.1 Week / TimeMS
     week_cols = ("GWk", "GMS") if "GWk" in names else ("Week", "TimeMS")
     if set(week_cols) <= set(names) and "flight_date" not in meta:

@@ -68,6 +68,7 @@ from replay.formats.common import (
     metadata_base,
     nav_from_sources,
     nav_params,
+    satellite_summary,
 )
 from replay.formats.mavlink_bulk import MavBatch, decode_tlog, encode_tlog
 from replay.rotation import euler_from_quat, quat_from_euler
@@ -880,6 +881,10 @@ def _gnss(msgs, options: ReadOptions, clock: _Clock, skipped: Skipped, meta: dic
             f"{int(repeat.sum())} {name} messages repeat a fix (streamed faster than the "
             "receiver's rate): one sample per fix time kept"
         )
+    if "satellites_visible" in m.dtype.names:
+        sats = satellite_summary(m["satellites_visible"][ok & (m["satellites_visible"] != 255)])
+        if sats:
+            meta["gnss_satellites"] = sats
     t, cols = clean_columns("gnss", t, columns, skipped, required=())
     meta["selected"]["gnss"] = name
     latency = meta.get("gnss_latency_s")

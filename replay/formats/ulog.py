@@ -50,7 +50,7 @@ declination EKF2 states; with ``EKF2_DECL_TYPE`` bit 0 it is the last one its lo
 ``skipped["file"]`` counts the logger's dropouts, a message cut off at the end, and the corrupted
 stretches pyulog resynchronised over.
 
-There is no satellite count in a :class:`GnssStream`: ``gnss_satellites`` gives its range over
+As for every format, ``gnss_satellites`` gives the satellites' range over
 the 3-D fixes. :func:`parse_ulog` (pyulog's own parse, about 2e5 messages/s) is kept for the
 tests and tools that want pyulog's objects; :func:`read_ulog` uses the bulk decoder.
 """
@@ -88,6 +88,7 @@ from replay.formats.common import (
     flight_date_from_unix_us,
     metadata_base,
     nav_from_sources,
+    satellite_summary,
 )
 from replay.formats.reference import Validity
 from replay.formats.ulog_bulk import decode_ulog
@@ -517,13 +518,8 @@ def _gnss(
         skipped,
         required=(),
     )
-    sats = d["satellites_used"][fix >= FIX_3D] if "satellites_used" in d else np.zeros(0)
-    if sats.size:
-        meta["gnss_satellites"] = {
-            "min": int(sats.min()),
-            "median": float(np.median(sats)),
-            "max": int(sats.max()),
-        }
+    if "satellites_used" in d and (sats := satellite_summary(d["satellites_used"][fix >= FIX_3D])):
+        meta["gnss_satellites"] = sats
     latency = None
     if params.get("EKF2_GPS_DELAY", 0.0) > 0.0:
         latency = float(params["EKF2_GPS_DELAY"]) / 1e3
