@@ -67,7 +67,7 @@ from replay.strapdown import (
     step_angles,
     too_fast,
 )
-from replay.timebase import shifted
+from replay.timebase import inside_spans, merge_spans, shifted
 from replay.verdict import Verdict, verdict_of
 
 FloatArray = NDArray[np.float64]
@@ -455,14 +455,8 @@ def fast_rotation(imu) -> tuple[list[tuple[float, float]], float] | None:
     if not fast.any():
         return None
     per_sample = float(np.degrees(np.max(angle[fast])))
-    spans: list[tuple[float, float]] = []
-    for t in imu.t[fast]:
-        a, b = t - FAST_MARGIN_S, t + FAST_MARGIN_S
-        if spans and a <= spans[-1][1]:
-            spans[-1] = (spans[-1][0], b)
-        else:
-            spans.append((a, b))
-    return spans, per_sample
+    t = imu.t[fast]
+    return merge_spans(t - FAST_MARGIN_S, t + FAST_MARGIN_S), per_sample
 
 
 #: verdicts from best to worst (a merged result takes its worst segment's)
@@ -824,8 +818,10 @@ def replay_log(log: FlightLog, config: ReplayConfig | None = None, name: str = "
             f"increments as uncertain by {CLIPPED_ACCEL_SIGMA_MPS2:g} m/s^2 a sample, as PX4's "
             "EKF2 does"
         )
-    covered, dt = log.imu.covered_s, np.diff(log.imu.t)
-    share = float(np.sum(np.minimum(covered[1:], dt)) / np.sum(dt)) if covered is not None else 1.0
+    covered, share = log.imu.covered_s, 1.0
+    if covered is not None:  # the share of the time the interval averages cover
+        dt = np.diff(log.imu.t)
+        share = float(np.sum(np.minimum(covered[1:], dt)) / np.sum(dt))
     part = Shocks.from_coverage(log.imu.t, log.imu.accel_b, covered) if share < 0.98 else None
     if part is not None:  # a decimating logger: the averages miss part of the time
         shocks = Shocks.merged(shocks, part)
@@ -977,11 +973,7 @@ def _replay_span(
     if (fast := fast_rotation(log.imu)) is not None:  # not judged where it cannot follow
         spans, per_sample = fast
         for key, res in schemes.items():
-            t = res.solution.nav.t
-            inside = np.zeros(t.size, bool)
-            for a, b in spans:
-                inside |= (t >= a) & (t <= b)
-            judged = res.judged & ~inside
+            judged = res.judged & ~inside_spans(res.solution.nav.t, spans)
             schemes[key] = dataclasses.replace(
                 res, judged=judged, accuracy=accuracy(res.errors, judged)
             )
@@ -1150,9 +1142,7 @@ def _spans_text(t: FloatArray, mask: NDArray[np.bool_], gap_s: float = 1.0) -> s
     """``"72.1-77.3, 94.0-99.2 s"``: the spans of ``t`` where ``mask`` holds, samples closer
     than ``gap_s`` joined; the first four."""
     x = t[mask]
-    cuts = np.nonzero(np.diff(x) > gap_s)[0]
-    starts, ends = np.concatenate([[0], cuts + 1]), np.concatenate([cuts, [x.size - 1]])
-    spans = [f"{x[a]:.1f}-{x[b]:.1f}" for a, b in zip(starts, ends, strict=True)]
+    spans = [f"{a:.1f}-{b:.1f}" for a, b in merge_spans(x, x, gap_s)]
     return ", ".join(spans[:4]) + (" ..." if len(spans) > 4 else "") + " s"
 
 
@@ -1162,9 +1152,7 @@ def _holds_note(loose: SchemeResult, spans: list[tuple[float, float]], off: Posi
     inn = loose.diagnostics.innovations.get("gnss_position") if loose.diagnostics else None
     if inn is None:
         return f"{loose.solution.scheme} has no GNSS position innovations there"
-    inside = np.zeros(inn.t.size, bool)
-    for a, b in spans:
-        inside |= (inn.t >= a) & (inn.t <= b)
+    inside = inside_spans(inn.t, spans)
     if not inside.any():
         return f"{loose.solution.scheme} was offered no fix there"
     hor = np.hypot(inn.innovation[inside, 0], inn.innovation[inside, 1])

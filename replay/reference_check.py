@@ -28,6 +28,7 @@ from numpy.typing import NDArray
 from replay.flightlog import GnssStream, ImuStream, NavStream
 from replay.rotation import euler_from_quat
 from replay.strapdown import too_fast
+from replay.timebase import inside_spans, merge_spans
 
 FloatArray = NDArray[np.float64]
 
@@ -150,12 +151,7 @@ def check_heading(
             flagged.append((float(a), float(b)))
             if diff - bound > excess_worst:
                 excess_worst, worst = diff - bound, (float(a), float(b), diff, bound)
-    spans: list[tuple[float, float]] = []
-    for a, b in flagged:
-        if spans and a <= spans[-1][1]:
-            spans[-1] = (spans[-1][0], b)
-        else:
-            spans.append((a, b))
+    spans = merge_spans(*np.asarray(flagged, float).reshape(-1, 2).T)
     if not spans:
         return HeadingCheck([], (), [], (), int(starts.size))
     edges = [float(t_ref[0])] + [x for ab in spans for x in ab] + [float(t_ref[-1])]
@@ -168,14 +164,7 @@ def check_heading(
 
 def without_attitude(reference: NavStream, spans: list[tuple[float, float]]) -> NavStream:
     """The reference with its attitude blanked (NaN) inside ``spans`` (s)."""
-    if not spans:
-        return reference
-    out = np.zeros(reference.t.size, bool)
-    for a, b in spans:
-        out |= (reference.t >= a) & (reference.t <= b)
-    quat = reference.quat_nb.copy()
-    quat[out] = np.nan
-    return dataclasses.replace(reference, quat_nb=quat)
+    return without_spans(reference, spans, ("quat_nb",))
 
 
 #: a reference position further from a GNSS fix than the larger of this and
@@ -265,28 +254,26 @@ def check_position(reference: NavStream, gnss: GnssStream) -> PositionCheck:
     if not off.any():
         return PositionCheck([], (), int(t.size))
     k = int(np.argmax(np.where(off, distance - bound, -np.inf)))
-    spans: list[tuple[float, float]] = []
-    for x in t[off]:
-        if spans and x - spans[-1][1] <= POSITION_MERGE_S:
-            spans[-1] = (spans[-1][0], float(x))
-        else:
-            spans.append((float(x), float(x)))
+    spans = merge_spans(t[off], t[off], POSITION_MERGE_S)
     spans = [(a, b) for a, b in spans if b - a >= POSITION_MIN_SPAN_S]
     if not spans:
         return PositionCheck([], (), int(t.size))
     return PositionCheck(spans, (float(t[k]), float(distance[k]), float(bound[k])), int(t.size))
 
 
-def without_spans(reference: NavStream, spans: list[tuple[float, float]]) -> NavStream:
-    """The reference with every field blanked (NaN) inside ``spans`` (s)."""
+def without_spans(
+    reference: NavStream,
+    spans: list[tuple[float, float]],
+    names: tuple[str, ...] = ("lat", "lon", "height_m", "velocity_n", "quat_nb"),
+) -> NavStream:
+    """The reference with the fields ``names`` (default: all) blanked (NaN) inside ``spans``
+    (s)."""
     if not spans:
         return reference
-    out = np.zeros(reference.t.size, bool)
-    for a, b in spans:
-        out |= (reference.t >= a) & (reference.t <= b)
+    out = inside_spans(reference.t, spans)
     fields = {
         name: np.where(out.reshape((-1,) + (1,) * (col.ndim - 1)), np.nan, col)
-        for name in ("lat", "lon", "height_m", "velocity_n", "quat_nb")
+        for name in names
         if (col := getattr(reference, name)) is not None
     }
     return dataclasses.replace(reference, **fields)

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 FloatArray = NDArray[np.float64]
 
@@ -108,6 +108,29 @@ def shifted(t: FloatArray, offset_s: float) -> FloatArray:
     """``t - offset_s`` (s), rounded to the nanosecond, so that a stream whose stamps were
     ``offset_s`` late falls on the clock's own instants (a ULog's microseconds)."""
     return np.round(np.asarray(t, float) - offset_s, SHIFT_RESOLUTION_DECIMALS)
+
+
+def merge_spans(start: ArrayLike, end: ArrayLike, gap_s: float = 0.0) -> list[tuple[float, float]]:
+    """Intervals (s, sorted by start) joined where one starts no later than ``gap_s`` after
+    the ones before it end: ``[(start, end), ...]`` of the merged spans."""
+    a, b = np.asarray(start, float), np.asarray(end, float)
+    if not a.size:
+        return []
+    reach = np.maximum.accumulate(b)
+    new = np.concatenate([[True], a[1:] > reach[:-1] + gap_s])
+    first = np.nonzero(new)[0]
+    return [
+        (float(x), float(y)) for x, y in zip(a[first], np.maximum.reduceat(b, first), strict=True)
+    ]
+
+
+def inside_spans(t: ArrayLike, spans: list[tuple[float, float]]) -> NDArray[np.bool_]:
+    """Whether each time of ``t`` (s) lies in one of ``spans`` (ends included)."""
+    t = np.asarray(t, float)
+    inside = np.zeros(t.size, bool)
+    for a, b in spans:
+        inside |= (t >= a) & (t <= b)
+    return inside
 
 
 def unwrap_counter(ticks: NDArray[np.integer], bits: int) -> NDArray[np.int64]:

@@ -402,6 +402,7 @@ def test_the_satellites_are_summarised_over_the_fixes(realdata):
     while (m := conn.recv_match(type="GPS")) is not None:
         if getattr(m, "I", 0) == 0 and m.Status >= 3:
             sats.append(m.NSats)
+    conn.close()
     assert meta["gnss_satellites"] == {
         "min": min(sats),
         "median": float(np.median(sats)),

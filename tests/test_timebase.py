@@ -83,3 +83,16 @@ def test_a_shifted_stamp_lands_on_the_clocks_own_instant():
     stamped = (us + 110_000) / 1e6
     assert np.any(stamped - 0.11 != imu_t)  # what rounding is for
     np.testing.assert_array_equal(shifted(stamped, 0.11), imu_t)
+
+
+def test_spans_merge_where_they_touch_or_lie_within_the_gap():
+    from replay.timebase import inside_spans, merge_spans
+
+    assert merge_spans([0.0, 1.0, 5.0], [2.0, 3.0, 6.0]) == [(0.0, 3.0), (5.0, 6.0)]
+    assert merge_spans([0.0, 0.5], [0.2, 0.9], gap_s=0.3) == [(0.0, 0.9)]
+    assert merge_spans([0.0, 0.5], [0.2, 0.9], gap_s=0.2) == [(0.0, 0.2), (0.5, 0.9)]
+    assert merge_spans([0.0, 0.5], [3.0, 1.0]) == [(0.0, 3.0)]  # an interval inside another
+    assert merge_spans([], []) == []
+    np.testing.assert_array_equal(
+        inside_spans([0.0, 1.0, 2.5, 5.0], [(0.0, 1.0), (5.0, 6.0)]), [True, True, False, True]
+    )
