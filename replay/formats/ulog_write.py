@@ -833,15 +833,7 @@ def px4_log(
         topics.append(_mag_topic(flight))
     if estimate is not None:
         k = _every(estimate.t.size, _rate_hz(estimate.t), config.estimate_rate_hz)
-        est = NavStream(
-            t=estimate.t[k],
-            lat=estimate.lat[k],
-            lon=estimate.lon[k],
-            height_m=estimate.height_m[k],
-            velocity_n=estimate.velocity_n[k],
-            quat_nb=estimate.quat_nb[k],
-            height_datum=estimate.height_datum,
-        )
+        est = estimate.rows(k)
         aligned = (est.t >= aligned_s) & np.isfinite(est.lat) & np.isfinite(est.height_m)
         names = ("vehicle_attitude", "vehicle_global_position", "vehicle_local_position")
         topics += _nav_topics(names, est, aligned, undulation, formats, 4, ESTIMATE_ACCURACY)
