@@ -68,4 +68,25 @@ def test_the_nominal_real_flight_against_ekf2(realdata):
     assert "65.5 uT" in result.notes["magnetometer"]
     rms = result.schemes["loose"].accuracy.rms
     assert rms["horizontal_m"] < 1.0 and rms["attitude_deg"] < 3.0
-    assert result.schemes["loose"].verdict.value in ("consistent", "underconfident")
+
+
+def test_the_nominal_real_flight_reads_underconfident_for_its_receiver(realdata):
+    """Why the 6C's verdict is underconfident and not the issue's consistent: its 2 Hz
+    receiver's fixes move far less from fix to fix than the mems spec's GNSS (0.5 m white and a
+    2 m Gauss-Markov of 20 s: 2.06 m a fix) says. The position innovations are 0.13 / 0.18 m
+    RMS, under a tenth of the gate's sqrt(R); the baro's, whose spec fits, are at their sigma.
+    A consistent verdict would need a spec fitted to this receiver, which the issue forbids."""
+    log = read_log(realdata / "px4_real_quad_pixhawk6c.ulg")
+    result = replay_log(log, ReplayConfig.for_log(log, schemes=("loose",)))
+    loose = result.schemes["loose"]
+    assert loose.verdict.value == "underconfident"
+    assert any("gnss_position" in r for r in loose.verdict.reasons)
+    ratio = {}
+    for kind in ("gnss_position", "baro"):
+        inn = loose.diagnostics.innovations[kind]
+        ok = np.isfinite(inn.nis)
+        y = inn.innovation.reshape(inn.t.size, -1)[ok]
+        r_gate = inn.r_gate.reshape(inn.t.size, -1)[ok][:, : y.shape[1]]
+        ratio[kind] = np.sqrt(np.mean(y**2, axis=0) / np.mean(r_gate, axis=0))
+    assert np.all(ratio["gnss_position"] < 0.1), ratio
+    assert np.all((ratio["baro"] > 0.7) & (ratio["baro"] < 1.4)), ratio
