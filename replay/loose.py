@@ -44,9 +44,8 @@ from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.stats import chi2
 
-from replay import heights, kalman
+from replay import chi_square, heights, kalman
 from replay.error_model import (
     ACC_BIAS,
     ACC_DRIFT,
@@ -638,9 +637,9 @@ class FilterParameters:
         r = {k: max(v, floors.get(k, R_FLOOR_M2)) for k, v in raw.items()}
         return cls(
             **r,
-            gate_pos=float(chi2.ppf(options.gate_probability, n_pos)),
-            gate_vel=float(chi2.ppf(options.gate_probability, 3)),
-            gate_baro=float(chi2.ppf(options.gate_probability, 1)),
+            gate_pos=float(chi_square.quantile(options.gate_probability, n_pos)),
+            gate_vel=float(chi_square.quantile(options.gate_probability, 3)),
+            gate_baro=float(chi_square.quantile(options.gate_probability, 1)),
             glitch_s=options.glitch_reset_s,
             tau_a=spec.imu.accel.drift.tau_s,
             tau_g=spec.imu.gyro.drift.tau_s,
@@ -668,7 +667,7 @@ class FilterParameters:
         # the gate per kind and number of rows (a receiver without a vertical velocity gives 2)
         rows = np.arange(kalman.MAX_ROWS + 1)
         quantile = np.full(rows.size, np.inf)
-        quantile[1:] = chi2.ppf(self.gate_probability, rows[1:])
+        quantile[1:] = chi_square.quantile(self.gate_probability, rows[1:])
         gate = np.broadcast_to(quantile, (N_KINDS, rows.size)).copy()
         return r, rg, gate
 

@@ -951,6 +951,7 @@ def _replay_span(
                 heading_rad=report.sigma_heading_rad,
             ),
             baro_offset_m=baro_offset,
+            thin_hz=None if config.full_rate else JUDGING_RATE_HZ,
         )
         separate = _judged(
             "separate",
@@ -962,6 +963,7 @@ def _replay_span(
             reference,
             undulation,
             config.full_rate,
+            on_grid=not config.full_rate,
         )
         schemes["separate"] = dataclasses.replace(
             separate, verdict=verdict_of(separate, reference.kind)
@@ -1312,11 +1314,16 @@ def _judged(
     reference: Reference,
     undulation: float | None,
     full_rate: bool,
+    on_grid: bool = False,
 ) -> SchemeResult:
     """One scheme's result judged on the grid (``JUDGING_RATE_HZ``); its rows are the grid's
-    unless ``full_rate``."""
-    rows = grid_rows(sol.nav.t, JUDGING_RATE_HZ)
-    if not full_rate:
+    unless ``full_rate``. ``on_grid``: ``sol`` holds the grid's rows already (the separate
+    scheme thins itself), every one judged."""
+    if on_grid:
+        rows = np.ones(sol.nav.t.size, bool)
+    else:
+        rows = grid_rows(sol.nav.t, JUDGING_RATE_HZ)
+    if not full_rate and not on_grid:
         sol = sol.rows(rows)
         sigma_attitude, sensors, sigma_sensors = (
             None if a is None else a[rows] for a in (sigma_attitude, sensors, sigma_sensors)

@@ -35,12 +35,12 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numba import njit
 from numpy.typing import NDArray
-from scipy.signal import lfilter
 
 from replay import earth, heights, kalman
 from replay.flightlog import FIX_3D, FlightLog, GnssStream, ImuStream, NavStream, usable_epochs
 from replay.gnss_noise import gnss_noise
 from replay.loose import Innovations
+from replay.metrics import grid_rows
 from replay.solution import Solution
 from replay.specs import GnssSpec, ImuSpec, InertialSensorSpec, SensorSpec
 from replay.strapdown import (
@@ -87,6 +87,8 @@ class SeparateOptions:
 
 def lowpass(x: FloatArray, rate_hz: float, cutoff_hz: float) -> FloatArray:
     """First-order low-pass along axis 0, started at the first sample (no start transient)."""
+    from scipy.signal import lfilter  # 0.17 s to import: only where a low-pass runs
+
     alpha = 1.0 - math.exp(-2.0 * math.pi * cutoff_hz / rate_hz)
     zi = (1.0 - alpha) * np.atleast_1d(x[0])
     y, _ = lfilter(
@@ -405,6 +407,7 @@ def run_separate(
     undulation_m: float | None = None,
     start_sigma: StartSigma | None = None,
     baro_offset_m: float | None = None,
+    thin_hz: float | None = None,
 ) -> Solution:
     """Run the separate scheme on a log from ``start``.
 
@@ -428,6 +431,10 @@ def run_separate(
         Added to the baro altitudes to put them on the INS's datum (the replay computes it once
         for both schemes); None: from the undulation, else calibrated against GNSS here.
 
+    thin_hz : float, optional
+        Keep the solution only at the rows of the judging grid of this rate
+        (:func:`replay.metrics.grid_rows`), its sigma computed there alone; None (the default):
+        at every IMU sample. The restart innovations are the same either way.
     Returns
     -------
     Solution
@@ -518,6 +525,10 @@ def run_separate(
         sigma_h0, sigma_h = spec.position_sigma_m, sig_p_fix[k[hh], 2]
     p0 = np.full((1, 2), _or(s0.position_m, spec.position_sigma_m))
     v0 = np.full((1, 3), _or(s0.velocity_mps, spec.velocity_sigma_mps))
+    # the rows kept, and the samples just before the horizontal restarts (restart_innovations)
+    before = np.maximum(idx[pv] - 1, 0)
+    kept = None if thin_hz is None else np.flatnonzero(grid_rows(nav.t, thin_hz))
+    at = None if kept is None else np.union1d(kept, before)
     sigma = free_ins_sigma(
         nav,
         sensors.imu,
@@ -530,7 +541,13 @@ def run_separate(
         np.concatenate([[_or(s0.height_m, sigma_h0)], sigma_h]),
         s0.tilt_rad,
         s0.heading_rad,
+        at=at,
     )
+    if at is None:
+        sigma_before = sigma.position_n[before, :2]
+    else:
+        sigma_before = sigma.position_n[np.searchsorted(at, before), :2]
+        sigma = _sigma_rows(sigma, np.searchsorted(at, kept))
     notes["sigma"] = (
         "free INS since the last restart, from the spec's IMU errors (replay.separate."
         f"free_ins_sigma); start attitude 1-sigma tilt {math.degrees(s0.tilt_rad):g} deg, "
@@ -538,11 +555,11 @@ def run_separate(
         + (" (taken as exact)" if s0.tilt_rad == 0.0 and s0.heading_rad == 0.0 else "")
     )
     innovations = restart_innovations(
-        nav, sigma, idx[pv], k[pv], values[pv], sig_p_fix, spec, gnss.t
+        nav, sigma_before, idx[pv], k[pv], values[pv], sig_p_fix, spec, gnss.t
     )
     return Solution(
         scheme=options.label(),
-        nav=nav,
+        nav=nav if kept is None else nav.rows(kept),
         sigma_position_n=sigma.position_n,
         sigma_velocity_n=sigma.velocity_n,
         notes=notes,
@@ -550,9 +567,15 @@ def run_separate(
     )
 
 
+def _sigma_rows(sigma: FreeInsSigma, rows: NDArray[np.int64]) -> FreeInsSigma:
+    return FreeInsSigma(
+        sigma.position_n[rows], sigma.velocity_n[rows], sigma.tilt[rows], sigma.heading[rows]
+    )
+
+
 def restart_innovations(
     nav: NavStream,
-    sigma: FreeInsSigma,
+    sigma_before: FloatArray,
     rows: NDArray[np.int64],
     fixes: NDArray[np.int64],
     values: FloatArray,
@@ -576,8 +599,9 @@ def restart_innovations(
     ----------
     nav : NavStream
         The restarted INS, one row per IMU sample.
-    sigma : FreeInsSigma
-        Its 1-sigma.
+    sigma_before : (m, 2) float64
+        Its own 1-sigma north and east (m) at the sample before each of ``rows`` (row 0 at
+        ``rows == 0``, left out).
     rows : (m,) int64
         The IMU rows of the horizontal restarts (the state after each reset).
     fixes : (m,) int64
@@ -593,6 +617,7 @@ def restart_innovations(
     """
     keep = rows > 0
     rows, fixes, values = rows[keep], fixes[keep], values[keep]
+    sigma_before = sigma_before[keep]
     if rows.size < 2:
         return None
     before = rows - 1
@@ -605,7 +630,7 @@ def restart_innovations(
     y = np.column_stack(
         [(lat_pre - values[:, 0]) * (r_m + h), (lon_pre - values[:, 1]) * (r_n + h) * np.cos(lat)]
     )
-    own = sigma.position_n[before, :2] ** 2  # the previous fix's error and the drift since
+    own = sigma_before**2  # the previous fix's error and the drift since
     this = sigma_fix[fixes, :2] ** 2
     same = np.concatenate([[False], fixes[1:] == fixes[:-1]])
     gap = np.concatenate([[np.inf], t_fix[fixes[1:]] - t_fix[fixes[:-1]]])
@@ -737,6 +762,7 @@ def free_ins_sigma(
     sigma_h: FloatArray,
     tilt0: float = 0.0,
     heading0: float = 0.0,
+    at: NDArray[np.int64] | None = None,
 ) -> FreeInsSigma:
     """1-sigma of a free inertial solution restarted at given times, from the IMU's spec.
 
@@ -808,20 +834,27 @@ def free_ins_sigma(
         The height's 1-sigma at each, m.
     tilt0, heading0 : float
         The start attitude's 1-sigma, rad.
+    at : (k,) int64, optional
+        Only these rows of ``nav`` (the sigma is pointwise: the rows a caller keeps); all rows
+        by default.
 
     Returns
     -------
     FreeInsSigma
+        At ``nav``'s rows, or at ``at``.
     """
-    t = nav.t
+    rows = slice(None) if at is None else np.asarray(at, np.int64)
+    t = nav.t[rows]
     acc, gyr = imu.accel, imu.gyro
-    g = earth.gravity(nav.lat, nav.height_m)[:, None]
+    g = earth.gravity(nav.lat[rows], nav.height_m[rows])[:, None]
     # the INS velocity and its integral from t0, with the start state as row 0
-    t_ext = np.concatenate([[t0], t])
+    t_ext = np.concatenate([[t0], nav.t])
     v_ext = np.vstack([np.asarray(v0, float)[None, :], nav.velocity_n])
     c_ext = np.vstack(
         [np.zeros((1, 3)), np.cumsum(0.5 * (v_ext[1:] + v_ext[:-1]) * np.diff(t_ext)[:, None], 0)]
     )
+    velocity_n = nav.velocity_n[rows]
+    c_now = c_ext[1:][rows]
 
     def accel_terms(tau: FloatArray) -> tuple[FloatArray, FloatArray]:  # velocity, position
         d = acc.drift
@@ -845,8 +878,8 @@ def free_ins_sigma(
     r = np.searchsorted(t_ext, t_pv[i])  # the restart's row in t_ext
     tau = t - t_pv[i]
     t_r = t_pv[i] - t0
-    dv = nav.velocity_n - v_ext[r]
-    dp = c_ext[1:] - c_ext[r] - v_ext[r] * tau[:, None]
+    dv = velocity_n - v_ext[r]
+    dp = c_now - c_ext[r] - v_ext[r] * tau[:, None]
     acc_v, acc_p = accel_terms(tau)
     d = gyr.drift
     v_rate = gyr.bias_sigma**2 + d.sigma**2

@@ -559,3 +559,31 @@ def test_the_restart_innovations_have_the_nis_they_should(factor, low, high):
     v = verdict(restart_diagnostics(sep.solution))
     assert v.kinds and v.kinds[0].kind == "gnss_position"
     assert v.value == ("consistent" if factor == 1.0 else "overconfident"), v.reasons
+
+
+@pytest.mark.parametrize("height", ["gnss", "baro"])
+def test_the_thinned_solution_is_the_full_one_at_the_grid_rows(height):
+    """``thin_hz``: the solution and its sigma at the judging grid's rows are the full-rate
+    run's at those rows, bit for bit, and the restart innovations are the same."""
+    from replay.metrics import grid_rows
+
+    spec = load_spec("vn100")
+    flight = simulate(
+        load_scenario("paper"),
+        spec,
+        SimulationConfig(seed=3, outages=EXPERIMENTS[2], duration_s=200),
+    )
+    start = _true_start(flight)
+    options = SeparateOptions(height_source=height, restart_hz=0.2)
+    full = run_separate(flight, start, spec, options, undulation_m=17.0)
+    thin = run_separate(flight, start, spec, options, undulation_m=17.0, thin_hz=10.0)
+    rows = grid_rows(full.nav.t, 10.0)
+    assert 1900 < rows.sum() < 2001 and thin.nav.t.size == rows.sum()
+    expected = full.rows(rows)
+    for name in ("t", "lat", "lon", "height_m", "velocity_n", "quat_nb"):
+        np.testing.assert_array_equal(getattr(thin.nav, name), getattr(expected.nav, name))
+    np.testing.assert_array_equal(thin.sigma_position_n, expected.sigma_position_n)
+    np.testing.assert_array_equal(thin.sigma_velocity_n, expected.sigma_velocity_n)
+    a, b = full.innovations["gnss_position"], thin.innovations["gnss_position"]
+    np.testing.assert_array_equal(a.nis, b.nis)
+    np.testing.assert_array_equal(a.innovation, b.innovation)
