@@ -241,10 +241,16 @@ class FlightLog:
         return {n: getattr(self, n) for n in STREAM_NAMES if getattr(self, n) is not None}
 
     def between(self, t0: float, t1: float) -> FlightLog:
-        """The log cut to ``t0 <= t <= t1`` s (every stream; metadata kept)."""
+        """The log cut to ``t0 <= t <= t1`` s (every stream; metadata kept). A stream in time
+        order is cut as views into its arrays (no copy), any other by a mask."""
         cut: dict[str, Any] = {}
         for name, stream in self.streams().items():
-            keep = (stream.t >= t0) & (stream.t <= t1)
+            keep: slice | NDArray[np.bool_]
+            if stream.t.size < 2 or bool(np.all(stream.t[1:] >= stream.t[:-1])):
+                i0 = int(np.searchsorted(stream.t, t0, side="left"))
+                keep = slice(i0, int(np.searchsorted(stream.t, t1, side="right")))
+            else:
+                keep = (stream.t >= t0) & (stream.t <= t1)
             columns = {
                 f.name: getattr(stream, f.name)[keep]
                 for f in fields(stream)

@@ -85,6 +85,40 @@ def discretize_into(f, dt, phi):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
+def pack_upper_into(p, out):  # pragma: no cover - compiled
+    """The upper triangle of the symmetric ``p`` (n, n), row by row, into ``out``
+    (n (n + 1) / 2,): half the memory of a stored covariance."""
+    n = p.shape[0]
+    o = 0
+    for i in range(n):
+        for j in range(i, n):
+            out[o] = p[i, j]
+            o += 1
+
+
+@njit(cache=True)
+def unpack_upper_into(packed, p):  # pragma: no cover - compiled
+    """``pack_upper_into``'s inverse: the symmetric (n, n) ``p`` from its packed triangle."""
+    n = p.shape[0]
+    o = 0
+    for i in range(n):
+        for j in range(i, n):
+            p[i, j] = packed[o]
+            p[j, i] = packed[o]
+            o += 1
+
+
+def unpack_upper(packed: FloatArray, n: int) -> FloatArray:
+    """Packed triangles (..., n (n + 1) / 2) as full symmetric matrices (..., n, n)."""
+    packed = np.asarray(packed, dtype=float)
+    iu = np.triu_indices(n)
+    out = np.empty((*packed.shape[:-1], n, n))
+    out[..., iu[0], iu[1]] = packed
+    out[..., iu[1], iu[0]] = packed
+    return out
+
+
+@njit(cache=True)
 def diagonal_below(phi, n_dense):  # pragma: no cover - compiled
     """True when rows ``n_dense`` and after of ``phi`` are diagonal (``predict_into``'s need)."""
     n = phi.shape[0]

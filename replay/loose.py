@@ -269,9 +269,12 @@ class Innovations:
 class SmootherNodes:
     """What :func:`replay.smoother.smooth` needs, per filter epoch (``store_smoother=True``).
 
-    ``x_plus`` (n, 22) is the update's correction, ``p_plus`` / ``p_minus`` (n, 22, 22) the
-    covariance after / before the update, ``phi`` (n, 22, 22) the transition that led to
-    ``p_minus``, ``reset`` (n,) whether a GLITCH_RAD-style reset happened at the epoch (not a
+    ``x_plus`` (n, 22) is the update's correction, ``p_plus`` / ``p_minus`` (n, 253) the
+    covariance after / before the update as packed upper triangles
+    (``replay.kalman.unpack_upper``), ``phi`` (n, 9 x 22 + 22) the transition that led to
+    ``p_minus``: its first ``N_NAV`` rows, then its diagonal (its later rows are diagonal:
+    the sensor states only decay; ``structured`` (n,) says so per epoch), ``reset`` (n,)
+    whether a GLITCH_RAD-style reset happened at the epoch (not a
     Kalman update: the backward pass restarts there); ``t``, ``geo`` (lat rad, lon rad,
     height m), ``velocity_n``, ``quat_nb`` and ``sensor_errors`` (n, 13) the filter's state
     after the epoch, one row per epoch.
@@ -282,6 +285,7 @@ class SmootherNodes:
     p_minus: FloatArray
     phi: FloatArray
     reset: NDArray[np.bool_]
+    structured: NDArray[np.bool_]
     t: FloatArray
     geo: FloatArray
     velocity_n: FloatArray
@@ -292,6 +296,19 @@ class SmootherNodes:
     @property
     def nbytes(self) -> int:
         return sum(a.nbytes for a in (self.x_plus, self.p_plus, self.p_minus, self.phi))
+
+    def matrices(self) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """P+, P- and Phi as full matrices, (n, n_x, n_x) each (for checks: 2.5x the memory)."""
+        n, n_x = self.x_plus.shape
+        phi = np.zeros((n, n_x, n_x))
+        phi[:, :N_NAV, :] = self.phi[:, : N_NAV * n_x].reshape(n, N_NAV, n_x)
+        i = np.arange(N_NAV, n_x)
+        phi[:, i, i] = self.phi[:, N_NAV * n_x + i]
+        return (
+            kalman.unpack_upper(self.p_plus, n_x),
+            kalman.unpack_upper(self.p_minus, n_x),
+            phi,
+        )
 
 
 @dataclass(frozen=True)
@@ -717,6 +734,7 @@ class _Raw(NamedTuple):
     p_minus: FloatArray
     phi: FloatArray
     reset: NDArray[np.bool_]
+    structured: NDArray[np.bool_]
     status: FloatArray
     full_geo: FloatArray
     full_velocity_n: FloatArray
@@ -796,6 +814,7 @@ def _assemble(
             raw.p_minus,
             raw.phi,
             raw.reset,
+            raw.structured,
             raw.t,
             raw.geo,
             raw.velocity_n,

@@ -119,6 +119,18 @@ def _add_shock(p, age, var_v, var_tilt):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
+def _pack_transition(phi, out):  # pragma: no cover - compiled
+    """Phi's first ``N_NAV`` rows, then its diagonal, into ``out`` (N_NAV n + n,): all of a
+    transition whose later rows are diagonal (the sensor states only decay)."""
+    n = phi.shape[0]
+    for i in range(N_NAV):
+        for j in range(n):
+            out[i * n + j] = phi[i, j]
+    for i in range(n):
+        out[N_NAV * n + i] = phi[i, i]
+
+
+@njit(cache=True)
 def _measure(kind, x, p, nav, c, meas, lever, n_pos, tables, work):  # pragma: no cover
     """One scheduled measurement of ``kind`` through the one gated sequential update, in place.
 
@@ -196,8 +208,10 @@ def run(
     (m/s), NaN where the receiver gives none; ``g_r`` and ``g_rg`` (n_gnss, 6) the update's and
     the gate's variance per axis (``replay.gnss_noise``). ``r_tab``, ``r_gate_tab``,
     ``gate_tab`` are ``replay.measurements.model``'s per-kind tables, ``prm`` the
-    ``PROCESS_FIELDS``. With ``store`` the smoother's nodes (x+, P+, P-, Phi per epoch) are
-    kept; with ``full`` the corrected INS at every IMU sample. The 22nd output, ``status``
+    ``PROCESS_FIELDS``. With ``store`` the smoother's nodes (x+, P+ and P- as packed
+    triangles, ``kalman.pack_upper_into``, Phi as ``_pack_transition``'s dense rows and
+    diagonal, and whether Phi's later rows were diagonal, per epoch) are kept; with ``full``
+    the corrected INS at every IMU sample. The 23rd output, ``status``
     (3,), is ``(OK, nan, -1)`` or a ``replay.kalman.check_covariance`` verdict with the epoch
     time and the state, at which the loop stopped. ``shock_t`` (n_shock,) are the times of
     shocks the IMU did not resolve (``replay.loose.Shocks``) and ``shock_var`` (n_shock, 2)
@@ -242,9 +256,12 @@ def run(
     b_rg = np.full(n_bs, np.nan)
     st_x = np.zeros((n_st, n))
     st_r = np.zeros(n_st, np.bool_)  # a reset at the epoch: the smoother must not cross it
-    st_pp = np.empty((n_st, n, n))
-    st_pm = np.empty((n_st, n, n))
-    st_phi = np.empty((n_st, n, n))
+    # the smoother's nodes: P+ and P- as packed triangles, Phi as its dense rows and diagonal
+    n_tri = n * (n + 1) // 2
+    st_pp = np.empty((n_st, n_tri))
+    st_pm = np.empty((n_st, n_tri))
+    st_phi = np.empty((n_st, N_NAV * n + n))
+    st_structured = np.zeros(n_st, np.bool_)
     status = np.array([OK, np.nan, -1.0])
     p = p0.copy()
     p_next = np.empty((n, n))
@@ -396,8 +413,9 @@ def run(
             _add_shock(p, t_e - shock_t[j_shock], shock_var[j_shock, 0], shock_var[j_shock, 1])
             j_shock += 1
         if store:
-            st_pm[o] = p
-            st_phi[o] = phi
+            kalman.pack_upper_into(p, st_pm[o])
+            _pack_transition(phi, st_phi[o])
+            st_structured[o] = structured
         da, dg, db = np.exp(-dt / tau_a), np.exp(-dt / tau_g), np.exp(-dt / tau_b)
         for a in range(3):
             comp[_AD + a] *= da
@@ -508,7 +526,7 @@ def run(
         if store:
             st_x[o] = x
             st_r[o] = reset_here
-            st_pp[o] = p
+            kalman.pack_upper_into(p, st_pp[o])
         # closed-loop feedback, then the error state is zero again
         if x[ATT0] != 0.0 or x[ATT0 + 1] != 0.0 or x[ATT0 + 2] != 0.0:
             rotation.quat_from_rotvec_into(x[ATT0], x[ATT0 + 1], x[ATT0 + 2], qa)
@@ -575,6 +593,7 @@ def run(
         st_pm,
         st_phi,
         st_r,
+        st_structured,
         status,
         fr_geo,
         fr_v,

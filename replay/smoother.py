@@ -24,8 +24,10 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
+from replay import kalman
 from replay.error_model import (
     ATT,
+    N_NAV,
     NAMES,
     POS0,
     SENSORS,
@@ -62,30 +64,126 @@ class Smoothed:
 
 
 @njit(cache=True)
-def _rts(x_plus, p_plus, p_minus, phi, reset):  # pragma: no cover - compiled
-    """The backward pass: smoothed errors s (n, 22) and their variances (n, 22). At an epoch
-    with a reset (not a Kalman update) the pass restarts from the filter's estimate before it."""
+def _cholesky_solve_into(a, b, x):  # pragma: no cover - compiled
+    """``x = a^-1 b`` for a symmetric positive definite ``a`` (n, n), ``b`` (n, m); ``a`` is
+    overwritten by its Cholesky factor (lower). Returns False where ``a`` is not positive
+    definite (``x`` then undefined)."""
+    n, m = b.shape
+    for j in range(n):
+        d = a[j, j]
+        for k in range(j):
+            d -= a[j, k] * a[j, k]
+        if not d > 0.0:
+            return False
+        d = np.sqrt(d)
+        a[j, j] = d
+        for i in range(j + 1, n):
+            acc = a[i, j]
+            for k in range(j):
+                acc -= a[i, k] * a[j, k]
+            a[i, j] = acc / d
+    # L y = b, row by row (each row an axpy over the m columns), then L' x = y
+    for i in range(n):
+        for c in range(m):
+            x[i, c] = b[i, c]
+        for k in range(i):
+            f = a[i, k]
+            for c in range(m):
+                x[i, c] -= f * x[k, c]
+        inv = 1.0 / a[i, i]
+        for c in range(m):
+            x[i, c] *= inv
+    for i in range(n - 1, -1, -1):
+        for k in range(i + 1, n):
+            f = a[k, i]
+            for c in range(m):
+                x[i, c] -= f * x[k, c]
+        inv = 1.0 / a[i, i]
+        for c in range(m):
+            x[i, c] *= inv
+    return True
+
+
+@njit(cache=True)
+def _rts(x_plus, p_plus, p_minus, phi, reset, n_dense):  # pragma: no cover - compiled
+    """The backward pass: smoothed errors s (n, n_x) and their variances (n, n_x), and False
+    where a P- was not positive definite (the pass stops there). At an epoch with a reset (not
+    a Kalman update) the pass restarts from the filter's estimate before it.
+
+    ``p_plus`` / ``p_minus`` are packed triangles, ``phi`` the first ``n_dense`` rows of each
+    transition then its diagonal (``replay.loose.SmootherNodes``). Per node, with C' solved
+    from ``P-_{k+1} C' = Phi_{k+1} P+_k`` by Cholesky: ``s_k = C (s_{k+1} + x+_{k+1})`` and
+    ``Ps_k = P+_k + C (Ps_{k+1} - P-_{k+1}) C'``, everything on preallocated workspaces."""
     n, n_x = x_plus.shape
     s = np.zeros((n, n_x))
     var = np.empty((n, n_x))
-    ps = p_plus[n - 1].copy()
+    ps = np.empty((n_x, n_x))
+    pp = np.empty((n_x, n_x))
+    pm = np.empty((n_x, n_x))
+    a = np.empty((n_x, n_x))  # Phi P+, then C' = P-^-1 Phi P+
+    ct = np.empty((n_x, n_x))
+    e = np.empty((n_x, n_x))  # C (Ps - P-)
+    v = np.empty(n_x)
+    kalman.unpack_upper_into(p_plus[n - 1], ps)
     for i in range(n_x):
         var[n - 1, i] = ps[i, i]
     for k in range(n - 2, -1, -1):
+        kalman.unpack_upper_into(p_plus[k], pp)
         if reset[k + 1]:
-            ps = p_plus[k].copy()
             for i in range(n_x):
+                for j in range(n_x):
+                    ps[i, j] = pp[i, j]
                 var[k, i] = ps[i, i]
             continue  # s[k] = 0: the filtered state
-        # C' = (P-_{k+1})^-1 Phi_{k+1} P+_k (P- symmetric)
-        ct = np.linalg.solve(p_minus[k + 1], phi[k + 1] @ p_plus[k])
-        c = np.ascontiguousarray(ct.T)
-        s[k] = c @ (s[k + 1] + x_plus[k + 1])
-        ps = p_plus[k] + c @ (ps - p_minus[k + 1]) @ ct
-        ps = 0.5 * (ps + ps.T)
+        kalman.unpack_upper_into(p_minus[k + 1], pm)
+        f = phi[k + 1]
+        for i in range(n_dense):  # Phi P+: dense rows, then the diagonal ones
+            for j in range(n_x):
+                a[i, j] = 0.0
+            for m in range(n_x):
+                c = f[i * n_x + m]
+                if c != 0.0:
+                    for j in range(n_x):
+                        a[i, j] += c * pp[m, j]
+        for i in range(n_dense, n_x):
+            d = f[n_dense * n_x + i]
+            for j in range(n_x):
+                a[i, j] = d * pp[i, j]
+        for i in range(n_x):  # Ps - P-, kept in pm's place after the factorisation uses pm
+            for j in range(n_x):
+                e[i, j] = ps[i, j] - pm[i, j]
+        if not _cholesky_solve_into(pm, a, ct):
+            return s, var, False
         for i in range(n_x):
+            v[i] = s[k + 1, i] + x_plus[k + 1, i]
+        for j in range(n_x):  # s_k = C v = ct' v
+            vj = v[j]
+            for i in range(n_x):
+                s[k, i] += ct[j, i] * vj
+        # Ps = P+ + ct' (Ps - P-) ct: first w = (Ps - P-) ct, row by row, then ct' w
+        for i in range(n_x):
+            for j in range(n_x):
+                pm[i, j] = 0.0
+            for m in range(n_x):
+                c = e[i, m]
+                for j in range(n_x):
+                    pm[i, j] += c * ct[m, j]
+        for i in range(n_x):
+            for j in range(n_x):
+                ps[i, j] = pp[i, j]
+        for m in range(n_x):
+            for i in range(n_x):
+                c = ct[m, i]
+                if c != 0.0:
+                    for j in range(n_x):
+                        ps[i, j] += c * pm[m, j]
+        for i in range(n_x):  # symmetric, as the exact product is
+            for j in range(i + 1, n_x):
+                h = 0.5 * (ps[i, j] + ps[j, i])
+                ps[i, j] = h
+                ps[j, i] = h
             var[k, i] = ps[i, i]
-    return s, var
+    return s, var, True
 
 
 def smooth(result: LooseResult) -> Smoothed:
@@ -93,7 +191,11 @@ def smooth(result: LooseResult) -> Smoothed:
     nodes = result.diagnostics.smoother
     if nodes is None or nodes.x_plus.shape[0] == 0:
         raise ValueError("the filter run holds no smoother nodes: run it with store_smoother=True")
-    s, var = _rts(nodes.x_plus, nodes.p_plus, nodes.p_minus, nodes.phi, nodes.reset)
+    if not nodes.structured.all():
+        raise ValueError("a transition's sensor rows are not diagonal: the nodes cannot hold it")
+    s, var, ok = _rts(nodes.x_plus, nodes.p_plus, nodes.p_minus, nodes.phi, nodes.reset, N_NAV)
+    if not ok:
+        raise ValueError("a predicted covariance of the filter is not positive definite")
     lat, lon, h = remove_position_error(
         nodes.geo[:, 0], nodes.geo[:, 1], nodes.geo[:, 2], s[:, POS0 : POS0 + 3]
     )

@@ -333,22 +333,27 @@ def test_the_compiled_rts_pass_is_the_textbook_recursion():
     result = run_loose(flight, start, SPEC, init, baro_offset_m=17.0, store_smoother=True)
     nodes = result.diagnostics.smoother
     assert not nodes.reset.any()
-    s, var = _rts(nodes.x_plus, nodes.p_plus, nodes.p_minus, nodes.phi, nodes.reset)
-    # textbook RTS with explicit inverses, in the closed-loop form of replay.smoother
+    assert nodes.structured.all()
+    s, var, ok = _rts(nodes.x_plus, nodes.p_plus, nodes.p_minus, nodes.phi, nodes.reset, 9)
+    assert ok
+    # textbook RTS with explicit inverses, in the closed-loop form of replay.smoother, on the
+    # nodes unpacked to full matrices
+    p_plus, p_minus, phi = nodes.matrices()
+    np.testing.assert_array_equal(p_plus, np.swapaxes(p_plus, 1, 2))
     n = nodes.x_plus.shape[0]
-    s_ref, ps = np.zeros((n, 22)), nodes.p_plus[-1]
+    s_ref, ps = np.zeros((n, 22)), p_plus[-1]
     var_ref = np.empty((n, 22))
     var_ref[-1] = np.diag(ps)
     for k in range(n - 2, -1, -1):
-        c = nodes.p_plus[k] @ nodes.phi[k + 1].T @ np.linalg.inv(nodes.p_minus[k + 1])
+        c = p_plus[k] @ phi[k + 1].T @ np.linalg.inv(p_minus[k + 1])
         s_ref[k] = c @ (s_ref[k + 1] + nodes.x_plus[k + 1])
-        ps = nodes.p_plus[k] + c @ (ps - nodes.p_minus[k + 1]) @ c.T
+        ps = p_plus[k] + c @ (ps - p_minus[k + 1]) @ c.T
         var_ref[k] = np.diag(ps)
     np.testing.assert_allclose(s, s_ref, rtol=1e-6, atol=1e-9 * np.abs(s_ref).max())
     np.testing.assert_allclose(var, var_ref, rtol=1e-6, atol=0)
-    # the storage an hour of flight needs at these epochs, within the 1 GB budget
+    # the storage an hour of flight needs at 10 Hz epochs: packed, 0.21 GB (it was 0.42)
     per_hour = nodes.nbytes / (nodes.t[-1] - nodes.t[0]) * 3600.0
-    assert per_hour < 1e9
+    assert per_hour < 0.22e9
 
 
 def test_a_baro_step_is_rejected_then_reset_to():
