@@ -142,7 +142,7 @@ def _row_dot(idx, val, nnz, v):  # pragma: no cover - compiled
 def scalar_update(x, p, idx, val, nnz, z, r, u):  # pragma: no cover - compiled
     """One scalar measurement ``z = h' x + v``, ``v ~ N(0, r)``, in place (Joseph product form).
 
-    ``u`` (n,) is workspace. Returns the innovation ``z - h' x`` and its variance ``h' P h + r``.
+    ``u`` (2 n,) is workspace. Returns the innovation ``z - h' x`` and its variance ``h' P h + r``.
     """
     n = x.shape[0]
     for i in range(n):  # u = P h
@@ -157,14 +157,16 @@ def scalar_update(x, p, idx, val, nnz, z, r, u):  # pragma: no cover - compiled
     for i in range(n):  # x = x + k y, k = P h / s
         x[i] += u[i] * inv_s * y
     # A = (I - k h') P = P - k u'; then P = A (I - k h')' + r k k' = A - (A h) k' + r k k',
-    # with A h = u - k (h' u). The result is symmetric term by term: the upper triangle is
-    # computed and mirrored (P stays exactly symmetric, at half the work)
+    # with A h = u - k (h' u): P_ij - k_i u_j + (r k_i - b_i) k_j, b_i = u_i - k_i h'u. The
+    # result is symmetric term by term: the upper triangle is computed and mirrored (P stays
+    # exactly symmetric, at half the work); k is formed once, in u's workspace after u
     for i in range(n):
-        k_i = u[i] * inv_s
-        b_i = u[i] - k_i * hu
+        u[n + i] = u[i] * inv_s
+    for i in range(n):
+        k_i = u[n + i]
+        c_i = r * k_i - (u[i] - k_i * hu)
         for j in range(i, n):
-            k_j = u[j] * inv_s
-            a = p[i, j] - k_i * u[j] - b_i * k_j + r * k_i * k_j
+            a = p[i, j] - k_i * u[j] + c_i * u[n + j]
             p[i, j] = a
             p[j, i] = a
     return y, s
@@ -186,7 +188,7 @@ def gated_update(x, p, idx, val, nnz, m, z, r, r_gate, gate, y_out, s_out, u):  
         Chi-square quantile for ``m`` degrees of freedom (``inf``: no gate).
     y_out, s_out : (MAX_ROWS,)
         Out: the innovation ``z - H x`` before the update and the diagonal of ``H P H' + R``.
-    u : (max(n, WORK),)
+    u : (max(2 n, WORK),)
         Workspace.
 
     Returns
@@ -363,7 +365,7 @@ def update(
     x1, p1 = np.array(x, float), np.array(p, float)
     y, s = pad.copy(), pad.copy()
     g = np.inf if gate is None else gate
-    work = np.empty(max(x1.size, WORK))
+    work = np.empty(max(2 * x1.size, WORK))
     nis, ok = gated_update(x1, p1, idx, val, nnz, m, zz, rr, rg, g, y, s, work)
     result = UpdateResult(y[:m].copy(), s[:m].copy(), float(nis), bool(ok))
     return (x1, p1, result) if ok else (x, p, result)

@@ -164,7 +164,7 @@ def _measure(kind, x, p, nav, c, meas, lever, n_pos, tables, work):  # pragma: n
     return k, nis, accepted
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def run(
     imu_t,
     gyro,
@@ -265,7 +265,7 @@ def run(
     status = np.array([OK, np.nan, -1.0])
     p = p0.copy()
     p_next = np.empty((n, n))
-    u_work = np.empty(max(n, kalman.WORK))
+    u_work = np.empty(max(2 * n, kalman.WORK))
     comp = np.zeros(n - N_NAV)  # the IMU, baro (and mag) compensation: x[N_NAV:] fed back
     # the INS: one mechanization state, stepped sample by sample and corrected at the epochs
     mech = np.empty(MECH_SIZE)

@@ -20,10 +20,14 @@ processes or a Dask cluster. It
 
 from __future__ import annotations
 
+import concurrent.futures
+import contextlib
 import dataclasses
 import itertools
 import math
+import os
 import warnings
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -120,6 +124,9 @@ class ReplayConfig:
         Keep the solutions at every IMU sample (default: the judging grid): the separate
         scheme's, and the loose filter's INS between its epochs (its sigmas held from the last
         epoch). The smoother's stays at the filter's epochs.
+    parallel : bool
+        Run the separate scheme in a second thread beside the loose filter where two CPUs are
+        free (the results are the same either way).
     """
 
     schemes: tuple[str, ...] = SCHEMES
@@ -140,6 +147,7 @@ class ReplayConfig:
     mag: str = "auto"
     reference: str | None = None
     full_rate: bool = False
+    parallel: bool = True
 
     def loose_options(self) -> LooseOptions:
         """The loose filter's options this configuration makes."""
@@ -922,14 +930,8 @@ def _replay_span(
     start, report = _start(
         log, config, undulation if ins_ellipsoid and undulation else 0.0, baro_offset or 0.0
     )
-    schemes: dict[str, SchemeResult] = {}
-    if "loose" in config.schemes:
-        schemes.update(
-            _run_loose(
-                log, start, report, config, reference, undulation, gnss_offset, baro_offset, shocks
-            )
-        )
-    if "separate" in config.schemes:
+
+    def separate_scheme() -> SchemeResult:
         options = SeparateOptions(
             height_source=height_source,
             restart_hz=config.restart_hz,
@@ -965,9 +967,30 @@ def _replay_span(
             config.full_rate,
             on_grid=not config.full_rate,
         )
-        schemes["separate"] = dataclasses.replace(
-            separate, verdict=verdict_of(separate, reference.kind)
-        )
+        return dataclasses.replace(separate, verdict=verdict_of(separate, reference.kind))
+
+    schemes: dict[str, SchemeResult] = {}
+    both = "loose" in config.schemes and "separate" in config.schemes
+    with _side_by_side(both and config.parallel) as pool:
+        pending = pool.submit(separate_scheme) if pool is not None else None
+        if "loose" in config.schemes:
+            schemes.update(
+                _run_loose(
+                    log,
+                    start,
+                    report,
+                    config,
+                    reference,
+                    undulation,
+                    gnss_offset,
+                    baro_offset,
+                    shocks,
+                )
+            )
+        if pending is not None:
+            schemes["separate"] = pending.result()
+        elif "separate" in config.schemes:
+            schemes["separate"] = separate_scheme()
     if reference.kind == "truth" and schemes and (own := _autopilot_reference(log)) is not None:
         schemes[AUTOPILOT_KEY] = _autopilot_row(
             own, next(iter(schemes.values())), reference, undulation
@@ -1038,6 +1061,17 @@ def _replay_span(
         reference_unused=unused,
         reference_unusable=unusable,
     )
+
+
+@contextlib.contextmanager
+def _side_by_side(wanted: bool) -> Iterator[concurrent.futures.ThreadPoolExecutor | None]:
+    """A second thread for the separate scheme while the loose filter runs, where two CPUs
+    are free to this process (the compiled kernels release the GIL); None otherwise."""
+    if not wanted or len(os.sched_getaffinity(0)) < 2:
+        yield None
+        return
+    with concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="separate") as pool:
+        yield pool
 
 
 def _run_loose(

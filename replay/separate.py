@@ -97,7 +97,7 @@ def lowpass(x: FloatArray, rate_hz: float, cutoff_hz: float) -> FloatArray:
     return y
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _receiver_kf(t, ok, z_p, z_v, x0, p0, r, i0, tau_p, sigma_p, tau_v, sigma_v, psd):
     """The per-axis receiver Kalman filter recursion (see :func:`receiver_filter`): per fix
     and axis, the position and the velocity (where finite) as scalar updates of
@@ -116,7 +116,7 @@ def _receiver_kf(t, ok, z_p, z_v, x0, p0, r, i0, tau_p, sigma_p, tau_v, sigma_v,
     # the rows z_p = p + e_p and z_v = v + e_v, as the Kalman core's sparse rows
     idx = np.array([[0, 2], [1, 3]], np.int64)
     val = np.ones((2, 2))
-    u = np.empty(4)
+    u = np.empty(8)  # scalar_update: 2 n
     for k in range(i0, n):
         if k > i0:
             dt = t[k] - t[k - 1]

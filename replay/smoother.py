@@ -104,7 +104,7 @@ def _cholesky_solve_into(a, b, x):  # pragma: no cover - compiled
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _rts(x_plus, p_plus, p_minus, phi, reset, n_dense):  # pragma: no cover - compiled
     """The backward pass: smoothed errors s (n, n_x) and their variances (n, n_x), and False
     where a P- was not positive definite (the pass stops there). At an epoch with a reset (not

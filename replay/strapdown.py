@@ -291,7 +291,7 @@ def _step(
     return lat_new, lon, h, vn, ve, vd
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _mechanize(t0, t, dth, dv, lat, lon, h, v0, q0, r_idx, r_val, r_flag):  # pragma: no cover
     n = t.shape[0]
     out_lat = np.empty(n)

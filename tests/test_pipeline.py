@@ -243,3 +243,20 @@ def test_fast_rotation_spans():
     gyro_fast[(t_fast > 2.0) & (t_fast < 2.5), 0] = np.radians(400.0)
     accel = np.tile([0, 0, -9.8], (t_fast.size, 1))
     assert fast_rotation(ImuStream(t=t_fast, gyro_b=gyro_fast, accel_b=accel)) is None
+
+
+def test_the_schemes_side_by_side_give_what_they_give_one_after_the_other(flight):
+    """``parallel``: the separate scheme in a second thread beside the loose filter (where two
+    CPUs are free) gives the same arrays, bit for bit, as the two run in turn."""
+    config = ReplayConfig(spec=load_spec("vn100"), smooth=True)
+    together = replay_log(flight, config)
+    in_turn = replay_log(flight, dataclasses.replace(config, parallel=False))
+    assert list(together.schemes) == list(in_turn.schemes)
+    for key, a in together.schemes.items():
+        b = in_turn.schemes[key]
+        for name in ("t", "lat", "lon", "height_m", "velocity_n", "quat_nb"):
+            np.testing.assert_array_equal(
+                getattr(a.solution.nav, name), getattr(b.solution.nav, name)
+            )
+        np.testing.assert_array_equal(a.solution.sigma_position_n, b.solution.sigma_position_n)
+        assert a.accuracy == b.accuracy and a.verdict == b.verdict
