@@ -6,6 +6,21 @@ recording id is given by the caller (derived from the log), so two recordings of
 hold the same content. The blueprint is in the same file, so ``rerun out.rrd`` opens on the
 layout.
 
+Rates. By default no series is written faster than the judging grid (``JUDGING_RATE_HZ``,
+10 Hz): the schemes' solutions are already on it (``replay.pipeline``), and the errors are
+written at every one of its rows; the innovations at their own epochs (the GNSS's 10 Hz whole).
+A faster stream (the baro's heights and innovations, the truth) keeps the minimum and the
+maximum of each 0.2 s (``MinMax``, so a noisy line keeps its spread), plus every epoch the gate
+rejected. What only changes slowly is then written where it bends: the ±3σ bands (within
+``BAND_TOLERANCE`` of their size), the sensor error estimates (within ``ESTIMATE_TOLERANCE`` of
+their 3σ, the true ones as their estimates), heights (``HEIGHT_TOLERANCE_M``), and the steps of
+the gate thresholds and of the fix type (exactly): a row is left out only where the line
+through the rows kept passes that close to it. The samples either side of an outage's edges
+are always kept. With ``full_rate`` (``--full-rate``) every series is written at every sample
+it has. ``/notes`` lists each series with its source rate, its rows and how they were chosen.
+Scalars are float64 in rerun; the 3D tracks and positions are float32 local NED metres, the
+map's latitudes and longitudes float64.
+
 A line series is broken where its own samples stop (more than ``max(1 s, 5 x`` its median
 interval), or around a GNSS or IMU gap): the recording holds an empty row there, which the
 viewer draws as a break, so no line is drawn across an outage. Entity paths:
@@ -40,6 +55,8 @@ viewer draws as a break, so no line is drawn across an outage. Entity paths:
     of gate rejections, and each scheme's verdict; ``/gnss/fix`` the receiver's fix type.
 ``/verdicts``
     Each scheme's verdict and its reasons (a markdown document), when the result has them.
+``/notes``
+    Each series' rate in the recording (a markdown document).
 """
 
 from __future__ import annotations
@@ -54,6 +71,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 from scipy.stats import chi2
 
@@ -61,7 +79,14 @@ from replay import earth, heights
 from replay.error_model import SE_ACC_BIAS, SE_ACC_DRIFT, SE_BARO, SE_GYRO_BIAS, SE_GYRO_DRIFT
 from replay.flightlog import FIX_3D, FlightLog, NavStream
 from replay.formats.atomic import atomic_path
-from replay.pipeline import ReplayConfig, ReplayResult, SchemeResult, imu_segments, replay_span
+from replay.pipeline import (
+    JUDGING_RATE_HZ,
+    ReplayConfig,
+    ReplayResult,
+    SchemeResult,
+    imu_segments,
+    replay_span,
+)
 from replay.timebase import shifted
 
 FloatArray = NDArray[np.float64]
@@ -92,29 +117,80 @@ GATE_BAND_COLOR = (90, 90, 90)
 UPDATE_BAND_COLOR = (170, 200, 235)
 OUTAGE_COLOR = (220, 40, 60, 70)  #: translucent: the band lies under the data
 IMU_GAP_COLOR = (120, 60, 200, 70)
-MAX_PLOT_HZ = 50.0  #: time series are decimated to at most this rate
+#: no series is written faster than this by default (the judging grid); None with full_rate
+MAX_PLOT_HZ = JUDGING_RATE_HZ
+#: a faster stream keeps the min and the max of each bin this many grid steps long
+MINMAX_BIN_STEPS = 2
+#: a ±3σ band is drawn within this share of its own size of every row it leaves out
+BAND_TOLERANCE = 0.005
+#: a sensor error estimate within this share of its 3σ
+ESTIMATE_TOLERANCE = 0.01
+HEIGHT_TOLERANCE_M = 0.01  #: a height within this of every row it leaves out
+#: a true sensor error with no estimate to be drawn with: within this share of its range
+TRUTH_TOLERANCE = 0.005
 GAP_MIN_S = 1.0  #: a line breaks where its samples stop for longer than this ...
 GAP_MEDIAN_FACTOR = 5.0  #: ... and than this many times its median interval
 BURST_MIN = 3  #: consecutive rejections of one kind reported as a burst in /events
 HEIGHT_DATUM_NAMES = {"ellipsoid": "ellipsoid", "msl": "MSL", "relative": "relative"}
 GATE_BAND = "gate S ±3σ"
 UPDATE_BAND = "update S (inflated for coloured noise) ±3σ"
+#: the recording id reads this much of the log's start and of its end
+ID_READ_BYTES = 1 << 20
 
 
 def recording_id(log_path: str | os.PathLike[str], settings: str) -> str:
-    """A recording id derived from the log's content and the replay settings (a UUID string):
-    the same log replayed the same way gives the same id."""
+    """A recording id derived from the log file and the replay settings (a UUID string): the
+    same file replayed the same way gives the same id.
+
+    The file is named by its absolute path, size, modification time (ns) and its first and
+    last ``ID_READ_BYTES`` (1 MiB), so a log of gigabytes is not read a second time.
+    """
+    path = Path(log_path).resolve()
+    st = path.stat()
     h = hashlib.sha256()
-    with open(log_path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    h.update(settings.encode())
+    for part in (str(path), str(st.st_size), str(st.st_mtime_ns), settings):
+        h.update(part.encode())
+        h.update(b"\0")
+    with open(path, "rb") as f:
+        h.update(f.read(ID_READ_BYTES))
+        if st.st_size > ID_READ_BYTES:
+            f.seek(max(ID_READ_BYTES, st.st_size - ID_READ_BYTES))
+            h.update(f.read(ID_READ_BYTES))
     return str(uuid.UUID(h.hexdigest()[:32]))
 
 
-def _duration(t: FloatArray) -> NDArray[np.timedelta64]:
-    """Seconds as timedelta64[ns], rounded (a float conversion would truncate)."""
-    return np.round(np.asarray(t, float) * 1e9).astype(np.int64).astype("timedelta64[ns]")
+class _Times:
+    """A ``rerun.TimeColumnLike``: times (s) on ``TIMELINE`` as durations, rounded to the ns
+    (a float conversion would truncate), built from the buffer (``rr.TimeColumn`` converts
+    timedelta64 through pandas, a 0.3 s import on first use)."""
+
+    def __init__(self, t: FloatArray) -> None:
+        import pyarrow as pa
+
+        ns = np.round(np.asarray(t, float) * 1e9).astype(np.int64)
+        self._array = pa.Array.from_buffers(pa.duration("ns"), ns.size, [None, pa.py_buffer(ns)])
+
+    def timeline_name(self) -> str:
+        return TIMELINE
+
+    def as_arrow_array(self) -> Any:  # pyarrow.Array
+        return self._array
+
+
+def _breaks(t: FloatArray, gaps: FloatArray | None) -> tuple[NDArray[np.int64], float]:
+    """:func:`line_breaks` of ``t`` and its median interval (s; inf for under two samples)."""
+    if t.size < 2:
+        return np.zeros(0, np.int64), np.inf
+    dt = np.diff(t)
+    median = float(np.median(dt))
+    cut = dt > max(GAP_MIN_S, GAP_MEDIAN_FACTOR * median)
+    if gaps is not None and len(gaps):
+        gaps = np.asarray(gaps, float).reshape(-1, 2)
+        i = np.searchsorted(t, gaps[:, 0], side="right") - 1  # the last sample at or before
+        inside = (i >= 0) & (i < t.size - 1)
+        inside[inside] &= t[i[inside] + 1] >= gaps[inside, 1]
+        cut[i[inside]] = True
+    return np.nonzero(cut)[0].astype(np.int64), median
 
 
 def line_breaks(t: FloatArray, gaps: FloatArray | None = None) -> NDArray[np.int64]:
@@ -135,18 +211,78 @@ def line_breaks(t: FloatArray, gaps: FloatArray | None = None) -> NDArray[np.int
         more than ``max(GAP_MIN_S, GAP_MEDIAN_FACTOR x the median interval)`` apart, or a
         known gap lies between them.
     """
-    t = np.asarray(t, float)
-    if t.size < 2:
-        return np.zeros(0, np.int64)
-    dt = np.diff(t)
-    cut = dt > max(GAP_MIN_S, GAP_MEDIAN_FACTOR * float(np.median(dt)))
-    if gaps is not None and len(gaps):
-        gaps = np.asarray(gaps, float).reshape(-1, 2)
-        i = np.searchsorted(t, gaps[:, 0], side="right") - 1  # the last sample at or before
-        inside = (i >= 0) & (i < t.size - 1)
-        inside[inside] &= t[i[inside] + 1] >= gaps[inside, 1]
-        cut[i[inside]] = True
-    return np.nonzero(cut)[0].astype(np.int64)
+    return _breaks(np.asarray(t, float), gaps)[0]
+
+
+@njit(cache=True)
+def _minmax_rows(t, v, fixed, bin_s):  # pragma: no cover - numba
+    """Rows kept by MinMax decimation: in each bin ``floor(t / bin_s)``, the first of its
+    minima and of its maxima, and every ``fixed`` row, (n,) bool."""
+    n = t.size
+    keep = fixed.copy()
+    i = 0
+    while i < n:
+        b = np.floor(t[i] / bin_s)
+        lo = i
+        hi = i
+        j = i + 1
+        while j < n and np.floor(t[j] / bin_s) == b:
+            if v[j] < v[lo]:
+                lo = j
+            if v[j] > v[hi]:
+                hi = j
+            j += 1
+        keep[lo] = True
+        keep[hi] = True
+        i = j
+    return keep
+
+
+@njit(cache=True)
+def _simplified_rows(t, v, tol, relative, fixed):  # pragma: no cover - numba
+    """Rows kept by a simplification of the line through ``(t, v)``, (n,) bool.
+
+    From each row kept, the next one kept is the furthest such that the straight line between
+    them passes within its tolerance of every row between: row ``i``'s is ``|tol[i]|`` (or
+    ``|tol[0]|`` when ``tol`` holds one value; a NaN counts as 0) plus ``relative * |v[i]|``,
+    in ``v``'s units. A tolerance of 0 keeps every bend, so a step is written as its two ends.
+    The first, the last and every ``fixed`` row are kept.
+    """
+    n = t.size
+    keep = np.zeros(n, np.bool_)
+    if n == 0:
+        return keep
+    one = tol.size == 1
+    keep[0] = True
+    keep[n - 1] = True
+    a = 0
+    while a < n - 1:
+        lo = -np.inf  # the slopes from row a that pass every row between within its tolerance
+        hi = np.inf
+        end = a + 1
+        i = a + 1
+        while i < n:
+            dt = t[i] - t[a]
+            if dt <= 0.0:
+                end = i
+                break
+            slope = (v[i] - v[a]) / dt
+            if lo <= slope <= hi:
+                end = i
+            if fixed[i]:
+                break
+            ti = abs(tol[0] if one else tol[i])
+            if ti != ti:
+                ti = 0.0
+            ti += relative * abs(v[i])
+            lo = max(lo, (v[i] - ti - v[a]) / dt)
+            hi = min(hi, (v[i] + ti - v[a]) / dt)
+            if lo > hi:
+                break
+            i += 1
+        keep[end] = True
+        a = end
+    return keep
 
 
 def _split_rows(rows: FloatArray, t: FloatArray, gaps: FloatArray | None) -> list[FloatArray]:
@@ -163,6 +299,28 @@ def _matches(pattern: str, path: str) -> bool:
     return path == pattern
 
 
+@dataclasses.dataclass(frozen=True)
+class _Rows:
+    """The rows one series is written at.
+
+    ``index`` selects them among the series' finite samples (None: all of them, ``count``);
+    ``times`` holds them and the break rows between its runs, ``offsets`` (int32, one more
+    than ``times``) how many scalars each row holds (0 at a break); ``source_hz`` is the
+    samples' rate, ``how`` how they were chosen.
+    """
+
+    index: NDArray[np.int64] | None
+    count: int
+    times: _Times
+    offsets: NDArray[np.int32]
+    source_hz: float
+    how: str
+
+    def take(self, v: FloatArray) -> FloatArray:
+        """The values written of the finite samples ``v``."""
+        return v if self.index is None else v[self.index]
+
+
 class _Writer:
     """send_columns helpers bound to one recording.
 
@@ -171,17 +329,180 @@ class _Writer:
     rec : rerun.RecordingStream
     gaps : (k, 2) float64
         The GNSS and IMU gaps (start, end), s: no line is drawn across one.
+    full_rate : bool
+        Write every sample of every series (default: at most ``MAX_PLOT_HZ``, slow series
+        simplified; see the module's docstring).
     """
 
-    def __init__(self, rec: Any, gaps: FloatArray | None = None) -> None:
+    def __init__(self, rec: Any, gaps: FloatArray | None = None, full_rate: bool = False) -> None:
         import rerun as rr
 
         self.rr = rr
         self.rec = rec
         self.gaps = np.zeros((0, 2)) if gaps is None else np.asarray(gaps, float).reshape(-1, 2)
+        self.max_hz = None if full_rate else MAX_PLOT_HZ
+        self.simplify = not full_rate
         self.paths: list[str] = []
         #: per series path: its display name and a thinned copy of (t, values), to place legends
         self.series: dict[str, tuple[str, FloatArray, FloatArray]] = {}
+        #: per series path: (source rate Hz, rows written, how they were chosen), for /notes
+        self.rates: dict[str, tuple[float, int, str]] = {}
+        self._cache: dict[tuple, tuple[Any, _Rows]] = {}
+        self._breaks: dict[int, tuple[FloatArray, NDArray[np.int64], float, NDArray[np.int64]]] = {}
+        self._bases: dict[int, tuple[Any, FloatArray]] = {}
+        self._styles: dict[tuple, Any] = {}
+        self._scalars = rr.Scalars.descriptor_scalars()
+
+    def _gap_edges(self, t: FloatArray) -> NDArray[np.int64]:
+        """The samples either side of each edge of each known gap (kept by every decimation
+        and simplification: a series sampled through an outage is seen to be)."""
+        if not len(self.gaps) or t.size == 0:
+            return np.zeros(0, np.int64)
+        after = np.searchsorted(t, self.gaps.reshape(-1), side="right")
+        return np.unique(np.clip(np.concatenate([after - 1, after]), 0, t.size - 1))
+
+    def _rows(
+        self,
+        t: FloatArray,
+        v: FloatArray,
+        tolerance: float | FloatArray | None,
+        relative: float,
+        keep: NDArray[np.bool_] | None,
+        breaks: bool,
+        decimate: bool,
+    ) -> _Rows:
+        """The rows of the finite samples ``(t, v)`` to write (see :class:`_Rows`).
+
+        Parameters
+        ----------
+        t, v : (n,) float64
+            The series' finite samples.
+        tolerance : float or (n,) float64, optional
+            Simplify the line within this, plus ``relative`` times the value (see
+            :func:`_simplified_rows`); None with ``relative`` 0: do not.
+        keep : (n,) bool, optional
+            Rows always written (e.g. the epochs the gate rejected).
+        breaks : bool
+            Break the line at :func:`line_breaks`.
+        decimate : bool
+            MinMax-decimate to ``max_hz`` where the samples are faster.
+        """
+        n = t.size
+        hit = self._breaks.get(id(t))
+        if hit is None or hit[0] is not t:  # the series on one time base share its breaks
+            hit = (t, *_breaks(t, self.gaps), self._gap_edges(t))
+            self._breaks[id(t)] = hit
+        _, cuts, median, edges = hit
+        if not breaks:
+            cuts = np.zeros(0, np.int64)
+        source_hz = 1.0 / median if median > 0 else np.inf
+        fixed = np.zeros(n, bool)
+        fixed[[0, -1]] = True
+        fixed[cuts] = True
+        fixed[cuts + 1] = True
+        fixed[edges] = True
+        if keep is not None:
+            fixed |= keep
+        index = None
+        how = "every sample"
+        if decimate and self.max_hz is not None and source_hz > 1.01 * self.max_hz and n > 2:
+            bin_s = MINMAX_BIN_STEPS / self.max_hz
+            index = np.flatnonzero(_minmax_rows(t, v, fixed, bin_s))
+            how = f"min and max of each {bin_s:g} s"
+        if (tolerance is not None or relative > 0) and self.simplify and n > 2:
+            tol = np.asarray(0.0 if tolerance is None else tolerance, float).reshape(-1)
+            if index is None:
+                index = np.flatnonzero(_simplified_rows(t, v, tol, relative, fixed))
+            else:
+                part = tol if tol.size == 1 else tol[index]
+                index = index[_simplified_rows(t[index], v[index], part, relative, fixed[index])]
+            steps = tolerance is not None and tol.size == 1 and tol[0] == 0.0 and not relative
+            what = "its steps" if steps else "simplified"
+            how = what if how == "every sample" else f"{how}; {what}"
+        kept = t if index is None else t[index]
+        if not cuts.size:
+            offsets = np.arange(kept.size + 1, dtype=np.int32)
+            return _Rows(index, kept.size, _Times(kept), offsets, source_hz, how)
+        # the break rows: mid-way between the samples either side (both written), no scalar
+        at = (cuts if index is None else np.searchsorted(index, cuts)) + 1
+        times = np.insert(kept, at, 0.5 * (t[cuts] + t[cuts + 1]))
+        lengths = np.ones(times.size, np.int32)
+        lengths[at + np.arange(cuts.size)] = 0
+        offsets = np.zeros(times.size + 1, np.int32)
+        np.cumsum(lengths, out=offsets[1:])
+        return _Rows(index, kept.size, _Times(times), offsets, source_hz, how)
+
+    def _style(self, name: str, color: tuple[int, ...], width: float, points: bool) -> Any:
+        key = (name, color, width, points)
+        if key not in self._styles:
+            rr = self.rr
+            self._styles[key] = (
+                rr.SeriesPoints(colors=[color], names=name, markers="circle", marker_sizes=3.0)
+                if points
+                # MinMax: where a pixel holds many samples it spans them all; the default
+                # average of min and max would draw noise about a third of its size against
+                # its bands
+                else rr.SeriesLines(
+                    colors=[color], names=name, widths=width, aggregation_policy="MinMax"
+                )
+            )
+        return self._styles[key]
+
+    def _send(self, path: str, rows: _Rows, values: FloatArray, style: Any) -> None:
+        """One series' static style and its rows (``values``: one per row written)."""
+        rr = self.rr
+        self.rec.log(path, style, static=True)
+        column = rr.ComponentColumn(
+            self._scalars, rr.components.ScalarBatch(values), offsets=rows.offsets
+        )
+        self.rec.send_columns(path, indexes=[rows.times], columns=[column])
+        self.paths.append(path)
+        self.rates[path] = (rows.source_hz, rows.count, rows.how)
+
+    def _prepare(
+        self,
+        t: FloatArray,
+        values: FloatArray,
+        tolerance: float | FloatArray | None,
+        relative: float,
+        keep: NDArray[np.bool_] | None,
+        breaks: bool,
+        decimate: bool,
+    ) -> tuple[FloatArray, FloatArray, _Rows] | None:
+        """The finite samples of a series and their rows (None: none is finite); the rows of
+        fully finite series on the same times, written whole, are worked out once."""
+        t = self._time_base(t)
+        values = np.asarray(values, float)
+        ok = np.isfinite(values)
+        every = bool(ok.all())
+        if not every and not ok.any():
+            return None
+        key = None
+        if every and tolerance is None and not relative:
+            key = (id(t), id(keep), breaks, decimate)
+            hit = self._cache.get(key)
+            if hit is not None and hit[0][0] is t and hit[0][1] is keep:
+                return t, values, hit[1]
+        t_ok, v_ok = (t, values) if every else (t[ok], values[ok])
+        if not every and tolerance is not None and np.ndim(tolerance):
+            tolerance = np.asarray(tolerance, float)[ok]
+        keep_ok = None if keep is None else np.asarray(keep, bool)[ok]
+        rows = self._rows(t_ok, v_ok, tolerance, relative, keep_ok, breaks, decimate)
+        if key is not None and rows.index is None:  # (decimated rows depend on the values)
+            self._cache[key] = ((t, keep), rows)
+        return t_ok, v_ok, rows
+
+    def _time_base(self, t: FloatArray) -> FloatArray:
+        """``t`` as float64, the same array for the same ``t`` (the caches go by identity)."""
+        hit = self._bases.get(id(t))
+        if hit is None or hit[0] is not t:
+            hit = (t, np.asarray(t, float))
+            self._bases[id(t)] = hit
+        return hit[1]
+
+    def _remember(self, path: str, name: str, t: FloatArray, v: FloatArray, sign: float) -> None:
+        thin = max(1, t.size // 1000)
+        self.series[path] = (name, t[::thin], sign * v[::thin])
 
     def scalar(
         self,
@@ -193,48 +514,45 @@ class _Writer:
         width: float = 1.5,
         points: bool = False,
         breaks: bool = True,
+        tolerance: float | FloatArray | None = None,
+        keep: NDArray[np.bool_] | None = None,
+        decimate: bool = True,
     ) -> None:
         """One scalar series (non-finite samples left out) with its static style.
 
         A line gets an empty row (a break for the viewer) between samples that
-        :func:`line_breaks` separates; ``breaks=False`` joins all samples.
+        :func:`line_breaks` separates; ``breaks=False`` joins all samples. It is written at
+        most at ``max_hz`` (MinMax) unless ``decimate=False``, and simplified within
+        ``tolerance`` (a float or one per sample) where given; ``keep`` rows always.
         """
-        rr = self.rr
-        t = np.asarray(t, float)
-        values = np.asarray(values, float)
-        ok = np.isfinite(values)
-        if not ok.any():
+        found = self._prepare(t, values, tolerance, 0.0, keep, breaks and not points, decimate)
+        if found is None:
             return
-        if ok.sum() > 2:  # plotted at most at MAX_PLOT_HZ: a 400 Hz series adds nothing to see
-            step = max(1, round(1.0 / (MAX_PLOT_HZ * float(np.median(np.diff(t))))))
-            if step > 1:
-                keep = np.zeros(t.size, bool)
-                keep[::step] = True
-                ok &= keep
-        t_ok, v_ok = t[ok], values[ok]
-        style = (
-            rr.SeriesPoints(colors=[color], names=name, markers="circle", marker_sizes=3.0)
-            if points
-            # MinMax: where a pixel holds many samples it spans them all; the default average
-            # of min and max would draw noise about a third of its size against its bands
-            else rr.SeriesLines(
-                colors=[color], names=name, widths=width, aggregation_policy="MinMax"
-            )
-        )
-        self.rec.log(path, style, static=True)
-        cuts = line_breaks(t_ok, self.gaps) if breaks and not points else np.zeros(0, np.int64)
-        # the break rows: mid-way between the samples either side, with no scalar
-        times = np.concatenate([t_ok, 0.5 * (t_ok[cuts] + t_ok[cuts + 1])])
-        lengths = np.concatenate([np.ones(t_ok.size, np.int32), np.zeros(cuts.size, np.int32)])
-        order = np.argsort(times, kind="stable")
-        self.rec.send_columns(
-            path,
-            indexes=[rr.TimeColumn(TIMELINE, duration=_duration(times[order]))],
-            columns=rr.Scalars.columns(scalars=v_ok).partition(lengths[order]),
-        )
-        self.paths.append(path)
-        thin = max(1, t_ok.size // 1000)
-        self.series[path] = (name, t_ok[::thin], v_ok[::thin])
+        t_ok, v_ok, rows = found
+        self._send(path, rows, rows.take(v_ok), self._style(name, color, width, points))
+        self._remember(path, name, t_ok, v_ok, 1.0)
+
+    def band(
+        self,
+        paths: tuple[str, str],
+        t: FloatArray,
+        three_sigma: FloatArray,
+        name: str,
+        color: tuple[int, ...],
+        width: float = 1.0,
+        keep: NDArray[np.bool_] | None = None,
+    ) -> None:
+        """A ±3σ band: ``+three_sigma`` at ``paths[0]``, ``-three_sigma`` at ``paths[1]``, on
+        the same rows, simplified within ``BAND_TOLERANCE`` of its size."""
+        found = self._prepare(t, three_sigma, None, BAND_TOLERANCE, keep, True, True)
+        if found is None:
+            return
+        t_ok, v_ok, rows = found
+        style = self._style(name, color, width, False)
+        written = rows.take(v_ok)
+        for path, sign in zip(paths, (1.0, -1.0), strict=True):
+            self._send(path, rows, sign * written, style)
+            self._remember(path, name, t_ok, v_ok, sign)
 
     def bounded(
         self,
@@ -245,15 +563,27 @@ class _Writer:
         name: str,
         color: tuple[int, int, int],
         band: str | None = None,
+        tolerance: float | FloatArray | None = None,
     ) -> None:
-        """A series and, given a sigma, its +-3 sigma bounds as children (both named ``band``,
-        default ``"<name> ±3σ"``: one legend entry)."""
-        self.scalar(path, t, values, name, color)
+        """A series (simplified within ``tolerance`` where given) and, given a sigma, its
+        +-3 sigma bounds as children (both named ``band``, default ``"<name> ±3σ"``: one
+        legend entry)."""
+        self.scalar(path, t, values, name, color, tolerance=tolerance)
         if sigma is not None:
             light = tuple(int(c + 0.55 * (255 - c)) for c in color)
             label = band or f"{name} ±3σ"
-            self.scalar(f"{path}/plus3sigma", t, 3.0 * sigma, label, light, 1.0)
-            self.scalar(f"{path}/minus3sigma", t, -3.0 * sigma, label, light, 1.0)
+            self.band(
+                (f"{path}/plus3sigma", f"{path}/minus3sigma"), t, 3.0 * sigma, label, light, 1.0
+            )
+
+    def _found(self, contents: list[str]) -> list[tuple[str, FloatArray, FloatArray]]:
+        """The series (name, thinned t, thinned values) that ``contents`` include (as
+        :func:`_matches` says)."""
+        exact = {c for c in contents if not c.endswith("/**")}
+        roots = {c[:-3] for c in contents if c.endswith("/**")}
+        prefixes = tuple(r + "/" for r in roots)
+        exact |= roots
+        return [v for p, v in self.series.items() if p in exact or p.startswith(prefixes)]
 
     def legend_corner(self, contents: list[str]) -> Any:  # rerun.blueprint.Corner2D or None
         """The corner of a plot of ``contents`` with the fewest samples under it (the first
@@ -262,7 +592,7 @@ class _Writer:
         the samples."""
         import rerun.blueprint as rrb
 
-        found = [v for p, v in self.series.items() if any(_matches(c, p) for c in contents)]
+        found = self._found(contents)
         names = {name for name, _, _ in found}
         if len(names) <= 1:
             return None
@@ -288,7 +618,7 @@ class _Writer:
     def value_range(self, contents: list[str]) -> tuple[float, float] | None:
         """The range of the values of ``contents``' series, padded by 5 % (None without any):
         a plot of heights 584-587 m is drawn over those 3 m, not from 0."""
-        found = [v for p, v in self.series.items() if any(_matches(c, p) for c in contents)]
+        found = self._found(contents)
         if not found:
             return None
         v = np.concatenate([s[2] for s in found])
@@ -312,9 +642,12 @@ def _finite(a: FloatArray | None) -> bool:
     return a is not None and bool(np.isfinite(a).any())
 
 
-def _local_ned(nav: NavStream, origin: tuple[float, float, float]) -> FloatArray:
-    """Positions (n, 3) in metres north, east, down of ``origin`` (lat, lon rad, height m)."""
-    return earth.geodetic_to_ned(nav.lat, nav.lon, nav.height_m, origin)
+def _local_ned(
+    nav: NavStream, origin: tuple[float, float, float], rows: Any = slice(None)
+) -> FloatArray:
+    """Positions (n, 3) in metres north, east, down of ``origin`` (lat, lon rad, height m), of
+    ``nav``'s ``rows`` (default: all)."""
+    return earth.geodetic_to_ned(nav.lat[rows], nav.lon[rows], nav.height_m[rows], origin)
 
 
 def _tracks(w: _Writer, result: ReplayResult, log: FlightLog) -> None:
@@ -331,15 +664,7 @@ def _tracks(w: _Writer, result: ReplayResult, log: FlightLog) -> None:
         rr.GeoPoints(lat_lon=latlon, radii=rr.Radius.ui_points(2.5), colors=[COLORS["gnss"]]),
         static=True,
     )
-    gnss_nav = NavStream(
-        t=g.t[fix],
-        lat=g.lat[fix],
-        lon=g.lon[fix],
-        height_m=g_height[fix],
-        velocity_n=np.zeros((int(fix.sum()), 3)),
-        quat_nb=np.tile([1.0, 0.0, 0.0, 0.0], (int(fix.sum()), 1)),
-    )
-    gnss_ned = _local_ned(gnss_nav, origin)
+    gnss_ned = earth.geodetic_to_ned(g.lat[fix], g.lon[fix], g_height[fix], origin)
     navs = {"reference": result.reference.nav}
     navs |= {key: s.solution.nav for key, s in result.schemes.items()}
     tracks = {}
@@ -348,9 +673,13 @@ def _tracks(w: _Writer, result: ReplayResult, log: FlightLog) -> None:
         if ok.sum() < 2:
             continue
         step = max(1, int(ok.sum()) // 20000)  # a track line needs no more points than that
-        ned = _local_ned(nav.rows(ok), origin)[::step]
-        finite = np.all(np.isfinite(ned), axis=1)
-        tracks[key] = (nav.t[ok][::step][finite], ned[finite], nav, ok, step)
+        # a scheme's every row (its position in time too), the reference's on the track
+        rows = np.flatnonzero(ok)[:: 1 if key in result.schemes else step]
+        ned = _local_ned(nav, origin, rows)
+        on_track = ned[::step] if key in result.schemes else ned
+        finite = np.all(np.isfinite(on_track), axis=1)
+        t = nav.t[ok][::step][finite]
+        tracks[key] = (t, on_track[finite], nav, ok, step, nav.t[rows], ned)
     # sizes from the flight's extent: 1/1000 of it for a line, so a 50 m hover and a 20 km
     # survey both show their tracks, not spheres the size of the flight
     every = [gnss_ned[np.all(np.isfinite(gnss_ned), axis=1)]] + [v[1] for v in tracks.values()]
@@ -362,7 +691,7 @@ def _tracks(w: _Writer, result: ReplayResult, log: FlightLog) -> None:
         rr.Points3D(gnss_ned, colors=[COLORS["gnss"]], radii=1.5 * size),
         static=True,
     )
-    for key, (t, ned, nav, ok, step) in tracks.items():
+    for key, (t, ned, nav, ok, step, t_rows, ned_rows) in tracks.items():
         color = COLORS.get(key, COLORS["reference"])
         latlon = np.degrees(np.column_stack([nav.lat[ok], nav.lon[ok]]))[::step]
         rec.log(
@@ -380,11 +709,25 @@ def _tracks(w: _Writer, result: ReplayResult, log: FlightLog) -> None:
             static=True,
         )
         if key in result.schemes:
-            rec.send_columns(
-                f"/world/{key}/position",
-                indexes=[rr.TimeColumn(TIMELINE, duration=_duration(t))],
-                columns=rr.Points3D.columns(positions=ned, radii=np.full(len(ned), 4.0 * size)),
-            )
+            _position(w, f"/world/{key}/position", t_rows, ned_rows, 4.0 * size)
+
+
+def _position(w: _Writer, path: str, t: FloatArray, ned: FloatArray, radius: float) -> None:
+    """A scheme's position in the 3D view (local NED, float32 in rerun) at its rows, at most
+    at ``w.max_hz`` (on that grid, ``replay.metrics.grid_rows``); its size is static."""
+    from replay.metrics import grid_rows
+
+    rr = w.rr
+    rows = np.ones(t.size, bool) if w.max_hz is None else grid_rows(t, w.max_hz)
+    rows &= np.all(np.isfinite(ned), axis=1)
+    w.rec.log(path, rr.Points3D.from_fields(radii=[radius]), static=True)
+    w.rec.send_columns(
+        path,
+        indexes=[_Times(t[rows])],
+        columns=rr.Points3D.columns(positions=ned[rows].astype(np.float32)),
+    )
+    hz = 1.0 / float(np.median(np.diff(t))) if t.size > 1 else np.inf
+    w.rates[path] = (hz, int(rows.sum()), "every sample" if rows.all() else "the grid's rows")
 
 
 def _datum(name: str | None) -> str:
@@ -416,21 +759,43 @@ def _heights(w: _Writer, result: ReplayResult, log: FlightLog) -> None:
     )
     if log.baro is not None and result.baro_offset_m is not None:
         h, _ = heights.baro_altitudes(log.baro)
-        w.scalar("/height/baro", log.baro.t, h + result.baro_offset_m, "baro", COLORS["baro"], 1.0)
+        w.scalar(
+            "/height/baro",
+            log.baro.t,
+            h + result.baro_offset_m,
+            "baro",
+            COLORS["baro"],
+            1.0,
+            tolerance=HEIGHT_TOLERANCE_M,
+        )
     ref = result.reference.nav
     ref_datum = _datum(ref.height_datum)
     label = result.reference.kind + ("" if ref_datum == main else f" ({ref_datum})")
-    w.scalar("/height/reference", ref.t, ref.height_m, label, COLORS["truth"])
+    w.scalar(
+        "/height/reference",
+        ref.t,
+        ref.height_m,
+        label,
+        COLORS["truth"],
+        tolerance=HEIGHT_TOLERANCE_M,
+    )
     for key, s in result.schemes.items():
         nav = s.solution.nav
         datum = _datum(nav.height_datum)
         name = s.name + ("" if datum == main else f" ({datum})")
-        w.scalar(f"/height/{key}", nav.t, nav.height_m, name, COLORS.get(key, (0, 0, 0)))
+        w.scalar(
+            f"/height/{key}",
+            nav.t,
+            nav.height_m,
+            name,
+            COLORS.get(key, (0, 0, 0)),
+            tolerance=HEIGHT_TOLERANCE_M,
+        )
 
 
-def _outages(w: _Writer, result: ReplayResult, log: FlightLog) -> None:
+def _outages(w: _Writer, result: ReplayResult, imu_gaps: list[tuple[float, float]]) -> None:
     """The GNSS and IMU gaps as wide translucent bands along zero (one line per gap)."""
-    imu = np.asarray(_imu_gaps(log), float).reshape(-1, 2)
+    imu = np.asarray(imu_gaps, float).reshape(-1, 2)
     for path, gaps, name, color in (
         (
             "/outages/gnss",
@@ -450,12 +815,18 @@ def _outages(w: _Writer, result: ReplayResult, log: FlightLog) -> None:
         all_t = np.concatenate([times, between])
         lengths = np.concatenate([np.ones(times.size, np.int32), np.zeros(between.size, np.int32)])
         order = np.argsort(all_t, kind="stable")
+        offsets = np.concatenate([[0], np.cumsum(lengths[order])]).astype(np.int32)
         w.rec.send_columns(
             path,
-            indexes=[rr.TimeColumn(TIMELINE, duration=_duration(all_t[order]))],
-            columns=rr.Scalars.columns(scalars=np.zeros(times.size)).partition(lengths[order]),
+            indexes=[_Times(all_t[order])],
+            columns=[
+                rr.ComponentColumn(
+                    w._scalars, rr.components.ScalarBatch(np.zeros(times.size)), offsets=offsets
+                )
+            ],
         )
         w.paths.append(path)
+        w.rates[path] = (0.0, int(times.size), "each gap's start and end")
 
 
 def _errors(w: _Writer, key: str, s: SchemeResult) -> None:
@@ -503,55 +874,76 @@ _SENSOR_GROUPS = (
 )
 
 
+def _sensor_scale() -> FloatArray:
+    """Per sensor error column, its scale to the plotted unit (``_SENSOR_GROUPS``), (13,)."""
+    scale = np.ones(SE_BARO + 1)
+    for _, cols, factor, _ in _SENSOR_GROUPS:
+        scale[cols] = factor
+    return scale
+
+
 def _sensors(w: _Writer, key: str, s: SchemeResult) -> None:
+    """The sensor error estimates with ±3σ, each within ``ESTIMATE_TOLERANCE`` of its 3σ."""
     if s.sensor_errors is None:
         return
     t = s.solution.nav.t
-    for group, cols, scale, unit in _SENSOR_GROUPS:
+    scale = _sensor_scale()
+    estimate = s.sensor_errors * scale  # every column in the plotted units, in one pass
+    sigma = s.sigma_sensor_errors * scale
+    tolerance = ESTIMATE_TOLERANCE * 3.0 * sigma
+    for group, cols, _, unit in _SENSOR_GROUPS:
         for i, axis in enumerate("xyz"):
             c = cols.start + i
             w.bounded(
                 f"/{key}/sensor/{group}/{axis}",
                 t,
-                scale * s.sensor_errors[:, c],
-                scale * s.sigma_sensor_errors[:, c],
+                estimate[:, c],
+                sigma[:, c],
                 f"{group} {axis} {unit}",
                 AXIS_COLORS[i],
+                tolerance=tolerance[:, c],
             )
     w.bounded(
         f"/{key}/sensor/baro_error",
         t,
-        s.sensor_errors[:, SE_BARO],
-        s.sigma_sensor_errors[:, SE_BARO],
+        estimate[:, SE_BARO],
+        sigma[:, SE_BARO],
         "baro error m",
         COLORS["baro"],
+        tolerance=tolerance[:, SE_BARO],
     )
 
 
-def _sensor_truth(w: _Writer, log: FlightLog) -> None:
+def _sensor_truth(w: _Writer, log: FlightLog, result: ReplayResult) -> None:
+    """The true sensor errors, drawn with the main scheme's estimates: each within
+    ``ESTIMATE_TOLERANCE`` of the median 3σ of that estimate (as the estimate is), else
+    within ``TRUTH_TOLERANCE`` of its range."""
     se = log.sensor_errors
     if se is None:
         return
-    step = max(1, se.t.size // 20000)
-    t = se.t[::step]
-    for group, _, scale, unit in _SENSOR_GROUPS:
-        values = getattr(se, f"{group}_b")[::step]
+    scale = _sensor_scale()
+    main = result.schemes.get("loose")
+    if main is None or main.sigma_sensor_errors is None:
+        main = next((s for s in result.schemes.values() if s.sigma_sensor_errors is not None), None)
+    three_sigma = np.full(scale.size, np.nan)
+    if main is not None:
+        sigma = main.sigma_sensor_errors * scale
+        finite = np.isfinite(sigma).any(axis=0)
+        three_sigma[finite] = 3.0 * np.nanmedian(sigma[:, finite], axis=0)
+
+    def truth(path: str, column: int, values: FloatArray, name: str, width: float) -> None:
+        tolerance = ESTIMATE_TOLERANCE * three_sigma[column]
+        if not np.isfinite(tolerance):
+            finite = values[np.isfinite(values)]
+            tolerance = TRUTH_TOLERANCE * (float(np.ptp(finite)) if finite.size else 0.0)
+        w.scalar(path, se.t, values, name, (0, 0, 0), width, tolerance=float(tolerance))
+
+    for group, cols, factor, unit in _SENSOR_GROUPS:
+        values = factor * getattr(se, f"{group}_b")
         for i, axis in enumerate("xyz"):
-            w.scalar(
-                f"/truth/sensor/{group}/{axis}",
-                t,
-                scale * values[:, i],
-                f"true {group} {axis} {unit}",
-                (0, 0, 0),
-                1.0,
-            )
-    w.scalar(
-        "/truth/sensor/baro_error",
-        t,
-        se.baro_dynamic_error_m[::step],
-        "true baro error m",
-        (0, 0, 0),
-    )
+            name = f"true {group} {axis} {unit}"
+            truth(f"/truth/sensor/{group}/{axis}", cols.start + i, values[:, i], name, 1.0)
+    truth("/truth/sensor/baro_error", SE_BARO, se.baro_dynamic_error_m, "true baro error m", 1.5)
 
 
 _INNOVATION_AXES = {
@@ -620,15 +1012,21 @@ def gate_variances(result: ReplayResult) -> dict[str, FloatArray]:
 def gate_threshold(innovation: FloatArray, probability: float) -> FloatArray:
     """Per epoch, the chi-square quantile at ``probability`` for the rows offered (the
     finite components of the innovation), (k,) float64."""
-    rows = np.isfinite(np.asarray(innovation, float)).sum(axis=1)
-    out = np.full(rows.size, np.nan)
-    out[rows > 0] = chi2.ppf(probability, rows[rows > 0])
-    return out
+    innovation = np.asarray(innovation, float)
+    rows = np.isfinite(innovation).sum(axis=1)
+    # one quantile per number of rows (0 rows: none)
+    quantile = np.concatenate(
+        [[np.nan], chi2.ppf(probability, np.arange(1, innovation.shape[1] + 1))]
+    )
+    return quantile[rows]
 
 
 def _innovations(
     w: _Writer, key: str, s: SchemeResult, gate_s: dict[str, FloatArray], probability: float
 ) -> None:
+    """Per kind, at its own epochs: the innovations with the update's and the gate's ±3σ,
+    the NIS with the gate's threshold, and the rejections (every rejected epoch is written
+    in each of them)."""
     d = s.diagnostics
     if d is None:
         return
@@ -636,42 +1034,42 @@ def _innovations(
         scale = _INNOVATION_SCALE.get(kind, 1.0)
         unit = _INNOVATION_UNITS.get(kind, "")
         gate = gate_s.get(kind)
-        for i in range(inn.innovation.shape[1]):
+        rejected = ~np.asarray(inn.accepted, bool)
+        innovation = scale * inn.innovation  # every axis in one pass
+        update_band = 3.0 * scale * np.sqrt(inn.s_diag)
+        gate_band = None if gate is None else 3.0 * scale * np.sqrt(gate)
+        for i in range(innovation.shape[1]):
             axis = _INNOVATION_AXES[kind][i]
             path = f"/{key}/innovation/{kind}/{axis}"
-            w.bounded(
+            w.scalar(
                 path,
                 inn.t,
-                scale * inn.innovation[:, i],
-                None,
+                innovation[:, i],
                 f"{axis.split('_')[0]} {unit}",
                 AXIS_COLORS[i % 3],
+                keep=rejected,
             )
-            sigma_update = scale * np.sqrt(inn.s_diag[:, i])
-            w.scalar(f"{path}/plus3sigma", inn.t, 3 * sigma_update, UPDATE_BAND, UPDATE_BAND_COLOR)
-            w.scalar(
-                f"{path}/minus3sigma", inn.t, -3 * sigma_update, UPDATE_BAND, UPDATE_BAND_COLOR
+            w.band(
+                (f"{path}/plus3sigma", f"{path}/minus3sigma"),
+                inn.t,
+                update_band[:, i],
+                UPDATE_BAND,
+                UPDATE_BAND_COLOR,
+                1.5,
+                keep=rejected,
             )
-            if gate is not None:
-                sigma_gate = scale * np.sqrt(gate[:, i])
-                w.scalar(
-                    f"{path}/gate_plus3sigma",
+            if gate_band is not None:
+                w.band(
+                    (f"{path}/gate_plus3sigma", f"{path}/gate_minus3sigma"),
                     inn.t,
-                    3 * sigma_gate,
+                    gate_band[:, i],
                     GATE_BAND,
                     GATE_BAND_COLOR,
                     1.0,
-                )
-                w.scalar(
-                    f"{path}/gate_minus3sigma",
-                    inn.t,
-                    -3 * sigma_gate,
-                    GATE_BAND,
-                    GATE_BAND_COLOR,
-                    1.0,
+                    keep=rejected,
                 )
         color = KIND_COLORS.get(kind, COLORS.get(key, (0, 0, 0)))
-        w.scalar(f"/{key}/nis/{kind}", inn.t, inn.nis, f"NIS {kind}", color)
+        w.scalar(f"/{key}/nis/{kind}", inn.t, inn.nis, f"NIS {kind}", color, keep=rejected)
         threshold = gate_threshold(inn.innovation, probability)
         w.scalar(
             f"/{key}/nis/{kind}/threshold",
@@ -680,8 +1078,8 @@ def _innovations(
             f"gate {kind} (χ² {probability:g})",
             tuple(int(c * 0.6) for c in color),
             1.0,
+            tolerance=0.0,
         )
-        rejected = ~inn.accepted
         if rejected.any():
             w.scalar(
                 f"/{key}/rejected/{kind}",
@@ -690,14 +1088,13 @@ def _innovations(
                 f"rejected {kind}",
                 color,
                 points=True,
+                decimate=False,
             )
 
 
-def _imu_gaps(log: FlightLog) -> list[tuple[float, float]]:
+def _imu_gaps(segments: list[tuple[float, float]]) -> list[tuple[float, float]]:
     """The spans with no IMU samples between ``replay.pipeline.imu_segments``."""
-    if log.imu is None:
-        return []
-    return [(a[1], b[0]) for a, b in itertools.pairwise(imu_segments(log))]
+    return [(a[1], b[0]) for a, b in itertools.pairwise(segments)]
 
 
 def rejection_bursts(
@@ -717,7 +1114,10 @@ def rejection_bursts(
     ]
 
 
-def _events(w: _Writer, result: ReplayResult, log: FlightLog) -> None:
+def _events(
+    w: _Writer, result: ReplayResult, log: FlightLog, segments: list[tuple[float, float]]
+) -> None:
+    """/events, and the fix type; ``segments`` are the log's ``imu_segments``."""
     rr = w.rr
     times, texts, levels = [result.start_t], [f"start ({result.init.method})"], ["INFO"]
 
@@ -735,21 +1135,19 @@ def _events(w: _Writer, result: ReplayResult, log: FlightLog) -> None:
     for a, b in result.reference_unusable:
         add(a, "reference not usable: its position leaves the GNSS fixes", "WARN")
         add(b, "reference usable again", "INFO")
-    if log.imu is not None:
-        segments = imu_segments(log)
+    if len(segments) > 1:
         replayed_spans = _replayed_spans(log)
-        if len(segments) > 1:
-            for i, (a, b) in enumerate(segments):
-                replayed = any(a <= t0 + 1e-9 and b >= t1 - 1e-9 for t0, t1 in replayed_spans)
-                add(
-                    a,
-                    f"IMU segment {i + 1} of {len(segments)}: {a:.1f}-{b:.1f} s"
-                    + (" (replayed)" if replayed else " (not replayed)"),
-                    "INFO",
-                )
-            for a, b in _imu_gaps(log):
-                add(a, f"IMU gap begins ({b - a:.1f} s without IMU samples)", "WARN")
-                add(b, "IMU samples again", "INFO")
+        for i, (a, b) in enumerate(segments):
+            replayed = any(a <= t0 + 1e-9 and b >= t1 - 1e-9 for t0, t1 in replayed_spans)
+            add(
+                a,
+                f"IMU segment {i + 1} of {len(segments)}: {a:.1f}-{b:.1f} s"
+                + (" (replayed)" if replayed else " (not replayed)"),
+                "INFO",
+            )
+        for a, b in _imu_gaps(segments):
+            add(a, f"IMU gap begins ({b - a:.1f} s without IMU samples)", "WARN")
+            add(b, "IMU samples again", "INFO")
     for s in result.schemes.values():
         d = s.diagnostics
         if d is not None:
@@ -777,13 +1175,22 @@ def _events(w: _Writer, result: ReplayResult, log: FlightLog) -> None:
     order = np.argsort(times, kind="stable")
     w.rec.send_columns(
         "/events",
-        indexes=[rr.TimeColumn(TIMELINE, duration=_duration(np.asarray(times)[order]))],
+        indexes=[_Times(np.asarray(times)[order])],
         columns=rr.TextLog.columns(
             text=[texts[i] for i in order], level=[levels[i] for i in order]
         ),
     )
     g = log.gnss
-    w.scalar("/gnss/fix", g.t, g.fix.astype(float), "fix type", COLORS["gnss"], 1.0, breaks=False)
+    w.scalar(
+        "/gnss/fix",
+        g.t,
+        g.fix.astype(float),
+        "fix type",
+        COLORS["gnss"],
+        1.0,
+        breaks=False,
+        tolerance=0.0,
+    )
 
 
 def _verdict_of(s) -> tuple[str | None, tuple[str, ...]]:
@@ -955,11 +1362,61 @@ def blueprint(result: ReplayResult, writer: _Writer | None = None) -> Any:
             ),
         )
     )
+    if writer is not None and writer.rates:
+        tabs.append(rrb.TextDocumentView(origin="/notes", name="Notes: series and rates"))
     return rrb.Blueprint(
         rrb.Tabs(*tabs, active_tab=0),
         rrb.BlueprintPanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
         rrb.TimePanel(state="collapsed"),
+    )
+
+
+def _full_rate(result: ReplayResult, config: ReplayConfig | None) -> bool:
+    """Whether the result holds the solutions at full rate: ``config.full_rate`` when given,
+    else what the result's ``judged on`` note says."""
+    if config is not None:
+        return bool(config.full_rate)
+    return "full rate" in result.notes.get("judged on", "")
+
+
+def notes_markdown(w: _Writer) -> str:
+    """What ``/notes`` says: each series' source rate, rows written and how they were chosen."""
+
+    def rate(hz: float) -> str:
+        return f"{hz:.4g}" if np.isfinite(hz) and hz > 0 else "-"
+
+    if w.max_hz is None:
+        policy = "Full rate (`--full-rate`): every series at every sample it has."
+    else:
+        policy = (
+            f"At most {w.max_hz:g} Hz (the judging grid): faster streams keep the min and the "
+            f"max of each {MINMAX_BIN_STEPS / w.max_hz:g} s and every epoch the gate rejected; "
+            f"slow series are written where they bend (±3σ bands within "
+            f"{100 * BAND_TOLERANCE:g} % of their size, sensor estimates within "
+            f"{100 * ESTIMATE_TOLERANCE:g} % of their 3σ, heights within "
+            f"{100 * HEIGHT_TOLERANCE_M:g} cm, true sensor errors as their estimates, else "
+            f"within {100 * TRUTH_TOLERANCE:g} % of their range, steps exactly). "
+            "`--full-rate` writes every sample."
+        )
+    lines = [
+        "### Series and their rates",
+        "",
+        policy,
+        "",
+        "| series | source (Hz) | rows | written |",
+        "|---|---|---|---|",
+    ]
+    lines += [
+        f"| `{path}` | {rate(hz)} | {rows} | {how} |"
+        for path, (hz, rows, how) in sorted(w.rates.items())
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def _notes(w: _Writer) -> None:
+    w.rec.log(
+        "/notes", w.rr.TextDocument(notes_markdown(w), media_type="text/markdown"), static=True
     )
 
 
@@ -983,16 +1440,19 @@ def write_recording(
         :func:`recording_id` of the log and the settings.
     config : ReplayConfig, optional
         The replay's configuration, for the gate's probability (the gate thresholds drawn
-        with the NIS). Without it, it is read back from the result's notes, else
-        ``ReplayConfig``'s default.
+        with the NIS) and ``full_rate`` (every sample of every series; default: at most
+        ``MAX_PLOT_HZ``, see the module's docstring). Without it, both are read back from
+        the result's notes, else ``ReplayConfig``'s defaults.
     """
     import rerun as rr
 
     rec = rr.RecordingStream(APP_ID, recording_id=recording_id, send_properties=False)
     rec.set_log_time_enabled(False)
     rec.set_log_tick_enabled(False)
-    gaps = list(result.gnss_gaps) + _imu_gaps(log)
-    w = _Writer(rec, np.asarray(gaps, float).reshape(-1, 2))
+    segments = imu_segments(log) if log.imu is not None else []
+    imu_gaps = _imu_gaps(segments)
+    gaps = list(result.gnss_gaps) + imu_gaps
+    w = _Writer(rec, np.asarray(gaps, float).reshape(-1, 2), _full_rate(result, config))
     options = _loose_options(result, config)
     probability = options.gate_probability if options is not None else ReplayConfig.gate_probability
     with atomic_path(path) as tmp:
@@ -1001,15 +1461,16 @@ def write_recording(
         try:
             _tracks(w, result, log)
             _heights(w, result, log)
-            _outages(w, result, log)
+            _outages(w, result, imu_gaps)
             gate_s = gate_variances(result)
             for key, s in result.schemes.items():
                 _errors(w, key, s)
                 _sensors(w, key, s)
                 _innovations(w, key, s, gate_s if key == "loose" else {}, probability)
-            _sensor_truth(w, log)
-            _events(w, result, log)
+            _sensor_truth(w, log, result)
+            _events(w, result, log, segments)
             _verdicts(w, result)
+            _notes(w)
             rec.send_blueprint(blueprint(result, w), make_active=True, make_default=True)
         finally:
             rec.flush()

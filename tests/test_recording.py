@@ -166,10 +166,11 @@ def test_the_gate_band_is_the_one_the_gate_uses(sample, written):
     t_rej, _ = _values_at(rows, "/loose/rejected/baro")
     t_y, y = _values_at(rows, "/loose/innovation/baro/height")
     t_g, g = _values_at(rows, "/loose/innovation/baro/height/gate_plus3sigma")
-    for t in t_rej:
+    assert t_rej.size == (~inn.accepted).sum()
+    for t in t_rej:  # every rejected epoch is written in the innovation and in its gate band
         i, j = np.searchsorted(t_y, t), np.searchsorted(t_g, t)
-        if i < t_y.size and t_y[i] == t and j < t_g.size and t_g[j] == t:
-            assert abs(y[i]) > g[j]  # rejected: outside the gate's 3 sigma (3.29 sigma at 0.999)
+        assert t_y[i] == t and t_g[j] == t
+        assert abs(y[i]) > g[j]  # rejected: outside the gate's 3 sigma (3.29 sigma at 0.999)
     # the GNSS gate bands: the update's S with the gate's R, narrower than the inflated one
     gate = gate_variances(result)
     for kind in ("gnss_position", "gnss_velocity"):
@@ -358,3 +359,163 @@ def test_a_height_plot_spans_its_values_not_zero():
     lo, hi = w.value_range(["/height/**"])
     assert 583.8 < lo < 584.0 and 587.0 < hi < 587.2
     assert w.value_range(["/nothing/**"]) is None
+
+
+def test_simplified_rows_draw_the_line_within_its_tolerance():
+    t = np.arange(0.0, 100.0, 0.1)
+    none = np.zeros(t.size, bool)
+    noise = np.random.default_rng(1).uniform(-0.01, 0.01, t.size)
+    v = np.interp(t, [0.0, 20.0, 50.0, 70.0, 99.9], [0.0, 5.0, -3.0, -3.0, 10.0]) + noise
+    keep = recording._simplified_rows(t, v, np.array([0.05]), 0.0, none)
+    assert keep[0] and keep[-1]
+    assert keep.sum() < 40  # a few rows per straight piece, not 1000
+    drawn = np.interp(t, t[keep], v[keep])  # the line the viewer draws through the rows kept
+    assert np.all(np.abs(drawn - v) <= 0.05 + 1e-12)
+    # tolerance 0: a step is written as its two ends, a flat run as its first and last row
+    step = np.where(t < 50.0, 1.0, 2.0)
+    last = int(np.flatnonzero(step == 1.0)[-1])
+    keep = recording._simplified_rows(t, step, np.array([0.0]), 0.0, none)
+    np.testing.assert_array_equal(np.flatnonzero(keep), [0, last, last + 1, t.size - 1])
+    fixed = none.copy()
+    fixed[[123, 777]] = True  # rows that must be written are
+    keep = recording._simplified_rows(t, step, np.array([0.0]), 0.0, fixed)
+    np.testing.assert_array_equal(np.flatnonzero(keep), [0, 123, last, last + 1, 777, t.size - 1])
+    # a tolerance relative to the value (a band: within 0.5 % of its size) and one per row
+    band = 1.0 + 0.001 * t**2 + 0.001 * np.sin(7.0 * t)
+    keep = recording._simplified_rows(t, band, np.array([0.0]), 0.005, none)
+    assert keep.sum() < 100
+    assert np.all(np.abs(np.interp(t, t[keep], band[keep]) - band) <= 0.005 * band + 1e-12)
+    tol = np.where(t < 50.0, 0.0, 0.5)
+    keep = recording._simplified_rows(t, v, tol, 0.0, none)
+    assert keep[t < 50.0].sum() > 400 and keep[t >= 50.0].sum() < 10
+
+
+def test_minmax_rows_keep_each_bins_extremes():
+    t = np.arange(0.0, 10.0, 0.01)
+    v = np.sin(t) + np.random.default_rng(2).normal(0.0, 0.3, t.size)
+    fixed = np.zeros(t.size, bool)
+    fixed[[0, 555, t.size - 1]] = True
+    keep = recording._minmax_rows(t, v, fixed, 0.2)
+    assert keep[fixed].all()
+    bins = np.floor(t / 0.2)
+    for b in np.unique(bins):
+        inside = bins == b
+        kept = inside & keep
+        assert kept.sum() <= 2 + (inside & fixed).sum()
+        assert v[kept].max() == v[inside].max() and v[kept].min() == v[inside].min()
+
+
+def _document(path, entity):
+    from rerun.chunk import RrdReader
+
+    out = []
+    for chunk in RrdReader(str(path)).stream().filter(content=entity):
+        batch = chunk.to_record_batch()
+        if "TextDocument:text" in batch.schema.names:
+            out += pc.list_flatten(batch.column("TextDocument:text")).to_pylist()
+    return "\n".join(out)
+
+
+def test_series_are_at_most_the_grid_rate_by_default(sample, written):
+    """No series above 10 Hz (the judging grid) unless --full-rate: the 100 Hz baro and its
+    innovations, the 50 Hz truth MinMax-decimated, the grid's errors whole; /notes says so."""
+    log, _, result = sample
+    rows = _rows(written)
+    rejected = np.concatenate(
+        [
+            inn.t[~inn.accepted]
+            for s in result.schemes.values()
+            if s.diagnostics is not None
+            for inn in s.diagnostics.innovations.values()
+        ]
+    )
+    edges = np.asarray(result.gnss_gaps, float).reshape(-1)
+    checked = 0
+    for entity, (t, n, _) in rows.items():
+        if entity.startswith("/outages"):
+            continue
+        tv = t[n > 0]
+        # written whatever the rate: the rejected epochs and the samples at an outage's edges
+        extra = np.isin(tv, rejected) | (np.abs(tv[:, None] - edges[None, :]).min(axis=1) < 0.05)
+        if extra.all():
+            continue
+        per_second = np.bincount(np.floor(tv[~extra]).astype(np.int64))
+        # 10 Hz: the grid's 10 rows (11 where one falls just before a whole second), or the
+        # min and max of five 0.2 s bins (six where a second's edge cuts one)
+        assert per_second.max() <= 12, f"{entity}: {per_second.max()} rows in a second"
+        checked += 1
+    assert checked > 100
+    t, _ = _values_at(rows, "/height/baro")
+    assert log.baro.t.size > 9 * t.size  # 100 Hz written at 10 Hz
+    baro = result.schemes["loose"].diagnostics.innovations["baro"]
+    t, _ = _values_at(rows, "/loose/innovation/baro/height")
+    assert baro.t.size > 8 * t.size
+    t, _ = _values_at(rows, "/truth/sensor/baro_error")
+    assert log.sensor_errors.t.size > 4 * t.size
+    loose = result.schemes["loose"]
+    for entity in ("/loose/error/height", "/loose/error/velocity/n", "/separate/error/north"):
+        t, _ = _values_at(rows, entity)  # the errors: every row of the grid
+        grid = result.schemes[entity.split("/")[1]].errors.t
+        np.testing.assert_array_equal(np.round(t * 1e9), np.round(grid * 1e9))
+    gnss = loose.diagnostics.innovations["gnss_position"]
+    t, _ = _values_at(rows, "/loose/nis/gnss_position")  # the GNSS at its own 10 Hz, whole
+    np.testing.assert_array_equal(np.round(t * 1e9), np.round(gnss.t * 1e9))
+    notes = _document(written, "/notes")
+    assert "At most 10 Hz" in notes
+    assert "| `/height/baro` | 100 |" in notes and "min and max of each 0.2 s" in notes
+    assert "| `/loose/error/height` | 10 | 1499 | every sample |" in notes
+
+
+def test_full_rate_keeps_every_sample(sample, tmp_path):
+    log, _, _ = sample
+    config = ReplayConfig(spec=load_spec("vn100"), schemes=("loose",), full_rate=True)
+    result = replay_log(log, config, name=SAMPLE)
+    assert recording._full_rate(result, None)  # without the config: from the result's notes
+    path = tmp_path / "full.rrd"
+    write_recording(result, log, path, RID, config)
+    rows = _rows(path)
+    loose = result.schemes["loose"]
+    t, v = _values_at(rows, "/loose/error/height")
+    np.testing.assert_array_equal(np.round(t * 1e9), np.round(loose.errors.t * 1e9))
+    assert 1.0 / np.median(np.diff(t)) > 300.0  # the IMU's 400 Hz
+    np.testing.assert_allclose(v, -loose.errors.position_n[:, 2], rtol=0, atol=1e-12)
+    for entity in ("/loose/error/height/plus3sigma", "/loose/sensor/accel_bias/x"):
+        assert _values_at(rows, entity)[0].size == loose.solution.nav.t.size, entity
+    t, _ = _values_at(rows, "/height/baro")
+    assert t.size == log.baro.t.size
+    baro = loose.diagnostics.innovations["baro"]
+    for entity in ("", "/plus3sigma", "/gate_minus3sigma"):
+        t, _ = _values_at(rows, f"/loose/innovation/baro/height{entity}")
+        np.testing.assert_array_equal(np.round(t * 1e9), np.round(baro.t * 1e9))
+    t, _ = _values_at(rows, "/truth/sensor/gyro_drift/x")
+    assert t.size == log.sensor_errors.t.size
+    assert "Full rate" in _document(path, "/notes")
+
+
+def test_recording_id_is_stable_and_reads_only_the_ends(tmp_path, monkeypatch):
+    from replay.recording import recording_id
+
+    data = bytearray(np.random.default_rng(3).integers(0, 256, 3 << 20, dtype=np.uint8))
+    log = tmp_path / "log.bin"
+    log.write_bytes(data)
+    st = log.stat()
+
+    def rewrite(offset: int) -> None:  # one byte changed, the size and the mtime kept
+        data[offset] ^= 0xFF
+        log.write_bytes(data)
+        os.utime(log, ns=(st.st_atime_ns, st.st_mtime_ns))
+
+    first = recording_id(log, "settings")
+    assert first == recording_id(log, "settings")
+    assert first != recording_id(log, "other settings")
+    monkeypatch.chdir(tmp_path)
+    assert recording_id("log.bin", "settings") == first  # the absolute path names the file
+    rewrite(len(data) // 2)  # the middle is not read: the id costs two 1 MiB reads
+    assert recording_id(log, "settings") == first
+    rewrite(len(data) - 10)
+    changed = recording_id(log, "settings")
+    assert changed != first
+    rewrite(10)
+    assert recording_id(log, "settings") not in (first, changed)
+    os.utime(log, ns=(st.st_atime_ns, st.st_mtime_ns + 1))  # touched: another id
+    assert recording_id(log, "settings") not in (first, changed)
