@@ -84,7 +84,7 @@ _A, _E2, _W = earth.A, earth.E2, earth.RATE
 N = N_STATES
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _skew_into(out, r0, c0, x, y, z, sign):  # pragma: no cover - compiled
     """out[r0:r0+3, c0:c0+3] = sign * [v x]."""
     out[r0, c0 + 1] = -z * sign

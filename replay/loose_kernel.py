@@ -317,6 +317,9 @@ def run(
     s_out = np.zeros(kalman.MAX_ROWS)
     axis = np.zeros(kalman.MAX_ROWS, np.int64)
     tables = (r_tab, r_gate_tab, gate_tab)
+    # the kinds as run-time integers: a constant argument would make numba compile _measure
+    # (and the measurement model) once per kind, four times the compile time of the one loop
+    kind_id = np.arange(r_tab.shape[0])
     arm = np.zeros(3)  # the antenna about the IMU (NED, m) and its velocity (m/s), for resets
     arm_v = np.zeros(3)
     work = (idx, val, nnz, z, r, r_gate, y_out, s_out, u_work, axis)
@@ -430,7 +433,9 @@ def run(
         nav[NAV_M_PER_RAD_LAT], nav[NAV_M_PER_RAD_LON] = per_lat, per_lon
         for j in range(b_first, b_count):  # the baro samples since the last epoch, in order
             meas[0], meas[1] = b_y[j], t_e - b_t[j]
-            _, n_b, acc = _measure(BARO_HEIGHT, x, p, nav, c, meas, lever, n_pos, tables, work)
+            _, n_b, acc = _measure(
+                kind_id[BARO_HEIGHT], x, p, nav, c, meas, lever, n_pos, tables, work
+            )
             b_y[j], b_s[j], b_nis[j], b_ok[j] = y_out[0], s_out[0], n_b, acc
             b_r[j], b_rg[j] = r[0], r_gate[0]
             if acc:
@@ -449,7 +454,9 @@ def run(
             for i in range(3):
                 meas[MEAS_VALUE + i] = g_val[gi, i]
                 meas[MEAS_R + i], meas[MEAS_R_GATE + i] = g_r[gi, i], g_rg[gi, i]
-            k, n_p, acc_p = _measure(GNSS_POSITION, x, p, nav, c, meas, lever, n_pos, tables, work)
+            k, n_p, acc_p = _measure(
+                kind_id[GNSS_POSITION], x, p, nav, c, meas, lever, n_pos, tables, work
+            )
             for i in range(k):
                 inn[o, axis[i]], inn_s[o, axis[i]] = y_out[i], s_out[i]
                 inn_r[o, axis[i]], inn_rg[o, axis[i]] = r[i], r_gate[i]
@@ -458,7 +465,7 @@ def run(
                 meas[MEAS_VALUE + i] = g_val[gi, 3 + i]
                 meas[MEAS_R + i], meas[MEAS_R_GATE + i] = g_r[gi, 3 + i], g_rg[gi, 3 + i]
             k_v, n_v, acc_v = _measure(
-                GNSS_VELOCITY, x, p, nav, c, meas, lever, n_pos, tables, work
+                kind_id[GNSS_VELOCITY], x, p, nav, c, meas, lever, n_pos, tables, work
             )
             for i in range(k_v):
                 inn[o, 3 + axis[i]], inn_s[o, 3 + axis[i]] = y_out[i], s_out[i]
@@ -511,7 +518,7 @@ def run(
                 for a in range(3):
                     nav[NAV_FIELD + a] = m_earth[j_mag, a]
                 k_m, n_m, acc_m = _measure(
-                    MAG_FIELD, x, p, nav, c, meas, lever, n_pos, tables, work
+                    kind_id[MAG_FIELD], x, p, nav, c, meas, lever, n_pos, tables, work
                 )
                 for i in range(k_m):
                     inn[o, 6 + axis[i]], inn_s[o, 6 + axis[i]] = y_out[i], s_out[i]
