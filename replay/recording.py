@@ -502,7 +502,7 @@ class _Writer:
 
     def _remember(self, path: str, name: str, t: FloatArray, v: FloatArray, sign: float) -> None:
         thin = max(1, t.size // 1000)
-        self.series[path] = (name, t[::thin], sign * v[::thin])
+        self.series[path] = (name, t[::thin], v[::thin] if sign == 1.0 else sign * v[::thin])
 
     def scalar(
         self,
