@@ -25,8 +25,9 @@ message id as one numpy structured array (:class:`TlogScan`).
 from __future__ import annotations
 
 import functools
+import mmap
 import operator
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass, field
 from types import MappingProxyType
 
@@ -35,7 +36,7 @@ from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 from replay.formats.common import C_TYPES
-from replay.plausibility import quiet_nans
+from replay.formats.mcap_bulk import release
 
 __all__ = ["MavBatch", "TlogScan", "decode_tlog", "encode_tlog"]
 
@@ -71,6 +72,10 @@ _NOT_FRAME = 5
 #: a good frame off the record grid that is followed by garbage is believed only if its record
 #: time is this close to the last good record's (µs)
 _PLAUSIBLE_GAP_US = 86_400e6
+#: well-formed frames hopped over before their CRCs are checked together
+_BATCH = 1024
+#: bytes of records scanned and gathered per window
+_WINDOW_BYTES = 1 << 18
 
 
 # --------------------------------------------------------------------------------------------
@@ -112,6 +117,7 @@ class _Dialect:
     crc_extra_table: NDArray[np.int16]  # (max_id + 1,), -1 for ids not in the dialect
     crc_table8: NDArray[np.uint16]  # (256,), one-byte X.25 step
     crc_table16: NDArray[np.uint16]  # (65536,), two-byte X.25 step
+    crc_slices: NDArray[np.uint32]  # (8, 256), one-byte step then j zero bytes (slicing-by-8)
 
 
 def _crc_shift_table(n_bits: int) -> NDArray[np.uint16]:
@@ -131,6 +137,17 @@ def _crc_shift_table(n_bits: int) -> NDArray[np.uint16]:
     for _ in range(n_bits):
         reg = np.where(reg & 1, (reg >> 1) ^ 0x8408, reg >> 1)
     table = reg.astype(np.uint16)
+    table.flags.writeable = False
+    return table
+
+
+def _crc_slices() -> NDArray[np.uint32]:
+    """(8, 256) uint32 tables of slicing-by-8: row j is the one-byte X.25 step followed by j
+    zero bytes (read-only)."""
+    table = np.empty((8, 256), dtype=np.uint32)
+    table[0] = _crc_shift_table(8)
+    for j in range(1, 8):
+        table[j] = (table[j - 1] >> 8) ^ table[0][table[j - 1] & 0xFF]
     table.flags.writeable = False
     return table
 
@@ -199,6 +216,7 @@ def _dialect() -> _Dialect:
         crc_extra_table=extra,
         crc_table8=_crc_shift_table(8),
         crc_table16=_crc_shift_table(16),
+        crc_slices=_crc_slices(),
     )
 
 
@@ -597,32 +615,37 @@ class TlogScan:
     n_mavlink1: int
 
 
-@njit(cache=True)
-def _frame_status(data, q, extra_table, crc_table):  # pragma: no cover - compiled
-    """Status and record length of a candidate tlog record starting at byte ``q``."""
+@njit(cache=True, nogil=True)
+def _frame_shape(data, q, extra_table):  # pragma: no cover - compiled
+    """A candidate tlog record at byte ``q`` before its CRC is checked.
+
+    Returns (status, length, msgid, crc_extra): status ``_GOOD`` when the frame is complete in
+    the data and names a dialect message (its CRC still to check), else ``_UNKNOWN``,
+    ``_TRUNCATED``, ``_NEED_MORE`` or ``_NOT_FRAME`` (length as :func:`_frame_status` gives it).
+    """
     n = data.shape[0]
     if q + TIMESTAMP_LEN + 1 > n:
-        return _NEED_MORE, 0
+        return _NEED_MORE, 0, -1, -1
     magic = data[q + 8]
     if magic == MAGIC_V2:
         if q + 11 > n:
-            return _TRUNCATED, 0
+            return _TRUNCATED, 0, -1, -1
         flags = data[q + 10]
         if flags & ~IFLAG_SIGNED & 0xFF:
-            return _NOT_FRAME, 0
+            return _NOT_FRAME, 0, -1, -1
         header = HEADER_LEN_V2
         signature = SIGNATURE_LEN if flags & IFLAG_SIGNED else 0
     elif magic == MAGIC_V1:
         if q + 10 > n:
-            return _TRUNCATED, 0
+            return _TRUNCATED, 0, -1, -1
         header = HEADER_LEN_V1
         signature = 0
     else:
-        return _NOT_FRAME, 0
+        return _NOT_FRAME, 0, -1, -1
     plen = np.int64(data[q + 9])
     length = TIMESTAMP_LEN + header + plen + CRC_LEN + signature
     if q + length > n:
-        return _TRUNCATED, length
+        return _TRUNCATED, length, -1, -1
     if header == HEADER_LEN_V2:
         msgid = (
             np.int64(data[q + 15]) | (np.int64(data[q + 16]) << 8) | (np.int64(data[q + 17]) << 16)
@@ -631,17 +654,74 @@ def _frame_status(data, q, extra_table, crc_table):  # pragma: no cover - compil
         msgid = np.int64(data[q + 13])
     extra = np.int64(extra_table[msgid]) if msgid < extra_table.shape[0] else np.int64(-1)
     if extra < 0:
-        return _UNKNOWN, length
-    crc = np.int64(0xFFFF)
-    end = q + TIMESTAMP_LEN + header + plen
-    for i in range(q + TIMESTAMP_LEN + 1, end):
-        crc = (crc >> 8) ^ np.int64(crc_table[(crc ^ np.int64(data[i])) & 0xFF])
-    crc = (crc >> 8) ^ np.int64(crc_table[(crc ^ extra) & 0xFF])
-    stored = np.int64(data[end]) | (np.int64(data[end + 1]) << 8)
-    return (_GOOD if crc == stored else _BAD_CRC), length
+        return _UNKNOWN, length, msgid, -1
+    return _GOOD, length, msgid, extra
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
+def _crc_end(data, q):  # pragma: no cover - compiled
+    """End of the CRC'd bytes of the complete frame at ``q``: where its stored CRC is."""
+    header = HEADER_LEN_V2 if data[q + TIMESTAMP_LEN] == MAGIC_V2 else HEADER_LEN_V1
+    return q + TIMESTAMP_LEN + header + np.int64(data[q + 9])
+
+
+@njit(cache=True, nogil=True)
+def _stored_crc(data, end):  # pragma: no cover - compiled
+    return np.int64(data[end]) | (np.int64(data[end + 1]) << 8)
+
+
+@njit(cache=True, nogil=True)
+def _frame_crc(data, q, extra, slices):  # pragma: no cover - compiled
+    """X.25 CRC of the complete frame at ``q`` (every byte after the magic up to the end of the
+    payload, then CRC_EXTRA ``extra``), eight bytes per step (slicing-by-8: ``slices[j]`` is the
+    one-byte step followed by ``j`` zero bytes, so the eight look-ups of a step are independent
+    of each other)."""
+    k = np.uint64(q + TIMESTAMP_LEN + 1)
+    end = np.uint64(_crc_end(data, q))
+    c = np.uint32(0xFFFF)
+    while k + np.uint64(8) <= end:
+        x0 = (np.uint32(data[k]) ^ c) & np.uint32(0xFF)
+        x1 = (np.uint32(data[k + np.uint64(1)]) ^ (c >> np.uint32(8))) & np.uint32(0xFF)
+        c = (
+            slices[7, x0]
+            ^ slices[6, x1]
+            ^ slices[5, data[k + np.uint64(2)]]
+            ^ slices[4, data[k + np.uint64(3)]]
+            ^ slices[3, data[k + np.uint64(4)]]
+            ^ slices[2, data[k + np.uint64(5)]]
+            ^ slices[1, data[k + np.uint64(6)]]
+            ^ slices[0, data[k + np.uint64(7)]]
+        )
+        k += np.uint64(8)
+    while k < end:
+        c = (c >> np.uint32(8)) ^ slices[0, (c ^ np.uint32(data[k])) & np.uint32(0xFF)]
+        k += np.uint64(1)
+    c = (c >> np.uint32(8)) ^ slices[0, (c ^ np.uint32(extra)) & np.uint32(0xFF)]
+    return np.int64(c)
+
+
+@njit(cache=True, nogil=True)
+def _frame_status(data, q, extra_table, slices):  # pragma: no cover - compiled
+    """Status and record length of a candidate tlog record starting at byte ``q``."""
+    status, length, _msgid, extra = _frame_shape(data, q, extra_table)
+    if status != _GOOD:
+        return status, length
+    crc = _frame_crc(data, q, extra, slices)
+    return (_GOOD if crc == _stored_crc(data, _crc_end(data, q)) else _BAD_CRC), length
+
+
+@njit(cache=True, nogil=True)
+def _first_bad_crc(data, offsets, extras, lo, hi, slices):  # pragma: no cover - compiled
+    """The first ``i`` in ``[lo, hi)`` whose frame (complete, at ``offsets[i]``, CRC_EXTRA
+    ``extras[i]``) fails its CRC, or ``hi``."""
+    for i in range(lo, hi):
+        q = offsets[i]
+        if _frame_crc(data, q, extras[i], slices) != _stored_crc(data, _crc_end(data, q)):
+            return i
+    return hi
+
+
+@njit(cache=True, nogil=True)
 def _is_candidate(data, q):  # pragma: no cover - compiled
     """Whether byte ``q + 8`` exists and is a MAVLink magic byte."""
     if q + TIMESTAMP_LEN >= data.shape[0]:
@@ -650,7 +730,7 @@ def _is_candidate(data, q):  # pragma: no cover - compiled
     return magic == MAGIC_V2 or magic == MAGIC_V1
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _known_header(data, q, extra_table):  # pragma: no cover - compiled
     """Whether the header at ``q`` is complete in the data and names a dialect message id."""
     n = data.shape[0]
@@ -667,7 +747,7 @@ def _known_header(data, q, extra_table):  # pragma: no cover - compiled
     return msgid < extra_table.shape[0] and extra_table[msgid] >= 0
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _record_time(data, q):  # pragma: no cover - compiled
     """Big-endian record time at ``q`` as float64 µs (only for plausibility checks)."""
     t = np.uint64(0)
@@ -676,8 +756,8 @@ def _record_time(data, q):  # pragma: no cover - compiled
     return np.float64(t)
 
 
-@njit(cache=True)
-def _confirmed_good(data, q, have_last, last_time, extra_table, crc_table):  # pragma: no cover
+@njit(cache=True, nogil=True)
+def _confirmed_good(data, q, have_last, last_time, extra_table, slices):  # pragma: no cover
     """Whether a candidate off the record grid at ``q`` is a good frame worth resyncing to.
 
     Its CRC must pass and, to keep false frames inside garbage out (a random candidate passes
@@ -685,16 +765,16 @@ def _confirmed_good(data, q, have_last, last_time, extra_table, crc_table):  # p
     byte in place, or the end of the data), or its record time must be within a day of the
     last good record's.
     """
-    status, length = _frame_status(data, q, extra_table, crc_table)
+    status, length = _frame_status(data, q, extra_table, slices)
     if status != _GOOD:
         return False
-    if _frame_status(data, q + length, extra_table, crc_table)[0] != _NOT_FRAME:
+    if _frame_status(data, q + length, extra_table, slices)[0] != _NOT_FRAME:
         return True
     return have_last and abs(_record_time(data, q) - last_time) <= _PLAUSIBLE_GAP_US
 
 
-@njit(cache=True)
-def _resolve_gap(data, p, g, at_end, extra_table, crc_table):  # pragma: no cover - compiled
+@njit(cache=True, nogil=True)
+def _resolve_gap(data, p, g, at_end, extra_table, slices):  # pragma: no cover - compiled
     """Explain the bytes ``[p, g)`` between record boundaries that hold no good frame.
 
     ``g`` is the start of the next good frame, or the end of the data (``at_end``). Finds the
@@ -711,7 +791,7 @@ def _resolve_gap(data, p, g, at_end, extra_table, crc_table):  # pragma: no cove
     for q in range(g - 1, p - 1, -1):
         if q != p and not _is_candidate(data, q):
             continue
-        status, length = _frame_status(data, q, extra_table, crc_table)
+        status, length = _frame_status(data, q, extra_table, slices)
         kind = 0
         if status == _BAD_CRC or status == _UNKNOWN:
             if q + length <= g:
@@ -729,99 +809,184 @@ def _resolve_gap(data, p, g, at_end, extra_table, crc_table):  # pragma: no cove
     return best, np.int64(reach[best - p])
 
 
-@njit(cache=True)
-def _scan(data, extra_table, crc_table):  # pragma: no cover - compiled
-    """Walk tlog records, checking CRCs and resynchronising over garbage.
+@njit(cache=True, nogil=True)
+def _put(data, q, full_len, floats, out, row):  # pragma: no cover - compiled
+    """Write the good frame at ``q`` as row ``row`` of ``out``; returns ``row + 1``.
 
-    In step with the records, a good frame is taken and jumped over. Anywhere else the next
-    good frame is searched byte by byte and the gap before it explained by
-    :func:`_resolve_gap` (bad-CRC or unknown-id records, a truncated record, garbage).
-
-    Returns (offsets, msgids, counts): record start offsets and message ids of the good frames
-    and ``[n_good, n_bad_crc, n_unknown, n_garbage, n_truncated, n_mavlink1]``.
+    A row (11 + ``full_len`` bytes) is the little-endian record time, sysid, compid, seq and
+    the payload, zero-padded (or cut) to ``full_len`` bytes. The signalling NaNs of the float
+    fields (``floats``: (k, 2) int64 byte offset in the row and width, 4 or 8) are made quiet,
+    as :func:`replay.plausibility.quiet_nans` does.
     """
-    n = data.shape[0]
-    offsets = np.empty(n // _MIN_RECORD + 1, dtype=np.int64)
-    msgids = np.empty(n // _MIN_RECORD + 1, dtype=np.int32)
-    n_good = 0
-    n_bad = 0
-    n_unknown = 0
-    n_garbage = 0
-    n_truncated = 0
-    n_v1 = 0
-    last_time = 0.0
-    p = 0
-    while p < n:
-        status, length = _frame_status(data, p, extra_table, crc_table)
-        if status == _GOOD:
-            offsets[n_good] = p
-            if data[p + 8] == MAGIC_V2:
-                msgids[n_good] = (
-                    np.int32(data[p + 15])
-                    | (np.int32(data[p + 16]) << 8)
-                    | (np.int32(data[p + 17]) << 16)
-                )
-            else:
-                msgids[n_good] = np.int32(data[p + 13])
-                n_v1 += 1
-            n_good += 1
-            last_time = _record_time(data, p)
-            p += length
-            continue
+    dst = out[row]
+    for k in range(8):  # big-endian record time -> little-endian int64
+        dst[k] = data[q + 7 - k]
+    if data[q + 8] == MAGIC_V2:
+        header = HEADER_LEN_V2
+        dst[8] = data[q + 13]
+        dst[9] = data[q + 14]
+        dst[10] = data[q + 12]
+    else:
+        header = HEADER_LEN_V1
+        dst[8] = data[q + 11]
+        dst[9] = data[q + 12]
+        dst[10] = data[q + 10]
+    m = min(np.int64(data[q + 9]), full_len)
+    src = data[q + TIMESTAMP_LEN + header : q + TIMESTAMP_LEN + header + m]
+    body = dst[_ROW_PREFIX:]
+    for k in range(m):
+        body[k] = src[k]
+    for k in range(m, full_len):
+        body[k] = 0
+    for j in range(floats.shape[0]):
+        o = floats[j, 0]
+        if floats[j, 1] == 8:  # exponent all ones, quiet bit clear, mantissa not zero
+            if dst[o + 7] & 0x7F == 0x7F and dst[o + 6] & 0xF8 == 0xF0:
+                rest = dst[o + 6] & 0x07
+                for k in range(6):
+                    rest |= dst[o + k]
+                if rest:
+                    dst[o + 6] |= 0x08
+        elif dst[o + 3] & 0x7F == 0x7F and dst[o + 2] & 0xC0 == 0x80:
+            if (dst[o + 2] & 0x3F) | dst[o + 1] | dst[o]:
+                dst[o + 2] |= 0x40
+    return row + 1
+
+
+@njit(cache=True, nogil=True)
+def _scan(
+    data, p, stop, state, counts, slot_of, taken, offsets, slots, scratch, tables
+):  # pragma: no cover - compiled
+    """Walk the tlog records that start in ``[p, stop)``, checking CRCs and resynchronising.
+
+    In step with the records, a batch of well-formed frames is hopped over and their CRCs are
+    checked together; the good ones are taken. Anywhere else (the record at ``p`` holds no
+    good frame) the next good frame is searched byte by byte and the gap before it explained
+    by :func:`_resolve_gap` (bad-CRC or unknown-id records, a truncated record, garbage).
+
+    Parameters
+    ----------
+    state : numpy.ndarray
+        (3,) float64 carried from call to call: whether a good frame was seen, the record time
+        of the last one (µs), and (out) the number of good frames of this call.
+    counts : numpy.ndarray
+        (6,) int64 running ``[n_good, n_bad_crc, n_unknown, n_garbage, n_truncated,
+        n_mavlink1]``.
+    slot_of : numpy.ndarray
+        int64 slot of each message id (-1: none yet).
+    taken : numpy.ndarray
+        int64 good frames per slot, incremented.
+    offsets, slots : numpy.ndarray
+        Out: record offset and slot of each good frame, at least ``(stop - p) //
+        _MIN_RECORD + 1`` entries.
+    scratch : numpy.ndarray
+        (3, _BATCH) int64: record offsets, message ids and CRC_EXTRA of a batch.
+    tables : tuple
+        The dialect's CRC_EXTRA table and CRC slices.
+
+    Returns (p, msgid): ``msgid`` -1 when the records before ``stop`` (or the data) are done,
+    ``p`` then where the next call starts; else the good frame at ``p`` has message id
+    ``msgid`` that has no slot yet, for the caller to give one (then call again from ``p``).
+    """
+    extra_table, slices = tables
+    n_data = data.shape[0]
+    stop = min(stop, n_data)
+    at, msgids, extras = scratch[0], scratch[1], scratch[2]
+    found = 0
+    while p < stop:
+        q = p
+        n = 0
+        status = _GOOD
+        while q < stop and n < _BATCH:
+            status, length, msgid, extra = _frame_shape(data, q, extra_table)
+            if status != _GOOD:
+                break
+            at[n] = q
+            msgids[n] = msgid
+            extras[n] = extra
+            n += 1
+            q += length
+        bad = _first_bad_crc(data, at, extras, 0, n, slices)
+        for i in range(bad):
+            k = slot_of[msgids[i]]
+            if k < 0:  # the caller gives it a slot; the frame is taken on the next call
+                bad = i
+                status = -1
+                break
+            offsets[found] = at[i]
+            slots[found] = k
+            found += 1
+            taken[k] += 1
+            if data[at[i] + TIMESTAMP_LEN] == MAGIC_V1:
+                counts[5] += 1
+        counts[0] += bad
+        if bad > 0:
+            state[0] = 1.0
+            state[1] = _record_time(data, at[bad - 1])
+        if status == -1:
+            state[2] = found
+            return at[bad], msgids[bad]
+        if bad < n:
+            p = at[bad]
+        else:
+            p = q
+            if status == _GOOD or p >= n_data:
+                continue  # the batch or the window ended in step
+        # the record at p holds no good frame
         g = p + 1
-        while g + TIMESTAMP_LEN < n:
+        while g + TIMESTAMP_LEN < n_data:
             if _is_candidate(data, g) and _confirmed_good(
-                data, g, n_good > 0, last_time, extra_table, crc_table
+                data, g, state[0] != 0.0, state[1], extra_table, slices
             ):
                 break
             g += 1
-        at_end = g + TIMESTAMP_LEN >= n
+        at_end = g + TIMESTAMP_LEN >= n_data
         if at_end:
-            g = n
-        s, kind = _resolve_gap(data, p, g, at_end, extra_table, crc_table)
+            g = n_data
+        s, kind = _resolve_gap(data, p, g, at_end, extra_table, slices)
         if kind == 0:
-            n_garbage += g - p
+            counts[3] += g - p
         else:
-            n_garbage += s - p
-            q = s
-            while q < g:
-                status, length = _frame_status(data, q, extra_table, crc_table)
+            counts[3] += s - p
+            r = s
+            while r < g:
+                status, length = _frame_status(data, r, extra_table, slices)
                 if status == _BAD_CRC:
-                    n_bad += 1
+                    counts[1] += 1
                 elif status == _UNKNOWN:
-                    n_unknown += 1
+                    counts[2] += 1
                 else:
-                    n_truncated = 1
+                    counts[4] = 1
                     break
-                q += length
+                r += length
         p = g
-    counts = np.array([n_good, n_bad, n_unknown, n_garbage, n_truncated, n_v1], dtype=np.int64)
-    return offsets[:n_good].copy(), msgids[:n_good].copy(), counts
+    state[2] = found
+    return p, np.int64(-1)
 
 
-@njit(cache=True)
-def _gather_rows(data, offsets, full_len, out):  # pragma: no cover - compiled
-    """Fill ``out`` (g, 11 + full_len) uint8 with decoded rows of the records at ``offsets``."""
-    for r in range(offsets.shape[0]):
-        q = offsets[r]
-        for k in range(8):  # big-endian record time -> little-endian int64
-            out[r, k] = data[q + 7 - k]
-        if data[q + 8] == MAGIC_V2:
-            header = HEADER_LEN_V2
-            out[r, 8] = data[q + 13]
-            out[r, 9] = data[q + 14]
-            out[r, 10] = data[q + 12]
-        else:
-            header = HEADER_LEN_V1
-            out[r, 8] = data[q + 11]
-            out[r, 9] = data[q + 12]
-            out[r, 10] = data[q + 10]
-        m = min(np.int64(data[q + 9]), full_len)
-        base = q + TIMESTAMP_LEN + header
-        for k in range(m):
-            out[r, _ROW_PREFIX + k] = data[base + k]
-        for k in range(m, full_len):
-            out[r, _ROW_PREFIX + k] = 0
+@njit(cache=True, nogil=True)
+def _group(slots, n, n_slots, order, starts):  # pragma: no cover - compiled
+    """Counting sort of the frames ``0 .. n - 1`` by slot (stable): the frames of slot ``k``
+    are ``order[starts[k] : starts[k + 1]]``, in file order."""
+    starts[:] = 0
+    for i in range(n):
+        starts[slots[i] + 1] += 1
+    for k in range(n_slots):
+        starts[k + 1] += starts[k]
+    fill = starts[:n_slots].copy()
+    for i in range(n):
+        k = slots[i]
+        order[fill[k]] = i
+        fill[k] += 1
+
+
+@njit(cache=True, nogil=True)
+def _gather(data, offsets, frames, full_len, floats, out, row):  # pragma: no cover - compiled
+    """Write the good frames ``offsets[frames]`` (all of one message id) as the rows of
+    ``out`` from ``row`` on (see :func:`_put`); returns the next row."""
+    for i in frames:
+        row = _put(data, offsets[i], full_len, floats, out, row)
+    return row
 
 
 def _as_bytes_array(data: bytes | bytearray | memoryview | np.ndarray) -> np.ndarray:
@@ -832,7 +997,56 @@ def _as_bytes_array(data: bytes | bytearray | memoryview | np.ndarray) -> np.nda
     return np.frombuffer(memoryview(data).cast("B"), dtype=np.uint8)
 
 
-def decode_tlog(data: bytes | np.ndarray) -> TlogScan:
+def _float_bytes(dtype: np.dtype) -> np.ndarray:
+    """(k, 2) int64 byte offset and width of every float32 / float64 value in a row of
+    ``dtype`` (subarray elements one by one)."""
+    out = []
+    for name in dtype.names:
+        fdtype, offset = dtype.fields[name][:2]
+        base = fdtype.base
+        if base.kind == "f" and base.itemsize in (4, 8):
+            count = int(np.prod(fdtype.shape)) if fdtype.shape else 1
+            out.extend((offset + k * base.itemsize, base.itemsize) for k in range(count))
+    return np.array(out, dtype=np.int64).reshape(-1, 2)
+
+
+@dataclass(eq=False)
+class _Rows:
+    """The decoded rows of one message id, growing window by window."""
+
+    spec: _MessageSpec
+    payloads: Collection[str] | None  # the messages whose payload is kept (None: all)
+    used: int = 0
+
+    def __post_init__(self) -> None:
+        spec = self.spec
+        if self.payloads is None or spec.name in self.payloads:
+            self.dtype, self.full_len = spec.decoded_dtype, spec.payload_dtype.itemsize
+        else:  # the header fields only
+            names = spec.decoded_dtype.names[: len(_HEADER_FIELDS)]
+            self.dtype = np.dtype([(name, spec.decoded_dtype.fields[name][0]) for name in names])
+            self.full_len = 0
+        self.floats = _float_bytes(self.dtype)
+        self.buffer = np.empty((0, self.dtype.itemsize), dtype=np.uint8)
+
+    def reserve(self, need: int, guess: int) -> None:
+        """Room for ``need`` rows, allocating ``guess`` (>= need) when it must grow."""
+        if need <= self.buffer.shape[0]:
+            return
+        grown = np.empty((max(need, guess), self.dtype.itemsize), dtype=np.uint8)
+        grown[: self.used] = self.buffer[: self.used]
+        self.buffer = grown
+
+    def result(self) -> np.ndarray:
+        """The rows as a structured array (the buffer trimmed in place)."""
+        if self.buffer.shape[0] != self.used:
+            self.buffer.resize((self.used, self.dtype.itemsize), refcheck=False)
+        return self.buffer.view(self.dtype).reshape(self.used)
+
+
+def decode_tlog(
+    data: bytes | np.ndarray | mmap.mmap, payloads: Collection[str] | None = None
+) -> TlogScan:
     """Bulk-decode a tlog into one structured array per message type.
 
     A compiled loop walks the records (8-byte time + frame), jumping ``8 + header + len + 2``
@@ -852,8 +1066,13 @@ def decode_tlog(data: bytes | np.ndarray) -> TlogScan:
 
     Parameters
     ----------
-    data : bytes or numpy.ndarray
-        The tlog contents (bytes-like, or an array whose raw bytes are the tlog).
+    data : bytes, numpy.ndarray or mmap.mmap
+        The tlog contents (bytes-like, or an array whose raw bytes are the tlog). A memory map
+        (:func:`replay.formats.mcap_bulk.mapped_file`) is given back to the system as it is
+        read, so that the file never weighs on the memory as a whole.
+    payloads : collection of str, optional
+        Decode the payloads of these message types only; the others keep their header fields
+        (``record_time_us``, ``sysid``, ``compid``, ``seq``) and their counts. ``None``: all.
 
     Returns
     -------
@@ -862,19 +1081,57 @@ def decode_tlog(data: bytes | np.ndarray) -> TlogScan:
     """
     buf = _as_bytes_array(data)
     dialect = _dialect()
-    offsets, msgids, counts = _scan(buf, dialect.crc_extra_table, dialect.crc_table8)
-    by_id = np.argsort(msgids, kind="stable")
-    ids, starts = np.unique(msgids[by_id], return_index=True)
-    bounds = [*starts.tolist(), by_id.size]
-    messages: dict[str, np.ndarray] = {}
-    for k, msgid in enumerate(ids.tolist()):
-        spec = dialect.by_id[msgid]
-        rows = offsets[by_id[bounds[k] : bounds[k + 1]]]
-        full_len = spec.payload_dtype.itemsize
-        mat = np.empty((rows.size, _ROW_PREFIX + full_len), dtype=np.uint8)
-        _gather_rows(buf, rows, full_len, mat)
-        messages[spec.name] = mat.view(spec.decoded_dtype).reshape(rows.size)
-        quiet_nans(messages[spec.name])  # a NaN of the payload must not raise at its first use
+    tables = (dialect.crc_extra_table, dialect.crc_slices)
+    state = np.zeros(3, dtype=np.float64)
+    counts = np.zeros(6, dtype=np.int64)
+    slot_of = np.full(dialect.crc_extra_table.size, -1, dtype=np.int64)
+    slots: list[_Rows] = []
+    taken = np.zeros(0, dtype=np.int64)
+    window = min(_WINDOW_BYTES, buf.size + 1)
+    offsets = np.empty(window // _MIN_RECORD + 2, dtype=np.int64)
+    frame_slots = np.empty_like(offsets)
+    order = np.empty_like(offsets)
+    starts = np.zeros(1, dtype=np.int64)
+    scratch = np.empty((3, _BATCH), dtype=np.int64)
+    p = released = 0
+    while p < buf.size:
+        stop, n = p + window, 0
+        while True:
+            p, msgid = _scan(
+                buf,
+                p,
+                stop,
+                state,
+                counts,
+                slot_of,
+                taken,
+                offsets[n:],
+                frame_slots[n:],
+                scratch,
+                tables,
+            )
+            p, msgid, n = int(p), int(msgid), n + int(state[2])
+            if msgid < 0:
+                break
+            # the first frame of this message id: a slot of its own
+            slot_of[msgid] = len(slots)
+            slots.append(_Rows(dialect.by_id[msgid], payloads))
+            taken = np.append(taken, 0)
+            starts = np.zeros(len(slots) + 1, dtype=np.int64)
+        _group(frame_slots, n, len(slots), order, starts)
+        for k, rows in enumerate(slots):
+            frames = order[starts[k] : starts[k + 1]]
+            if frames.size:
+                # the rows so far, extrapolated from the share of the data read to the whole
+                # (+5 %): one buffer in a uniform log
+                rows.reserve(int(taken[k]), int(taken[k] * 1.05 * buf.size / max(p, 1)) + 64)
+                rows.used = int(
+                    _gather(
+                        buf, offsets, frames, rows.full_len, rows.floats, rows.buffer, rows.used
+                    )
+                )
+        released = release(data, released, p)
+    messages = {rows.spec.name: rows.result() for rows in slots}
     messages = dict(sorted(messages.items()))
     n_good, n_bad, n_unknown, n_garbage, n_truncated, n_v1 = (int(c) for c in counts)
     return TlogScan(

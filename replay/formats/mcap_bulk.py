@@ -55,9 +55,12 @@ Messages are returned in file order per channel, not sorted by time; sort with
 
 from __future__ import annotations
 
+import contextlib
 import itertools
+import mmap
+import os
 import zlib
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -72,7 +75,7 @@ try:
 except ImportError:  # pragma: no cover - installed with mcap
     lz4_frame = None
 
-__all__ = ["MAGIC", "ChannelMessages", "McapScan", "scan_mcap"]
+__all__ = ["MAGIC", "ChannelMessages", "McapScan", "mapped_file", "scan_mcap"]
 
 MAGIC = b"\x89MCAP0\r\n"
 """The 8 bytes at both ends of an MCAP file."""
@@ -107,6 +110,41 @@ _STOP = 3  # top level: the record at `stop` is a Footer, Chunk or DataEnd (hand
 #: a chunk's uncompressed_size above this multiple of its compressed size is not trusted for the
 #: buffer size estimate (it only guides allocation; the buffers grow when needed)
 _MAX_RATIO = 64
+
+
+@contextlib.contextmanager
+def mapped_file(path: str | os.PathLike[str]) -> Iterator[mmap.mmap | bytes]:
+    """A file's bytes, memory-mapped read-only (``b""`` for an empty file).
+
+    A reader takes what it needs from the map and lets the system drop the pages it has read
+    (:func:`release`), so that a large log never sits in memory whole. Raises ``OSError`` as
+    ``open`` does.
+    """
+    with open(path, "rb") as f:
+        if os.fstat(f.fileno()).st_size == 0:
+            yield b""
+            return
+        view = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+    try:
+        yield view
+    finally:
+        try:
+            view.close()
+        except BufferError:  # an array still views it (a traceback's frame): freed with that
+            pass
+
+
+def release(data: object, start: int, end: int) -> int:
+    """Let the system drop the pages of ``data[start:end]`` if ``data`` is a memory map (they
+    are read back from the file if touched again); returns the page-aligned end released, where
+    the next release starts."""
+    if not isinstance(data, mmap.mmap):
+        return start
+    end -= end % mmap.PAGESIZE
+    if end > start:
+        data.madvise(mmap.MADV_DONTNEED, start, end - start)
+        return end
+    return start
 
 
 # --------------------------------------------------------------------------------------------

@@ -71,6 +71,7 @@ from replay.formats.common import (
     satellite_summary,
 )
 from replay.formats.mavlink_bulk import MavBatch, decode_tlog, encode_tlog
+from replay.formats.mcap_bulk import mapped_file
 from replay.rotation import euler_from_quat, quat_from_euler
 from replay.timebase import boot_segments, fit_offset_us, unwrap_counter
 
@@ -633,6 +634,29 @@ _VEHICLE_HINTS = (
     "SCALED_PRESSURE",
     "GLOBAL_POSITION_INT",
 )
+#: messages whose payload fields the reader uses; of the others it keeps the header fields
+#: (record time, sysid) for the clock, the boots and the counts
+_PAYLOADS = frozenset(
+    {
+        *_BOOT_TIMED,
+        *(name for name, _ in _IMU_SOURCES),
+        *(name for name, _ in _BARO_SOURCES),
+        "HEARTBEAT",
+        "GPS_INPUT",
+        "GPS_RAW_INT",
+        "HIL_GPS",
+        "GPS2_RAW",
+        "PARAM_VALUE",
+        "STATUSTEXT",
+        "EKF_STATUS_REPORT",
+        "AHRS2",
+        "AHRS3",
+        "SIM_STATE",
+        "SIMSTATE",
+        "AUTOPILOT_VERSION",
+        "DEBUG_VECT",
+    }
+)
 _GCS_TYPE = 6  # MAV_TYPE_GCS
 _ANCHOR_MAX_US = 1_000_000  # an untimed message borrows the time of a timed one this recent
 
@@ -647,6 +671,11 @@ class _Clock:
     note: str
     anchor_record_us: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     anchor_boot_us: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+
+
+def _rows(m: np.ndarray, keep: NDArray[np.bool_]) -> np.ndarray:
+    """``m[keep]``, or ``m`` itself when every row is kept (no copy)."""
+    return m if keep.all() else m[keep]
 
 
 def _vehicle_sysid(msgs: Mapping[str, np.ndarray]) -> int:
@@ -674,13 +703,15 @@ def _boot_pairs(msgs: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]
         m = msgs.get(name)
         if m is None or not m.size:
             continue
+        r = m["record_time_us"]
         if fieldname == "time_boot_ms":
             b = unwrap_counter(m[fieldname], 32) * 1000
         else:
             b = m[fieldname].astype(np.int64)
             ok = (b > 0) & (b < _UNIX_US)
-            m, b = m[ok], b[ok]
-        rec.append(m["record_time_us"].astype(np.int64))
+            if not ok.all():
+                r, b = r[ok], b[ok]
+        rec.append(r.astype(np.int64))
         boot.append(b)
     if not rec:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
@@ -691,11 +722,13 @@ def _boot_pairs(msgs: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]
 
 def _clock(msgs: Mapping[str, np.ndarray]) -> _Clock:
     rec, boot = _boot_pairs(msgs)
-    all_rec = np.concatenate([m["record_time_us"] for m in msgs.values()])
-    full = (int(all_rec.min()), int(all_rec.max()))
+    full = (
+        min(int(m["record_time_us"].min()) for m in msgs.values()),
+        max(int(m["record_time_us"].max()) for m in msgs.values()),
+    )
     if rec.size == 0:
         return _Clock(
-            int(all_rec.min()),
+            full[0],
             None,
             full,
             "no time-stamped vehicle messages: times are the logger's clock from the first record",
@@ -740,7 +773,7 @@ def _select(
         mine = m["sysid"] == sysid
         in_boot = (m["record_time_us"] >= lo) & (m["record_time_us"] <= hi)
         skipped.add(name, "other boot", int((mine & ~in_boot).sum()))
-        out[name] = m[mine & in_boot]
+        out[name] = _rows(m, mine & in_boot)
     return out
 
 
@@ -772,16 +805,25 @@ def _time_s(
 
 
 def _xyz(m: np.ndarray, prefix: str, suffix: str = "", scale: float = 1.0) -> FloatArray:
-    return np.column_stack([m[f"{ax}{prefix}{suffix}"] for ax in "xyz"]).astype(float) * scale
+    """(n, 3) float64 of the fields x/y/z + prefix + suffix, times ``scale``."""
+    out = np.empty((m.size, 3))
+    for i, ax in enumerate("xyz"):
+        out[:, i] = m[f"{ax}{prefix}{suffix}"]
+    if scale != 1.0:
+        out *= scale
+    return out
 
 
 def _imu(msgs, options: ReadOptions, clock: _Clock, skipped: Skipped, meta: dict):
+    """The IMU (and magnetometer) stream of the first source present; the IMU messages are
+    taken out of ``msgs`` (the largest rows of a log: gone once their columns are read)."""
+    sources = {name: msgs.pop(name) for name, _ in _IMU_SOURCES if name in msgs}
     for name, instance in _IMU_SOURCES:
-        m = msgs.get(name)
+        m = sources.pop(name, None)
         if m is None or not m.size:
             continue
         if name == "HIGHRES_IMU":
-            m = m[m["id"] == options.imu]
+            m = _rows(m, m["id"] == options.imu)
             if not m.size:
                 continue
             gyro, accel = _xyz(m, "gyro"), _xyz(m, "acc")
@@ -792,6 +834,7 @@ def _imu(msgs, options: ReadOptions, clock: _Clock, skipped: Skipped, meta: dict
             gyro, accel = _xyz(m, "gyro", scale=1e-3), _xyz(m, "acc", scale=_MG)
             mag = _xyz(m, "mag", scale=_MGAUSS_T)
         t = _time_s(m, clock, _BOOT_TIMED[name])
+        del m, sources  # the rows, before the columns are checked
         t, cols = clean_columns("imu", t, {"gyro_b": gyro, "accel_b": accel, "mag": mag}, skipped)
         meta["selected"]["imu"] = f"{name} (instance {options.imu})"
         kind = "interval_average" if meta.get("imu_sample_kind") == "interval_average" else "point"
@@ -1072,14 +1115,15 @@ def read_tlog(path: str | os.PathLike[str], options: ReadOptions | None = None) 
     options = options or ReadOptions()
     path = Path(path)
     try:
-        data = path.read_bytes()
+        with mapped_file(path) as data:
+            size = len(data)
+            scan = decode_tlog(data, _PAYLOADS)
     except OSError as exc:
         raise LogFormatError(f"{path}: cannot read: {exc.strerror}") from None
-    scan = decode_tlog(data)
     msgs = {k: v for k, v in scan.messages.items() if v.size}
     if not msgs:
         raise LogFormatError(
-            f"{path}: no MAVLink frames found in {len(data)} bytes "
+            f"{path}: no MAVLink frames found in {size} bytes "
             f"({scan.n_garbage_bytes} unreadable, {scan.n_bad_crc} with a bad CRC)"
         )
     skipped = Skipped()
@@ -1093,9 +1137,10 @@ def read_tlog(path: str | os.PathLike[str], options: ReadOptions | None = None) 
         raise LogFormatError(
             f"{path}: no vehicle messages (only {', '.join(sorted(msgs))})"
         ) from None
-    mine = {k: v[v["sysid"] == sysid] for k, v in msgs.items()}
+    mine = {k: _rows(v, v["sysid"] == sysid) for k, v in msgs.items()}
     clock = _clock({k: v for k, v in mine.items() if v.size})
     msgs = _select(msgs, sysid, clock, skipped)
+    del scan, mine  # the rows not selected go now, the IMU's once it is read
     meta: dict[str, Any] = metadata_base(path, "tlog")
     meta |= _statustext_metadata(msgs)
     meta["vehicle"], meta["firmware"] = _firmware(msgs)
@@ -1139,37 +1184,38 @@ def _statustext_metadata(msgs: Mapping[str, np.ndarray]) -> dict[str, str]:
 
 def _sensor_errors(m: np.ndarray, skipped: Skipped) -> SensorErrorStream | None:
     """insreplay's DEBUG_VECT sensor-error series, aligned on the stamps all five share."""
-    names = m["name"]  # fixed-width bytes: compares without the trailing NULs
-    parts = {name: m[names == name.encode()] for name in (*SENSOR_ERROR_VECTORS, "BARO_DH")}
-    if any(p.size == 0 for p in parts.values()):
-        return None
-    common = parts["ACC_BIAS"]["time_usec"]
-    if all(np.array_equal(p["time_usec"], common) for p in parts.values()) and np.all(
-        np.diff(common.astype(np.int64)) > 0
-    ):  # the usual case: five complete series
-        vec = {
-            attr: np.column_stack([parts[name][ax] for ax in "xyz"]).astype(float)
-            for name, attr in SENSOR_ERROR_VECTORS.items()
-        }
-        return SensorErrorStream(
-            t=common.astype(np.int64) / 1e6,
-            baro_dynamic_error_m=parts["BARO_DH"]["x"].astype(float),
-            **vec,
-        )
-    for p in parts.values():
-        common = np.intersect1d(common, p["time_usec"])
-    for name, p in parts.items():
-        _, first = np.unique(p["time_usec"], return_index=True)
-        p = p[first]  # one record per stamp
-        parts[name] = p[np.isin(p["time_usec"], common)]
-        skipped.add(
-            "sensor_errors",
-            f"{name} without its companions",
-            int(m[names == name].size - parts[name].size),
-        )
-    t = common.astype(np.int64) / 1e6
-    vec = {
-        attr: np.column_stack([parts[name][ax] for ax in "xyz"]).astype(float)
-        for name, attr in SENSOR_ERROR_VECTORS.items()
+    names = np.ascontiguousarray(m["name"])  # fixed-width bytes: compare without trailing NULs
+    stamps = m["time_usec"]
+    rows = {
+        name: np.flatnonzero(names == name.encode()) for name in (*SENSOR_ERROR_VECTORS, "BARO_DH")
     }
-    return SensorErrorStream(t=t, baro_dynamic_error_m=parts["BARO_DH"]["x"].astype(float), **vec)
+    if any(r.size == 0 for r in rows.values()):
+        return None
+    common = stamps[rows["ACC_BIAS"]]
+    if not (
+        all(np.array_equal(stamps[r], common) for r in rows.values())
+        and np.all(np.diff(common.astype(np.int64)) > 0)
+    ):  # not the usual case of five complete series
+        for r in rows.values():
+            common = np.intersect1d(common, stamps[r])
+        for name, r in rows.items():
+            _, first = np.unique(stamps[r], return_index=True)
+            r = r[first]  # one record per stamp
+            rows[name] = r[np.isin(stamps[r], common)]
+            skipped.add(
+                "sensor_errors",
+                f"{name} without its companions",
+                int(m[names == name].size - rows[name].size),
+            )
+
+    def vector(r: NDArray[np.int64]) -> FloatArray:
+        out = np.empty((r.size, 3))
+        for i, ax in enumerate("xyz"):
+            out[:, i] = m[ax][r]
+        return out
+
+    return SensorErrorStream(
+        t=common.astype(np.int64) / 1e6,
+        baro_dynamic_error_m=m["x"][rows["BARO_DH"]].astype(float),
+        **{attr: vector(rows[name]) for name, attr in SENSOR_ERROR_VECTORS.items()},
+    )
