@@ -215,18 +215,18 @@ def line_breaks(t: FloatArray, gaps: FloatArray | None = None) -> NDArray[np.int
 
 
 @njit(cache=True)
-def _minmax_rows(t, v, fixed, bin_s):  # pragma: no cover - numba
-    """Rows kept by MinMax decimation: in each bin ``floor(t / bin_s)``, the first of its
+def _minmax_rows(t, v, fixed, bins_per_s):  # pragma: no cover - numba
+    """Rows kept by MinMax decimation: in each bin ``floor(t * bins_per_s)``, the first of its
     minima and of its maxima, and every ``fixed`` row, (n,) bool."""
     n = t.size
     keep = fixed.copy()
     i = 0
     while i < n:
-        b = np.floor(t[i] / bin_s)
+        b = np.floor(t[i] * bins_per_s)
         lo = i
         hi = i
         j = i + 1
-        while j < n and np.floor(t[j] / bin_s) == b:
+        while j < n and np.floor(t[j] * bins_per_s) == b:
             if v[j] < v[lo]:
                 lo = j
             if v[j] > v[hi]:
@@ -266,7 +266,8 @@ def _simplified_rows(t, v, tol, relative, fixed):  # pragma: no cover - numba
             if dt <= 0.0:
                 end = i
                 break
-            slope = (v[i] - v[a]) / dt
+            per_s = 1.0 / dt
+            slope = (v[i] - v[a]) * per_s
             if lo <= slope <= hi:
                 end = i
             if fixed[i]:
@@ -275,8 +276,8 @@ def _simplified_rows(t, v, tol, relative, fixed):  # pragma: no cover - numba
             if ti != ti:
                 ti = 0.0
             ti += relative * abs(v[i])
-            lo = max(lo, (v[i] - ti - v[a]) / dt)
-            hi = min(hi, (v[i] + ti - v[a]) / dt)
+            lo = max(lo, (v[i] - ti - v[a]) * per_s)
+            hi = min(hi, (v[i] + ti - v[a]) * per_s)
             if lo > hi:
                 break
             i += 1
@@ -407,7 +408,7 @@ class _Writer:
         how = "every sample"
         if decimate and self.max_hz is not None and source_hz > 1.01 * self.max_hz and n > 2:
             bin_s = MINMAX_BIN_STEPS / self.max_hz
-            index = np.flatnonzero(_minmax_rows(t, v, fixed, bin_s))
+            index = np.flatnonzero(_minmax_rows(t, v, fixed, 1.0 / bin_s))
             how = f"min and max of each {bin_s:g} s"
         if (tolerance is not None or relative > 0) and self.simplify and n > 2:
             tol = np.asarray(0.0 if tolerance is None else tolerance, float).reshape(-1)
@@ -642,6 +643,12 @@ def _finite(a: FloatArray | None) -> bool:
     return a is not None and bool(np.isfinite(a).any())
 
 
+def _finite_rows(a: FloatArray) -> NDArray[np.bool_]:
+    """Rows of ``a`` (n, 3) with every column finite (by column: a reduction along the rows
+    of a C-ordered array is ten times slower)."""
+    return np.isfinite(a[:, 0]) & np.isfinite(a[:, 1]) & np.isfinite(a[:, 2])
+
+
 def _local_ned(
     nav: NavStream, origin: tuple[float, float, float], rows: Any = slice(None)
 ) -> FloatArray:
@@ -677,14 +684,14 @@ def _tracks(w: _Writer, result: ReplayResult, log: FlightLog) -> None:
         rows = np.flatnonzero(ok)[:: 1 if key in result.schemes else step]
         ned = _local_ned(nav, origin, rows)
         on_track = ned[::step] if key in result.schemes else ned
-        finite = np.all(np.isfinite(on_track), axis=1)
+        finite = _finite_rows(on_track)
         t = nav.t[ok][::step][finite]
         tracks[key] = (t, on_track[finite], nav, ok, step, nav.t[rows], ned)
     # sizes from the flight's extent: 1/1000 of it for a line, so a 50 m hover and a 20 km
     # survey both show their tracks, not spheres the size of the flight
-    every = [gnss_ned[np.all(np.isfinite(gnss_ned), axis=1)]] + [v[1] for v in tracks.values()]
+    every = [gnss_ned[_finite_rows(gnss_ned)]] + [v[1] for v in tracks.values()]
     every = np.concatenate(every) if every else np.zeros((0, 3))
-    extent = float(np.ptp(every, axis=0).max()) if len(every) > 1 else 0.0
+    extent = max(float(np.ptp(every[:, i])) for i in range(3)) if len(every) > 1 else 0.0
     size = max(extent, 1.0) / 1000.0
     rec.log(
         "/world/gnss",
@@ -719,7 +726,7 @@ def _position(w: _Writer, path: str, t: FloatArray, ned: FloatArray, radius: flo
 
     rr = w.rr
     rows = np.ones(t.size, bool) if w.max_hz is None else grid_rows(t, w.max_hz)
-    rows &= np.all(np.isfinite(ned), axis=1)
+    rows &= _finite_rows(ned)
     w.rec.log(path, rr.Points3D.from_fields(radii=[radius]), static=True)
     w.rec.send_columns(
         path,

@@ -395,9 +395,9 @@ def test_minmax_rows_keep_each_bins_extremes():
     v = np.sin(t) + np.random.default_rng(2).normal(0.0, 0.3, t.size)
     fixed = np.zeros(t.size, bool)
     fixed[[0, 555, t.size - 1]] = True
-    keep = recording._minmax_rows(t, v, fixed, 0.2)
+    keep = recording._minmax_rows(t, v, fixed, 5.0)  # bins of 0.2 s
     assert keep[fixed].all()
-    bins = np.floor(t / 0.2)
+    bins = np.floor(t * 5.0)
     for b in np.unique(bins):
         inside = bins == b
         kept = inside & keep
