@@ -55,13 +55,17 @@ Messages are returned in file order per channel, not sorted by time; sort with
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import itertools
 import mmap
 import os
+import threading
 import zlib
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numba import njit
@@ -75,7 +79,16 @@ try:
 except ImportError:  # pragma: no cover - installed with mcap
     lz4_frame = None
 
-__all__ = ["MAGIC", "ChannelMessages", "McapScan", "mapped_file", "scan_mcap"]
+__all__ = [
+    "MAGIC",
+    "ChannelColumns",
+    "ChannelMessages",
+    "McapColumns",
+    "McapScan",
+    "decode_mcap",
+    "mapped_file",
+    "scan_mcap",
+]
 
 MAGIC = b"\x89MCAP0\r\n"
 """The 8 bytes at both ends of an MCAP file."""
@@ -239,6 +252,52 @@ class McapScan:
     errors: list[str]
 
 
+#: ``decoder_for(topic, schema_name, message_encoding, count_hint)``: the decoder of a channel's
+#: payloads (an object with ``add(src, starts, sizes, expected)``), or None to count them only
+DecoderFor = Callable[[str, str, str, int], Any]
+
+
+@dataclass(eq=False)
+class ChannelColumns:
+    """One channel of a decoding scan (:func:`decode_mcap`).
+
+    Attributes
+    ----------
+    topic, schema_name, message_encoding : str
+        As in :class:`ChannelMessages`.
+    decoder : object or None
+        What ``decoder_for`` gave for the channel, fed every payload of the channel in file
+        order (None: the messages were counted only).
+    n_messages : int
+        Messages of the channel.
+    """
+
+    topic: str
+    schema_name: str
+    message_encoding: str
+    decoder: Any
+    n_messages: int = 0
+
+    def feed(self, src: np.ndarray, starts: np.ndarray, sizes: np.ndarray, expected: int) -> None:
+        self.n_messages += int(starts.size)
+        if self.decoder is not None:
+            self.decoder.add(src, starts, sizes, expected)
+
+
+@dataclass(eq=False)
+class McapColumns:
+    """Result of :func:`decode_mcap`: the channels with messages, by id, and the counters of
+    :class:`McapScan` (same meaning)."""
+
+    channels: dict[int, ChannelColumns]
+    metadata: dict[str, dict[str, str]]
+    n_bad_chunks: int
+    n_bad_records: int
+    n_unknown_records: int
+    truncated: bool
+    errors: list[str]
+
+
 # --------------------------------------------------------------------------------------------
 # compiled record walking
 # --------------------------------------------------------------------------------------------
@@ -390,7 +449,7 @@ def _resync(data, start, end, chunked):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
-def _walk(data, start, end, top_level, msgs, others):  # pragma: no cover - compiled
+def _walk(data, start, end, top_level, msgs, others, indexed):  # pragma: no cover - compiled
     """Hop over the records in ``data[start:end]``.
 
     Parameters
@@ -404,6 +463,9 @@ def _walk(data, start, end, top_level, msgs, others):  # pragma: no cover - comp
     msgs, others : numpy.ndarray
         Scratch tables (any number of rows), reused between calls; replaced by twice larger
         ones when full.
+    indexed : numpy.ndarray
+        (65536,) int64, top level: the entries of each channel's MessageIndex records are
+        added (a hint of the message counts, for the size of the output arrays).
 
     Returns
     -------
@@ -462,7 +524,12 @@ def _walk(data, start, end, top_level, msgs, others):  # pragma: no cover - comp
             or op == _OP_MESSAGE
             or (top_level and (op == _OP_HEADER or op == _OP_METADATA))
         ):
-            if top_level and _OP_HEADER <= op <= _OP_DATA_END:
+            if top_level and op == _OP_MESSAGE_INDEX and n >= 6:
+                b = p + _RECORD_HEADER
+                entries = _u32(data, b + 2)
+                if 6 + entries <= n:
+                    indexed[_u16(data, b)] += entries // 16
+            elif top_level and _OP_HEADER <= op <= _OP_DATA_END:
                 pass  # known records the scan does not need
             else:
                 n_unknown += 1
@@ -601,6 +668,39 @@ def _decompress(
     return records, ("", "")
 
 
+def _open_chunk(
+    ref: _ChunkRef, data: np.ndarray, zstd: object | None
+) -> tuple[np.ndarray | None, tuple[str, str]]:
+    """The records of a chunk, decompressed and checked against its CRC (when non-zero), or
+    None and ``(kind, note)`` saying why not."""
+    records, failure = _decompress(ref, data, zstd)
+    if records is not None and ref.crc and zlib.crc32(records) != ref.crc:
+        return None, ("crc", f"chunk at byte {ref.start}: CRC mismatch")
+    return records, failure
+
+
+def _ahead(
+    pool: ThreadPoolExecutor, data: np.ndarray, chunks: list[_ChunkRef], depth: int
+) -> Iterator[tuple[np.ndarray | None, tuple[str, str]]]:
+    """:func:`_open_chunk` of each chunk in order, run ``depth`` chunks ahead in ``pool``."""
+    local = threading.local()  # a decompressor per worker thread (they are not thread-safe)
+
+    def job(ref: _ChunkRef) -> tuple[np.ndarray | None, tuple[str, str]]:
+        zstd = getattr(local, "zstd", None)
+        if zstd is None and zstandard is not None:
+            zstd = local.zstd = zstandard.ZstdDecompressor()
+        return _open_chunk(ref, data, zstd)
+
+    refs = iter(chunks)
+    pending = collections.deque(pool.submit(job, ref) for ref in itertools.islice(refs, depth))
+    while pending:
+        done = pending.popleft()
+        ref = next(refs, None)
+        if ref is not None:
+            pending.append(pool.submit(job, ref))
+        yield done.result()
+
+
 # --------------------------------------------------------------------------------------------
 # the scan
 # --------------------------------------------------------------------------------------------
@@ -658,9 +758,19 @@ def _as_uint8(data: object) -> np.ndarray:
 class _Scanner:
     """State of one :func:`scan_mcap` call (nothing is shared between calls)."""
 
-    def __init__(self, data: np.ndarray, topics: frozenset[str] | None) -> None:
+    def __init__(
+        self,
+        data: np.ndarray,
+        topics: frozenset[str] | None,
+        decoder_for: DecoderFor | None = None,
+        source: object = None,
+    ) -> None:
         self.data = data
         self.topics = topics
+        self.decoder_for = decoder_for
+        self.source = source  # the mmap the data views, if any: released as it is read
+        self.released = 0
+        self.targets: dict[int, ChannelColumns] = {}  # decoding: the channels decoded
         self.notes = _Notes()
         self.schemas: dict[int, _Schema] = {}
         self.channels: dict[int, _Channel] = {}
@@ -678,6 +788,7 @@ class _Scanner:
         # walk tables, reused from chunk to chunk
         self.scratch_msgs = np.empty((0, 5), dtype=np.int64)
         self.scratch_others = np.empty((0, 3), dtype=np.int64)
+        self.indexed = np.zeros(1 << 16, dtype=np.int64)
 
     # -- notes and counters ------------------------------------------------------------------
     def bad_record(self, kind: str, text: str, count: int = 1) -> None:
@@ -722,7 +833,7 @@ class _Scanner:
         pos = len(MAGIC)
         while True:
             msgs, n_msgs, others, n_others, n_unknown, stop, status = _walk(
-                data, pos, n, True, self.scratch_msgs, self.scratch_others
+                data, pos, n, True, self.scratch_msgs, self.scratch_others, self.indexed
             )
             self.scratch_msgs, self.scratch_others = msgs, others
             self.n_unknown += int(n_unknown)
@@ -864,25 +975,42 @@ class _Scanner:
         return declared
 
     # -- phase 2: chunks and payloads ------------------------------------------------------------
-    def read_items(self) -> None:
-        zstd = zstandard.ZstdDecompressor() if zstandard is not None else None
-        for item in self.items:
-            if isinstance(item, _ChunkRef):
-                self.read_chunk(item, zstd)
-            else:
-                self.gather(item, self.data)
+    def read_items(self, workers: int = 0) -> None:
+        """Read the chunks and top-level messages in file order; with ``workers``, the chunks
+        are decompressed and checked that many chunks ahead in a thread (zstd and zlib let go
+        of the GIL), while this one walks and decodes."""
+        chunks = [item for item in self.items if isinstance(item, _ChunkRef)]
+        opened: Iterator[tuple[np.ndarray | None, tuple[str, str]]]
+        if workers and len(chunks) > 1:
+            pool = ThreadPoolExecutor(1, thread_name_prefix="mcap-chunks")
+            opened = _ahead(pool, self.data, chunks, workers)
+        else:
+            pool = None
+            zstd = zstandard.ZstdDecompressor() if zstandard is not None else None
+            opened = (_open_chunk(ref, self.data, zstd) for ref in chunks)
+        try:
+            for item in self.items:
+                if isinstance(item, _ChunkRef):
+                    self.read_chunk(item, *next(opened))
+                    self.released = release(self.source, self.released, item.records[1])
+                else:
+                    self.gather(item, self.data)
+        finally:
+            if pool is not None:
+                opened.close()
+                pool.shutdown(wait=True, cancel_futures=True)
 
-    def read_chunk(self, ref: _ChunkRef, zstd: object | None) -> None:
-        """Decompress, check and walk one chunk; register its definitions, gather its messages."""
+    def read_chunk(
+        self, ref: _ChunkRef, records: np.ndarray | None, failure: tuple[str, str]
+    ) -> None:
+        """Walk one decompressed, checked chunk (``records``, or None and why not); register
+        its definitions, gather its messages."""
         self.done_estimate += ref.estimate
-        records, failure = _decompress(ref, self.data, zstd)
-        if records is not None and ref.crc and zlib.crc32(records) != ref.crc:
-            records, failure = None, ("crc", f"chunk at byte {ref.start}: CRC mismatch")
         if records is None:
             self.bad_chunk(*failure)
             return
         msgs, n_msgs, others, n_others, n_unknown, stop, status = _walk(
-            records, 0, records.size, False, self.scratch_msgs, self.scratch_others
+            records, 0, records.size, False, self.scratch_msgs, self.scratch_others, self.indexed
         )
         self.scratch_msgs, self.scratch_others = msgs, others
         self.n_unknown += int(n_unknown)
@@ -929,6 +1057,13 @@ class _Scanner:
         known = self.channels.get(cid)
         if known is not None and self.topics is not None and known.topic not in self.topics:
             return
+        target = self.targets.get(cid)
+        if target is None and self.decoder_for is not None and cid not in self.sinks:
+            target = self.target(cid)  # None: defined later (if at all), staged till then
+        if target is not None:
+            starts = msgs[:, 0] + (_RECORD_HEADER + _MESSAGE_HEADER)
+            target.feed(src, starts, msgs[:, 1] - _MESSAGE_HEADER, self.expected(target))
+            return
         sink = self.sinks.get(cid)
         if sink is None:
             sink = self.sinks[cid] = _Sink()
@@ -958,6 +1093,60 @@ class _Scanner:
             grown = np.empty(need, dtype=np.uint8)
         grown[: sink.used] = sink.buffer[: sink.used]
         sink.buffer = grown
+
+    def target(self, cid: int) -> ChannelColumns | None:
+        """The decoding target of channel ``cid``, made at its first messages; None while the
+        channel or its schema is not defined."""
+        channel = self.channels.get(cid)
+        if channel is None or self.decoder_for is None:
+            return None
+        schema = self.schemas.get(channel.schema_id) if channel.schema_id else _Schema("", "", b"")
+        if schema is None:
+            return None
+        hint = int(self.indexed[cid])
+        decoder = self.decoder_for(channel.topic, schema.name, channel.message_encoding, hint)
+        target = self.targets[cid] = ChannelColumns(
+            channel.topic, schema.name, channel.message_encoding, decoder
+        )
+        return target
+
+    def expected(self, target: ChannelColumns) -> int:
+        """Messages a channel is expected to hold in all: its count so far extrapolated from
+        the share of the data read (+5 %), for the size of its arrays when they must grow."""
+        done = max(self.done_estimate, 1)
+        share = max(self.total_estimate, done) / done
+        return int(target.n_messages * share * 1.05) + 64
+
+    def decoded(self) -> McapColumns:
+        """The result of a decoding scan (staged messages of channels defined late decoded
+        now, messages of undefined channels counted as bad records)."""
+        for cid in sorted(self.sinks):
+            sink = self.sinks.pop(cid)
+            target = self.targets.get(cid) or self.target(cid)
+            if target is None:
+                self.sinks[cid] = sink  # never defined: counted below
+                continue
+            lengths = np.concatenate(sink.lengths)
+            starts = np.zeros(lengths.size, dtype=np.int64)
+            np.cumsum(lengths[:-1], out=starts[1:])
+            target.feed(sink.buffer, starts, lengths, lengths.size)
+        undefined = sorted(self.sinks)
+        if undefined:
+            lost = sum(sum(p.size for p in self.sinks[cid].lengths) for cid in undefined)
+            self.bad_record(
+                "undefined",
+                f"{lost} messages on channel ids {undefined} without a Channel record",
+                lost,
+            )
+        return McapColumns(
+            channels={cid: self.targets[cid] for cid in sorted(self.targets)},
+            metadata=self.metadata,
+            n_bad_chunks=self.n_bad_chunks,
+            n_bad_records=self.n_bad_records,
+            n_unknown_records=self.n_unknown,
+            truncated=self.truncated,
+            errors=self.notes.as_list(),
+        )
 
     # -- phase 3: results ------------------------------------------------------------------------
     def result(self) -> McapScan:
@@ -1065,3 +1254,41 @@ def scan_mcap(data: bytes | np.ndarray, topics: Iterable[str] | None = None) -> 
     scanner.top_level()
     scanner.read_items()
     return scanner.result()
+
+
+def decode_mcap(
+    data: bytes | np.ndarray | mmap.mmap, decoder_for: DecoderFor, ahead: int = 2
+) -> McapColumns:
+    """Read every message of an MCAP, in file order, into the decoders ``decoder_for`` gives.
+
+    The container is read as :func:`scan_mcap` reads it (the same damage handling and
+    counters), but the payloads are not staged: each chunk is decompressed and its CRC checked
+    once, ``ahead`` chunks in advance in a second thread, and the messages of each channel are
+    handed to its decoder straight from the chunk (``decoder.add(src, starts, sizes,
+    expected)``: the payloads ``src[starts[i] : starts[i] + sizes[i]]`` and the messages the
+    channel is expected to hold in all). A decoder is asked for at a channel's first messages,
+    with the count its MessageIndex records state (0 without them) as a hint. A memory map is
+    released as it is read (:func:`mapped_file`).
+
+    Parameters
+    ----------
+    data : bytes-like, numpy.ndarray or mmap.mmap
+        The whole file.
+    decoder_for : callable
+        ``(topic, schema_name, message_encoding, count_hint) -> decoder or None``.
+    ahead : int
+        Chunks decompressed in advance in a second thread (0: none, all in this thread).
+
+    Returns
+    -------
+    McapColumns
+    """
+    buf = _as_uint8(data)
+    scanner = _Scanner(buf, None, decoder_for, data if isinstance(data, mmap.mmap) else None)
+    if buf[: len(MAGIC)].tobytes() != MAGIC:
+        head = buf[: len(MAGIC)].tobytes()
+        scanner.notes.add("magic", f"not an MCAP file: starts with {head!r}, not {MAGIC!r}")
+        return scanner.decoded()
+    scanner.top_level()
+    scanner.read_items(ahead)
+    return scanner.decoded()

@@ -60,7 +60,7 @@ from replay.formats.common import (
     clean_columns,
     nav_from_sources,
 )
-from replay.formats.mcap_bulk import ChannelMessages, scan_mcap
+from replay.formats.mcap_bulk import ChannelColumns, decode_mcap, mapped_file
 from replay.rotation import quat_enu_flu_from_quat_nb, quat_nb_from_quat_enu_flu
 
 FloatArray = NDArray[np.float64]
@@ -383,8 +383,8 @@ _UNIX_NS = 10**17  # stamps above this (1973 on) are Unix time, not time since b
 
 
 def _choose(
-    channels: list[ChannelMessages], stream: str, options: ReadOptions, path: Path
-) -> ChannelMessages | None:
+    channels: list[ChannelColumns], stream: str, options: ReadOptions, path: Path
+) -> ChannelColumns | None:
     """The channel of a stream: the --topic override, else the preferred name, else the largest."""
     msg_type, preferred = _STREAM_TYPES[stream]
     wanted = options.topics.get(stream)
@@ -404,46 +404,42 @@ def _choose(
     if not candidates:
         return None
     named = [c for c in candidates if c.topic == preferred]
-    return named[0] if named else max(candidates, key=lambda c: c.log_time_ns.size)
+    return named[0] if named else max(candidates, key=lambda c: c.n_messages)
+
+
+def _decoder_for(
+    topic: str, schema_name: str, message_encoding: str, hint: int
+) -> ros2_cdr.BulkDecoder | None:
+    """The bulk decoder of a channel of a type this reader reads (CDR), else None."""
+    if message_encoding == "cdr" and schema_name in ros2_cdr.MSG_TYPES:
+        return ros2_cdr.BulkDecoder(schema_name, hint)
+    return None
 
 
 def _decode_channel(
-    ch: ChannelMessages, path: Path, skipped: Skipped, stream: str
+    ch: ChannelColumns, path: Path, skipped: Skipped, stream: str
 ) -> dict[str, np.ndarray] | None:
-    """CDR-decode a channel; a channel that does not decode is skipped and counted."""
-    if ch.message_encoding != "cdr":
+    """The decoded columns of a channel; the messages that do not decode are skipped and
+    counted (all of them: the channel cannot be read)."""
+    decoder = ch.decoder
+    if decoder is None:  # a reader's type, so not in CDR
         skipped.add(
             stream,
             f"messages in {ch.message_encoding or 'no'} encoding on {ch.topic}",
-            ch.log_time_ns.size,
+            ch.n_messages,
         )
         return None
-    try:
-        return ros2_cdr.decode_buffer(ch.schema_name, ch.buffer, ch.offsets, ch.lengths)
-    except ValueError as exc:
-        # one corrupt message must not cost the channel: decode message by message
-        good = []
-        for i in range(ch.offsets.size):
-            try:
-                ros2_cdr.decode_buffer(
-                    ch.schema_name, ch.buffer, ch.offsets[i : i + 1], ch.lengths[i : i + 1]
-                )
-                good.append(i)
-            except ValueError:
-                pass
-        skipped.add(stream, "undecodable messages", ch.offsets.size - len(good))
-        if not good:
-            raise LogFormatError(f"{path}: topic {ch.topic}: {exc}") from None
-        idx = np.array(good)
-        return ros2_cdr.decode_buffer(ch.schema_name, ch.buffer, ch.offsets[idx], ch.lengths[idx])
+    skipped.add(stream, "undecodable messages", decoder.n_bad)
+    if decoder.n_bad and not decoder.rows:
+        raise LogFormatError(f"{path}: topic {ch.topic}: {decoder.error()}")
+    cols = decoder.result()
+    if ch.schema_name == JOINT_TYPE:
+        cols["name"] = decoder.names
+    return cols
 
 
 def _stamp_s(cols: Mapping[str, np.ndarray], origin_ns: int) -> FloatArray:
     return (cols["header.stamp_ns"].astype(np.int64) - origin_ns) / 1e9
-
-
-def _vec(cols: Mapping[str, np.ndarray], prefix: str) -> FloatArray:
-    return np.column_stack([cols[f"{prefix}.{ax}"] for ax in "xyz"]).astype(float)
 
 
 def _ned(v_enu: FloatArray) -> FloatArray:
@@ -482,11 +478,11 @@ def read_mcap(path: str | os.PathLike[str], options: ReadOptions | None = None) 
     options = options or ReadOptions()
     path = Path(path)
     try:
-        data = path.read_bytes()
+        with mapped_file(path) as data:
+            scan = decode_mcap(data, _decoder_for)
     except OSError as exc:
         raise LogFormatError(f"{path}: cannot read: {exc.strerror}") from None
-    scan = scan_mcap(data)
-    channels = [c for c in scan.channels.values() if c.log_time_ns.size]
+    channels = [c for c in scan.channels.values() if c.n_messages]
     if not channels:
         why = "; ".join(scan.errors) or "no messages"
         raise LogFormatError(f"{path}: not a readable MCAP: {why}")
@@ -542,14 +538,11 @@ def _imu(decoded, origin: int, skipped: Skipped, kind: str) -> ImuStream | None:
     c = decoded.get("imu")
     if c is None:
         return None
+    gyro_b, accel_b = c["angular_velocity"], c["linear_acceleration"]
+    gyro_b *= _FLU  # in place: the decoded columns are the stream's
+    accel_b *= _FLU
     t, cols = clean_columns(
-        "imu",
-        _stamp_s(c, origin),
-        {
-            "gyro_b": _vec(c, "angular_velocity") * _FLU,
-            "accel_b": _vec(c, "linear_acceleration") * _FLU,
-        },
-        skipped,
+        "imu", _stamp_s(c, origin), {"gyro_b": gyro_b, "accel_b": accel_b}, skipped
     )
     return ImuStream(t=t, sample_kind=kind, **cols)  # type: ignore[arg-type]
 
@@ -558,7 +551,8 @@ def _mag(decoded, origin: int, skipped: Skipped) -> MagStream | None:
     c = decoded.get("mag")
     if c is None:
         return None
-    field_b = _vec(c, "magnetic_field") * _FLU  # tesla, FLU -> FRD
+    field_b = c["magnetic_field"]
+    field_b *= _FLU  # tesla, FLU -> FRD, in place
     t, cols = clean_columns("mag", _stamp_s(c, origin), {"field_b": field_b}, skipped)
     return MagStream(t=t, **cols)
 
@@ -567,7 +561,7 @@ def _baro(decoded, origin: int, skipped: Skipped) -> BaroStream | None:
     c = decoded.get("baro")
     if c is None:
         return None
-    pressure = c["fluid_pressure"].astype(float)
+    pressure = c["fluid_pressure"][:, 0]
     t, cols = clean_columns(
         "baro", _stamp_s(c, origin), {"pressure_pa": pressure}, skipped, positive=("pressure_pa",)
     )
@@ -578,25 +572,25 @@ def _gnss(decoded, origin: int, skipped: Skipped, meta: dict) -> GnssStream | No
     c = decoded.get("gnss")
     if c is None:
         return None
-    ok = c["status.status"] >= STATUS_FIX
+    ok = c["status"][:, 0] >= STATUS_FIX
     nan = np.where(ok, 1.0, np.nan)
-    cov = c["position_covariance"]
-    known = c["position_covariance_type"] != COVARIANCE_TYPE_UNKNOWN
+    cov = c["covariance_diagonal"]  # position_covariance[0], [4], [8]
+    known = c["status"][:, 1] != COVARIANCE_TYPE_UNKNOWN
     t = _stamp_s(c, origin)
     vel = np.full((t.size, 3), np.nan)
     if (v := decoded.get("gnss_vel")) is not None:
         order = np.argsort(v["header.stamp_ns"], kind="stable")
-        vel = _pair_velocity(t, _stamp_s(v, origin)[order], _ned(_vec(v, "twist.linear"))[order])
+        vel = _pair_velocity(t, _stamp_s(v, origin)[order], _ned(v["twist.linear"])[order])
     with np.errstate(invalid="ignore"):
-        h_acc = np.where(ok & known, np.sqrt(np.maximum(cov[:, 0], cov[:, 4])), np.nan)
-        v_acc = np.where(ok & known, np.sqrt(cov[:, 8]), np.nan)
+        h_acc = np.where(ok & known, np.sqrt(np.maximum(cov[:, 0], cov[:, 1])), np.nan)
+        v_acc = np.where(ok & known, np.sqrt(cov[:, 2]), np.nan)
     t, cols = clean_columns(
         "gnss",
         t,
         {
-            "lat": np.radians(c["latitude"]) * nan,
-            "lon": np.radians(c["longitude"]) * nan,
-            "height_m": c["altitude"].astype(float) * nan,
+            "lat": np.radians(c["position"][:, 0]) * nan,
+            "lon": np.radians(c["position"][:, 1]) * nan,
+            "height_m": c["position"][:, 2] * nan,
             "velocity_n": vel * nan[:, None],
             "fix": np.where(ok, FIX_3D, FIX_NONE).astype(np.int8),
             "h_acc_m": h_acc,
@@ -619,17 +613,15 @@ def _truth(decoded, origin: int, skipped: Skipped, path: Path) -> NavStream | No
     fix, vel, att = (decoded.get(k) for k in ("/truth/fix", "/truth/vel", "/truth/attitude"))
     if fix is None or att is None:
         return None
-    q = quat_nb_from_quat_enu_flu(
-        np.column_stack([att[f"quaternion.{ax}"] for ax in "wxyz"]).astype(float)
-    )
+    q = quat_nb_from_quat_enu_flu(att["quaternion"][:, [3, 0, 1, 2]])  # x y z w -> w x y z
     t, cq = clean_columns("truth", _stamp_s(att, origin), {"q": q}, skipped)
     tf, cf = clean_columns(
         "truth",
         _stamp_s(fix, origin),
         {
-            "lat": np.radians(fix["latitude"].astype(float)),
-            "lon": np.radians(fix["longitude"].astype(float)),
-            "h": fix["altitude"].astype(float),
+            "lat": np.radians(fix["position"][:, 0]),
+            "lon": np.radians(fix["position"][:, 1]),
+            "h": fix["position"][:, 2].copy(),
         },
         skipped,
     )
@@ -639,7 +631,7 @@ def _truth(decoded, origin: int, skipped: Skipped, path: Path) -> NavStream | No
     velocity = None
     if vel is not None:
         tv, cv = clean_columns(
-            "truth", _stamp_s(vel, origin), {"v": _ned(_vec(vel, "twist.linear"))}, skipped
+            "truth", _stamp_s(vel, origin), {"v": _ned(vel["twist.linear"])}, skipped
         )
         velocity = (tv, cv["v"]) if tv.size else None
     same = np.array_equal(tf, t) and (velocity is None or np.array_equal(velocity[0], t))
@@ -659,13 +651,14 @@ def _truth(decoded, origin: int, skipped: Skipped, path: Path) -> NavStream | No
 
 def _errors(decoded, origin: int, skipped: Skipped, path: Path) -> SensorErrorStream | None:
     c = decoded.get("/truth/sensor_errors")
-    if c is None or not len(c["name"]):
+    if c is None or not c["header.stamp_ns"].size:
         return None
-    names = tuple(c["name"][0])
-    if names != SENSOR_ERROR_NAMES:
-        skipped.add("sensor_errors", "unknown layout of /truth/sensor_errors", len(c["name"]))
+    if c["name"] != SENSOR_ERROR_NAMES:  # the names of the first message
+        skipped.add(
+            "sensor_errors", "unknown layout of /truth/sensor_errors", c["header.stamp_ns"].size
+        )
         return None
-    p = np.asarray(c["position"], dtype=float)
+    p = c["position"]
     t, cols = clean_columns("sensor_errors", _stamp_s(c, origin), {"p": p}, skipped)
     p = cols["p"]
     return SensorErrorStream(

@@ -29,11 +29,21 @@ from dataclasses import dataclass
 from types import MappingProxyType
 
 import numpy as np
+from numba import njit
 from numpy.typing import ArrayLike
 
 from replay.plausibility import quiet_nans
 
-__all__ = ["COLUMNS", "MSGDEFS", "MSG_TYPES", "decode", "decode_buffer", "encode"]
+__all__ = [
+    "BULK_GROUPS",
+    "COLUMNS",
+    "MSGDEFS",
+    "MSG_TYPES",
+    "BulkDecoder",
+    "decode",
+    "decode_buffer",
+    "encode",
+]
 
 IMU = "sensor_msgs/msg/Imu"
 FLUID_PRESSURE = "sensor_msgs/msg/FluidPressure"
@@ -850,3 +860,410 @@ def decode_buffer(
         return buf[at[:, None] + np.arange(size)]
 
     return _decode_groups(msg_type, sizes, rows_of)
+
+
+# --------------------------------------------------------------------------------------------------
+# Bulk decoding of the columns a reader uses, straight into their final arrays
+#
+# A compiled loop reads message after message: the header, the frame_id's length and UTF-8
+# bytes, then the body as a short program of runs of primitives (each run aligned, then stored
+# into a group of output columns or skipped). It accepts and rejects exactly the messages that
+# :func:`decode` accepts and rejects one at a time, and what it stores is bit for bit what
+# :func:`decode` returns for those columns (signalling NaNs made quiet). Strings are checked,
+# not kept; covariances are skipped but for the NavSatFix diagonal.
+
+_KIND_F8, _KIND_I1, _KIND_U1, _KIND_U2 = 0, 1, 2, 3
+_XYZ = ("x", "y", "z")
+
+#: per message type: the output groups (name and what each column holds) and the body after
+#: the header as runs of (kind, count, group or -1 to skip, first column in the group)
+_BULK: Mapping[str, tuple[tuple[tuple[str, tuple[str, ...]], ...], tuple[tuple[int, ...], ...]]] = (
+    MappingProxyType(
+        {
+            IMU: (
+                (("angular_velocity", _XYZ), ("linear_acceleration", _XYZ)),
+                (
+                    (_KIND_F8, 4, -1, 0),  # orientation
+                    (_KIND_F8, 9, -1, 0),
+                    (_KIND_F8, 3, 0, 0),
+                    (_KIND_F8, 9, -1, 0),
+                    (_KIND_F8, 3, 1, 0),
+                    (_KIND_F8, 9, -1, 0),
+                ),
+            ),
+            FLUID_PRESSURE: (
+                (("fluid_pressure", ("fluid_pressure",)),),
+                ((_KIND_F8, 1, 0, 0), (_KIND_F8, 1, -1, 0)),
+            ),
+            NAV_SAT_FIX: (
+                (
+                    ("position", ("latitude", "longitude", "altitude")),
+                    ("covariance_diagonal", ("[0]", "[4]", "[8]")),
+                    ("status", ("status.status", "position_covariance_type", "")),
+                ),
+                (
+                    (_KIND_I1, 1, 2, 0),
+                    (_KIND_U2, 1, -1, 0),
+                    (_KIND_F8, 3, 0, 0),
+                    (_KIND_F8, 1, 1, 0),
+                    (_KIND_F8, 3, -1, 0),
+                    (_KIND_F8, 1, 1, 1),
+                    (_KIND_F8, 3, -1, 0),
+                    (_KIND_F8, 1, 1, 2),
+                    (_KIND_U1, 1, 2, 1),
+                ),
+            ),
+            TWIST_STAMPED: (
+                (("twist.linear", _XYZ),),
+                ((_KIND_F8, 3, 0, 0), (_KIND_F8, 3, -1, 0)),
+            ),
+            QUATERNION_STAMPED: (
+                (("quaternion", ("x", "y", "z", "w")),),
+                ((_KIND_F8, 4, 0, 0),),
+            ),
+            MAGNETIC_FIELD: (
+                (("magnetic_field", _XYZ),),
+                ((_KIND_F8, 3, 0, 0), (_KIND_F8, 9, -1, 0)),
+            ),
+        }
+    )
+)
+BULK_GROUPS: Mapping[str, tuple[str, ...]] = MappingProxyType(
+    {
+        **{t: tuple(name for name, _ in groups) for t, (groups, _) in _BULK.items()},
+        JOINT_STATE: ("position",),
+    }
+)
+"""The column groups :class:`BulkDecoder` returns per message type, each an ``(n, width)``
+float64 array: ``angular_velocity``, ``linear_acceleration``, ``twist.linear``,
+``magnetic_field`` (x, y, z), ``quaternion`` (x, y, z, w), ``fluid_pressure`` (width 1),
+NavSatFix ``position`` (latitude, longitude, altitude), ``covariance_diagonal``
+(``position_covariance[0, 4, 8]``) and ``status`` (``status.status``,
+``position_covariance_type``, 0), JointState ``position``."""
+
+
+@njit(cache=True, nogil=True)
+def _u32_at(src, i):  # pragma: no cover - compiled
+    return (
+        np.int64(src[i])
+        | (np.int64(src[i + 1]) << 8)
+        | (np.int64(src[i + 2]) << 16)
+        | (np.int64(src[i + 3]) << 24)
+    )
+
+
+@njit(cache=True, nogil=True)
+def _f8_bits(src, i):  # pragma: no cover - compiled
+    """The little-endian float64 at ``i`` as its uint64 bits, a signalling NaN made quiet."""
+    bits = np.uint64(0)
+    for k in range(8):
+        bits |= np.uint64(src[i + k]) << np.uint64(8 * k)
+    exponent = np.uint64(0x7FF0000000000000)
+    quiet = np.uint64(0x0008000000000000)
+    if bits & exponent == exponent and bits & (quiet - np.uint64(1)) and not bits & quiet:
+        bits |= quiet
+    return bits
+
+
+@njit(cache=True, nogil=True)
+def _utf8_ok(src, lo, hi):  # pragma: no cover - compiled
+    """Whether ``src[lo:hi]`` is valid UTF-8 (as Python's strict decoder has it)."""
+    i = lo
+    while i < hi:
+        c = src[i]
+        if c < 0x80:
+            i += 1
+            continue
+        if 0xC2 <= c <= 0xDF:
+            n, low, high = 1, 0x80, 0xBF
+        elif c == 0xE0:
+            n, low, high = 2, 0xA0, 0xBF
+        elif c == 0xED:
+            n, low, high = 2, 0x80, 0x9F
+        elif 0xE1 <= c <= 0xEF:
+            n, low, high = 2, 0x80, 0xBF
+        elif c == 0xF0:
+            n, low, high = 3, 0x90, 0xBF
+        elif 0xF1 <= c <= 0xF3:
+            n, low, high = 3, 0x80, 0xBF
+        elif c == 0xF4:
+            n, low, high = 3, 0x80, 0x8F
+        else:
+            return False
+        if i + n >= hi:
+            return False
+        if src[i + 1] < low or src[i + 1] > high:
+            return False
+        for j in range(2, n + 1):
+            if src[i + j] & 0xC0 != 0x80:
+                return False
+        i += n + 1
+    return True
+
+
+@njit(cache=True, nogil=True)
+def _string_end(src, a, size, off, unit):  # pragma: no cover - compiled
+    """Checks of a uint32 length at message offset ``_ENCAP + off`` (``off`` 4-aligned
+    first): it fits, and ``unit`` bytes per counted item fit after it. Returns (off after the
+    length field, the length), off -1 when a check fails."""
+    off += -off % 4
+    pos = _ENCAP + off
+    if pos + 4 > size:
+        return np.int64(-1), np.int64(0)
+    value = _u32_at(src, a + pos)
+    if pos + 4 + value * unit > size:
+        return np.int64(-1), np.int64(0)
+    return off + 4, value
+
+
+@njit(cache=True, nogil=True)
+def _header_end(src, a, size):  # pragma: no cover - compiled
+    """Offset (after the encapsulation) where the body of the message at ``src[a:a+size]``
+    starts, or -1 if the encapsulation, the header or its frame_id does not decode."""
+    if size < _MIN_SIZE or src[a] != 0 or src[a + 1] != 1:
+        return np.int64(-1)
+    off, n = _string_end(src, a, size, np.int64(8), np.int64(1))
+    if off < 0 or (n > 1 and not _utf8_ok(src, a + _ENCAP + off, a + _ENCAP + off + n - 1)):
+        return np.int64(-1)
+    return off + n
+
+
+@njit(cache=True, nogil=True)
+def _stamp_ns(src, a):  # pragma: no cover - compiled
+    sec = _u32_at(src, a + 4)
+    if sec >= 1 << 31:
+        sec -= 1 << 32
+    return sec * 1_000_000_000 + _u32_at(src, a + 8)
+
+
+@njit(cache=True, nogil=True)
+def _decode_fixed(src, starts, sizes, runs, stamps, bits, values, row, bad):  # pragma: no cover
+    """Decode the messages ``src[starts[i] : starts[i] + sizes[i]]`` of a fixed body ``runs``
+    into rows ``row, row + 1, ...`` of ``stamps`` and the groups ``bits`` / ``values`` (the
+    same (groups, capacity, width) array as uint64 and float64). ``bad``: [count of messages
+    that do not decode, index of the first (-1 if none yet), index of ``starts[0]``], updated.
+    Returns the next row."""
+    sizes_of = (8, 1, 1, 2)
+    for i in range(starts.shape[0]):
+        a, size = starts[i], sizes[i]
+        off = _header_end(src, a, size)
+        if off >= 0:
+            body = off
+            for r in range(runs.shape[0]):
+                width = sizes_of[runs[r, 0]]
+                off += -off % width
+                off += width * runs[r, 1]
+            if _ENCAP + off > size or size - (_ENCAP + off) >= 4:
+                off = -1
+        if off < 0:
+            if bad[1] < 0:
+                bad[1] = bad[2] + i
+            bad[0] += 1
+            continue
+        stamps[row] = _stamp_ns(src, a)
+        off = body
+        for r in range(runs.shape[0]):
+            kind, count, group, col = runs[r, 0], runs[r, 1], runs[r, 2], runs[r, 3]
+            width = sizes_of[kind]
+            off += -off % width
+            if group >= 0:
+                at = a + _ENCAP + off
+                for j in range(count):
+                    if kind == _KIND_F8:
+                        bits[group, row, col + j] = _f8_bits(src, at + 8 * j)
+                    elif kind == _KIND_I1:
+                        values[group, row, col + j] = np.float64(np.int8(src[at + j]))
+                    elif kind == _KIND_U1:
+                        values[group, row, col + j] = np.float64(src[at + j])
+                    else:
+                        values[group, row, col + j] = np.float64(
+                            np.int64(src[at + 2 * j]) | (np.int64(src[at + 2 * j + 1]) << 8)
+                        )
+            off += width * count
+        row += 1
+    return row
+
+
+@njit(cache=True, nogil=True)
+def _joint_layout(src, a, size, out):  # pragma: no cover - compiled
+    """Layout of the JointState message at ``src[a:a+size]``: ``out`` = (names, positions,
+    velocities, efforts, byte offset of the positions in the message); False if it does not
+    decode."""
+    off = _header_end(src, a, size)
+    if off < 0:
+        return False
+    off, names = _string_end(src, a, size, off, np.int64(4))
+    if off < 0:
+        return False
+    for _ in range(names):
+        off, n = _string_end(src, a, size, off, np.int64(1))
+        if off < 0 or (n > 1 and not _utf8_ok(src, a + _ENCAP + off, a + _ENCAP + off + n - 1)):
+            return False
+        off += n
+    out[0] = names
+    for k in range(3):
+        off, n = _string_end(src, a, size, off, np.int64(8))
+        if off < 0:
+            return False
+        if n:
+            off += -off % 8
+        if k == 0:
+            out[4] = _ENCAP + off
+        out[1 + k] = n
+        off += 8 * n
+    return _ENCAP + off <= size and size - (_ENCAP + off) < 4
+
+
+@njit(cache=True, nogil=True)
+def _decode_joint(src, starts, sizes, reference, stamps, bits, row, bad):  # pragma: no cover
+    """:func:`_decode_fixed` for JointState: the positions into ``bits[0]``. ``reference``:
+    the (names, positions, velocities, efforts) of the first message that decodes, -1 before
+    one is found; a message with other counts does not decode. Returns (the next row, the
+    index of a message that decodes while ``reference`` is unset (for the caller to set it
+    and call again from there), else -1)."""
+    layout = np.zeros(5, dtype=np.int64)
+    for i in range(starts.shape[0]):
+        a, size = starts[i], sizes[i]
+        ok = _joint_layout(src, a, size, layout)
+        if ok and reference[0] < 0:
+            return row, i
+        if ok:
+            for k in range(4):
+                ok = ok and layout[k] == reference[k]
+        if not ok:
+            if bad[1] < 0:
+                bad[1] = bad[2] + i
+            bad[0] += 1
+            continue
+        stamps[row] = _stamp_ns(src, a)
+        for j in range(layout[1]):
+            bits[0, row, j] = _f8_bits(src, a + layout[4] + 8 * j)
+        row += 1
+    return row, -1
+
+
+class BulkDecoder:
+    """Decodes the messages of one channel, batch after batch, into preallocated columns.
+
+    Parameters
+    ----------
+    msg_type
+        One of :data:`MSG_TYPES`.
+    capacity
+        Messages expected (a hint: the arrays grow past it, and are cut to the count).
+
+    Attributes
+    ----------
+    n_messages
+        Messages given so far (decoded or not).
+    n_bad
+        Messages that did not decode (as :func:`decode` would reject each alone); skipped.
+    first_bad
+        Index and bytes of the first of them, or None.
+    names
+        JointState: the names of the first message that decodes (a tuple of str), else ().
+    """
+
+    def __init__(self, msg_type: str, capacity: int = 0) -> None:
+        _fields(msg_type)
+        self.msg_type = msg_type
+        self.n_messages = self.n_bad = self.rows = 0
+        self.first_bad: tuple[int, bytes] | None = None
+        self.names: tuple[str, ...] = ()
+        self.reference = np.full(4, -1, dtype=np.int64)
+        if msg_type == JOINT_STATE:
+            groups, self.runs = 1, np.zeros((0, 4), dtype=np.int64)
+            self.width = -1  # known from the first message that decodes
+        else:
+            spec, runs = _BULK[msg_type]
+            groups, self.runs = len(spec), np.array(runs, dtype=np.int64)
+            self.width = max(len(columns) for _, columns in spec)
+        self.capacity = max(int(capacity), 0)
+        self.stamps = np.empty(self.capacity, dtype=np.int64)
+        self.bits = np.zeros((groups, self.capacity, max(self.width, 0)), dtype=np.uint64)
+
+    def _grow(self, need: int, guess: int) -> None:
+        """Room for ``need`` rows (``guess`` if larger); the decoded rows are kept."""
+        if need <= self.capacity:
+            return
+        capacity = max(need, guess, 2 * self.capacity)
+        stamps = np.empty(capacity, dtype=np.int64)
+        stamps[: self.rows] = self.stamps[: self.rows]
+        bits = np.zeros((self.bits.shape[0], capacity, max(self.width, 0)), dtype=np.uint64)
+        bits[:, : self.rows] = self.bits[:, : self.rows]
+        self.stamps, self.bits, self.capacity = stamps, bits, capacity
+
+    def add(self, src: np.ndarray, starts: np.ndarray, sizes: np.ndarray, guess: int = 0) -> None:
+        """Decode the messages ``src[starts[i] : starts[i] + sizes[i]]`` (in order; ``src`` a
+        1-D uint8 array, ``starts`` and ``sizes`` int64 arrays that stay inside it).
+
+        ``guess``: the messages the channel is now expected to hold in all, for the arrays'
+        size when they must grow.
+        """
+        n = int(starts.size)
+        self._grow(self.rows + n, guess)
+        bad = np.array([0, -1, 0], dtype=np.int64)
+        if self.msg_type != JOINT_STATE:
+            values = self.bits.view(np.float64)
+            self.rows = int(
+                _decode_fixed(
+                    src, starts, sizes, self.runs, self.stamps, self.bits, values, self.rows, bad
+                )
+            )
+        lo = 0
+        while self.msg_type == JOINT_STATE and lo < n:
+            bad[2] = lo
+            row, first = _decode_joint(
+                src, starts[lo:], sizes[lo:], self.reference, self.stamps, self.bits, self.rows, bad
+            )
+            self.rows = int(row)
+            if first < 0:
+                break
+            lo += int(first)  # the first message that decodes: the reference layout
+            self._reference(src[starts[lo] : starts[lo] + sizes[lo]].tobytes())
+        if bad[0]:
+            self.n_bad += int(bad[0])
+            if self.first_bad is None:
+                i = int(bad[1])
+                self.first_bad = (
+                    self.n_messages + i,
+                    src[starts[i] : starts[i] + sizes[i]].tobytes(),
+                )
+        self.n_messages += n
+
+    def _reference(self, message: bytes) -> None:
+        """Take a JointState message that decodes as the reference: its counts, its names, and
+        the width of the positions."""
+        layout = _walk(_fields(JOINT_STATE), _reader(message), len(message))
+        counts = dict(layout.counts)
+        self.reference[:] = [
+            counts["name#len"],
+            counts["position#len"],
+            counts["velocity#len"],
+            counts["effort#len"],
+        ]
+        self.names = tuple(decode(JOINT_STATE, [message])["name"][0])
+        self.width = int(self.reference[1])
+        self.bits = np.zeros((1, self.capacity, self.width), dtype=np.uint64)
+
+    def error(self) -> str:
+        """Why the first message that did not decode fails, as :func:`decode` says it (``""``
+        when all decoded)."""
+        if self.first_bad is None:
+            return ""
+        index, message = self.first_bad
+        try:
+            decode(self.msg_type, [message])
+        except ValueError as exc:
+            return str(exc).replace(" message 0: ", f" message {index}: ", 1)
+        return f"{self.msg_type} message {index}: its counts differ from the first message's"
+
+    def result(self) -> dict[str, np.ndarray]:
+        """``"header.stamp_ns"`` (n,) int64 and the groups of :data:`BULK_GROUPS` (n, width)
+        float64, for the n messages that decoded, in order."""
+        n = self.rows
+        values = self.bits.view(np.float64)
+        out = {"header.stamp_ns": self.stamps[:n]}
+        for g, name in enumerate(BULK_GROUPS[self.msg_type]):
+            out[name] = values[g, :n]
+        return out
