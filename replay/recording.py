@@ -73,9 +73,8 @@ from typing import Any
 import numpy as np
 from numba import njit
 from numpy.typing import NDArray
-from scipy.stats import chi2
 
-from replay import earth, heights
+from replay import chi_square, earth, heights
 from replay.error_model import SE_ACC_BIAS, SE_ACC_DRIFT, SE_BARO, SE_GYRO_BIAS, SE_GYRO_DRIFT
 from replay.flightlog import FIX_3D, FlightLog, NavStream
 from replay.formats.atomic import atomic_path
@@ -1023,7 +1022,7 @@ def gate_threshold(innovation: FloatArray, probability: float) -> FloatArray:
     rows = np.isfinite(innovation).sum(axis=1)
     # one quantile per number of rows (0 rows: none)
     quantile = np.concatenate(
-        [[np.nan], chi2.ppf(probability, np.arange(1, innovation.shape[1] + 1))]
+        [[np.nan], chi_square.quantile(probability, np.arange(1, innovation.shape[1] + 1))]
     )
     return quantile[rows]
 
