@@ -1,6 +1,13 @@
 """Reader speed on an hour of 400 Hz data, beside pymavlink and mcap_ros2 measured the same way.
 
 Run on purpose (not a test):  python benchmarks/bench_readers.py [--duration 3600]
+                              python benchmarks/bench_readers.py --mcap F.mcap --tlog F.tlog
+
+The headline: ``read_log`` (file -> FlightLog) on the MCAP and on the tlog, in messages/s (all
+messages of the file over the best wall time of three reads) and the peak RSS of a fresh
+process that reads the log once. Given files (``--mcap``, ``--tlog``) are read as they are;
+otherwise a synthetic flight of ``--duration`` s is written first (``--readers-only``: that
+headline alone, without the container scans, the stock readers, DataFlash and ULog).
 
 For MCAP and tlog a synthetic flight (default 1 h) is written once into a temporary folder, then:
 - ``read_log`` end to end (file -> FlightLog of every stream), IMU messages/s and all messages/s;
@@ -17,6 +24,8 @@ from __future__ import annotations
 
 import argparse
 import itertools
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -26,7 +35,7 @@ from timing import best
 from replay.formats import ros2_cdr
 from replay.formats.dataflash_bulk import scan_dataflash
 from replay.formats.mavlink_bulk import decode_tlog
-from replay.formats.mcap_bulk import scan_mcap
+from replay.formats.mcap_bulk import decode_mcap, mapped_file, scan_mcap
 from replay.formats.mcap_log import write_mcap
 from replay.formats.tlog import write_tlog
 from replay.logs import read_log
@@ -90,6 +99,44 @@ def _imu_only(path: Path) -> int:
         return cols["header.stamp_ns"].size
     scan = decode_tlog(path.read_bytes())
     return scan.messages["HIGHRES_IMU"].size
+
+
+def _messages(path: Path) -> int:
+    """Messages in a log (MCAP messages, tlog MAVLink frames), counted without decoding."""
+    with mapped_file(path) as data:
+        if path.suffix == ".mcap":
+            scan = decode_mcap(data, lambda *_: None)
+            return sum(c.n_messages for c in scan.channels.values())
+        return decode_tlog(data, payloads=()).n_frames
+
+
+def _fresh_peak_rss_mb(path: Path) -> tuple[float, float]:
+    """(peak RSS in MB, wall s) of a new process that imports the reader and reads ``path``
+    once (its first read: the compiled kernels are loaded from numba's cache)."""
+    code = (
+        "import resource, sys, time\n"
+        "from replay.logs import read_log\n"
+        "t = time.perf_counter(); read_log(sys.argv[1]); t = time.perf_counter() - t\n"
+        "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, t)\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code, str(path)], check=True, capture_output=True, text=True
+    )
+    rss, seconds = out.stdout.split()
+    return float(rss), float(seconds)
+
+
+def bench_read_log(paths: list[Path]) -> None:
+    """The headline: read_log msg/s (best of three) and a fresh process's peak RSS."""
+    print("read_log (file -> FlightLog), best of 3 reads in one process; peak RSS of a new one:")
+    for path in paths:
+        n = _messages(path)
+        seconds = best(lambda p=path: read_log(p))
+        rss, first = _fresh_peak_rss_mb(path)
+        print(
+            f"  {path.name:24s} {path.stat().st_size / 1e6:6.0f} MB {n:9d} msgs {seconds:7.3f} s "
+            f"{n / seconds:12,.0f} msg/s   new process: {first:6.2f} s, peak RSS {rss:5.0f} MB"
+        )
 
 
 def bench_synthetic(duration: float, folder: Path) -> None:
@@ -194,11 +241,35 @@ def _ulog_hour() -> None:
         _row("pyulog (parse_ulog), the reader's topics", hot, best(lambda: parse_ulog(path), 1))
 
 
+def _write_flight(duration: float, folder: Path) -> list[Path]:
+    flight = simulate(
+        load_scenario("paper"), load_spec("vn100"), SimulationConfig(seed=1, duration_s=duration)
+    )
+    paths = [folder / "flight.mcap", folder / "flight.tlog"]
+    write_mcap(paths[0], flight)
+    write_tlog(paths[1], flight)
+    return paths
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=3600.0)
+    parser.add_argument("--mcap", type=Path, help="read this MCAP instead of a synthetic one")
+    parser.add_argument("--tlog", type=Path, help="read this tlog instead of a synthetic one")
+    parser.add_argument(
+        "--readers-only", action="store_true", help="only the read_log headline, msg/s and RSS"
+    )
     args = parser.parse_args()
+    given = [p for p in (args.mcap, args.tlog) if p is not None]
+    if given:
+        bench_read_log(given)
+        if args.readers_only:
+            return
     with tempfile.TemporaryDirectory() as tmp:
+        if not given:
+            bench_read_log(_write_flight(args.duration, Path(tmp)))
+            if args.readers_only:
+                return
         bench_synthetic(args.duration, Path(tmp))
         bench_dataflash(Path(tmp))
     bench_ulog()
