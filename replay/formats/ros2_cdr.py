@@ -944,20 +944,24 @@ NavSatFix ``position`` (latitude, longitude, altitude), ``covariance_diagonal``
 
 @njit(cache=True, nogil=True)
 def _u32_at(src, i):  # pragma: no cover - compiled
-    return (
-        np.int64(src[i])
-        | (np.int64(src[i + 1]) << 8)
-        | (np.int64(src[i + 2]) << 16)
-        | (np.int64(src[i + 3]) << 24)
+    """The little-endian uint32 at ``i`` (indices unsigned: no wraparound checks, so that the
+    four loads become one)."""
+    u = np.uint64(i)
+    return np.int64(
+        np.uint32(src[u])
+        | (np.uint32(src[u + np.uint64(1)]) << np.uint32(8))
+        | (np.uint32(src[u + np.uint64(2)]) << np.uint32(16))
+        | (np.uint32(src[u + np.uint64(3)]) << np.uint32(24))
     )
 
 
 @njit(cache=True, nogil=True)
 def _f8_bits(src, i):  # pragma: no cover - compiled
     """The little-endian float64 at ``i`` as its uint64 bits, a signalling NaN made quiet."""
+    u = np.uint64(i)
     bits = np.uint64(0)
     for k in range(8):
-        bits |= np.uint64(src[i + k]) << np.uint64(8 * k)
+        bits |= np.uint64(src[u + np.uint64(k)]) << np.uint64(8 * k)
     exponent = np.uint64(0x7FF0000000000000)
     quiet = np.uint64(0x0008000000000000)
     if bits & exponent == exponent and bits & (quiet - np.uint64(1)) and not bits & quiet:
