@@ -303,32 +303,30 @@ class McapColumns:
 # --------------------------------------------------------------------------------------------
 @njit(cache=True, nogil=True)
 def _u16(data, i):  # pragma: no cover - compiled
-    return np.int64(data[i]) | (np.int64(data[i + 1]) << 8)
+    # indices >= 0 taken as unsigned: no wraparound checks, so that the loads combine
+    u = np.uint64(i)
+    return np.int64(data[u]) | (np.int64(data[u + np.uint64(1)]) << 8)
 
 
 @njit(cache=True, nogil=True)
 def _u32(data, i):  # pragma: no cover - compiled
+    u = np.uint64(i)
     return (
-        np.int64(data[i])
-        | (np.int64(data[i + 1]) << 8)
-        | (np.int64(data[i + 2]) << 16)
-        | (np.int64(data[i + 3]) << 24)
+        np.int64(data[u])
+        | (np.int64(data[u + np.uint64(1)]) << 8)
+        | (np.int64(data[u + np.uint64(2)]) << 16)
+        | (np.int64(data[u + np.uint64(3)]) << 24)
     )
 
 
 @njit(cache=True, nogil=True)
 def _i64(data, i):  # pragma: no cover - compiled
     """Little-endian uint64 at ``i`` as the int64 of the same bits (>= 2**63 is negative)."""
-    return (
-        np.int64(data[i])
-        | (np.int64(data[i + 1]) << 8)
-        | (np.int64(data[i + 2]) << 16)
-        | (np.int64(data[i + 3]) << 24)
-        | (np.int64(data[i + 4]) << 32)
-        | (np.int64(data[i + 5]) << 40)
-        | (np.int64(data[i + 6]) << 48)
-        | (np.int64(data[i + 7]) << 56)
-    )
+    u = np.uint64(i)
+    bits = np.uint64(0)
+    for k in range(8):
+        bits |= np.uint64(data[u + np.uint64(k)]) << np.uint64(8 * k)
+    return np.int64(bits)
 
 
 @njit(cache=True, nogil=True)
