@@ -50,7 +50,6 @@ from replay.strapdown import (
     RESET_VELOCITY_NE,
     NavState,
     Resets,
-    increments,
     mechanize,
 )
 
@@ -470,7 +469,7 @@ def run_separate(
     imu, imu_notes = _imu_prepared(log.imu, options, log)
     if imu_notes:
         notes["imu"] = imu_notes
-    t_imu, _, _, _ = increments(imu, start.t)
+    t_imu = imu.t[int(np.searchsorted(imu.t, start.t, side="right")) :]  # increments' times
     # a fix restarts the horizontal position; the height, the horizontal and the vertical
     # velocity where the receiver gives them (GPS_RAW_INT has no vertical velocity)
     usable = fix & np.all(np.isfinite(g_geo[:, :2]), axis=1)
