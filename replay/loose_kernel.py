@@ -51,7 +51,10 @@ from replay.measurements import (
     NAV_W,
     antenna_offset_into,
     antenna_velocity_into,
-    model,
+    baro_into,
+    gnss_position_into,
+    gnss_velocity_into,
+    mag_into,
 )
 from replay.strapdown import M_H, M_LAT, M_LON, M_Q, M_V, M_V_PREV, MECH_SIZE, state_into, step_into
 
@@ -140,24 +143,80 @@ def _measure(kind, x, p, nav, c, meas, lever, n_pos, tables, work):  # pragma: n
     """
     r_tab, r_gate_tab, gate_tab = tables
     idx, val, nnz, z, r, r_gate, y_out, s_out, u, axis = work
-    k, gate = model(
-        kind,
-        nav,
-        c,
-        meas,
-        lever,
-        n_pos,
-        r_tab,
-        r_gate_tab,
-        gate_tab,
-        idx,
-        val,
-        nnz,
-        z,
-        r,
-        r_gate,
-        axis,
-    )
+    # ``kind`` is a constant at every call: numba compiles one _measure per kind, each with
+    # only its own kind's rows (the other branches pruned), and each kind's rows once
+    if kind == BARO_HEIGHT:
+        k, gate = baro_into(
+            nav,
+            c,
+            meas,
+            lever,
+            n_pos,
+            r_tab,
+            r_gate_tab,
+            gate_tab,
+            idx,
+            val,
+            nnz,
+            z,
+            r,
+            r_gate,
+            axis,
+        )
+    elif kind == GNSS_POSITION:
+        k, gate = gnss_position_into(
+            nav,
+            c,
+            meas,
+            lever,
+            n_pos,
+            r_tab,
+            r_gate_tab,
+            gate_tab,
+            idx,
+            val,
+            nnz,
+            z,
+            r,
+            r_gate,
+            axis,
+        )
+    elif kind == GNSS_VELOCITY:
+        k, gate = gnss_velocity_into(
+            nav,
+            c,
+            meas,
+            lever,
+            n_pos,
+            r_tab,
+            r_gate_tab,
+            gate_tab,
+            idx,
+            val,
+            nnz,
+            z,
+            r,
+            r_gate,
+            axis,
+        )
+    else:
+        k, gate = mag_into(
+            nav,
+            c,
+            meas,
+            lever,
+            n_pos,
+            r_tab,
+            r_gate_tab,
+            gate_tab,
+            idx,
+            val,
+            nnz,
+            z,
+            r,
+            r_gate,
+            axis,
+        )
     if k == 0:
         return 0, np.nan, False
     nis, accepted = kalman.gated_update(x, p, idx, val, nnz, k, z, r, r_gate, gate, y_out, s_out, u)
@@ -317,9 +376,6 @@ def run(
     s_out = np.zeros(kalman.MAX_ROWS)
     axis = np.zeros(kalman.MAX_ROWS, np.int64)
     tables = (r_tab, r_gate_tab, gate_tab)
-    # the kinds as run-time integers: a constant argument would make numba compile _measure
-    # (and the measurement model) once per kind, four times the compile time of the one loop
-    kind_id = np.arange(r_tab.shape[0])
     arm = np.zeros(3)  # the antenna about the IMU (NED, m) and its velocity (m/s), for resets
     arm_v = np.zeros(3)
     work = (idx, val, nnz, z, r, r_gate, y_out, s_out, u_work, axis)
@@ -433,9 +489,7 @@ def run(
         nav[NAV_M_PER_RAD_LAT], nav[NAV_M_PER_RAD_LON] = per_lat, per_lon
         for j in range(b_first, b_count):  # the baro samples since the last epoch, in order
             meas[0], meas[1] = b_y[j], t_e - b_t[j]
-            _, n_b, acc = _measure(
-                kind_id[BARO_HEIGHT], x, p, nav, c, meas, lever, n_pos, tables, work
-            )
+            _, n_b, acc = _measure(BARO_HEIGHT, x, p, nav, c, meas, lever, n_pos, tables, work)
             b_y[j], b_s[j], b_nis[j], b_ok[j] = y_out[0], s_out[0], n_b, acc
             b_r[j], b_rg[j] = r[0], r_gate[0]
             if acc:
@@ -454,9 +508,7 @@ def run(
             for i in range(3):
                 meas[MEAS_VALUE + i] = g_val[gi, i]
                 meas[MEAS_R + i], meas[MEAS_R_GATE + i] = g_r[gi, i], g_rg[gi, i]
-            k, n_p, acc_p = _measure(
-                kind_id[GNSS_POSITION], x, p, nav, c, meas, lever, n_pos, tables, work
-            )
+            k, n_p, acc_p = _measure(GNSS_POSITION, x, p, nav, c, meas, lever, n_pos, tables, work)
             for i in range(k):
                 inn[o, axis[i]], inn_s[o, axis[i]] = y_out[i], s_out[i]
                 inn_r[o, axis[i]], inn_rg[o, axis[i]] = r[i], r_gate[i]
@@ -465,7 +517,7 @@ def run(
                 meas[MEAS_VALUE + i] = g_val[gi, 3 + i]
                 meas[MEAS_R + i], meas[MEAS_R_GATE + i] = g_r[gi, 3 + i], g_rg[gi, 3 + i]
             k_v, n_v, acc_v = _measure(
-                kind_id[GNSS_VELOCITY], x, p, nav, c, meas, lever, n_pos, tables, work
+                GNSS_VELOCITY, x, p, nav, c, meas, lever, n_pos, tables, work
             )
             for i in range(k_v):
                 inn[o, 3 + axis[i]], inn_s[o, 3 + axis[i]] = y_out[i], s_out[i]
@@ -518,7 +570,7 @@ def run(
                 for a in range(3):
                     nav[NAV_FIELD + a] = m_earth[j_mag, a]
                 k_m, n_m, acc_m = _measure(
-                    kind_id[MAG_FIELD], x, p, nav, c, meas, lever, n_pos, tables, work
+                    MAG_FIELD, x, p, nav, c, meas, lever, n_pos, tables, work
                 )
                 for i in range(k_m):
                     inn[o, 6 + axis[i]], inn_s[o, 6 + axis[i]] = y_out[i], s_out[i]

@@ -1,4 +1,5 @@
-"""The loosely coupled filter's measurement models, one compiled ``model`` for every kind.
+"""The loosely coupled filter's measurement models: one compiled function per kind (``baro_into``,
+``gnss_position_into``, ``gnss_velocity_into``, ``mag_into``) and ``model`` over them.
 
 A kind is an integer code (usable inside numba). ``model(kind, nav, mat_nb, meas, ...)`` writes
 the observation ``z`` (INS minus sensor, so that the innovation is ``z - H x``), the rows of H as
@@ -104,6 +105,163 @@ def _skew_rows(idx, val, nnz, a, axis, n_rows):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
+def _clear(nnz):  # pragma: no cover - compiled
+    for i in range(nnz.shape[0]):
+        nnz[i] = 0
+
+
+@njit(cache=True)
+def baro_into(
+    nav,
+    mat_nb,
+    meas,
+    lever_b,
+    n_pos,
+    r_tab,
+    r_gate_tab,
+    gate_tab,
+    idx,
+    val,
+    nnz,
+    z,
+    r,
+    r_gate,
+    axis,
+):  # pragma: no cover - compiled
+    """``model`` for ``BARO_HEIGHT`` (its arguments but the kind)."""
+    _clear(nnz)
+    idx[0, 0], val[0, 0] = POS0 + 2, -1.0
+    idx[0, 1], val[0, 1] = BARO0, -1.0
+    idx[0, 2], val[0, 2] = VEL0 + 2, meas[1]
+    nnz[0] = 3
+    z[0] = meas[0]
+    r[0], r_gate[0], axis[0] = r_tab[BARO_HEIGHT], r_gate_tab[BARO_HEIGHT], 0
+    return 1, gate_tab[BARO_HEIGHT, 1]
+
+
+@njit(cache=True)
+def _gnss_tail(kind, meas, lever_b, arm, idx, val, nnz, r, r_gate, axis, gate_tab, m):
+    """The GNSS kinds' common end: the lever arm's rows on the misalignment, the R per axis,
+    and (rows, gate)."""
+    if lever_b[0] != 0.0 or lever_b[1] != 0.0 or lever_b[2] != 0.0:
+        _skew_rows(idx, val, nnz, arm, axis, m)
+    for i in range(m):
+        r[i] = meas[MEAS_R + axis[i]]
+        r_gate[i] = meas[MEAS_R_GATE + axis[i]]
+    return m, gate_tab[kind, m]
+
+
+@njit(cache=True)
+def gnss_position_into(
+    nav,
+    mat_nb,
+    meas,
+    lever_b,
+    n_pos,
+    r_tab,
+    r_gate_tab,
+    gate_tab,
+    idx,
+    val,
+    nnz,
+    z,
+    r,
+    r_gate,
+    axis,
+):  # pragma: no cover - compiled
+    """``model`` for ``GNSS_POSITION`` (its arguments but the kind)."""
+    _clear(nnz)
+    arm = np.zeros(3)
+    if lever_b[0] != 0.0 or lever_b[1] != 0.0 or lever_b[2] != 0.0:
+        _rotate_into(mat_nb, lever_b, arm)
+    m = 0
+    for a in range(n_pos):
+        if np.isnan(meas[MEAS_VALUE + a]):
+            continue
+        if a == 0:
+            z[m] = (nav[NAV_LAT] - meas[0]) * nav[NAV_M_PER_RAD_LAT] + arm[0]
+        elif a == 1:
+            z[m] = (nav[NAV_LON] - meas[1]) * nav[NAV_M_PER_RAD_LON] + arm[1]
+        else:
+            z[m] = -(nav[NAV_H] - meas[2]) + arm[2]
+        idx[m, 0], val[m, 0], nnz[m], axis[m] = POS0 + a, 1.0, 1, a
+        m += 1
+    return _gnss_tail(
+        GNSS_POSITION, meas, lever_b, arm, idx, val, nnz, r, r_gate, axis, gate_tab, m
+    )
+
+
+@njit(cache=True)
+def gnss_velocity_into(
+    nav,
+    mat_nb,
+    meas,
+    lever_b,
+    n_pos,
+    r_tab,
+    r_gate_tab,
+    gate_tab,
+    idx,
+    val,
+    nnz,
+    z,
+    r,
+    r_gate,
+    axis,
+):  # pragma: no cover - compiled
+    """``model`` for ``GNSS_VELOCITY`` (its arguments but the kind)."""
+    _clear(nnz)
+    arm = np.zeros(3)
+    if lever_b[0] != 0.0 or lever_b[1] != 0.0 or lever_b[2] != 0.0:
+        antenna_velocity_into(mat_nb, nav[NAV_W : NAV_W + 3], lever_b, arm)
+    m = 0
+    for a in range(3):
+        if np.isnan(meas[MEAS_VALUE + a]):
+            continue
+        z[m] = nav[NAV_V + a] + arm[a] - meas[MEAS_VALUE + a]
+        idx[m, 0], val[m, 0], nnz[m], axis[m] = VEL0 + a, 1.0, 1, a
+        m += 1
+    return _gnss_tail(
+        GNSS_VELOCITY, meas, lever_b, arm, idx, val, nnz, r, r_gate, axis, gate_tab, m
+    )
+
+
+@njit(cache=True)
+def mag_into(
+    nav,
+    mat_nb,
+    meas,
+    lever_b,
+    n_pos,
+    r_tab,
+    r_gate_tab,
+    gate_tab,
+    idx,
+    val,
+    nnz,
+    z,
+    r,
+    r_gate,
+    axis,
+):  # pragma: no cover - compiled
+    """``model`` for ``MAG_FIELD`` (its arguments but the kind)."""
+    _clear(nnz)
+    h = nav[NAV_FIELD : NAV_FIELD + 3]
+    for a in range(3):  # row a: mat_nb' h minus the field; -(mat_nb' [h x]) on phi, -1 on b
+        z[a] = mat_nb[0, a] * h[0] + mat_nb[1, a] * h[1] + mat_nb[2, a] * h[2]
+        z[a] -= meas[MEAS_VALUE + a]
+        # row a of mat_nb' [h x] is (c x h)', c the column a of mat_nb: the row is (h x c)'
+        c0, c1, c2 = mat_nb[0, a], mat_nb[1, a], mat_nb[2, a]
+        idx[a, 0], val[a, 0] = ATT0, h[1] * c2 - h[2] * c1
+        idx[a, 1], val[a, 1] = ATT0 + 1, h[2] * c0 - h[0] * c2
+        idx[a, 2], val[a, 2] = ATT0 + 2, h[0] * c1 - h[1] * c0
+        idx[a, 3], val[a, 3] = MAG0 + a, -1.0
+        nnz[a], axis[a] = 4, a
+        r[a], r_gate[a] = r_tab[MAG_FIELD], r_gate_tab[MAG_FIELD]
+    return 3, gate_tab[MAG_FIELD, 3]
+
+
+@njit(cache=True)
 def model(
     kind,
     nav,
@@ -155,62 +313,77 @@ def model(
     float
         The gate.
     """
-    for i in range(idx.shape[0]):
-        nnz[i] = 0
-    has_lever = lever_b[0] != 0.0 or lever_b[1] != 0.0 or lever_b[2] != 0.0
     if kind == BARO_HEIGHT:
-        idx[0, 0], val[0, 0] = POS0 + 2, -1.0
-        idx[0, 1], val[0, 1] = BARO0, -1.0
-        idx[0, 2], val[0, 2] = VEL0 + 2, meas[1]
-        nnz[0] = 3
-        z[0] = meas[0]
-        r[0], r_gate[0], axis[0] = r_tab[kind], r_gate_tab[kind], 0
-        return 1, gate_tab[kind, 1]
-    arm = np.zeros(3)
-    m = 0
+        return baro_into(
+            nav,
+            mat_nb,
+            meas,
+            lever_b,
+            n_pos,
+            r_tab,
+            r_gate_tab,
+            gate_tab,
+            idx,
+            val,
+            nnz,
+            z,
+            r,
+            r_gate,
+            axis,
+        )
     if kind == GNSS_POSITION:
-        if has_lever:
-            _rotate_into(mat_nb, lever_b, arm)
-        for a in range(n_pos):
-            if np.isnan(meas[MEAS_VALUE + a]):
-                continue
-            if a == 0:
-                z[m] = (nav[NAV_LAT] - meas[0]) * nav[NAV_M_PER_RAD_LAT] + arm[0]
-            elif a == 1:
-                z[m] = (nav[NAV_LON] - meas[1]) * nav[NAV_M_PER_RAD_LON] + arm[1]
-            else:
-                z[m] = -(nav[NAV_H] - meas[2]) + arm[2]
-            idx[m, 0], val[m, 0], nnz[m], axis[m] = POS0 + a, 1.0, 1, a
-            m += 1
-    elif kind == MAG_FIELD:
-        h = nav[NAV_FIELD : NAV_FIELD + 3]
-        for a in range(3):  # row a: mat_nb' h minus the field; -(mat_nb' [h x]) on phi, -1 on b
-            z[a] = mat_nb[0, a] * h[0] + mat_nb[1, a] * h[1] + mat_nb[2, a] * h[2]
-            z[a] -= meas[MEAS_VALUE + a]
-            # row a of mat_nb' [h x] is (c x h)', c the column a of mat_nb: the row is (h x c)'
-            c0, c1, c2 = mat_nb[0, a], mat_nb[1, a], mat_nb[2, a]
-            idx[a, 0], val[a, 0] = ATT0, h[1] * c2 - h[2] * c1
-            idx[a, 1], val[a, 1] = ATT0 + 1, h[2] * c0 - h[0] * c2
-            idx[a, 2], val[a, 2] = ATT0 + 2, h[0] * c1 - h[1] * c0
-            idx[a, 3], val[a, 3] = MAG0 + a, -1.0
-            nnz[a], axis[a] = 4, a
-            r[a], r_gate[a] = r_tab[kind], r_gate_tab[kind]
-        return 3, gate_tab[kind, 3]
-    else:  # GNSS_VELOCITY
-        if has_lever:
-            antenna_velocity_into(mat_nb, nav[NAV_W : NAV_W + 3], lever_b, arm)
-        for a in range(3):
-            if np.isnan(meas[MEAS_VALUE + a]):
-                continue
-            z[m] = nav[NAV_V + a] + arm[a] - meas[MEAS_VALUE + a]
-            idx[m, 0], val[m, 0], nnz[m], axis[m] = VEL0 + a, 1.0, 1, a
-            m += 1
-    if has_lever:
-        _skew_rows(idx, val, nnz, arm, axis, m)
-    for i in range(m):
-        r[i] = meas[MEAS_R + axis[i]]
-        r_gate[i] = meas[MEAS_R_GATE + axis[i]]
-    return m, gate_tab[kind, m]
+        return gnss_position_into(
+            nav,
+            mat_nb,
+            meas,
+            lever_b,
+            n_pos,
+            r_tab,
+            r_gate_tab,
+            gate_tab,
+            idx,
+            val,
+            nnz,
+            z,
+            r,
+            r_gate,
+            axis,
+        )
+    if kind == MAG_FIELD:
+        return mag_into(
+            nav,
+            mat_nb,
+            meas,
+            lever_b,
+            n_pos,
+            r_tab,
+            r_gate_tab,
+            gate_tab,
+            idx,
+            val,
+            nnz,
+            z,
+            r,
+            r_gate,
+            axis,
+        )
+    return gnss_velocity_into(
+        nav,
+        mat_nb,
+        meas,
+        lever_b,
+        n_pos,
+        r_tab,
+        r_gate_tab,
+        gate_tab,
+        idx,
+        val,
+        nnz,
+        z,
+        r,
+        r_gate,
+        axis,
+    )
 
 
 def dense_rows(
