@@ -1128,6 +1128,10 @@ def _run_loose(
     }
     if config.smooth:
         sm = smooth(result)
+        # the nodes (0.2 GB an hour) have served: nothing after the smoother reads them
+        del result
+        diag = dataclasses.replace(diag, smoother=None)
+        out["loose"] = dataclasses.replace(out["loose"], diagnostics=diag)
         ssol = Solution(
             scheme=sol.scheme + "/smoothed",
             nav=sm.nav,
