@@ -1,4 +1,7 @@
-"""``--export``: the schemes' solution time series as one table (Parquet or CSV, with pandas).
+"""``--export``: the schemes' solution time series as one table (Parquet or CSV).
+
+Parquet is written from the arrays as an Arrow table (pyarrow), with no DataFrame in between;
+``solution_frame`` gives the same table as a pandas DataFrame, as a user reads it back.
 
 One row per scheme and solution epoch (long format: a ``scheme`` column), columns named with
 their frame and unit: ``time_s``, ``lat_deg``, ``lon_deg``, ``height_m``, ``velocity_n_mps`` /
@@ -13,14 +16,17 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import pandas as pd
 
 from replay.error_model import N_SENSORS
 from replay.formats.atomic import atomic_path
 from replay.pipeline import ReplayResult, SchemeResult
 from replay.rotation import euler_from_quat
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 FORMATS = {".parquet": "parquet", ".csv": "csv"}
 _SENSORS = [
@@ -32,8 +38,8 @@ _SENSORS = [
 ]
 
 
-def scheme_frame(s: SchemeResult) -> pd.DataFrame:
-    """One scheme's solution as a DataFrame (the module docstring's columns but ``scheme``)."""
+def scheme_columns(s: SchemeResult) -> dict[str, np.ndarray]:
+    """One scheme's solution as named (n,) columns (the module docstring's but ``scheme``)."""
     nav = s.solution.nav
     n = nav.t.size
     roll, pitch, yaw = euler_from_quat(nav.quat_nb)
@@ -72,17 +78,41 @@ def scheme_frame(s: SchemeResult) -> pd.DataFrame:
     for i, axis in enumerate("ned"):
         cols[f"error_velocity_{axis}_mps"] = e.velocity_n[:, i]
     cols["error_attitude_deg"] = np.degrees(np.linalg.norm(e.misalignment_n, axis=1))
-    return pd.DataFrame(cols)
+    return cols
+
+
+def scheme_frame(s: SchemeResult) -> pd.DataFrame:
+    """One scheme's solution as a DataFrame (:func:`scheme_columns`)."""
+    import pandas as pd
+
+    return pd.DataFrame(scheme_columns(s))
+
+
+def solution_columns(result: ReplayResult) -> tuple[np.ndarray, list[str], dict[str, np.ndarray]]:
+    """All schemes of one replay stacked: (scheme codes (n,) int8, scheme names, columns)."""
+    parts = [scheme_columns(s) for s in result.schemes.values()]
+    names = [s.name for s in result.schemes.values()]
+    codes = np.concatenate([np.full(p["time_s"].size, i, np.int8) for i, p in enumerate(parts)])
+    columns = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]} if parts else {}
+    return codes, names, columns
 
 
 def solution_frame(result: ReplayResult) -> pd.DataFrame:
     """All schemes of one replay, stacked, with a categorical ``scheme`` column first."""
-    parts = [scheme_frame(s) for s in result.schemes.values()]
-    names = [s.name for s in result.schemes.values()]
-    codes = np.concatenate([np.full(len(f), i, np.int8) for i, f in enumerate(parts)])
-    frame = pd.concat(parts, ignore_index=True)
+    import pandas as pd
+
+    codes, names, columns = solution_columns(result)
+    frame = pd.DataFrame(columns)
     frame.insert(0, "scheme", pd.Categorical.from_codes(codes, categories=names))
     return frame
+
+
+def _arrow_table(result: ReplayResult):  # -> pyarrow.Table
+    import pyarrow as pa
+
+    codes, names, columns = solution_columns(result)
+    scheme = pa.DictionaryArray.from_arrays(pa.array(codes), pa.array(names, pa.string()))
+    return pa.table({"scheme": scheme, **{k: pa.array(v) for k, v in columns.items()}})
 
 
 def export_format(path: str | os.PathLike[str]) -> str:
@@ -96,9 +126,15 @@ def export_format(path: str | os.PathLike[str]) -> str:
 def write_export(result: ReplayResult, path: str | os.PathLike[str]) -> None:
     """Write the solution table to ``path`` (atomically: a failed write leaves no file)."""
     fmt = export_format(path)
+    if fmt == "parquet":
+        import pyarrow.parquet as pq
+
+        table = _arrow_table(result)
+        with atomic_path(path) as tmp:
+            # dictionary encoding for the scheme names only: tried on 50 float columns it
+            # found nothing and took three quarters of the write (0.17 s an hour, was 0.64)
+            pq.write_table(table, tmp, use_dictionary=["scheme"])
+        return
     frame = solution_frame(result)
     with atomic_path(path) as tmp:
-        if fmt == "parquet":
-            frame.to_parquet(tmp, index=False)
-        else:
-            frame.to_csv(tmp, index=False, float_format="%.10g")
+        frame.to_csv(tmp, index=False, float_format="%.10g")

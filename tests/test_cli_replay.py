@@ -109,6 +109,10 @@ def test_json_recording_and_export(replayed, capsys):
     np.testing.assert_allclose(part["velocity_n_mps"], loose.solution.nav.velocity_n[:, 0])
     np.testing.assert_allclose(part["sigma_down_m"], loose.solution.sigma_position_n[:, 2])
     assert {"accel_bias_z_mps2", "sigma_gyro_bias_x_radps", "error_north_m"} <= set(frame)
+    # written from the arrays as an Arrow table: read back, it is solution_frame's DataFrame
+    from replay.export import solution_frame
+
+    pd.testing.assert_frame_equal(frame, solution_frame(result))
 
 
 def _scalars(path, entity):
