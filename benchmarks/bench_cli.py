@@ -46,8 +46,22 @@ def flight(cache: Path, duration_s: float, fmt: str) -> Path:
         tmp = path.with_suffix(".part." + fmt)
         t0 = time.perf_counter()
         subprocess.run(
-            ["inssynth", "-o", str(tmp), "--format", fmt, "--imu", "vn100", "--experiment", "2",
-             "--seed", "1", "--duration", f"{duration_s:g}", "-q"],
+            [
+                "inssynth",
+                "-o",
+                str(tmp),
+                "--format",
+                fmt,
+                "--imu",
+                "vn100",
+                "--experiment",
+                "2",
+                "--seed",
+                "1",
+                "--duration",
+                f"{duration_s:g}",
+                "-q",
+            ],
             check=True,
         )
         tmp.rename(path)
@@ -138,8 +152,12 @@ def stages_child(log_path: str, out_dir: str) -> None:
     marks["replay, rest"] = replay_s - inner
     marks["total"] = time.perf_counter() - t_start
     json.dump(
-        {"seconds": marks, "rss_gb": rss, "rrd_mb": rrd.stat().st_size / 1e6,
-         "imu_samples": int(log.imu.t.size)},
+        {
+            "seconds": marks,
+            "rss_gb": rss,
+            "rrd_mb": rrd.stat().st_size / 1e6,
+            "imu_samples": int(log.imu.t.size),
+        },
         sys.stdout,
     )
 
@@ -148,7 +166,9 @@ def stages(log: Path) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         out = subprocess.run(
             [sys.executable, __file__, "--stages-of", str(log), "--out-dir", tmp],
-            check=True, capture_output=True, text=True,
+            check=True,
+            capture_output=True,
+            text=True,
         )
     return json.loads(out.stdout)
 
@@ -179,9 +199,10 @@ def main() -> None:
     taskset = shutil.which("taskset")
     print(f"{os.cpu_count()} CPUs; wall = median of {args.repeat}; RSS = peak resident set")
     if not args.no_cold:
-        print(f"first run after install (empty numba cache), {SAMPLE.name}: "
-              f"{cold_first_run():.1f} s")
-    header = ["log", "smooth -o", "+ --export", "1 core"] + [*STAGES, "rest", "rrd MB"]
+        print(
+            f"first run after install (empty numba cache), {SAMPLE.name}: {cold_first_run():.1f} s"
+        )
+    header = ["log", "smooth -o", "+ --export", "1 core", *STAGES, "rest", "rrd MB"]
     print(" | ".join(header))
     for duration in durations:
         for fmt in formats:
