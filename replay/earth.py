@@ -9,7 +9,6 @@ otherwise.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 # WGS-84 defining constants (NIMA TR8350.2)
@@ -27,9 +26,9 @@ M_RATIO = RATE**2 * A**2 * B / GM  #: omega^2 a^2 b / GM
 FloatArray = NDArray[np.float64]
 
 
-@njit(cache=True)
-def radii_jit(lat):  # pragma: no cover - compiled
-    """:func:`radii` for numba code (a float or an array of latitudes, rad)."""
+def _radii(lat):
+    """:func:`radii`'s formula, for numpy and, compiled, for numba code (``radii_jit``: a float
+    or an array of latitudes, rad)."""
     s2 = np.sin(lat) ** 2
     w = np.sqrt(1.0 - E2 * s2)
     return A * (1.0 - E2) / w**3, A / w
@@ -49,12 +48,12 @@ def radii(lat: ArrayLike) -> tuple[FloatArray, FloatArray]:
         ``R_M = a (1 - e^2) / (1 - e^2 sin^2 lat)^1.5`` and
         ``R_N = a / sqrt(1 - e^2 sin^2 lat)``, m.
     """
-    return radii_jit.py_func(np.asarray(lat, dtype=float))
+    return _radii(np.asarray(lat, dtype=float))
 
 
-@njit(cache=True)
-def gravity_jit(lat, height_ell):  # pragma: no cover - compiled
-    """:func:`gravity` for numba code (floats or arrays)."""
+def _gravity(lat, height_ell):
+    """:func:`gravity`'s formula, compiled as ``gravity_jit`` for numba code (floats or
+    arrays)."""
     s2 = np.sin(lat) ** 2
     g0 = GAMMA_E * (1.0 + GAMMA_K * s2) / np.sqrt(1.0 - E2 * s2)
     h = height_ell
@@ -78,7 +77,7 @@ def gravity(lat: ArrayLike, height_ell: ArrayLike) -> FloatArray:
         northward component of the normal field above the ellipsoid (< 1e-8 g at UAV heights)
         is neglected, here and in the mechanization alike.
     """
-    return gravity_jit.py_func(np.asarray(lat, dtype=float), np.asarray(height_ell, dtype=float))
+    return _gravity(np.asarray(lat, dtype=float), np.asarray(height_ell, dtype=float))
 
 
 def gravity_n(lat: ArrayLike, height_ell: ArrayLike) -> FloatArray:
@@ -204,3 +203,18 @@ def ned_to_geodetic(
     """NED coordinates about ``origin`` (m, shape ``(..., 3)``) to geodetic (rad, rad, m)."""
     r_e = geodetic_to_ecef(*origin) + np.einsum("ij,...j->...i", mat_en(origin[0], origin[1]), r_n)
     return ecef_to_geodetic(r_e)
+
+
+#: the compiled forms numba code calls (``earth.radii_jit(lat)``), made on first use (PEP 562)
+#: so that importing this module, and the command line's start, does not import numba
+_COMPILED = {"radii_jit": _radii, "gravity_jit": _gravity}
+
+
+def __getattr__(name: str):
+    if name in _COMPILED:
+        from numba import njit
+
+        compiled = njit(cache=True)(_COMPILED[name])
+        globals()[name] = compiled
+        return compiled
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
