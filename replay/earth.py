@@ -212,9 +212,8 @@ _COMPILED = {"radii_jit": _radii, "gravity_jit": _gravity}
 
 def __getattr__(name: str):
     if name in _COMPILED:
-        from numba import njit
+        from replay.jit import compiled
 
-        compiled = njit(cache=True)(_COMPILED[name])
-        globals()[name] = compiled
-        return compiled
+        globals()[name] = kernel = compiled(_COMPILED[name])
+        return kernel
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -70,7 +70,7 @@ from replay.magnetic import MagInput
 from replay.measurements import BARO_HEIGHT, GNSS_POSITION, GNSS_VELOCITY, MAG_FIELD, N_KINDS
 from replay.solution import Solution
 from replay.specs import GnssSpec, SensorSpec
-from replay.strapdown import NavState
+from replay.strapdown import NavState, first_after
 
 FloatArray = NDArray[np.float64]
 F_REFRESH_S = 0.1  # how often F and Qd are rebuilt, s
@@ -570,7 +570,7 @@ def run_loose(
         result.solution.notes["magnetometer"] = mag.note
     if not full_rate:
         return result
-    first = int(np.searchsorted(imu.t, start.t, side="right"))
+    first = first_after(imu, start.t)
     full = FullRate(
         NavStream(
             t=imu.t[first : first + raw.full_epoch.size],

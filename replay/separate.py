@@ -50,6 +50,7 @@ from replay.strapdown import (
     RESET_VELOCITY_NE,
     NavState,
     Resets,
+    first_after,
     mechanize,
 )
 
@@ -469,7 +470,7 @@ def run_separate(
     imu, imu_notes = _imu_prepared(log.imu, options, log)
     if imu_notes:
         notes["imu"] = imu_notes
-    t_imu = imu.t[int(np.searchsorted(imu.t, start.t, side="right")) :]  # increments' times
+    t_imu = imu.t[first_after(imu, start.t) :]  # the times of the increments mechanize takes
     # a fix restarts the horizontal position; the height, the horizontal and the vertical
     # velocity where the receiver gives them (GPS_RAW_INT has no vertical velocity)
     usable = fix & np.all(np.isfinite(g_geo[:, :2]), axis=1)

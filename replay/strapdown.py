@@ -105,6 +105,11 @@ class Resets:
     flags: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
 
 
+def first_after(imu: ImuStream, t0: float) -> int:
+    """The index of the first sample integrated from ``t0`` s: the first with ``t > t0``."""
+    return int(np.searchsorted(imu.t, t0, side="right"))
+
+
 def increments(imu: ImuStream, t0: float) -> tuple[FloatArray, FloatArray, FloatArray, int]:
     """Angle and velocity increments of the samples after ``t0``.
 
@@ -117,7 +122,7 @@ def increments(imu: ImuStream, t0: float) -> tuple[FloatArray, FloatArray, Float
     first : int
         Index in ``imu`` of the first sample used.
     """
-    first = int(np.searchsorted(imu.t, t0, side="right"))
+    first = first_after(imu, t0)
     t = imu.t[first:]
     prev = np.concatenate([[t0], t[:-1]])
     dt = (t - prev)[:, None]

@@ -7,11 +7,12 @@ functions; nothing else in the project fixes time stamps.
 
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+
+from replay.jit import compiled
 
 FloatArray = NDArray[np.float64]
 
@@ -49,7 +50,7 @@ class TimeCleaning:
         return {k: v for k, v in out.items() if v}
 
 
-def _clean(t, max_jump):  # pragma: no cover - compiled (by _compiled_clean)
+def _clean(t, max_jump):  # pragma: no cover - compiled (replay.jit, on first use)
     n = t.shape[0]
     keep = np.zeros(n, dtype=np.bool_)
     counts = np.zeros(4, dtype=np.int64)  # non-finite, duplicate, backwards, jump
@@ -80,14 +81,6 @@ def _clean(t, max_jump):  # pragma: no cover - compiled (by _compiled_clean)
     return keep, counts
 
 
-@functools.cache
-def _compiled_clean():
-    """``_clean`` compiled, on first use: importing this module does not import numba."""
-    from numba import njit
-
-    return njit(cache=True)(_clean)
-
-
 def clean_times(t: FloatArray, max_jump_s: float = DEFAULT_MAX_JUMP_S) -> TimeCleaning:
     """Select samples with usable, strictly increasing time stamps.
 
@@ -102,7 +95,7 @@ def clean_times(t: FloatArray, max_jump_s: float = DEFAULT_MAX_JUMP_S) -> TimeCl
     -------
     TimeCleaning
     """
-    keep, counts = _compiled_clean()(np.ascontiguousarray(t, dtype=np.float64), float(max_jump_s))
+    keep, counts = compiled(_clean)(np.ascontiguousarray(t, dtype=np.float64), float(max_jump_s))
     return TimeCleaning(keep, int(counts[0]), int(counts[1]), int(counts[2]), int(counts[3]))
 
 

@@ -58,26 +58,30 @@ def test_the_sitl_box_smoother(iris):
     assert np.mean(down < 3 * sigma) > 0.99
 
 
-def test_the_nominal_real_flight_against_ekf2(realdata):
+@pytest.fixture(scope="module")
+def sixc(realdata):
+    log = read_log(realdata / "px4_real_quad_pixhawk6c.ulg")
+    return log, replay_log(log, ReplayConfig.for_log(log, schemes=("loose",)))
+
+
+def test_the_nominal_real_flight_against_ekf2(sixc):
     """px4_real_quad_pixhawk6c (PX4 1.14, GPS at 2 Hz): against EKF2, within 1 m horizontal
     and 3 deg attitude. Its compass reads 65.5 uT where the model has 49 (left out, said);
     EKF2's heading leaves the gyros in its first 20 s (not compared there)."""
-    log = read_log(realdata / "px4_real_quad_pixhawk6c.ulg")
-    result = replay_log(log, ReplayConfig.for_log(log, schemes=("loose",)))
+    _, result = sixc
     assert result.reference.kind == "autopilot"
     assert "65.5 uT" in result.notes["magnetometer"]
     rms = result.schemes["loose"].accuracy.rms
     assert rms["horizontal_m"] < 1.0 and rms["attitude_deg"] < 3.0
 
 
-def test_the_nominal_real_flight_reads_underconfident_for_its_receiver(realdata):
+def test_the_nominal_real_flight_reads_underconfident_for_its_receiver(sixc):
     """Why the 6C's verdict is underconfident and not the issue's consistent: its 2 Hz
     receiver's fixes move far less from fix to fix than the mems spec's GNSS (0.5 m white and a
     2 m Gauss-Markov of 20 s: 2.06 m a fix) says. The position innovations are 0.13 / 0.18 m
     RMS, under a tenth of the gate's sqrt(R); the baro's, whose spec fits, are at their sigma.
     A consistent verdict would need a spec fitted to this receiver, which the issue forbids."""
-    log = read_log(realdata / "px4_real_quad_pixhawk6c.ulg")
-    result = replay_log(log, ReplayConfig.for_log(log, schemes=("loose",)))
+    _, result = sixc
     loose = result.schemes["loose"]
     assert loose.verdict.value == "underconfident"
     assert any("gnss_position" in r for r in loose.verdict.reasons)
