@@ -442,17 +442,58 @@ def spec_from_toml(text: str, where: str = "<string>") -> SensorSpec:
 PRESETS = ("vn100", "ideal", "mems")
 
 
-def load_spec(source: SpecSource) -> SensorSpec:
-    """A preset by name (``"vn100"``, ``"ideal"``) or a TOML spec file by path."""
+def _source_text(source: SpecSource) -> tuple[str, str]:
+    """(TOML text, where) of a preset by name or a spec file by path."""
     if isinstance(source, str) and source in PRESETS:
         text = resources.files("replay").joinpath("specs", f"{source}.toml").read_text()
-        return spec_from_toml(text, f"preset {source}")
+        return text, f"preset {source}"
     path = Path(source)
     try:
-        text = path.read_text()
+        return path.read_text(), str(path)
     except OSError as exc:
         raise SpecError(f"{path}: cannot read sensor spec: {exc.strerror}") from None
-    return spec_from_toml(text, str(path))
+
+
+def load_spec(source: SpecSource) -> SensorSpec:
+    """A preset by name (``"vn100"``, ``"ideal"``) or a TOML spec file by path."""
+    return spec_from_toml(*_source_text(source))
+
+
+def spec_with(source: SpecSource, values: Mapping[str, float]) -> SensorSpec:
+    """The spec of ``source`` with some quantities replaced, for sweeps.
+
+    Parameters
+    ----------
+    source : str or Path
+        A preset name or a spec file, as for :func:`load_spec`.
+    values : mapping
+        ``"section.quantity"`` -> value in SI units; the names are those of the TOML keys
+        without their unit: ``gnss.position_gm_sigma`` (m), ``baro.noise_sigma`` (m),
+        ``imu.accel.noise_density`` (m/s^2/sqrt(Hz)), ``imu.gyro.drift_tau`` (s).
+
+    Raises
+    ------
+    SpecError
+        An unknown section or quantity, or a value that is not a finite number.
+    """
+    text, where = _source_text(source)
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise SpecError(f"{where}: not valid TOML: {exc}") from None
+    parsed = _resolved(doc, where)
+    for key, value in values.items():
+        section, _, quantity = key.rpartition(".")
+        if section not in _SECTIONS or quantity not in _SECTIONS[section]:
+            known = ", ".join(f"{s}.{q}" for s in _SECTIONS for q in _SECTIONS[s])
+            raise SpecError(f"unknown spec quantity {key!r} (known: {known})")
+        if isinstance(value, bool) or not math.isfinite(float(value)):
+            raise SpecError(f"{key} must be a finite number, got {value!r}")
+        if quantity in ("noise_density", "noise_sigma"):
+            parsed[section].pop("noise_density", None)
+            parsed[section].pop("noise_sigma", None)
+        parsed[section][quantity] = float(value)
+    return _build(str(doc.get("name", Path(where).stem)), parsed, where)
 
 
 def with_imu_rate(spec: SensorSpec, rate_hz: float) -> SensorSpec:

@@ -103,6 +103,7 @@ def simulate(
     spec: SensorSpec,
     config: SimulationConfig,
     progress: Callable[[float], None] | None = None,
+    truth: Truth | None = None,
 ) -> FlightLog:
     """Simulate the sensors of one flight.
 
@@ -115,6 +116,9 @@ def simulate(
         Seed, outage windows (s), duration override, truth rate.
     progress : callable, optional
         Called with the fraction of the truth computed (the long part of a long flight).
+    truth : Truth, optional
+        The scenario's truth on this flight's IMU grid (``scenario_truth``), where the caller
+        has it: it depends on neither the seed nor the outages, so a campaign computes it once.
 
     Returns
     -------
@@ -126,7 +130,10 @@ def simulate(
     kin = resolve(scenario, config.duration_s)
     rng = random_streams(config.seed)
     grid = _grid(kin.duration_s, spec.imu.rate_hz)
-    truth = truth_on_grid(kin, grid, progress)
+    if truth is None:
+        truth = truth_on_grid(kin, grid, progress)
+    elif not np.array_equal(truth.t, grid):
+        raise ValueError("the truth given is not on this flight's IMU grid")
     imu, imu_err = imu_measurements(rng, grid[1:], truth.gyro_b, truth.accel_b, spec.imu)
 
     t_baro = _grid(kin.duration_s, spec.baro.rate_hz)
@@ -190,6 +197,15 @@ def simulate(
         sensor_errors=errors,
         metadata=metadata,
     )
+
+
+def scenario_truth(
+    scenario: Scenario, imu_rate_hz: float, duration_s: float | None = None
+) -> Truth:
+    """The truth and ideal IMU outputs of a scenario on its IMU grid, for :func:`simulate`'s
+    ``truth``: the same for every seed and outage."""
+    kin = resolve(scenario, duration_s)
+    return truth_on_grid(kin, _grid(kin.duration_s, imu_rate_hz))
 
 
 def _magnetometer(
