@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import io
 import json
 import math
 import sys
@@ -147,6 +148,20 @@ def build_parser() -> argparse.ArgumentParser:
         default=[],
         metavar="STREAM=TOPIC",
         help="MCAP topic for a stream, e.g. imu=/my/imu (repeatable)",
+    )
+    many = p.add_argument_group("many logs")
+    many.add_argument(
+        "--workers",
+        type=int,
+        metavar="K",
+        help="replay the logs on a local Dask cluster of K worker processes (default: one "
+        "after the other in this process)",
+    )
+    many.add_argument(
+        "--scheduler",
+        metavar="tcp://HOST:8786",
+        help="replay the logs on a running Dask cluster (the logs and outputs on a file system "
+        "its workers share)",
     )
     p.add_argument("--debug", action="store_true", help="show tracebacks")
     return p
@@ -436,20 +451,73 @@ def main(argv: Sequence[str] | None = None) -> int:
         tables = output_paths(args.export, args.logs, ".parquet")
     except ValueError as exc:
         parser.error(str(exc))
+    if args.workers is not None and args.workers < 1:
+        parser.error("--workers must be at least 1")
+    items = list(zip(args.logs, rrds, tables, strict=True))
+    if not args.info and (args.scheduler is not None or args.workers not in (None, 1)):
+        return _replay_spread(items, args, options)
     codes = []
-    for path, rrd, table in zip(args.logs, rrds, tables, strict=True):
-        try:
-            if args.info:
-                codes.append(info_one(path, options, args.force, args.json))
-                continue
-            code, obj = replay_one(path, args, options, rrd, table)
-        except _Failed as exc:
-            print(f"insreplay: error: {exc}", file=sys.stderr)
-            code, obj = exc.code, {"log": str(path), "error": str(exc), "exit_code": exc.code}
-        except Exception as exc:  # one bad log must not stop the others; no traceback by default
-            if args.debug:
-                raise
-            message = f"replay failed: {type(exc).__name__}: {exc} (rerun with --debug)"
+    for item in items:  # in this process: the output streams as each log is done
+        code, obj = _replay_guarded(item, args, options)
+        codes.append(code)
+        if args.json and obj is not None:
+            print(json.dumps(_jsonable(obj)), flush=True)
+    return max(codes, default=EXIT_OK)
+
+
+def _replay_guarded(
+    item: tuple[Path, Path | None, Path | None], args: argparse.Namespace, options: ReadOptions
+) -> tuple[int, dict[str, Any] | None]:
+    """One log replayed (or described, with ``--info``), its failure turned into an exit code
+    and a JSON error entry."""
+    path, rrd, table = item
+    try:
+        if args.info:
+            return info_one(path, options, args.force, args.json), None
+        return replay_one(path, args, options, rrd, table)
+    except _Failed as exc:
+        print(f"insreplay: error: {exc}", file=sys.stderr)
+        return exc.code, {"log": str(path), "error": str(exc), "exit_code": exc.code}
+    except Exception as exc:  # one bad log must not stop the others; no traceback by default
+        if args.debug:
+            raise
+        message = f"replay failed: {type(exc).__name__}: {exc} (rerun with --debug)"
+        _error(path, message)
+        return EXIT_REPLAY, {"log": str(path), "error": message, "exit_code": EXIT_REPLAY}
+
+
+def replay_captured(
+    shared: tuple[argparse.Namespace, ReadOptions], item: tuple[Path, Path | None, Path | None]
+) -> tuple[int, dict[str, Any] | None, str, str]:
+    """One log on a worker: (exit code, JSON summary, what it printed to stdout, to stderr)."""
+    args, options = shared
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code, obj = _replay_guarded(item, args, options)
+    return code, obj, out.getvalue(), err.getvalue()
+
+
+def _replay_spread(
+    items: list[tuple[Path, Path | None, Path | None]],
+    args: argparse.Namespace,
+    options: ReadOptions,
+) -> int:
+    """The logs on a Dask cluster (``replay.cluster``); each log's table, warnings and JSON
+    are printed in the order the logs were given."""
+    from replay.cluster import run_tasks
+
+    shared = (argparse.Namespace(**{**vars(args), "debug": False}), options)
+    outcomes = run_tasks(
+        replay_captured, items, shared, workers=args.workers, scheduler=args.scheduler
+    )
+    codes = []
+    for outcome, (path, _, _) in zip(outcomes, items, strict=True):
+        if outcome.ok:
+            code, obj, out, err = outcome.value
+            sys.stdout.write(out)
+            sys.stderr.write(err)
+        else:  # the worker itself failed (it died, or the result did not come back)
+            message = f"replay failed on its worker: {outcome.error}"
             _error(path, message)
             code, obj = EXIT_REPLAY, {"log": str(path), "error": message, "exit_code": EXIT_REPLAY}
         codes.append(code)

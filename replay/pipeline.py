@@ -25,7 +25,6 @@ import contextlib
 import dataclasses
 import itertools
 import math
-import os
 import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -1067,9 +1066,9 @@ def _replay_span(
 def _side_by_side(wanted: bool) -> Iterator[concurrent.futures.ThreadPoolExecutor | None]:
     """A second thread for the separate scheme while the loose filter runs, where two CPUs
     are free to this process (the compiled kernels release the GIL); None otherwise."""
-    affinity = getattr(os, "sched_getaffinity", None)  # Linux; elsewhere the CPU count
-    free = len(affinity(0)) if affinity is not None else (os.cpu_count() or 1)
-    if not wanted or free < 2:
+    from replay.cluster import free_cpus
+
+    if not wanted or free_cpus() < 2:
         yield None
         return
     with concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="separate") as pool:
