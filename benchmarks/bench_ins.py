@@ -55,7 +55,7 @@ def bench_loose(spec, flight) -> None:
 
     from replay.loose import LooseOptions, run_loose
     from replay.smoother import smooth
-    from synth.montecarlo import loose_start
+    from synth.campaign import loose_start
 
     start, init = loose_start(flight, spec, "baro", np.random.default_rng(1))
     m = flight.imu.t.size

@@ -13,7 +13,7 @@ from replay.flightlog import FlightLog
 from replay.loose import InitialUncertainty, LooseOptions, run_loose
 from replay.metrics import errors
 from replay.specs import load_spec
-from synth.montecarlo import loose_start
+from synth.campaign import loose_start
 from synth.scenario import load_scenario
 from synth.simulate import EXPERIMENTS, SimulationConfig, simulate
 
