@@ -251,6 +251,21 @@ def _pyplot():
     return plt
 
 
+def _save(plt, fig, path: Path) -> None:
+    """Lay the figure out, write it as PNG in place of ``path`` at once, close it."""
+    fig.tight_layout()
+    write_atomically(path, lambda p: fig.savefig(p, format="png", dpi=110))
+    plt.close(fig)
+
+
+def _runs_on_grid(
+    campaign: Campaign, results: Sequence[TaskResult], experiment: int
+) -> tuple[list[TaskResult], np.ndarray]:
+    """The first variant's runs of one experiment, and the campaign's grid times (s)."""
+    runs = [r for r in results if r.experiment == experiment and r.variant == 0]
+    return runs, np.arange(campaign.n_grid) / campaign.grid_hz
+
+
 def _nan_mean(x: np.ndarray) -> np.ndarray:
     """Mean over runs (axis 0) per grid time of the finite values, NaN where there are none."""
     x = np.asarray(x, np.float64)
@@ -300,9 +315,7 @@ def plot_rms_vs_paper(rows: Sequence[Row], path: Path) -> None:
     ax.set_ylabel("height error RMS, m (bars: 5-95 % of runs)")
     ax.legend(fontsize=8)
     ax.grid(True, which="both", axis="y", alpha=0.3)
-    fig.tight_layout()
-    write_atomically(path, lambda p: fig.savefig(p, format="png", dpi=110))
-    plt.close(fig)
+    _save(plt, fig, path)
 
 
 def plot_outages(
@@ -310,8 +323,7 @@ def plot_outages(
 ) -> None:
     """Height error RMS over the runs against time, per configuration, with the outages shaded."""
     plt = _pyplot()
-    runs = [r for r in results if r.experiment == experiment and r.variant == 0]
-    t = np.arange(campaign.n_grid) / campaign.grid_hz
+    runs, t = _runs_on_grid(campaign, results, experiment)
     fig, axes = plt.subplots(2, 1, figsize=(10, 6.5), sharex=True)
     for i, cfg in enumerate(campaign.configurations):
         if cfg.receiver_kf:
@@ -329,9 +341,7 @@ def plot_outages(
         ax.legend(fontsize=7, ncol=2)
         ax.grid(True, which="both", alpha=0.3)
     axes[1].set_xlabel("time, s")
-    fig.tight_layout()
-    write_atomically(path, lambda p: fig.savefig(p, format="png", dpi=110))
-    plt.close(fig)
+    _save(plt, fig, path)
 
 
 def plot_bias(
@@ -340,8 +350,7 @@ def plot_bias(
     """The loose filter's vertical accelerometer bias: the estimate's RMS error over the runs and
     the filter's mean sigma, against time, for each height source."""
     plt = _pyplot()
-    runs = [r for r in results if r.experiment == experiment and r.variant == 0]
-    t = np.arange(campaign.n_grid) / campaign.grid_hz
+    runs, t = _runs_on_grid(campaign, results, experiment)
     fig, ax = plt.subplots(figsize=(10, 4.2))
     for i, cfg in enumerate(campaign.configurations):
         if cfg.scheme != "loose" or cfg.smoothed:
@@ -362,9 +371,7 @@ def plot_bias(
     ax.set_title(f"experiment {experiment}, {len(runs)} runs", fontsize=9)
     ax.legend(fontsize=7)
     ax.grid(True, alpha=0.3)
-    fig.tight_layout()
-    write_atomically(path, lambda p: fig.savefig(p, format="png", dpi=110))
-    plt.close(fig)
+    _save(plt, fig, path)
 
 
 def nees_band(runs: int, dof: int = 3, probability: float = 0.95) -> tuple[float, float]:
@@ -381,8 +388,7 @@ def plot_nees(
     """The loose filter's position NEES averaged over the runs against time, with the 95 % band
     for that many runs."""
     plt = _pyplot()
-    runs = [r for r in results if r.experiment == experiment and r.variant == 0]
-    t = np.arange(campaign.n_grid) / campaign.grid_hz
+    runs, t = _runs_on_grid(campaign, results, experiment)
     fig, ax = plt.subplots(figsize=(10, 4.2))
     lo, hi = nees_band(len(runs))
     ax.axhspan(lo, hi, color="0.88", label=f"95 % band for {len(runs)} runs")
@@ -399,9 +405,7 @@ def plot_nees(
     ax.set_title(f"experiment {experiment}: 3 when the sigma is right", fontsize=9)
     ax.legend(fontsize=7)
     ax.grid(True, which="both", alpha=0.3)
-    fig.tight_layout()
-    write_atomically(path, lambda p: fig.savefig(p, format="png", dpi=110))
-    plt.close(fig)
+    _save(plt, fig, path)
 
 
 def write_outputs(
