@@ -504,12 +504,22 @@ def _replay_spread(
 ) -> int:
     """The logs on a Dask cluster (``replay.cluster``); each log's table, warnings and JSON
     are printed in the order the logs were given."""
+    from tqdm import tqdm
+
     from replay.cluster import run_tasks
 
     shared = (argparse.Namespace(**{**vars(args), "debug": False}), options)
-    outcomes = run_tasks(
-        replay_captured, items, shared, workers=args.workers, scheduler=args.scheduler
-    )
+    with tqdm(
+        total=len(items), desc="logs", unit="log", file=sys.stderr, disable=not sys.stderr.isatty()
+    ) as bar:
+        outcomes = run_tasks(
+            replay_captured,
+            items,
+            shared,
+            workers=args.workers,
+            scheduler=args.scheduler,
+            progress=lambda done, _n: bar.update(done - bar.n),
+        )
     codes = []
     for outcome, (path, _, _) in zip(outcomes, items, strict=True):
         if outcome.ok:

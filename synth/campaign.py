@@ -380,7 +380,9 @@ class Row:
 
 
 def summarise_results(campaign: Campaign, results: Sequence[TaskResult]) -> list[Row]:
-    """The table's rows: per variant, experiment and configuration, over the seeds."""
+    """The table's rows: per variant, experiment and configuration, over the seeds (with the
+    paper's figure only on the paper's flight)."""
+    paper = campaign.scenario == "paper"
     rows = []
     for v, variant in enumerate(campaign.variants):
         for experiment, _ in campaign.experiments:
@@ -411,7 +413,7 @@ def summarise_results(campaign: Campaign, results: Sequence[TaskResult]) -> list
                         bz_converged_runs=int(np.isfinite(conv).sum()),
                         bz_settled_s=_median_finite(settled),
                         bz_settled_runs=int(np.isfinite(settled).sum()),
-                        paper_height_m=PAPER_HEIGHT_RMS.get(cfg.key),
+                        paper_height_m=PAPER_HEIGHT_RMS.get(cfg.key) if paper else None,
                     )
                 )
     return rows

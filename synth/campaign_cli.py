@@ -67,6 +67,12 @@ def build_parser() -> argparse.ArgumentParser:
         default="paper",
         help="a bundled scenario (paper, multirotor) or a scenario file (default: paper)",
     )
+    p.add_argument(
+        "--scenario",
+        dest="scenario_file",
+        metavar="NAME|FILE.toml",
+        help="the same as the positional SCENARIO, for a study's command line",
+    )
     p.add_argument("--runs", type=int, default=100, help="seeds per experiment (default 100)")
     p.add_argument("--first-seed", type=int, default=1)
     p.add_argument(
@@ -216,6 +222,8 @@ def timing(outcomes: Sequence[Outcome], t_epoch: float, wall_s: float, workers: 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.scenario_file is not None:
+        args.scenario = args.scenario_file
     if args.runs < 1:
         print("insreplay-campaign: --runs must be at least 1", file=sys.stderr)
         return EXIT_USAGE
@@ -259,7 +267,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ]
     rows = summarise_results(campaign, results)
     spec = campaign.variants[0].filter_spec
-    notes = why_not_the_paper(spec, SeparateOptions().baro_lowpass_hz or 0.0, campaign.duration_s)
+    paper = campaign.scenario == "paper"
+    lowpass_hz = SeparateOptions().baro_lowpass_hz or 0.0
+    notes = why_not_the_paper(spec, lowpass_hz, campaign.duration_s) if paper else {}
     head = header(campaign, seeds, where, args.sweep)
     clock = timing(outcomes, t_epoch, wall, n_workers or 1)
     if args.json:
@@ -284,8 +294,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not args.json:
         print(head)
         print(format_table(rows, args.sweep, notes))
-        print(format_convergence(rows))
-        print("Where the paper's figures cannot be matched:")
+        print(format_convergence(rows, paper))
+        if notes:
+            print("Where the paper's figures cannot be matched:")
         for k, v in notes.items():
             print(f"  {k}: {v}")
         print(clock_line)

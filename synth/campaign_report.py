@@ -69,18 +69,20 @@ def format_table(
     return "\n".join(lines)
 
 
-def format_convergence(rows: Sequence[Row]) -> str:
-    """The loose filter's vertical accelerometer bias convergence per row, beside the paper's."""
+def format_convergence(rows: Sequence[Row], paper_flight: bool = True) -> str:
+    """The loose filter's vertical accelerometer bias convergence per row, beside the paper's
+    (on the paper's flight)."""
     lines = []
     for r in rows:
         if not r.key.startswith("loose") or r.key.endswith("smoothed"):
             continue
-        paper = PAPER_BZ_CONVERGENCE_S.get(r.key.split("/")[1])
+        paper = PAPER_BZ_CONVERGENCE_S.get(r.key.split("/")[1]) if paper_flight else None
         lines.append(
             f"exp {r.experiment} {r.key} ({r.variant}): a_z sigma halved after "
             f"{r.bz_converged_s:.1f} s (median of {r.bz_converged_runs}/{r.runs} runs), the "
             f"estimate within 0.5 sigma0 for good after {r.bz_settled_s:.1f} s "
-            f"({r.bz_settled_runs}/{r.runs} runs); paper: about {paper:g} s"
+            f"({r.bz_settled_runs}/{r.runs} runs)"
+            + (f"; paper: about {paper:g} s" if paper is not None else "")
         )
     return "\n".join(lines)
 
@@ -303,13 +305,14 @@ def plot_rms_vs_paper(rows: Sequence[Row], path: Path) -> None:
             label=f"experiment {e}",
         )
     paper = [next((r.paper_height_m for r in rows if r.key == key), None) for key in keys]
-    ax.bar(
-        x + len(exps) * width,
-        [p if p is not None else 0.0 for p in paper],
-        width,
-        color="k",
-        label="paper (single run)",
-    )
+    if any(p is not None for p in paper):
+        ax.bar(
+            x + len(exps) * width,
+            [p if p is not None else 0.0 for p in paper],
+            width,
+            color="k",
+            label="paper (single run)",
+        )
     ax.set_xticks(x + width * len(exps) / 2, keys, rotation=35, ha="right", fontsize=8)
     ax.set_yscale("log")
     ax.set_ylabel("height error RMS, m (bars: 5-95 % of runs)")
@@ -363,7 +366,7 @@ def plot_bias(
     ax.axhline(
         0.5 * spec.imu.accel.bias_sigma, color="k", lw=0.8, ls=":", label="half the initial sigma"
     )
-    for src, t_paper in PAPER_BZ_CONVERGENCE_S.items():
+    for src, t_paper in PAPER_BZ_CONVERGENCE_S.items() if campaign.scenario == "paper" else ():
         ax.axvline(t_paper, color="0.5", lw=0.8, ls="-.")
         ax.text(t_paper, ax.get_ylim()[1], f" paper, {src}", fontsize=7, va="top")
     ax.set_xlabel("time, s")
@@ -464,14 +467,17 @@ def write_outputs(
         "## Accelerometer bias convergence",
         "",
         "```",
-        format_convergence(rows),
+        format_convergence(rows, campaign.scenario == "paper"),
         "```",
         "",
-        "## Where the paper's figures cannot be matched",
-        "",
-        *[f"- **{k}**: {v}." for k, v in notes.items()],
-        "",
     ]
+    if notes:
+        lines += [
+            "## Where the paper's figures cannot be matched",
+            "",
+            *[f"- **{k}**: {v}." for k, v in notes.items()],
+            "",
+        ]
     if footer:
         lines += [footer, ""]
     if failed:

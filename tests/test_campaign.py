@@ -280,6 +280,8 @@ def test_a_filter_only_sweep_leaves_the_data_alone(tmp_path):
 def test_bad_arguments_exit_2_saying_why(capsys):
     assert campaign_main(["nosuchscenario", "--runs", "1", "--workers", "1"]) == 2
     assert "nosuchscenario" in capsys.readouterr().err
+    assert campaign_main(["--scenario", "nosuchfile.toml", "--runs", "1", "--workers", "1"]) == 2
+    assert "nosuchfile.toml" in capsys.readouterr().err
     assert campaign_main(["--sweep", "gnss.nosuch=1,2", "--runs", "1", "--workers", "1"]) == 2
     assert "unknown spec quantity" in capsys.readouterr().err
     with pytest.raises(ValueError, match="KEY=V1"):
@@ -382,3 +384,13 @@ def test_the_bias_halving_time_is_the_height_channels_information(baro_noise_m):
     b = spec.baro
     q = b.noise_sigma_m**2 / b.rate_hz + 2 * b.dynamic_error.sigma**2 * b.dynamic_error.tau_s
     assert got == pytest.approx(bias_halving_s(q, spec.imu.accel.bias_sigma), rel=0.10)
+
+
+def test_another_scenario_gets_no_paper_figures(capsys):
+    """The paper's figures and notes are the paper flight's: a study on another scenario
+    shows none of them."""
+    argv = ["--scenario", "multirotor", "--data-spec", "mems", "--runs", "1", "--workers", "1"]
+    assert campaign_main([*argv, "--json", "-q"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["scenario"] == "multirotor" and doc["notes"] == {}
+    assert all(r["paper_height_m"] is None and r["why_not_the_paper"] is None for r in doc["rows"])
