@@ -32,8 +32,8 @@ autopilot's estimate, else against GNSS, the table says which; every scheme is j
 10 Hz grid.
 
 exit codes: 0 all logs done; 2 usage error; 3 a log is unreadable or unusable; 4 a replay
-failed; 5 an output could not be written. With several logs each is processed even when
-another fails, and the exit code is the worst of them.
+failed; 5 an output could not be written; 130 interrupted (Ctrl-C). With several logs each is
+processed even when another fails, and the exit code is the worst of them.
 """
 
 
@@ -431,7 +431,13 @@ def _write(path: Path, target: Path, write: Any) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point; returns the exit code."""
+    """Entry point; returns the exit code (130 on Ctrl-C)."""
+    from replay.errors import interruptible
+
+    return interruptible("insreplay", _main, argv)
+
+
+def _main(argv: Sequence[str] | None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     options = _options(args, parser)
@@ -479,6 +485,10 @@ def _replay_guarded(
         print(f"insreplay: error: {exc}", file=sys.stderr)
         return exc.code, {"log": str(path), "error": str(exc), "exit_code": exc.code}
     except Exception as exc:  # one bad log must not stop the others; no traceback by default
+        from replay.errors import raised_by_interrupt
+
+        if raised_by_interrupt(exc):
+            raise KeyboardInterrupt from None
         if args.debug:
             raise
         message = f"replay failed: {type(exc).__name__}: {exc} (rerun with --debug)"

@@ -2,6 +2,40 @@
 
 from __future__ import annotations
 
+import sys
+import threading
+from collections.abc import Callable, Sequence
+
 
 class ReplayError(ValueError):
     """The log cannot be replayed as asked (one line: what is missing or wrong, and where)."""
+
+
+#: the exit code of a command stopped by Ctrl-C (128 + SIGINT, as a shell reports it)
+EXIT_INTERRUPTED = 130
+
+
+def interruptible(prog: str, main: Callable[[Sequence[str] | None], int], argv) -> int:
+    """``main(argv)``, with Ctrl-C (SIGINT) said in one line and exit code 130 instead of a
+    traceback. Every output is written to a temporary file and renamed into place
+    (``replay.formats.atomic``), so an interrupted run leaves no partial file behind."""
+    import signal
+
+    try:
+        code = main(argv)
+    except KeyboardInterrupt:
+        code = EXIT_INTERRUPTED
+        print(f"{prog}: interrupted; no partial output was left", file=sys.stderr)
+    # the work is done (or stopped): a Ctrl-C while the interpreter exits would only turn the
+    # exit code into a signal, so the command (argv from sys.argv) ignores it from here on; a
+    # caller in Python (argv given) keeps its own handler
+    if argv is None and threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+    return code
+
+
+def raised_by_interrupt(exc: BaseException) -> bool:
+    """Whether ``exc`` is a Ctrl-C in disguise: numba's compiled code returns with the
+    KeyboardInterrupt the signal handler set, which Python reports as a SystemError caused by
+    it."""
+    return isinstance(exc, SystemError) and isinstance(exc.__cause__, KeyboardInterrupt)

@@ -77,7 +77,7 @@ from numpy.typing import NDArray
 from replay import chi_square, earth, heights
 from replay.error_model import SE_ACC_BIAS, SE_ACC_DRIFT, SE_BARO, SE_GYRO_BIAS, SE_GYRO_DRIFT
 from replay.flightlog import FIX_3D, FlightLog, NavStream
-from replay.formats.atomic import atomic_path
+from replay.formats.atomic import atomic_output
 from replay.pipeline import (
     JUDGING_RATE_HZ,
     ReplayConfig,
@@ -1449,6 +1449,12 @@ def write_recording(
         with the NIS) and ``full_rate`` (every sample of every series; default: at most
         ``MAX_PLOT_HZ``, see the module's docstring). Without it, both are read back from
         the result's notes, else ``ReplayConfig``'s defaults.
+
+    Raises
+    ------
+    OSError
+        The file could not be written (a full disk: ``ENOSPC``); nothing is left at ``path``
+        in place of what was there.
     """
     import rerun as rr
 
@@ -1461,24 +1467,33 @@ def write_recording(
     w = _Writer(rec, np.asarray(gaps, float).reshape(-1, 2), _full_rate(result, config))
     options = _loose_options(result, config)
     probability = options.gate_probability if options is not None else ReplayConfig.gate_probability
-    with atomic_path(path) as tmp:
-        rec.save(str(tmp))
+    # rerun's own file sink hangs for ever (in its flush, and when the stream is dropped)
+    # once a write fails, e.g. on a full disk: the recording is encoded into memory instead
+    # (an hour's: about 60 MB) and written into our own temporary file, whose write raises
+    # the OSError. The stream is read once: reads part-way give streams that do not join.
+    stream = rec.binary_stream()
+    try:
         rec.send_recording_name(Path(result.log).name or "insreplay")
-        try:
-            _tracks(w, result, log)
-            _heights(w, result, log)
-            _outages(w, result, imu_gaps)
-            gate_s = gate_variances(result)
-            for key, s in result.schemes.items():
-                _errors(w, key, s)
-                _sensors(w, key, s)
-                _innovations(w, key, s, gate_s if key == "loose" else {}, probability)
-            _sensor_truth(w, log, result)
-            _events(w, result, log, segments)
-            _verdicts(w, result)
-            _notes(w)
-            rec.send_blueprint(blueprint(result, w), make_active=True, make_default=True)
-        finally:
-            rec.flush()
-            rec.disconnect()
+        _tracks(w, result, log)
+        _heights(w, result, log)
+        _outages(w, result, imu_gaps)
+        gate_s = gate_variances(result)
+        for key, s in result.schemes.items():
+            _errors(w, key, s)
+            _sensors(w, key, s)
+            _innovations(w, key, s, gate_s if key == "loose" else {}, probability)
+        _sensor_truth(w, log, result)
+        _events(w, result, log, segments)
+        _verdicts(w, result)
+        _notes(w)
+        rec.send_blueprint(blueprint(result, w), make_active=True, make_default=True)
+    finally:
+        rec.disconnect()  # the encoder finishes the stream (its footer)
+        data = stream.read(flush=True, flush_timeout_sec=FLUSH_TIMEOUT_S) or b""
+    with atomic_output(path) as f:
+        f.write(data)
     return w.paths
+
+
+#: how long the encoder may take to finish the stream, s (an hour's recording: well under 5 s)
+FLUSH_TIMEOUT_S = 300.0

@@ -221,6 +221,13 @@ def timing(outcomes: Sequence[Outcome], t_epoch: float, wall_s: float, workers: 
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; returns the exit code (130 on Ctrl-C)."""
+    from replay.errors import interruptible
+
+    return interruptible("insreplay-campaign", _main, argv)
+
+
+def _main(argv: Sequence[str] | None) -> int:
     args = build_parser().parse_args(argv)
     if args.scenario_file is not None:
         args.scenario = args.scenario_file

@@ -215,7 +215,13 @@ def px4_estimate(log) -> tuple[NavStream, float]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point; returns the exit code."""
+    """Entry point; returns the exit code (130 on Ctrl-C)."""
+    from replay.errors import interruptible
+
+    return interruptible("inssynth", _main, argv)
+
+
+def _main(argv: Sequence[str] | None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     fmt = _output_format(parser, args)
