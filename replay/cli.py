@@ -302,6 +302,15 @@ def output_paths(base: Path | None, logs: list[Path], suffix: str) -> list[Path 
     return out
 
 
+def refuse_overwriting_inputs(logs: list[Path], outputs: list[Path | None]) -> None:
+    """Raises ValueError when an output would replace one of the logs read (an input is never
+    overwritten)."""
+    inputs = {p.resolve(): p for p in logs}
+    for out in outputs:
+        if out is not None and out.resolve() in inputs:
+            raise ValueError(f"{out} is one of the logs read: an input is never overwritten")
+
+
 def _config(args: argparse.Namespace, log: Any):
     """The ReplayConfig for one log: ``ReplayConfig.for_log`` with what the user gave."""
     from replay.pipeline import ReplayConfig
@@ -455,6 +464,7 @@ def _main(argv: Sequence[str] | None) -> int:
     try:
         rrds = output_paths(args.output, args.logs, ".rrd")
         tables = output_paths(args.export, args.logs, ".parquet")
+        refuse_overwriting_inputs(args.logs, [*rrds, *tables])
     except ValueError as exc:
         parser.error(str(exc))
     if args.workers is not None and args.workers < 1:

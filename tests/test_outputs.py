@@ -167,3 +167,16 @@ def test_ctrl_c_inside_compiled_code_is_an_interrupt_not_a_failed_replay(monkeyp
     monkeypatch.setattr(replay.cli, "replay_one", compiled_call)
     assert insreplay([str(SAMPLE)]) == 130
     assert capsys.readouterr().err.strip() == "insreplay: interrupted; no partial output was left"
+
+
+def test_an_input_is_never_overwritten(tmp_path, capsys):
+    """An output path that is one of the logs read is refused before anything runs (exit 2),
+    and the log is untouched."""
+    log = tmp_path / "flight.mcap"
+    log.write_bytes(SAMPLE.read_bytes())
+    before = log.read_bytes()
+    with pytest.raises(SystemExit) as info:
+        insreplay([str(log), "-o", str(log)])
+    assert info.value.code == 2
+    assert "an input is never overwritten" in capsys.readouterr().err
+    assert log.read_bytes() == before
