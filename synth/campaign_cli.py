@@ -243,11 +243,13 @@ def _main(argv: Sequence[str] | None) -> int:
     tasks = campaign.tasks(seeds)
     if args.scheduler:
         where, n_workers = f"on the Dask cluster at {args.scheduler}", None
-    elif args.workers == 1:
-        where, n_workers = "in one process", 1
     else:
-        n_workers = args.workers or free_cpus()
-        where = f"on a local Dask cluster of {n_workers} worker processes"
+        n_workers = args.workers or free_cpus()  # one CPU: in this process
+        where = (
+            "in one process"
+            if n_workers == 1
+            else f"on a local Dask cluster of {n_workers} worker processes"
+        )
     tick, bar = _progress(args.quiet, len(tasks))
     t_epoch, t0 = time.time(), time.perf_counter()
     try:
