@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sys
 import threading
 from collections.abc import Callable, Sequence
@@ -24,8 +25,15 @@ def interruptible(prog: str, main: Callable[[Sequence[str] | None], int], argv) 
     try:
         code = main(argv)
     except KeyboardInterrupt:
-        code = EXIT_INTERRUPTED
         print(f"{prog}: interrupted; no partial output was left", file=sys.stderr)
+        if argv is None:  # the command: the outputs' temporary files are gone by now
+            # a second interrupt still pending (one that came back from compiled code) would
+            # turn the exit into death by SIGINT during the interpreter's shutdown: leave now
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(EXIT_INTERRUPTED)
+        return EXIT_INTERRUPTED
     # the work is done (or stopped): a Ctrl-C while the interpreter exits would only turn the
     # exit code into a signal, so the command (argv from sys.argv) ignores it from here on; a
     # caller in Python (argv given) keeps its own handler
