@@ -16,9 +16,12 @@ from golden_figures import ABSOLUTE, RELATIVE, _unit
 from replay.flightlog import FIX_3D
 from replay.formats.mcap_log import read_mcap, write_mcap
 from replay.formats.ulog import parse_ulog, read_ulog
+from replay.formats.ulog import SWITCH_BLANK_S
 from replay.formats.ulog_write import (
     INFO_PREFIX,
     Px4LogConfig,
+    UlogFormat,
+    UlogTopic,
     encode_ulog,
     px4_log,
     synth_metadata,
@@ -197,6 +200,50 @@ def test_the_reference_is_unaligned_for_10_s_then_the_estimate(flight, estimate,
     np.testing.assert_allclose(ref.height_m[after], est.height_m[k], atol=2e-5)
     np.testing.assert_allclose(ref.quat_nb[after], est.quat_nb[k], atol=2 * F32)
     np.testing.assert_allclose(ref.velocity_n[after], est.velocity_n[k], rtol=F32, atol=1e-5)
+
+
+def test_an_ekf2_instance_switch_splits_the_reference(flight, estimate, ulg, tmp_path):
+    """Where estimator_selector_status changes its primary instance, the selected estimate is
+    blanked for SWITCH_BLANK_S after it, each span is named by its instance, and the notes say
+    so; elsewhere the estimate is kept as logged."""
+    import dataclasses
+
+    est, aligned_s = estimate
+    log = px4_log(flight, est, aligned_s)
+    t_us = np.arange(0, int(DURATION_S * 1e6), 100_000, dtype=np.int64)  # 10 Hz
+    switch_s = (20.0, 31.5)
+    primary = np.where(t_us < switch_s[0] * 1e6, 0, np.where(t_us < switch_s[1] * 1e6, 2, 1))
+    fmt = UlogFormat.parse(
+        "estimator_selector_status",
+        "uint64_t timestamp; uint8_t primary_instance; uint8_t[7] _padding0;",
+    )
+    selector = UlogTopic(
+        "estimator_selector_status", {"timestamp": t_us, "primary_instance": primary}
+    )
+    log = dataclasses.replace(
+        log,
+        topics=(*log.topics, selector),
+        formats={**log.formats, "estimator_selector_status": fmt},
+    )
+    path = tmp_path / "switch.ulg"
+    path.write_bytes(encode_ulog(log)[0])
+    read = read_ulog(path)
+    parts = read.metadata["reference_instances"]
+    assert [p["instance"] for p in parts] == [0, 2, 1]
+    assert [p["from_s"] for p in parts[1:]] == pytest.approx(switch_s)
+    assert [p["to_s"] for p in parts[:-1]] == pytest.approx(switch_s)
+    how = read.metadata["reference_valid"]["how"]
+    assert "0 -> 2 at 20.00 s" in how and "2 -> 1 at 31.50 s" in how, how
+    assert "switches to 2 at 20.00 s, to 1 at 31.50 s" in read.metadata["selected"]["reference"]
+    ref, plain = read.reference, read_ulog(ulg).reference
+    assert ref.t.size == plain.t.size
+    gap = np.zeros(ref.t.size, bool)
+    for t in switch_s:
+        gap |= (ref.t >= t) & (ref.t <= t + SWITCH_BLANK_S)
+    assert gap.sum() >= 2 * SWITCH_BLANK_S * 10 - 2  # the estimate at 10 Hz
+    for name in ("lat", "height_m", "quat_nb", "velocity_n"):
+        assert np.isnan(getattr(ref, name)[gap]).all(), name
+        np.testing.assert_array_equal(getattr(ref, name)[~gap], getattr(plain, name)[~gap])
 
 
 def test_the_flights_metadata_is_carried_in_info_messages(flight, ulg):

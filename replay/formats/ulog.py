@@ -30,7 +30,9 @@ reference       EKF2: ``vehicle_attitude`` ``q`` (body FRD -> NED, Hamilton, sca
                 ``quat_nb``) + ``vehicle_global_position`` (lat, lon deg, ``alt`` m MSL) +
                 velocity from ``vehicle_global_position`` ``vel_n`` .. (1.9) or
                 ``vehicle_local_position`` ``vx`` .. (later): the selected EKF2 instance
-                (``estimator_selector_status``). ``ekf_core`` k > 0 takes instance k's
+                (``estimator_selector_status``; where it switches instance, the estimate is
+                split there and blanked for :data:`SWITCH_BLANK_S`, its validity taken from
+                the first instance's status). ``ekf_core`` k > 0 takes instance k's
                 ``estimator_attitude`` / ``_global_position`` / ``_local_position`` instead.
                 Valid from ``estimator_status.control_mode_flags`` (tilt and yaw aligned;
                 GNSS in use) and once the quaternion is no longer identity
@@ -43,7 +45,8 @@ truth           ``vehicle_attitude_groundtruth`` + ``vehicle_global_position_gro
 Metadata besides the common keys: ``params`` (the :data:`PX4_PARAMS` and every ``EKF2_*``
 noise and delay figure the log has), ``logging_profile`` (``SDLOG_PROFILE`` in words),
 ``logger_dropouts``, ``gnss_layout``, ``gnss_satellites``, ``imu_device`` / ``imu_note``,
-``reference_valid``, ``reference_height_datum``, ``reference_height_note``, ``reference_status``,
+``reference_valid``, ``reference_instances`` (the spans of each selected EKF2 instance, where it
+switches), ``reference_height_datum``, ``reference_height_note``, ``reference_status``,
 ``truth_height_datum`` / ``truth_height_note`` / ``truth_height_offset_m`` (or ``truth_note``
 where the truth topics hold no state), and ``compass_dec_deg`` from ``EKF2_MAG_DECL`` (the
 declination EKF2 states; with ``EKF2_DECL_TYPE`` bit 0 it is the last one its lookup saved).
@@ -107,6 +110,8 @@ _FULL_RATE_FRACTION = 0.95
 CS_TILT_ALIGN, CS_YAW_ALIGN, CS_GNSS_POS = 1 << 0, 1 << 1, 1 << 2
 #: estimator_status.solution_status_flags: GPS glitch (PX4's bit 10; MAVLink's is "uninitialised")
 SS_GPS_GLITCH = 1 << 10
+#: the selected estimate is not judged this long after EKF2 switches its primary instance, s
+SWITCH_BLANK_S = 1.0
 #: the truth's heights are compared with the GNSS over this first stretch of fixes, s
 TRUTH_DATUM_SPAN_S = 2.0
 #: PX4 parameters kept in ``metadata["params"]`` (besides the EKF2 noise and delay figures)
@@ -301,17 +306,55 @@ def _profile(value: float) -> str:
 
 
 def _ekf_instance(topics: Topics) -> tuple[int, str]:
-    """The selected EKF2 instance and how it is known."""
+    """The EKF2 instance selected first and how it is known (its switches: :func:`_switches`)."""
     sel = topics.get(("estimator_selector_status", 0))
     if sel is None or not sel["timestamp"].size:
         return 0, "one EKF2 instance (no estimator_selector_status)"
-    primary = sel["primary_instance"].astype(int)
-    k = int(primary[0])
+    k = int(sel["primary_instance"][0])
     how = f"estimator_selector_status.primary_instance {k}"
-    if np.any(primary != k):
-        others = sorted({int(p) for p in primary} - {k})
-        how += f" (switches to {', '.join(map(str, others))} later; the first is named)"
+    if switches := _switches(topics):
+        how += "; switches " + ", ".join(f"to {b} at {_fmt(t)}" for t, _, b in switches)
     return k, how
+
+
+def _switches(topics: Topics) -> list[tuple[float, int, int]]:
+    """Where EKF2's selector changes its primary instance: ``[(t s, from, to), ...]``, at the
+    first selector sample that names the new one."""
+    sel = topics.get(("estimator_selector_status", 0))
+    if sel is None or sel["timestamp"].size < 2:
+        return []
+    primary = sel["primary_instance"].astype(np.int64)
+    t = _time_s(sel)
+    at = np.flatnonzero(primary[1:] != primary[:-1]) + 1
+    return [(float(t[i]), int(primary[i - 1]), int(primary[i])) for i in at]
+
+
+def _split_at_switches(
+    nav: NavStream, switches: list[tuple[float, int, int]], first: int
+) -> tuple[NavStream, list[dict[str, float | int]], str]:
+    """The selected estimate split at EKF2's instance switches: blank for
+    :data:`SWITCH_BLANK_S` after each (the vehicle_* topics step to the new instance's estimate
+    there, and may still carry the old one's samples), with the instance in charge of each span
+    (``[{"instance", "from_s", "to_s"}]``) and a note."""
+    if not switches:
+        return nav, [], ""
+    from replay.reference_check import without_spans
+    from replay.timebase import inside_spans
+
+    spans = [(t, t + SWITCH_BLANK_S) for t, _, _ in switches]
+    blanked = without_spans(nav, spans)
+    n_blank = int(inside_spans(nav.t, spans).sum())
+    edges = [float(nav.t[0]) if nav.t.size else math.nan] + [t for t, _, _ in switches]
+    ends = [t for t, _, _ in switches] + [float(nav.t[-1]) if nav.t.size else math.nan]
+    owners = [first] + [b for _, _, b in switches]
+    parts = [
+        {"instance": k, "from_s": a, "to_s": b} for k, a, b in zip(owners, edges, ends, strict=True)
+    ]
+    note = "; split at EKF2 instance switches (" + ", ".join(
+        f"{a} -> {b} at {_fmt(t)}" for t, a, b in switches
+    )
+    note += f"): each blanked for {SWITCH_BLANK_S:g} s after it, {n_blank} samples"
+    return blanked, parts, note
 
 
 def _imu_device(topics: Topics, instance: int) -> int | None:
@@ -730,6 +773,13 @@ def _reference(
         )
     nav = nav_from_sources(t, cols["q"], position, velocity, "msl")
     valid = reference.blank(nav, validity)
+    if not k:
+        valid, parts, note = _split_at_switches(valid, _switches(topics), instance)
+        if parts:
+            meta["reference_instances"] = parts
+            validity = Validity(
+                validity.attitude_from_s, validity.position_from_s, validity.how + note
+            )
     judged = valid if np.isfinite(valid.height_m).any() else nav
     datum = reference.height_datum(judged, gnss)
     if vel_from:
@@ -884,8 +934,9 @@ def read_ulog(path: str | os.PathLike[str], options: ReadOptions | None = None) 
     """
     options = options or ReadOptions()
     path = Path(path)
+    data = _ulog_bytes(path)  # its errors name the file
     try:
-        ulog = decode_ulog(_ulog_bytes(path), TOPICS)
+        ulog = decode_ulog(data, TOPICS)
     except LogFormatError as exc:
         raise LogFormatError(f"{path}: {exc}") from None
     cut_off = ulog.cut_off
