@@ -15,8 +15,7 @@ from golden_figures import ABSOLUTE, RELATIVE, _unit
 
 from replay.flightlog import FIX_3D
 from replay.formats.mcap_log import read_mcap, write_mcap
-from replay.formats.ulog import parse_ulog, read_ulog
-from replay.formats.ulog import SWITCH_BLANK_S
+from replay.formats.ulog import SWITCH_BLANK_S, parse_ulog, read_ulog
 from replay.formats.ulog_write import (
     INFO_PREFIX,
     Px4LogConfig,
