@@ -65,7 +65,13 @@ def read_log(path: str | os.PathLike[str], options: ReadOptions | None = None) -
     LogFormatError
         The file cannot be read or holds nothing usable (one line: file, what, where).
     """
-    fmt = detect_format(path)
+    # a corrupted file's values (0, NaN, 1e38) make NaN and inf in the conversions; the readers
+    # drop and count those rows (``clean_columns``), so numpy's warnings would say nothing more
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        return _read(detect_format(path), path, options)
+
+
+def _read(fmt: str, path: str | os.PathLike[str], options: ReadOptions | None) -> FlightLog:
     if fmt == "mcap":
         from replay.formats.mcap_log import read_mcap
 

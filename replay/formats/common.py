@@ -315,6 +315,64 @@ def interleave_rows(blocks: list[np.ndarray], t: np.ndarray, priority: np.ndarra
     return out.tobytes()
 
 
+#: the keys of a synthesized flight's metadata (``synth.simulate``) a log may carry as text
+#: (MCAP metadata, tlog STATUSTEXT, ULog info): taken from a file, only these are kept, and the
+#: numbers among them only where they parse and lie in range (min, max)
+SYNTH_KEYS: dict[str, tuple[float, float] | None] = {
+    "generator": None,
+    "scenario": None,
+    "seed": (0.0, 2.0**63),
+    "experiment": None,
+    "spec": None,
+    "duration_s": (0.0, 1e7),
+    "outages_s": None,
+    "imu_sample_kind": None,
+    "imu_time_stamp": None,
+    "geoid_undulation_m": (-200.0, 200.0),
+    "gnss_latency_s": (0.0, 10.0),
+    "start_lat_deg": (-90.0, 90.0),
+    "start_lon_deg": (-360.0, 360.0),
+    "start_height_msl_m": (-1e4, 1e5),
+    "flight_date": None,
+    "magnetic_model": None,
+    "declination_deg_model": (-180.0, 180.0),
+    "compass_dec_deg": (-180.0, 180.0),
+    "mag_hard_iron_b_ut": None,
+}
+
+
+def file_metadata(raw: Mapping[str, Any], skipped: Skipped) -> dict[str, str]:
+    """A synthesized flight's metadata as a file states it, checked: keys of
+    :data:`SYNTH_KEYS` only (a file never sets the reader's own keys), numbers that parse and lie
+    in range, a ``seed`` that is an integer, a ``flight_date`` that is an ISO date; the rest is
+    dropped and counted (``skipped["file"]["metadata values not understood"]``)."""
+    import datetime as dt
+
+    out: dict[str, str] = {}
+    bad = 0
+    for key, value in raw.items():
+        text = str(value)
+        if key not in SYNTH_KEYS:
+            bad += 1
+            continue
+        bounds = SYNTH_KEYS[key]
+        try:
+            if bounds is not None and text != "":
+                x = float(text)
+                if not bounds[0] <= x <= bounds[1]:
+                    raise ValueError(text)
+            if key == "seed" and text:
+                int(text)
+            if key == "flight_date" and text:
+                dt.date.fromisoformat(text)
+        except ValueError:
+            bad += 1
+            continue
+        out[key] = text
+    skipped.add("file", "metadata values not understood", bad)
+    return out
+
+
 def metadata_base(path: Any, fmt: str) -> dict[str, Any]:
     """The metadata every reader starts from."""
     return {"source": str(path), "format": fmt}

@@ -647,8 +647,11 @@ def _decode(buf: np.ndarray, offsets: np.ndarray, layout: _Layout) -> np.ndarray
     return out
 
 
-def _text(value: bytes) -> str:
-    """A decoded C string (pymavlink decodes UTF-8, else ISO-8859-1)."""
+def _text(value: object) -> str:
+    """A decoded C string (pymavlink decodes UTF-8, else ISO-8859-1); "" for a field that is
+    no string (a FMT that gives UNIT or FMTU other types)."""
+    if not isinstance(value, bytes):
+        return ""
     try:
         return value.decode("utf-8")
     except UnicodeDecodeError:
@@ -666,19 +669,19 @@ def _with_units(
     unit = decoded.get("UNIT")
     if unit is not None and {"Id", "Label"} <= set(unit.dtype.names):
         for uid, label in zip(unit["Id"].tolist(), unit["Label"].tolist(), strict=True):
-            if 0 <= uid < 0x110000:
+            if isinstance(uid, int) and 0 <= uid < 0x110000:
                 unit_lookup[chr(uid)] = _text(label)
     mult_lookup: dict[str, float] = {}
     mult = decoded.get("MULT")
     if mult is not None and {"Id", "Mult"} <= set(mult.dtype.names):
         for mid, value in zip(mult["Id"].tolist(), mult["Mult"].tolist(), strict=True):
-            if 0 <= mid < 0x110000:
+            if isinstance(mid, int) and isinstance(value, int | float) and 0 <= mid < 0x110000:
                 mult_lookup[chr(mid)] = float(f"{float(value):.7g}")
     latest: dict[str, tuple[str, str]] = {}
     for ftype, unit_ids, mult_ids in zip(
         fmtu["FmtType"].tolist(), fmtu["UnitIds"].tolist(), fmtu["MultIds"].tolist(), strict=True
     ):
-        name = tid_name.get(int(ftype))
+        name = tid_name.get(ftype) if isinstance(ftype, int) else None
         if name is not None:
             latest[name] = (_text(unit_ids), _text(mult_ids))
     out = dict(formats)

@@ -58,6 +58,7 @@ from replay.formats.common import (
     ReadOptions,
     Skipped,
     clean_columns,
+    file_metadata,
     nav_from_sources,
 )
 from replay.formats.mcap_bulk import ChannelColumns, decode_mcap, mapped_file
@@ -491,7 +492,7 @@ def read_mcap(path: str | os.PathLike[str], options: ReadOptions | None = None) 
     skipped.add("file", "records with impossible lengths", scan.n_bad_records)
     skipped.add("file", "truncated at the end", int(scan.truncated))
     meta: dict[str, Any] = {"source": str(path), "format": "mcap", "selected": {}}
-    meta |= scan.metadata.get("insreplay", {})
+    meta |= file_metadata(scan.metadata.get("insreplay", {}), skipped)
     by_topic = {c.topic: c for c in channels}
     decoded: dict[str, dict[str, np.ndarray]] = {}
     for stream in _STREAM_TYPES:

@@ -64,6 +64,7 @@ from replay.formats.common import (
     ReadOptions,
     Skipped,
     clean_columns,
+    file_metadata,
     gnss_latency_from_params,
     metadata_base,
     nav_from_sources,
@@ -1142,7 +1143,7 @@ def read_tlog(path: str | os.PathLike[str], options: ReadOptions | None = None) 
     msgs = _select(msgs, sysid, clock, skipped)
     del scan, mine  # the rows not selected go now, the IMU's once it is read
     meta: dict[str, Any] = metadata_base(path, "tlog")
-    meta |= _statustext_metadata(msgs)
+    meta |= file_metadata(_statustext_metadata(msgs), skipped)
     meta["vehicle"], meta["firmware"] = _firmware(msgs)
     meta["sysid"] = str(sysid)
     meta["clock"] = clock.note

@@ -88,6 +88,7 @@ from replay.formats.common import (
     ReadOptions,
     Skipped,
     clean_columns,
+    file_metadata,
     flight_date_from_unix_us,
     metadata_base,
     nav_from_sources,
@@ -817,7 +818,10 @@ def _truth_datum(truth: NavStream, gnss: GnssStream | None) -> tuple[str, str, f
     t_fix = gnss.t[fix]
     first = t_fix <= t_fix[0] + TRUTH_DATUM_SPAN_S
     h_truth = interp_columns(t_fix[first], truth.t[ok], h[ok], 1.0)
-    offset = float(np.nanmedian(gnss.height_m[fix][first] - h_truth))
+    diff = gnss.height_m[fix][first] - h_truth
+    if not np.isfinite(diff).any():
+        return "unknown", "the truth has no heights within 1 s of the first fixes", math.nan
+    offset = float(np.nanmedian(diff))
     span = f"over the first {TRUTH_DATUM_SPAN_S:g} s of fixes ({t_fix[0]:.2f} s on)"
     text = f"{offset:+.2f} m (median) from the GNSS MSL heights {span}"
     if abs(offset) <= reference.MSL_TOLERANCE_M:
@@ -954,8 +958,13 @@ def read_ulog(path: str | os.PathLike[str], options: ReadOptions | None = None) 
     skipped.add("file", "corrupted data (pyulog resynchronised)", int(ulog.corrupted))
     meta: dict[str, Any] = metadata_base(path, "ulog")
     info = ulog.info
-    meta |= synth_metadata(info)  # a synthesized flight's seed, spec, undulation, date
-    params = dict(ulog.initial_parameters)
+    meta |= file_metadata(synth_metadata(info), skipped)  # a synthesized flight's seed, spec ...
+    params = {
+        k: v
+        for k, v in ulog.initial_parameters.items()
+        if isinstance(v, int | float) and math.isfinite(v)
+    }
+    skipped.add("file", "parameters not finite numbers", len(ulog.initial_parameters) - len(params))
     meta["vehicle"] = _VEHICLES.get(int(params.get("MAV_TYPE", -1)), "")
     meta["firmware"] = _firmware(info)
     if info.get("ver_hw"):

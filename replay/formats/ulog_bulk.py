@@ -53,6 +53,7 @@ Differences from pyulog, by design:
 
 from __future__ import annotations
 
+import contextlib
 import io
 import struct
 import sys
@@ -766,7 +767,8 @@ def decode_ulog(data: bytes, topics: Iterable[str] | None = None) -> UlogData:
     data = bytes(data)
     stream = _EndTracked(data)
     try:
-        header = ULog(stream, [], parse_header_only=True)
+        with contextlib.redirect_stdout(io.StringIO()):  # pyulog prints its corruption notes
+            header = ULog(stream, [], parse_header_only=True)
     except _Looping:
         raise LogFormatError(
             "pyulog cannot parse its header or definitions: it loops on corrupt bytes (read "
