@@ -38,6 +38,12 @@ from replay.errors import ReplayError
 from replay.flightlog import FIX_3D, FlightLog, GnssStream, NavStream, usable_epochs
 from replay.formats.common import lever_arm_from_params
 from replay.gnss_noise import MODES as GNSS_ACCURACY_MODES
+from replay.imu_health import (
+    FAULT_ACCEL_SIGMA_MPS2,
+    FAULT_GYRO_SIGMA_RADPS,
+    ImuHealth,
+    imu_health,
+)
 from replay.initial import METHODS as INIT_METHODS
 from replay.initial import InitReport, initial_state, start_from_truth, start_rng
 from replay.loose import (
@@ -796,13 +802,26 @@ def replay_log(log: FlightLog, config: ReplayConfig | None = None, name: str = "
 
         spec, notes["imu noise"] = with_log_noise(config.spec, estimate_imu_noise(log.imu))
         config = dataclasses.replace(config, spec=spec)
-    shocks = None
+    health = imu_health(log.imu, config.spec.imu)  # on the samples as logged
+    imu, shocks = health.repaired(log.imu)
+    if health:
+        log = dataclasses.replace(log, imu=imu)
+        notes["imu faults"] = (
+            f"{health.text()}, against the spec's full scale (+-{config.spec.imu.accel.range:.4g}"
+            f" m/s^2, +-{math.degrees(config.spec.imu.gyro.range):.4g} deg/s) and its noise "
+            "(replay.imu_health): saturated readings replaced by their neighbours' "
+            "interpolation; the loose filter takes the faulty samples' increments as uncertain "
+            "by the reading's difference from it, and at least "
+            f"{FAULT_ACCEL_SIGMA_MPS2:g} m/s^2 (accelerometer) or "
+            f"{math.degrees(FAULT_GYRO_SIGMA_RADPS):g} deg/s (gyro) a sample"
+        )
     if log.imu.sample_kind == "point":  # shocks shorter than a sample, caught by one
         accel, gyro, rows = despiked(log.imu.accel_b, log.imu.gyro_b)
         if rows.size:
-            shocks = Shocks.from_despiked(
+            spikes = Shocks.from_despiked(
                 log.imu.t, log.imu.accel_b, log.imu.gyro_b, accel, gyro, rows
             )
+            shocks = Shocks.merged(shocks, spikes)
             log = dataclasses.replace(
                 log, imu=dataclasses.replace(log.imu, accel_b=accel, gyro_b=gyro)
             )
@@ -813,8 +832,8 @@ def replay_log(log: FlightLog, config: ReplayConfig | None = None, name: str = "
                 f"or 20 deg/s, at {when}{' ...' if rows.size > 5 else ''} s) replaced by their "
                 "neighbours' mean: a shock shorter than the sample period; the loose filter "
                 "takes the velocity and attitude change it may have made as uncertain (up to "
-                f"{math.sqrt(shocks.var_velocity.max()):.2g} m/s, "
-                f"{math.degrees(math.sqrt(shocks.var_tilt.max())):.2g} deg 1-sigma)"
+                f"{math.sqrt(spikes.var_velocity.max()):.2g} m/s, "
+                f"{math.degrees(math.sqrt(spikes.var_tilt.max())):.2g} deg 1-sigma)"
             )
     clipped = log.imu.clipped
     if clipped is not None and clipped.any():  # the autopilot counted its accelerometer clip
@@ -854,7 +873,7 @@ def replay_log(log: FlightLog, config: ReplayConfig | None = None, name: str = "
                 failed.append(f"{a:.1f}-{b:.1f} s ({exc})")
         if not results:
             raise ReplayError("no IMU segment could be replayed: " + "; ".join(failed))
-        return merge_segments(results, failed)
+        return _naming_faults(merge_segments(results, failed), health)
     t0, t1, span_note = replay_span(log)
     if span_note:
         notes["replayed span"] = span_note
@@ -863,7 +882,24 @@ def replay_log(log: FlightLog, config: ReplayConfig | None = None, name: str = "
         log = log.between(t0, t1)
         if not np.any(log.gnss.fix >= FIX_3D):
             raise ReplayError(f"no GNSS fix in the replayed span {t0:.1f}-{t1:.1f} s")
-    return _replay_span(log, config, notes, name, shocks)
+    return _naming_faults(_replay_span(log, config, notes, name, shocks), health)
+
+
+def _naming_faults(result: ReplayResult, health: ImuHealth) -> ReplayResult:
+    """Every scheme's verdict with the IMU's faulty axes among its reasons (not the
+    autopilot's own row: its IMU data may be other than the log's)."""
+    if not health:
+        return result
+    reason = f"IMU {health.text()}"
+    schemes = {
+        key: res
+        if key == AUTOPILOT_KEY or res.verdict is None
+        else dataclasses.replace(
+            res, verdict=dataclasses.replace(res.verdict, reasons=(*res.verdict.reasons, reason))
+        )
+        for key, res in result.schemes.items()
+    }
+    return dataclasses.replace(result, schemes=schemes)
 
 
 def _replay_span(

@@ -35,6 +35,7 @@ G0 = 9.80665  # m/s^2 per g, for mg / ug units
 UNITS: dict[str, tuple[str, float]] = {
     "mps2": ("accel", 1.0),
     "mg": ("accel", 1e-3 * G0),
+    "g": ("accel", G0),
     "ug": ("accel", 1e-6 * G0),
     "radps": ("rate", 1.0),
     "degps": ("rate", math.pi / 180.0),
@@ -97,11 +98,14 @@ class InertialSensorSpec:
     noise_density : float
         White noise density (m/s^2/sqrt(Hz) or rad/s/sqrt(Hz)); the per-sample sigma of an
         interval-average sample at rate f is ``noise_density * sqrt(f)``.
+    range : float
+        Full scale, +- per axis (m/s^2 or rad/s): the sensor reads no more (inf: not stated).
     """
 
     bias_sigma: float
     drift: GaussMarkovSpec
     noise_density: float
+    range: float = math.inf
 
     def noise_sigma(self, rate_hz: float) -> float:
         """White-noise standard deviation of one sample at ``rate_hz`` (SI)."""
@@ -200,11 +204,11 @@ class SensorSpec:
             f"    accel bias {a.bias_sigma / G0 * 1e3:.4g} mg,"
             f" drift {a.drift.sigma / G0 * 1e3:.4g} mg"
             f" / {a.drift.tau_s:g} s, noise {a.noise_density / G0 * 1e6:.4g} ug/rtHz"
-            f" ({a.noise_sigma(imu.rate_hz):.4g} m/s^2 per sample)",
+            f" ({a.noise_sigma(imu.rate_hz):.4g} m/s^2 per sample), range +-{a.range / G0:.4g} g",
             f"    gyro  bias {g.bias_sigma * d * 3600:.4g} deg/h, drift"
             f" {g.drift.sigma * d * 3600:.4g} deg/h / {g.drift.tau_s:g} s, noise"
             f" {g.noise_density * d:.4g} deg/s/rtHz ({g.noise_sigma(imu.rate_hz):.4g} rad/s per"
-            " sample)",
+            f" sample), range +-{g.range * d:.4g} deg/s",
             f"  baro {self.baro.rate_hz:g} Hz, dynamic error {self.baro.dynamic_error.sigma:g} m /"
             f" {self.baro.dynamic_error.tau_s:g} s, noise {self.baro.noise_sigma_m:g} m",
             f"  GNSS {self.gnss.rate_hz:g} Hz, position sv {self.gnss.position_sv_sigma_m:g} m"
@@ -239,6 +243,7 @@ _SECTIONS: dict[str, dict[str, tuple[str, ...]]] = {
         "drift_tau": ("time",),
         "noise_density": ("accel_density",),
         "noise_sigma": ("accel",),
+        "range": ("accel",),
     },
     "imu.gyro": {
         "bias_sigma": ("rate",),
@@ -246,6 +251,7 @@ _SECTIONS: dict[str, dict[str, tuple[str, ...]]] = {
         "drift_tau": ("time",),
         "noise_density": ("rate_density",),
         "noise_sigma": ("rate",),
+        "range": ("rate",),
     },
     "baro": {
         "rate": ("frequency",),
@@ -338,6 +344,7 @@ def _triad(q: Mapping[str, float | str], rate_hz: float, where: str) -> Inertial
         bias_sigma=float(q["bias_sigma"]),
         drift=GaussMarkovSpec(float(q["drift_sigma"]), float(q["drift_tau"])),
         noise_density=float(density),
+        range=float(q.get("range", math.inf)),
     )
 
 

@@ -64,7 +64,8 @@ def imu_measurements(
     accel_true_b: FloatArray,
     spec: ImuSpec,
 ) -> tuple[ImuStream, ImuErrors]:
-    """Add bias, Gauss-Markov drift and white noise to ideal interval-average IMU samples.
+    """Add bias, Gauss-Markov drift and white noise to ideal interval-average IMU samples,
+    clipped at the spec's full scale.
 
     Parameters
     ----------
@@ -94,6 +95,9 @@ def imu_measurements(
         + gyro_drift
         + white(rng["gyro_noise"], n, spec.gyro.noise_sigma(rate), 3)
     )
+    # a sensor reads no more than its full scale
+    accel = np.clip(accel, -spec.accel.range, spec.accel.range)
+    gyro = np.clip(gyro, -spec.gyro.range, spec.gyro.range)
     stream = ImuStream(t=t, gyro_b=gyro, accel_b=accel, sample_kind="interval_average")
     return stream, ImuErrors(accel_bias, accel_drift, gyro_bias, gyro_drift)
 

@@ -1,0 +1,189 @@
+"""IMU axes that saturate or stick: found against the sensor's range and noise in the spec.
+
+* **Saturated**: a sample whose axis reads at least :data:`SATURATION_FRACTION` of the spec's
+  full scale (``InertialSensorSpec.range``). The true value is beyond it, by an unknown amount.
+* **Stuck**: an axis that repeats exactly the same value for :data:`STUCK_MIN_S` or longer (and
+  at least :data:`STUCK_MIN_SAMPLES` samples), where the spec's white noise per sample is not
+  zero. With noise of sigma per sample the chance of two equal float readings in a row is
+  nil unless the sensor (or its driver) no longer updates. Not checked: a noise-free spec
+  (``ideal``), and an axis whose readings mostly repeat (most consecutive pairs equal: a
+  noise-free simulator such as ArduPilot's SITL, or a quantum coarser than the noise).
+
+What the replay does with them (``replay.pipeline``, :meth:`ImuHealth.repaired`): a saturated
+reading is replaced by the interpolation of its unsaturated neighbours, and the loose filter
+takes the affected samples' increments as uncertain (``replay.loose.Shocks``): by the
+difference of the reading and its replacement, and at least :data:`FAULT_ACCEL_SIGMA_MPS2` (the
+clipping accelerometer noise PX4's EKF2 uses) or :data:`FAULT_GYRO_SIGMA_RADPS` a sample, 1-sigma
+per axis. Both schemes integrate the repaired stream; the notes and every scheme's verdict name
+the axes, samples and spans.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+from numpy.typing import NDArray
+
+from replay.flightlog import ImuStream
+from replay.loose import CLIPPED_ACCEL_SIGMA_MPS2, Shocks
+from replay.specs import ImuSpec
+
+FloatArray = NDArray[np.float64]
+
+#: a reading at this fraction of the full scale or beyond counts as saturated
+SATURATION_FRACTION = 0.999
+#: an axis repeating one value this long (and this many samples) is stuck, s
+STUCK_MIN_S = 0.1
+STUCK_MIN_SAMPLES = 10
+#: the uncertainty the loose filter takes for a faulty sample, 1-sigma per axis
+FAULT_ACCEL_SIGMA_MPS2 = CLIPPED_ACCEL_SIGMA_MPS2
+FAULT_GYRO_SIGMA_RADPS = math.radians(30.0)
+AXES = ("x", "y", "z")
+
+
+@dataclass(frozen=True)
+class AxisFault:
+    """One sensor axis's faulty samples.
+
+    Attributes
+    ----------
+    sensor : {"accel", "gyro"}
+    axis : {"x", "y", "z"}
+    kind : {"saturated", "stuck"}
+    rows : (k,) int64
+        The samples, indices into the stream.
+    spans : list of (float, float)
+        Their times, merged where under 1 s apart, s.
+    """
+
+    sensor: str
+    axis: str
+    kind: str
+    rows: NDArray[np.int64]
+    spans: list[tuple[float, float]]
+
+    def text(self) -> str:
+        where = ", ".join(f"{a:.2f}-{b:.2f}" for a, b in self.spans[:4])
+        more = " ..." if len(self.spans) > 4 else ""
+        return (
+            f"{self.sensor} {self.axis} {self.kind} in {self.rows.size} "
+            f"sample{'' if self.rows.size == 1 else 's'} ({where}{more} s)"
+        )
+
+
+@dataclass(frozen=True)
+class ImuHealth:
+    """The faults found in one IMU stream (empty: none)."""
+
+    faults: tuple[AxisFault, ...]
+
+    def __bool__(self) -> bool:
+        return bool(self.faults)
+
+    def text(self) -> str:
+        """One line naming every faulty axis, its samples and spans."""
+        return "; ".join(f.text() for f in self.faults)
+
+    def counts(self) -> dict[str, int]:
+        """Samples per ``"<sensor> <axis> <kind>"``."""
+        return {f"{f.sensor} {f.axis} {f.kind}": int(f.rows.size) for f in self.faults}
+
+    def repaired(self, imu: ImuStream) -> tuple[ImuStream, Shocks | None]:
+        """The stream with its saturated readings replaced, and the uncertainty the loose
+        filter takes for every faulty sample (module docstring).
+
+        A saturated axis reads the interpolation between the nearest readings on either side
+        that are not saturated (held at either end): the true value lies somewhere between
+        that and the full-scale reading, so the sample's 1-sigma is the larger of their
+        difference and the fault floor (:data:`FAULT_ACCEL_SIGMA_MPS2`,
+        :data:`FAULT_GYRO_SIGMA_RADPS`), times the sample period, as a velocity (attitude)
+        step. A stuck axis keeps its readings, with the floor.
+        """
+        if not self.faults:
+            return imu, None
+        t = imu.t
+        n = t.size
+        values = {"accel": imu.accel_b.copy(), "gyro": imu.gyro_b.copy()}
+        var = {"accel": np.zeros(n), "gyro": np.zeros(n)}
+        dt = np.diff(t, prepend=t[0] - (t[1] - t[0] if n > 1 else 0.0))
+        floor = {"accel": FAULT_ACCEL_SIGMA_MPS2, "gyro": FAULT_GYRO_SIGMA_RADPS}
+        for f in self.faults:
+            x = values[f.sensor][:, AXES.index(f.axis)]
+            sigma = np.full(f.rows.size, floor[f.sensor])
+            if f.kind == "saturated":
+                good = np.ones(n, bool)
+                good[f.rows] = False
+                if good.any():
+                    between = np.interp(t[f.rows], t[good], x[good])
+                    sigma = np.maximum(sigma, np.abs(x[f.rows] - between))
+                    x[f.rows] = between
+            var[f.sensor][f.rows] += (sigma * dt[f.rows]) ** 2
+        rows = np.flatnonzero((var["accel"] > 0) | (var["gyro"] > 0))
+        fixed = replace(imu, accel_b=values["accel"], gyro_b=values["gyro"])
+        return fixed, Shocks(np.asarray(t[rows], float), var["accel"][rows], var["gyro"][rows])
+
+
+def _runs(equal: NDArray[np.bool_]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Starts and ends (exclusive) of the runs of True in ``equal``."""
+    e = np.concatenate([[False], equal, [False]]).astype(np.int8)
+    d = np.diff(e)
+    return np.flatnonzero(d == 1), np.flatnonzero(d == -1)
+
+
+def _spans(t: FloatArray, rows: NDArray[np.int64]) -> list[tuple[float, float]]:
+    from replay.timebase import merge_spans
+
+    return merge_spans(t[rows], t[rows], 1.0)
+
+
+def stuck_rows(t: FloatArray, x: FloatArray) -> NDArray[np.int64]:
+    """Samples of one axis ``x`` (n,) inside runs of exactly repeated values lasting at least
+    :data:`STUCK_MIN_S` and :data:`STUCK_MIN_SAMPLES` samples."""
+    if x.size < STUCK_MIN_SAMPLES:
+        return np.zeros(0, np.int64)
+    same = x[1:] == x[:-1]  # sample k+1 repeats sample k
+    starts, ends = _runs(same)
+    out = []
+    for a, b in zip(starts, ends, strict=True):  # samples a .. b are equal
+        if b - a + 1 >= STUCK_MIN_SAMPLES and t[b] - t[a] >= STUCK_MIN_S:
+            out.append(np.arange(a, b + 1))
+    return np.concatenate(out) if out else np.zeros(0, np.int64)
+
+
+def _moves(x: FloatArray) -> bool:
+    """Whether most consecutive readings of the axis differ (its noise shows): an axis that
+    mostly repeats (a noise-free simulator, a coarse quantum) is not judged for sticking."""
+    return x.size > 1 and bool(np.median(np.abs(np.diff(x))) > 0)
+
+
+def imu_health(imu: ImuStream, spec: ImuSpec) -> ImuHealth:
+    """Saturated and stuck axes of ``imu`` against ``spec`` (module docstring).
+
+    Parameters
+    ----------
+    imu : ImuStream
+    spec : ImuSpec
+        Its ``accel`` / ``gyro`` ``range`` (full scale) and white noise.
+    """
+    faults = []
+    rate = spec.rate_hz
+    for sensor, values, triad in (
+        ("accel", imu.accel_b, spec.accel),
+        ("gyro", imu.gyro_b, spec.gyro),
+    ):
+        for i, axis in enumerate(AXES):
+            x = values[:, i]
+            saturated = np.zeros(x.size, bool)
+            if math.isfinite(triad.range):
+                saturated = np.abs(x) >= SATURATION_FRACTION * triad.range
+                if saturated.any():
+                    rows = np.flatnonzero(saturated)
+                    faults.append(AxisFault(sensor, axis, "saturated", rows, _spans(imu.t, rows)))
+            if triad.noise_sigma(rate) > 0 and _moves(x):
+                rows = stuck_rows(imu.t, x)
+                rows = rows[~saturated[rows]]  # a reading held at full scale is saturated
+                if rows.size:
+                    faults.append(AxisFault(sensor, axis, "stuck", rows, _spans(imu.t, rows)))
+    return ImuHealth(tuple(faults))
