@@ -21,6 +21,8 @@ from replay.formats.tlog import write_tlog, write_tlog_ardupilot
 from replay.formats.ulog_write import Px4LogConfig, write_ulog_px4
 from replay.specs import PRESETS, SpecError, load_spec, with_imu_rate
 from synth.ardupilot import IMU_RATE_RANGE_HZ, ArdupilotConfig, _estimate, autopilot_view
+from synth.faults import KINDS as FAULT_KINDS
+from synth.faults import FaultError, apply_faults, parse_fault
 from synth.scenario import BUILTIN, ScenarioError, load_scenario
 from synth.simulate import EXPERIMENTS, SimulationConfig, format_outages, parse_outages, simulate
 
@@ -37,6 +39,10 @@ SPEC_LABELS = {
     "ideal": "noise-free, for checking algorithms",
     "mems": "a consumer-MEMS flight controller",
 }
+
+
+#: faults that change the IMU's sampling or the clock, not values
+SAMPLING_FAULTS = ("imu-dropout", "imu-duplicate", "imu-reorder", "clock-jump")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -137,6 +143,17 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help=f"truth output rate in Hz, a divisor of the IMU rate (default: {TRUTH_RATE_HZ:g}, "
         "or the IMU rate when lower)",
+    )
+    p.add_argument(
+        "--fault",
+        action="append",
+        default=[],
+        metavar="KIND@TIME[:SIZE[:DURATION]]",
+        help="a sensor fault, repeatable, e.g. gnss-spike@60:100 or imu-dropout@80::0.5; kinds: "
+        + ", ".join(FAULT_KINDS)
+        + " (synth/faults.py gives each one's SIZE and DURATION and their defaults); drawn "
+        "from the seed. The sampling faults (imu-dropout, -duplicate, -reorder, clock-jump) "
+        "are for mcap and insreplay tlogs",
     )
     p.add_argument("-q", "--quiet", action="store_true", help="print nothing on success")
     return p
@@ -252,6 +269,14 @@ def _main(argv: Sequence[str] | None) -> int:
             truth_rate_hz=truth_rate,
             experiment=args.experiment,
         )
+        faults = [parse_fault(text) for text in args.fault]
+        sampling = [f.text() for f in faults if f.kind in SAMPLING_FAULTS]
+        if sampling and (ardupilot or fmt == "ulg"):
+            raise FaultError(
+                f"--fault {', '.join(sampling)}: sampling faults are for mcap and insreplay "
+                "tlogs, not for the ArduPilot outputs (their IMU is low-passed and resampled) "
+                "or ULog (its vehicle_imu intervals)"
+            )
     except (ScenarioError, SpecError, ValueError) as exc:
         print(f"inssynth: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
@@ -261,12 +286,13 @@ def _main(argv: Sequence[str] | None) -> int:
     progress, bar = _progress_bar(long_run)
     try:
         log = simulate(scenario, spec, config, progress=progress)
+        estimate = px4_estimate(log) if fmt == "ulg" else None  # EKF2's: not the faults'
+        log = apply_faults(log, faults, args.seed, spec.imu)
         view = (
             autopilot_view(log, ArdupilotConfig(imu_rate_hz=log_rate, layout=args.ardupilot_layout))
             if ardupilot
             else None
         )
-        estimate = px4_estimate(log) if fmt == "ulg" else None
     except (ScenarioError, ValueError) as exc:
         print(f"inssynth: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
@@ -315,6 +341,8 @@ def _main(argv: Sequence[str] | None) -> int:
                 f"EKF2_GPS_DELAY = {PX4_LOG.gps_delay_ms:g} ms late, EKF2 aligned from "
                 f"{estimate[1]:g} s"
             )
+        if faults:
+            text += "\n  faults: " + ", ".join(f.text() for f in faults)
         print(text)
     return EXIT_OK
 
