@@ -223,3 +223,27 @@ def test_a_spec_named_inside_a_log_is_taken_only_as_a_preset(tmp_path):
     assert ReplayConfig.for_log(log).spec.name == "mems"
     log.metadata["spec"] = "vn100"
     assert ReplayConfig.for_log(log).spec.name == "vn100"
+
+
+def test_a_ulog_format_larger_than_a_message_is_corrupt_and_not_expanded():
+    """``float[65535]`` in a 150-byte definition: no 'D' message can hold it, so its
+    subscription is corrupt (pyulog would expand it into 65 535 fields); the other topics
+    read as in the clean file."""
+    from replay.formats.ulog_bulk import decode_ulog
+
+    data = seeds("ulog")["px4_115.ulg"]
+    (r,) = [
+        r
+        for r in records(data, "ulog")
+        if r.kind == ord("F") and data[r.start + 3 :].startswith(b"vehicle_attitude:")
+    ]
+    text = data[r.start + 3 : r.end].replace(b"float[4] q;", b"float[65535] q;")
+    blob = data[: r.start] + struct.pack("<HB", len(text), ord("F")) + text + data[r.end :]
+    clean, bad = decode_ulog(data, None), decode_ulog(blob, None)
+    names = {d.name for d in clean.datasets}
+    assert "vehicle_attitude" in names
+    assert {d.name for d in bad.datasets} == names - {"vehicle_attitude"}
+    for a, b in zip(
+        (d for d in clean.datasets if d.name != "vehicle_attitude"), bad.datasets, strict=True
+    ):
+        assert a.name == b.name and a.records.tobytes() == b.records.tobytes()

@@ -44,6 +44,9 @@ Differences from pyulog, by design:
 - ``cut_off`` is true whenever the file ends inside a message; ``replay.formats.ulog``'s pyulog
   path misses one case (a 3-byte payload cut right after its header);
 - a format nested into itself is a corrupt 'A' here; pyulog recurses until Python gives up;
+- so is a format larger than a 'D' message can hold (65 533 bytes: its size is a uint16, the
+  msg_id takes two), which pyulog expands field by field (``float[65535]``: 65 535 fields,
+  150 MB and a second for a 150-byte definition);
 - with appended data *and* a resynchronisation before an appended offset, the segments end at
   true file offsets (pyulog's position counter drifts after a sync search);
 - the appended offsets are read from the 'B' message at offset 16 only (where PX4 writes it);
@@ -75,6 +78,8 @@ SYNC_MAGIC = b"\x2f\x73\x13\x20\x25\x0c\xbb\x12"
 _SYNC = np.frombuffer(SYNC_MAGIC, dtype=np.uint8)
 FILE_HEADER_LEN = 16
 MSG_HEADER_LEN = 3
+#: the most a 'D' message's data can hold: its uint16 size less the uint16 msg_id, bytes
+MAX_DATA_BYTES = 0xFFFF - 2
 #: pyulog's bound on a plausible message size (larger ones of unknown type are corruption)
 MAX_PLAUSIBLE_SIZE = 10000
 #: a nested format deeper than this is taken as a corrupt definition
@@ -482,8 +487,29 @@ def _layout(data: bytes, formats: Mapping[str, Any], known: dict[str, Any]) -> _
     return _Layout(name, multi_id, msg_id, *known[name])
 
 
+def _size(formats: Mapping[str, Any], type_name: str, depth: int = 0) -> int:
+    """A format's size in bytes, nested types and arrays counted, without expanding them."""
+    if depth > MAX_NESTING:
+        raise _Corrupt
+    try:
+        fields = formats[type_name].fields
+    except KeyError:
+        raise _Corrupt from None
+    total = 0
+    for field_type, array_size, _ in fields:
+        one = BASIC_TYPES[field_type][1] if field_type in BASIC_TYPES else None
+        if one is None:
+            one = _size(formats, field_type, depth + 1)
+        total += one * max(array_size, 1)
+        if total > MAX_DATA_BYTES:
+            raise _Corrupt
+    return total
+
+
 def _dtype(name: str, formats: Mapping[str, Any]) -> tuple[np.dtype, int]:
-    """A topic's packed dtype and the offset of its ``timestamp`` field, bytes."""
+    """A topic's packed dtype and the offset of its ``timestamp`` field, bytes; a format larger
+    than a data message can hold (:data:`MAX_DATA_BYTES`) is corrupt, and is not expanded."""
+    _size(formats, name)
     fields: list[tuple[str, str]] = []
     _flatten(formats, name, "", fields, 0)
     while fields and fields[-1][0].startswith("_padding"):
