@@ -95,11 +95,11 @@ class Effect:
         return dataclasses.asdict(self)
 
 
-def flight(seed: int = SEED, duration_s: float = DURATION_S) -> FlightLog:
-    """The study's flight: the paper's scenario on the vn100 spec."""
+def flight(seed: int = SEED, duration_s: float = DURATION_S, spec: str = "vn100") -> FlightLog:
+    """The study's flight: the paper's scenario on the vn100 spec (or another)."""
     return simulate(
         load_scenario("paper"),
-        load_spec("vn100"),
+        load_spec(spec),
         SimulationConfig(seed=seed, duration_s=duration_s),
     )
 
@@ -209,10 +209,10 @@ def effect(clean_run: Run, faulty_run: Run, faults: Sequence[Fault], scheme: str
     )
 
 
-def study(cases: Sequence[str] = CASES, seed: int = SEED) -> list[Effect]:
+def study(cases: Sequence[str] = CASES, seed: int = SEED, spec_name: str = "vn100") -> list[Effect]:
     """The effects of every case on both schemes."""
-    base = flight(seed)
-    spec = load_spec("vn100")
+    base = flight(seed, spec=spec_name)
+    spec = load_spec(spec_name)
     out = []
     with tempfile.TemporaryDirectory(prefix="insreplay-faults-") as d:
         folder = Path(d)
@@ -255,18 +255,19 @@ def main(argv: list[str] | None = None) -> int:
         prog="python -m synth.fault_study", description=__doc__.splitlines()[0]
     )
     p.add_argument("--seed", type=int, default=SEED)
+    p.add_argument("--spec", default="vn100", help="the sensors' spec (default: vn100)")
     p.add_argument("--fault", action="append", help="a case instead of the table's (repeatable)")
     p.add_argument("--json", action="store_true", help="print JSON instead of the table")
     args = p.parse_args(argv)
-    effects = study(tuple(args.fault) if args.fault else CASES, args.seed)
+    effects = study(tuple(args.fault) if args.fault else CASES, args.seed, args.spec)
     if args.json:
         import json
 
         print(json.dumps([e.as_dict() for e in effects], indent=1))
     else:
         print(
-            f"paper flight, vn100, seed {args.seed}, {DURATION_S:g} s; each fault against the "
-            "same flight without it\n"
+            f"paper flight, {args.spec}, seed {args.seed}, {DURATION_S:g} s; each fault against "
+            "the same flight without it\n"
         )
         print(format_table(effects))
     return 0

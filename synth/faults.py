@@ -98,8 +98,7 @@ class Fault:
             else str(self.size)
         )
         d = self.duration_s
-        default = d == DEFAULTS[self.kind][1]
-        duration = "" if d is None or math.isinf(d) or default else f":{d:g}"
+        duration = "" if d is None or math.isinf(d) or d == 0 else f":{d:g}"
         return f"{self.kind}@{self.t_s:g}" + (f":{size}{duration}" if size or duration else "")
 
 
