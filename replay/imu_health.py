@@ -140,22 +140,20 @@ def _spans(t: FloatArray, rows: NDArray[np.int64]) -> list[tuple[float, float]]:
 
 def stuck_rows(t: FloatArray, x: FloatArray) -> NDArray[np.int64]:
     """Samples of one axis ``x`` (n,) inside runs of exactly repeated values lasting at least
-    :data:`STUCK_MIN_S` and :data:`STUCK_MIN_SAMPLES` samples."""
+    :data:`STUCK_MIN_S` and :data:`STUCK_MIN_SAMPLES` samples; none where most consecutive
+    readings are equal (the axis shows no noise: a noise-free simulator, a coarse quantum)."""
     if x.size < STUCK_MIN_SAMPLES:
         return np.zeros(0, np.int64)
     same = x[1:] == x[:-1]  # sample k+1 repeats sample k
+    n_same = int(np.count_nonzero(same))
+    if n_same == 0 or 2 * n_same >= same.size:
+        return np.zeros(0, np.int64)
     starts, ends = _runs(same)
     out = []
     for a, b in zip(starts, ends, strict=True):  # samples a .. b are equal
         if b - a + 1 >= STUCK_MIN_SAMPLES and t[b] - t[a] >= STUCK_MIN_S:
             out.append(np.arange(a, b + 1))
     return np.concatenate(out) if out else np.zeros(0, np.int64)
-
-
-def _moves(x: FloatArray) -> bool:
-    """Whether most consecutive readings of the axis differ (its noise shows): an axis that
-    mostly repeats (a noise-free simulator, a coarse quantum) is not judged for sticking."""
-    return x.size > 1 and bool(np.median(np.abs(np.diff(x))) > 0)
 
 
 def imu_health(imu: ImuStream, spec: ImuSpec) -> ImuHealth:
@@ -181,7 +179,7 @@ def imu_health(imu: ImuStream, spec: ImuSpec) -> ImuHealth:
                 if saturated.any():
                     rows = np.flatnonzero(saturated)
                     faults.append(AxisFault(sensor, axis, "saturated", rows, _spans(imu.t, rows)))
-            if triad.noise_sigma(rate) > 0 and _moves(x):
+            if triad.noise_sigma(rate) > 0:
                 rows = stuck_rows(imu.t, x)
                 rows = rows[~saturated[rows]]  # a reading held at full scale is saturated
                 if rows.size:

@@ -279,3 +279,17 @@ def test_every_figure_of_a_faulty_replay_is_finite(base, folder, clean):
         for q, v in res.accuracy.as_dict().items() if hasattr(res.accuracy, "as_dict") else []:
             assert v is None or math.isfinite(v), (key, q)
         assert np.isfinite(res.solution.nav.lat).all(), key
+
+
+def test_a_step_beyond_a_flight_controllers_receiver_noise_is_followed_in_time(folder):
+    """On the mems spec (GNSS 0.5 m + 2 m Gauss-Markov) a 20 m step is beyond the gate: the
+    filter rejects it, resets to the receiver after glitch_reset_s, and follows it."""
+    spec = load_spec("mems")
+    base = flight(SEED, 100.0, spec="mems")
+    clean = replay_as_user(base, folder, "mems_clean")
+    faults = [parse_fault("gnss-step@60:20")]
+    faulty = replay_as_user(apply_faults(base, faults, SEED, spec.imu), folder, "mems_step")
+    e = effect(clean, faulty, faults, "loose")
+    assert e.resets >= 1 and e.rejected.get("gnss_position", 0) >= 1, e
+    assert e.follows_step_after_s is not None, e
+    assert e.follows_step_after_s <= LooseOptions().glitch_reset_s + 0.5, e
