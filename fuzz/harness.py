@@ -5,7 +5,8 @@ Each input is one :func:`fuzz.mutate.mutant` written to a scratch file and read 
 (:func:`replay.logs.describe`). Its outcome (:func:`check`):
 
 * ``read``: a FlightLog whose streams keep the readers' promises (times finite and strictly
-  increasing, values finite, latitudes in range, no more samples than the file has bytes);
+  increasing, values finite, latitudes in range, every skipped-record count a positive
+  integer);
 * ``refused``: the tool's own error, :class:`~replay.formats.common.LogFormatError`, on one
   line naming the file;
 * ``crash``: anything else: another exception, an error on several lines or without the file's
@@ -102,6 +103,10 @@ def _broken_promise(log) -> str:
             return f"{name}: non-finite times"
         if t.size > 1 and not (np.diff(t) > 0).all():
             return f"{name}: times not strictly increasing"
+    for stream, reasons in (log.metadata.get("skipped") or {}).items():
+        for reason, n in reasons.items():
+            if not (isinstance(n, int) and n > 0):
+                return f"skipped count {stream}: {reason} = {n!r}"
     imu = log.imu
     if imu is not None and imu.t.size:
         if not (np.isfinite(imu.accel_b).all() and np.isfinite(imu.gyro_b).all()):

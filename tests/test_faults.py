@@ -293,3 +293,17 @@ def test_a_step_beyond_a_flight_controllers_receiver_noise_is_followed_in_time(f
     assert e.resets >= 1 and e.rejected.get("gnss_position", 0) >= 1, e
     assert e.follows_step_after_s is not None, e
     assert e.follows_step_after_s <= LooseOptions().glitch_reset_s + 0.5, e
+
+
+def test_a_clock_stepping_back_in_a_tlog_is_counted_not_miscounted(base, tmp_path):
+    """Every stream's repeated stamps are dropped and counted, each count positive (the
+    sensor-error vectors once counted their rows against a name of the wrong type: -5900)."""
+    from replay.formats.tlog import write_tlog
+    from replay.logs import read_log
+
+    path = tmp_path / "jump.tlog"
+    write_tlog(path, apply_faults(base, [parse_fault("clock-jump@60:-2")], SEED, SPEC.imu))
+    skipped = read_log(path).metadata["skipped"]
+    assert skipped["imu"] == {"duplicate time": 800}
+    assert all(n > 0 for reasons in skipped.values() for n in reasons.values()), skipped
+    assert skipped["sensor_errors"]["ACC_BIAS repeating a stamp"] == 100

@@ -1201,12 +1201,13 @@ def _sensor_errors(m: np.ndarray, skipped: Skipped) -> SensorErrorStream | None:
             common = np.intersect1d(common, stamps[r])
         for name, r in rows.items():
             _, first = np.unique(stamps[r], return_index=True)
-            r = r[first]  # one record per stamp
-            rows[name] = r[np.isin(stamps[r], common)]
+            kept = r[first]  # one record per stamp
+            rows[name] = kept[np.isin(stamps[kept], common)]
+            skipped.add("sensor_errors", f"{name} repeating a stamp", int(r.size - kept.size))
             skipped.add(
                 "sensor_errors",
                 f"{name} without its companions",
-                int(m[names == name].size - rows[name].size),
+                int(kept.size - rows[name].size),
             )
 
     def vector(r: NDArray[np.int64]) -> FloatArray:
