@@ -448,16 +448,21 @@ class _Layout:
     timestamp_offset: int
 
 
-def _flatten(formats: Mapping[str, Any], type_name: str, prefix: str, out: list, depth: int):
-    """pyulog's ``_parse_nested_type``: (field name, basic type) of a format, nested types and
-    arrays flattened."""
+def _fields(formats: Mapping[str, Any], type_name: str, depth: int) -> list:
+    """A format's ``(type, array size, name)`` fields; corrupt when unknown or nested deeper than
+    :data:`MAX_NESTING`."""
     if depth > MAX_NESTING:
         raise _Corrupt
     try:
-        fields = formats[type_name].fields
+        return formats[type_name].fields
     except KeyError:
         raise _Corrupt from None
-    for field_type, array_size, field_name in fields:
+
+
+def _flatten(formats: Mapping[str, Any], type_name: str, prefix: str, out: list, depth: int):
+    """pyulog's ``_parse_nested_type``: (field name, basic type) of a format, nested types and
+    arrays flattened."""
+    for field_type, array_size, field_name in _fields(formats, type_name, depth):
         if field_type in BASIC_TYPES:
             if array_size > 0:
                 out += [(f"{prefix}{field_name}[{i}]", field_type) for i in range(array_size)]
@@ -489,14 +494,8 @@ def _layout(data: bytes, formats: Mapping[str, Any], known: dict[str, Any]) -> _
 
 def _size(formats: Mapping[str, Any], type_name: str, depth: int = 0) -> int:
     """A format's size in bytes, nested types and arrays counted, without expanding them."""
-    if depth > MAX_NESTING:
-        raise _Corrupt
-    try:
-        fields = formats[type_name].fields
-    except KeyError:
-        raise _Corrupt from None
     total = 0
-    for field_type, array_size, _ in fields:
+    for field_type, array_size, _ in _fields(formats, type_name, depth):
         one = BASIC_TYPES[field_type][1] if field_type in BASIC_TYPES else None
         if one is None:
             one = _size(formats, field_type, depth + 1)
