@@ -5,9 +5,11 @@
 * **Stuck**: an axis that repeats exactly the same value for :data:`STUCK_MIN_S` or longer (and
   at least :data:`STUCK_MIN_SAMPLES` samples), where the spec's white noise per sample is not
   zero. With noise of sigma per sample the chance of two equal float readings in a row is
-  nil unless the sensor (or its driver) no longer updates. Not checked: a noise-free spec
-  (``ideal``), and an axis whose readings mostly repeat (most consecutive pairs equal: a
-  noise-free simulator such as ArduPilot's SITL, or a quantum coarser than the noise).
+  nil unless the sensor (or its driver) no longer updates. Not checked (:func:`resolved`): a
+  noise-free spec (``ideal``), an axis whose readings mostly repeat (a noise-free simulator
+  such as ArduPilot's SITL), and one quantized about as coarsely as its noise (a telemetry
+  stream in mg and mrad/s, where tens of equal readings in a row happen by chance); the notes
+  name the axes not checked.
 
 What the replay does with them (``replay.pipeline``, :meth:`ImuHealth.repaired`): a saturated
 reading is replaced by the interpolation of its unsaturated neighbours, and the loose filter
@@ -37,6 +39,11 @@ SATURATION_FRACTION = 0.999
 #: an axis repeating one value this long (and this many samples) is stuck, s
 STUCK_MIN_S = 0.1
 STUCK_MIN_SAMPLES = 10
+#: an axis is judged for sticking only where its typical step between readings is this many
+#: quanta (its smallest step) or more: a stream quantized about as coarsely as its noise (a
+#: telemetry RAW_IMU in mg and mrad/s) repeats readings by chance, for tens of samples
+STUCK_RESOLUTION = 4.0
+_SAMPLE = 100_000
 #: the uncertainty the loose filter takes for a faulty sample, 1-sigma per axis
 FAULT_ACCEL_SIGMA_MPS2 = CLIPPED_ACCEL_SIGMA_MPS2
 FAULT_GYRO_SIGMA_RADPS = math.radians(30.0)
@@ -75,9 +82,11 @@ class AxisFault:
 
 @dataclass(frozen=True)
 class ImuHealth:
-    """The faults found in one IMU stream (empty: none)."""
+    """The faults found in one IMU stream (empty: none), and the axes not checked for
+    sticking because their readings do not resolve their noise (:func:`resolved`)."""
 
     faults: tuple[AxisFault, ...]
+    unjudged: tuple[str, ...] = ()
 
     def __bool__(self) -> bool:
         return bool(self.faults)
@@ -138,15 +147,24 @@ def _spans(t: FloatArray, rows: NDArray[np.int64]) -> list[tuple[float, float]]:
     return merge_spans(t[rows], t[rows], 1.0)
 
 
+def resolved(x: FloatArray) -> bool:
+    """Whether an axis's readings resolve its noise: most consecutive readings differ, and
+    by a typical step (the median) of :data:`STUCK_RESOLUTION` quanta or more (the quantum:
+    the smallest step). Estimated on up to :data:`_SAMPLE` steps spread over the stream."""
+    d = np.abs(np.diff(x[:: max(1, x.size // _SAMPLE)]))
+    moving = d[d > 0]
+    if 2 * moving.size <= d.size:
+        return False
+    return bool(np.median(d) >= STUCK_RESOLUTION * moving.min())
+
+
 def stuck_rows(t: FloatArray, x: FloatArray) -> NDArray[np.int64]:
     """Samples of one axis ``x`` (n,) inside runs of exactly repeated values lasting at least
-    :data:`STUCK_MIN_S` and :data:`STUCK_MIN_SAMPLES` samples; none where most consecutive
-    readings are equal (the axis shows no noise: a noise-free simulator, a coarse quantum)."""
+    :data:`STUCK_MIN_S` and :data:`STUCK_MIN_SAMPLES` samples (on an axis :func:`resolved`)."""
     if x.size < STUCK_MIN_SAMPLES:
         return np.zeros(0, np.int64)
     same = x[1:] == x[:-1]  # sample k+1 repeats sample k
-    n_same = int(np.count_nonzero(same))
-    if n_same == 0 or 2 * n_same >= same.size:
+    if not np.any(same):
         return np.zeros(0, np.int64)
     starts, ends = _runs(same)
     out = []
@@ -165,7 +183,7 @@ def imu_health(imu: ImuStream, spec: ImuSpec) -> ImuHealth:
     spec : ImuSpec
         Its ``accel`` / ``gyro`` ``range`` (full scale) and white noise.
     """
-    faults = []
+    faults, unjudged = [], []
     rate = spec.rate_hz
     for sensor, values, triad in (
         ("accel", imu.accel_b, spec.accel),
@@ -179,9 +197,11 @@ def imu_health(imu: ImuStream, spec: ImuSpec) -> ImuHealth:
                 if saturated.any():
                     rows = np.flatnonzero(saturated)
                     faults.append(AxisFault(sensor, axis, "saturated", rows, _spans(imu.t, rows)))
-            if triad.noise_sigma(rate) > 0:
+            if triad.noise_sigma(rate) > 0 and not resolved(x):
+                unjudged.append(f"{sensor} {axis}")
+            elif triad.noise_sigma(rate) > 0:
                 rows = stuck_rows(imu.t, x)
                 rows = rows[~saturated[rows]]  # a reading held at full scale is saturated
                 if rows.size:
                     faults.append(AxisFault(sensor, axis, "stuck", rows, _spans(imu.t, rows)))
-    return ImuHealth(tuple(faults))
+    return ImuHealth(tuple(faults), tuple(unjudged))

@@ -41,6 +41,7 @@ from replay.gnss_noise import MODES as GNSS_ACCURACY_MODES
 from replay.imu_health import (
     FAULT_ACCEL_SIGMA_MPS2,
     FAULT_GYRO_SIGMA_RADPS,
+    STUCK_RESOLUTION,
     ImuHealth,
     imu_health,
 )
@@ -804,6 +805,12 @@ def replay_log(log: FlightLog, config: ReplayConfig | None = None, name: str = "
         config = dataclasses.replace(config, spec=spec)
     health = imu_health(log.imu, config.spec.imu)  # on the samples as logged
     imu, shocks = health.repaired(log.imu)
+    if health.unjudged:
+        notes["imu stuck check"] = (
+            f"not made on {', '.join(health.unjudged)}: their readings repeat by chance (most "
+            "consecutive readings equal, or a typical step under "
+            f"{STUCK_RESOLUTION:g} quanta: quantized about as coarsely as their noise)"
+        )
     if health:
         log = dataclasses.replace(log, imu=imu)
         notes["imu faults"] = (

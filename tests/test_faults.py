@@ -176,6 +176,21 @@ def test_a_clean_noisy_imu_has_no_faults_and_a_noise_free_one_is_not_judged(base
     assert not [f for f in imu_health(quiet, SPEC.imu).faults if f.sensor == "gyro"]
 
 
+def test_an_axis_quantized_about_as_coarsely_as_its_noise_is_not_judged_for_sticking(base):
+    """Readings in steps of 2 sigma repeat by chance for many samples: not called stuck, and
+    named as not checked; the finely resolved gyro still is checked."""
+    imu = base.imu
+    step = 2.0 * SPEC.imu.accel.noise_sigma(SPEC.imu.rate_hz)
+    coarse = ImuStream(t=imu.t, gyro_b=imu.gyro_b, accel_b=np.round(imu.accel_b / step) * step)
+    same = coarse.accel_b[1:, 0] == coarse.accel_b[:-1, 0]
+    assert same.mean() > 0.1  # it does repeat, often
+    health = imu_health(coarse, SPEC.imu)
+    assert not health.faults and health.unjudged == ("accel x", "accel y", "accel z")
+    stuck = apply_faults(base, [parse_fault("gyro-stuck@60:x:2")], SEED, SPEC.imu).imu
+    coarse_stuck = ImuStream(t=imu.t, gyro_b=stuck.gyro_b, accel_b=coarse.accel_b)
+    assert imu_health(coarse_stuck, SPEC.imu).counts() == {"gyro x stuck": 800}
+
+
 def test_saturated_and_stuck_axes_are_found_with_their_spans(base):
     faulty = apply_faults(
         base,
