@@ -37,7 +37,7 @@ from numpy.typing import NDArray
 from replay.flightlog import FlightLog
 from replay.formats.mcap_log import write_mcap
 from replay.logs import read_log
-from replay.pipeline import ReplayConfig, ReplayResult, replay_log
+from replay.pipeline import ReplayConfig, ReplayResult, SchemeResult, replay_log
 from replay.specs import load_spec
 from synth.faults import Fault, apply_faults, parse_fault
 from synth.scenario import load_scenario
@@ -124,15 +124,18 @@ def replay_as_user(log: FlightLog, folder: Path, name: str) -> Run:
     return Run(result, read.metadata.get("skipped") or {})
 
 
+def _extra(counts: dict[str, int], base: dict[str, int]) -> dict[str, int]:
+    """The counts beyond the clean run's, where there are any."""
+    return {k: n - base.get(k, 0) for k, n in counts.items() if n - base.get(k, 0)}
+
+
 def _dropped(clean: Run, faulty: Run) -> dict[str, int]:
     """What the faulty run's reader dropped beyond the clean run's, ``"stream: reason"``."""
-    out = {}
-    for stream, reasons in faulty.skipped.items():
-        for reason, n in reasons.items():
-            extra = n - clean.skipped.get(stream, {}).get(reason, 0)
-            if extra:
-                out[f"{stream}: {reason}"] = extra
-    return out
+
+    def flat(run: Run) -> dict[str, int]:
+        return {f"{s}: {r}": n for s, reasons in run.skipped.items() for r, n in reasons.items()}
+
+    return _extra(flat(faulty), flat(clean))
 
 
 def _clean_time(t: FloatArray, faults: Sequence[Fault]) -> FloatArray:
@@ -146,10 +149,14 @@ def _clean_time(t: FloatArray, faults: Sequence[Fault]) -> FloatArray:
     return out
 
 
-def _errors(result: ReplayResult, scheme: str) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """(t, horizontal, |height|) errors of the scheme on its judged rows."""
-    key = next(k for k in result.schemes if k.startswith(scheme))
-    res = result.schemes[key]
+def scheme_result(result: ReplayResult, scheme: str) -> SchemeResult:
+    """The replay's result of ``scheme`` (``"loose"``, ``"separate"``: the first key it
+    starts)."""
+    return result.schemes[next(k for k in result.schemes if k.startswith(scheme))]
+
+
+def _errors(res: SchemeResult) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """(t, horizontal, |height|) errors of a scheme on its judged rows."""
     e = res.errors.position_n[res.judged]
     t = res.errors.t[res.judged]
     return t, np.hypot(e[:, 0], e[:, 1]), np.abs(e[:, 2])
@@ -157,9 +164,10 @@ def _errors(result: ReplayResult, scheme: str) -> tuple[FloatArray, FloatArray, 
 
 def effect(clean_run: Run, faulty_run: Run, faults: Sequence[Fault], scheme: str) -> Effect:
     """The paired effect of ``faults`` on ``scheme`` (module docstring)."""
-    clean, faulty = clean_run.result, faulty_run.result
-    t0, h0, v0 = _errors(clean, scheme)
-    t1, h1, v1 = _errors(faulty, scheme)
+    ref = scheme_result(clean_run.result, scheme)
+    res = scheme_result(faulty_run.result, scheme)
+    t0, h0, v0 = _errors(ref)
+    t1, h1, v1 = _errors(res)
     t1c = _clean_time(t1, faults)
     start = min(f.t_s for f in faults)
     end = max(f.t_s + (f.duration_s if f.duration_s and math.isfinite(f.duration_s) else 0.0)
@@ -181,17 +189,10 @@ def effect(clean_run: Run, faulty_run: Run, faults: Sequence[Fault], scheme: str
     if steps:
         reached = np.flatnonzero(rise_h >= 0.9 * float(steps[0].size))
         follows = float(tt[reached[0]] - steps[0].t_s) if reached.size else None
-    key = next(k for k in faulty.schemes if k.startswith(scheme))
-    res, ref = (
-        faulty.schemes[key],
-        clean.schemes[next(k for k in clean.schemes if k.startswith(scheme))],
-    )
     rejected, resets = {}, 0
     if res.diagnostics is not None and scheme == "loose":
         base = ref.diagnostics.rejected if ref.diagnostics is not None else {}
-        rejected = {
-            k: n - base.get(k, 0) for k, n in res.diagnostics.rejected.items() if n - base.get(k, 0)
-        }
+        rejected = _extra(res.diagnostics.rejected, base)
         resets = res.diagnostics.resets - (ref.diagnostics.resets if ref.diagnostics else 0)
     v = res.verdict
     return Effect(

@@ -16,7 +16,7 @@ from replay.imu_health import imu_health
 from replay.loose import LooseOptions
 from replay.specs import load_spec
 from synth.cli import main as inssynth
-from synth.fault_study import SEED, effect, flight, replay_as_user
+from synth.fault_study import SEED, effect, flight, replay_as_user, scheme_result
 from synth.faults import DEFAULTS, FaultError, apply_faults, parse_fault
 
 SPEC = load_spec("vn100")
@@ -244,7 +244,7 @@ def test_an_imu_gap_is_bridged_within_the_filters_own_3_sigma(base, folder, clea
     and after it inside 3 sigma."""
     _, faulty = _run(base, folder, "imu-dropout@60::0.5")
     assert "IMU segments" not in str(faulty.result.notes)  # bridged, not split
-    res = faulty.result.schemes[next(k for k in faulty.result.schemes if k.startswith("loose"))]
+    res = scheme_result(faulty.result, "loose")
     sol = res.solution
     assert np.isfinite(sol.nav.lat).all() and np.isfinite(sol.sigma_position_n).all()
     t = sol.nav.t
