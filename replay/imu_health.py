@@ -31,6 +31,7 @@ from numpy.typing import NDArray
 from replay.flightlog import ImuStream
 from replay.loose import CLIPPED_ACCEL_SIGMA_MPS2, Shocks
 from replay.specs import ImuSpec
+from replay.timebase import merge_spans, true_runs
 
 FloatArray = NDArray[np.float64]
 
@@ -134,16 +135,7 @@ class ImuHealth:
         return fixed, Shocks(np.asarray(t[rows], float), var["accel"][rows], var["gyro"][rows])
 
 
-def _runs(equal: NDArray[np.bool_]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
-    """Starts and ends (exclusive) of the runs of True in ``equal``."""
-    e = np.concatenate([[False], equal, [False]]).astype(np.int8)
-    d = np.diff(e)
-    return np.flatnonzero(d == 1), np.flatnonzero(d == -1)
-
-
 def _spans(t: FloatArray, rows: NDArray[np.int64]) -> list[tuple[float, float]]:
-    from replay.timebase import merge_spans
-
     return merge_spans(t[rows], t[rows], 1.0)
 
 
@@ -166,7 +158,7 @@ def stuck_rows(t: FloatArray, x: FloatArray) -> NDArray[np.int64]:
     same = x[1:] == x[:-1]  # sample k+1 repeats sample k
     if not np.any(same):
         return np.zeros(0, np.int64)
-    starts, ends = _runs(same)
+    starts, ends = true_runs(same)
     out = []
     for a, b in zip(starts, ends, strict=True):  # samples a .. b are equal
         if b - a + 1 >= STUCK_MIN_SAMPLES and t[b] - t[a] >= STUCK_MIN_S:

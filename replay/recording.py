@@ -86,7 +86,7 @@ from replay.pipeline import (
     imu_segments,
     replay_span,
 )
-from replay.timebase import shifted
+from replay.timebase import shifted, true_runs
 
 FloatArray = NDArray[np.float64]
 APP_ID = "insreplay"
@@ -1111,8 +1111,7 @@ def rejection_bursts(
     rejected = ~np.asarray(accepted, bool)
     if not rejected.any():
         return []
-    edges = np.diff(np.concatenate([[0], rejected.astype(np.int8), [0]]))
-    starts, ends = np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0]
+    starts, ends = true_runs(rejected)
     return [
         (float(t[a]), float(t[b - 1]), int(b - a))
         for a, b in zip(starts, ends, strict=True)

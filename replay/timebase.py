@@ -124,6 +124,12 @@ def merge_spans(start: ArrayLike, end: ArrayLike, gap_s: float = 0.0) -> list[tu
     ]
 
 
+def true_runs(mask: ArrayLike) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Starts and ends (exclusive) of the runs of True in ``mask`` (n,)."""
+    edges = np.diff(np.concatenate([[0], np.asarray(mask, bool).astype(np.int8), [0]]))
+    return np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+
+
 def inside_spans(t: ArrayLike, spans: list[tuple[float, float]]) -> NDArray[np.bool_]:
     """Whether each time of ``t`` (s) lies in one of ``spans`` (ends included)."""
     t = np.asarray(t, float)
