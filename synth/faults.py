@@ -184,17 +184,22 @@ def apply_faults(
     return flight
 
 
-def _span(t: FloatArray, fault: Fault, one_if_zero: bool = True) -> NDArray[np.bool_]:
-    """Samples in ``[t_s, t_s + duration)``; the one nearest ``t_s`` when the duration is 0
-    (or None)."""
-    d = fault.duration_s or 0.0
-    if d > 0:
-        mask = (t >= fault.t_s) & (t < fault.t_s + d)
-    else:
-        mask = np.zeros(t.size, bool)
-    if not mask.any() and one_if_zero and d == 0 and t.size:
+def _window(t: FloatArray, fault: Fault) -> NDArray[np.bool_]:
+    """Samples in ``[t_s, t_s + duration)`` (none for a duration of 0 or None)."""
+    return (t >= fault.t_s) & (t < fault.t_s + (fault.duration_s or 0.0))
+
+
+def _nearest(t: FloatArray, fault: Fault) -> NDArray[np.bool_]:
+    """The sample nearest ``t_s``."""
+    mask = np.zeros(t.size, bool)
+    if t.size:
         mask[int(np.argmin(np.abs(t - fault.t_s)))] = True
     return mask
+
+
+def _span(t: FloatArray, fault: Fault) -> NDArray[np.bool_]:
+    """:func:`_window`, or the sample nearest ``t_s`` when the duration is 0 (or None)."""
+    return _window(t, fault) if (fault.duration_s or 0.0) > 0 else _nearest(t, fault)
 
 
 def _check_inside(flight: FlightLog, fault: Fault, t: FloatArray, stream: str) -> None:
@@ -228,13 +233,13 @@ def _moved(g: GnssStream, rows: NDArray[np.bool_], offset_n: FloatArray) -> Gnss
 
 def _gnss_spike(flight, fault, rng, spec):
     g = _gnss(flight, fault)
-    rows = _span(g.t, replace(fault, duration_s=0.0))
+    rows = _nearest(g.t, fault)
     return replace(flight, gnss=_moved(g, rows, _horizontal(rng, float(fault.size))))
 
 
 def _gnss_step(flight, fault, rng, spec):
     g = _gnss(flight, fault)
-    rows = (g.t >= fault.t_s) & (g.t < fault.t_s + fault.duration_s)
+    rows = _window(g.t, fault)
     return replace(flight, gnss=_moved(g, rows, _horizontal(rng, float(fault.size))))
 
 
@@ -283,11 +288,11 @@ def _baro(flight, fault, rows_of):
 
 
 def _baro_spike(flight, fault, rng, spec):
-    return _baro(flight, fault, lambda t: _span(t, replace(fault, duration_s=0.0)))
+    return _baro(flight, fault, lambda t: _nearest(t, fault))
 
 
 def _baro_step(flight, fault, rng, spec):
-    return _baro(flight, fault, lambda t: (t >= fault.t_s) & (t < fault.t_s + fault.duration_s))
+    return _baro(flight, fault, lambda t: _window(t, fault))
 
 
 def _imu(flight: FlightLog, fault: Fault) -> ImuStream:
@@ -309,7 +314,7 @@ def _imu_rows(imu: ImuStream, index: NDArray[np.int64]) -> ImuStream:
 
 def _imu_dropout(flight, fault, rng, spec):
     imu = _imu(flight, fault)
-    keep = ~((imu.t >= fault.t_s) & (imu.t < fault.t_s + fault.duration_s))
+    keep = ~_window(imu.t, fault)
     return replace(flight, imu=_imu_rows(imu, np.flatnonzero(keep)))
 
 
@@ -339,7 +344,7 @@ def _axis_fault(flight, fault, sensor: str, stuck: bool, spec: ImuSpec):
     axis = _AXES[str(fault.size)]
     field = "accel_b" if sensor == "accel" else "gyro_b"
     values = getattr(imu, field).copy()
-    rows = (imu.t >= fault.t_s) & (imu.t < fault.t_s + fault.duration_s)
+    rows = _window(imu.t, fault)
     if stuck:
         values[rows, axis] = values[int(np.searchsorted(imu.t, fault.t_s)), axis]
     else:

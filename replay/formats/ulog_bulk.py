@@ -496,8 +496,9 @@ def _size(formats: Mapping[str, Any], type_name: str, depth: int = 0) -> int:
     """A format's size in bytes, nested types and arrays counted, without expanding them."""
     total = 0
     for field_type, array_size, _ in _fields(formats, type_name, depth):
-        one = BASIC_TYPES[field_type][1] if field_type in BASIC_TYPES else None
-        if one is None:
+        if field_type in BASIC_TYPES:
+            one = BASIC_TYPES[field_type][1]
+        else:
             one = _size(formats, field_type, depth + 1)
         total += one * max(array_size, 1)
         if total > MAX_DATA_BYTES:
