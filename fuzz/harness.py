@@ -255,8 +255,7 @@ def run(
                                 continue
                         except EOFError:  # the worker died (a signal, the OOM killer)
                             yield _dead(reader, run_seed, slot, now)
-                            slots[i] = _restart(ctx, slot, reader, run_seed)
-                            _assign(slots[i], todo)
+                            slots[i] = _restart(ctx, slot, reader, run_seed, todo)
                             continue
                         if slot.warm and outcome.seconds > timeout_s:
                             outcome = replace(
@@ -269,9 +268,7 @@ def run(
                         _assign(slot, todo)
                     elif now - slot.started > timeout_s + (0.0 if slot.warm else START_S):
                         yield _hang(reader, run_seed, slot, now)
-                        slot.process.kill()
-                        slots[i] = _restart(ctx, slot, reader, run_seed)
-                        _assign(slots[i], todo)
+                        slots[i] = _restart(ctx, slot, reader, run_seed, todo)
         finally:
             for slot in slots:
                 with contextlib.suppress(OSError, BrokenPipeError):
@@ -292,9 +289,14 @@ def _assign(slot: _Slot, todo: Iterator[int]) -> None:
         slot.conn.send(slot.index)
 
 
-def _restart(ctx, slot: _Slot, reader: str, run_seed: int) -> _Slot:
+def _restart(ctx, slot: _Slot, reader: str, run_seed: int, todo: Iterator[int]) -> _Slot:
+    """A new worker in place of ``slot``'s (killed, its pipe closed), given the next input."""
+    slot.process.kill()
     slot.process.join(5)
-    return _start(ctx, reader, run_seed, slot.scratch)
+    slot.conn.close()
+    fresh = _start(ctx, reader, run_seed, slot.scratch)
+    _assign(fresh, todo)
+    return fresh
 
 
 def _lost(reader: str, run_seed: int, slot: _Slot, now: float, outcome: str, why: str) -> Outcome:
