@@ -84,15 +84,18 @@ _A, _E2, _W = earth.A, earth.E2, earth.RATE
 N = N_STATES
 
 
-@njit(cache=True, inline="always")
-def _skew_into(out, r0, c0, x, y, z, sign):  # pragma: no cover - compiled
-    """out[r0:r0+3, c0:c0+3] = sign * [v x]."""
-    out[r0, c0 + 1] = -z * sign
-    out[r0, c0 + 2] = y * sign
-    out[r0 + 1, c0] = z * sign
-    out[r0 + 1, c0 + 2] = -x * sign
-    out[r0 + 2, c0] = -y * sign
-    out[r0 + 2, c0 + 1] = x * sign
+@njit(cache=True)
+def _skew_into(out, x, y, z, sign):  # pragma: no cover - compiled
+    """The off-diagonal entries of the (3, 3) block ``out`` = sign * [v x], v = (x, y, z).
+
+    ``out`` is a block view (one layout at every call: numba compiles this once, where literal
+    offsets compiled it once per block)."""
+    out[0, 1] = -z * sign
+    out[0, 2] = y * sign
+    out[1, 0] = z * sign
+    out[1, 2] = -x * sign
+    out[2, 0] = -y * sign
+    out[2, 1] = x * sign
 
 
 @njit(cache=True)
@@ -138,13 +141,13 @@ def transition_into(lat, h, v, c, f_b, tau_a, tau_g, tau_b, f):  # pragma: no co
         dwen_dp[i, 0] = dwen_dlat[i] / rmh
         dwen_dp[i, 2] = -dwen_dh[i]
     sv = np.zeros((3, 3))
-    _skew_into(sv, 0, 0, vn, ve, vd, 1.0)
+    _skew_into(sv[0:3, 0:3], vn, ve, vd, 1.0)
     f_n = np.empty(3)
     for i in range(3):
         f_n[i] = c[i, 0] * f_b[0] + c[i, 1] * f_b[1] + c[i, 2] * f_b[2]
-    _skew_into(f, VEL0, ATT0, f_n[0], f_n[1], f_n[2], 1.0)
+    _skew_into(f[VEL0 : VEL0 + 3, ATT0 : ATT0 + 3], f_n[0], f_n[1], f_n[2], 1.0)
     wc = 2.0 * w_ie + w_en
-    _skew_into(f, VEL0, VEL0, wc[0], wc[1], wc[2], -1.0)
+    _skew_into(f[VEL0 : VEL0 + 3, VEL0 : VEL0 + 3], wc[0], wc[1], wc[2], -1.0)
     for i in range(3):  # [v x] dw_en/dv and [v x] (2 dw_ie/dp + dw_en/dp)
         for j in range(3):
             acc_v, acc_p = 0.0, 0.0
@@ -159,15 +162,18 @@ def transition_into(lat, h, v, c, f_b, tau_a, tau_g, tau_b, f):  # pragma: no co
     dg_dh = (gravity(lat, h + eps_h) - gravity(lat, h - eps_h)) / (2 * eps_h)
     f[VEL0 + 2, pn] += dg_dlat / rmh
     f[VEL0 + 2, pd] += -dg_dh
-    vel, att = slice(VEL0, VEL0 + 3), slice(ATT0, ATT0 + 3)
-    f[vel, ACC_BIAS0 : ACC_BIAS0 + 3] = c
-    f[vel, ACC_DRIFT0 : ACC_DRIFT0 + 3] = c
     wi = w_ie + w_en
-    _skew_into(f, ATT0, ATT0, wi[0], wi[1], wi[2], -1.0)
-    f[att, POS0 : POS0 + 3] = dwie_dp + dwen_dp
-    f[att, vel] = dwen_dv
-    f[att, GYRO_BIAS0 : GYRO_BIAS0 + 3] = -c
-    f[att, GYRO_DRIFT0 : GYRO_DRIFT0 + 3] = -c
+    _skew_into(f[ATT0 : ATT0 + 3, ATT0 : ATT0 + 3], wi[0], wi[1], wi[2], -1.0)
+    # element by element: a block assignment would make numba compile its shape-mismatch
+    # message (seconds on a first run)
+    for i in range(3):
+        for j in range(3):
+            f[VEL0 + i, ACC_BIAS0 + j] = c[i, j]
+            f[VEL0 + i, ACC_DRIFT0 + j] = c[i, j]
+            f[ATT0 + i, POS0 + j] = dwie_dp[i, j] + dwen_dp[i, j]
+            f[ATT0 + i, VEL0 + j] = dwen_dv[i, j]
+            f[ATT0 + i, GYRO_BIAS0 + j] = -c[i, j]
+            f[ATT0 + i, GYRO_DRIFT0 + j] = -c[i, j]
     for i in range(3):
         f[ACC_DRIFT0 + i, ACC_DRIFT0 + i] = -1.0 / tau_a
         f[GYRO_DRIFT0 + i, GYRO_DRIFT0 + i] = -1.0 / tau_g

@@ -99,6 +99,20 @@ def node_flags(events, ev_gnss, g_ok, t0, interval):  # pragma: no cover - compi
 
 
 @njit(cache=True)
+def _count_to(t, x):  # pragma: no cover - compiled
+    """How many of the increasing ``t`` are <= ``x``: ``np.searchsorted(t, x, side="right")``
+    by bisection (numba's searchsorted is a second of compiling on a first run)."""
+    lo, hi = 0, t.shape[0]
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if t[mid] <= x:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
+@njit(cache=True)
 def _zero_state(x, p, i, variance):  # pragma: no cover - compiled
     """A reset of state ``i``: no error left, its covariance row and column cleared."""
     x[i] = 0.0
@@ -134,6 +148,17 @@ def _pack_transition(phi, out):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
+def _full_row(geo, vel, quat, row, lat, lon, h, v, q):  # pragma: no cover - compiled
+    """Row ``row`` of the full-rate INS: (lat, lon, h), ``v`` (3,) and ``q`` (4,), element by
+    element (a row assignment would make numba compile its shape-mismatch message)."""
+    geo[row, 0], geo[row, 1], geo[row, 2] = lat, lon, h
+    for i in range(3):
+        vel[row, i] = v[i]
+    for i in range(4):
+        quat[row, i] = q[i]
+
+
+@njit(cache=True)
 def _measure(kind, x, p, nav, c, meas, lever, n_pos, tables, work):  # pragma: no cover
     """One scheduled measurement of ``kind`` through the one gated sequential update, in place.
 
@@ -143,8 +168,6 @@ def _measure(kind, x, p, nav, c, meas, lever, n_pos, tables, work):  # pragma: n
     """
     r_tab, r_gate_tab, gate_tab = tables
     idx, val, nnz, z, r, r_gate, y_out, s_out, u, axis = work
-    # ``kind`` is a constant at every call: numba compiles one _measure per kind, each with
-    # only its own kind's rows (the other branches pruned), and each kind's rows once
     if kind == BARO_HEIGHT:
         k, gate = baro_into(
             nav,
@@ -294,12 +317,17 @@ def run(
     out_q = np.empty((n_out, 4))
     out_sig = np.empty((n_out, n))
     out_comp = np.empty((n_out, n - N_NAV))
-    inn = np.full((n_out, 9), np.nan)  # gnss position y (3), gnss velocity y (3), mag y (3)
-    inn_s = np.full((n_out, 9), np.nan)
-    inn_r = np.full((n_out, 9), np.nan)  # the update's R and the gate's, per row
-    inn_rg = np.full((n_out, 9), np.nan)
+    inn = np.empty((n_out, 9))  # gnss position y (3), gnss velocity y (3), mag y (3)
+    inn[:] = np.nan
+    inn_s = np.empty((n_out, 9))
+    inn_s[:] = np.nan
+    inn_r = np.empty((n_out, 9))  # the update's R and the gate's, per row
+    inn_r[:] = np.nan
+    inn_rg = np.empty((n_out, 9))
+    inn_rg[:] = np.nan
     reset_at = np.zeros(n_out, np.bool_)  # a GLITCH reset at the epoch
-    nis = np.full((n_out, 3), np.nan)  # position, velocity, mag
+    nis = np.empty((n_out, 3))  # position, velocity, mag
+    nis[:] = np.nan
     ok = np.zeros((n_out, 3), np.bool_)
     n_bs = 0
     if use_baro:
@@ -308,11 +336,15 @@ def run(
                 n_bs += 1
     b_t = np.empty(n_bs)  # per baro sample: time, innovation, S, NIS, accepted
     b_y = np.empty(n_bs)
-    b_s = np.full(n_bs, np.nan)
-    b_nis = np.full(n_bs, np.nan)
+    b_s = np.empty(n_bs)
+    b_s[:] = np.nan
+    b_nis = np.empty(n_bs)
+    b_nis[:] = np.nan
     b_ok = np.zeros(n_bs, np.bool_)
-    b_r = np.full(n_bs, np.nan)
-    b_rg = np.full(n_bs, np.nan)
+    b_r = np.empty(n_bs)
+    b_r[:] = np.nan
+    b_rg = np.empty(n_bs)
+    b_rg[:] = np.nan
     st_x = np.zeros((n_st, n))
     st_r = np.zeros(n_st, np.bool_)  # a reset at the epoch: the smoother must not cross it
     # the smoother's nodes: P+ and P- as packed triangles, Phi as its dense rows and diagonal
@@ -345,16 +377,18 @@ def run(
     c = np.empty((3, 3))
     t_cur = t0
     t_cov = t0
-    k_cur = np.searchsorted(imu_t, t0, side="right")
+    k_cur = _count_to(imu_t, t0)
     k0 = k_cur
     # the corrected INS at every IMU sample (``full``) and the epoch each row follows (-1: none)
-    k_last = np.searchsorted(imu_t, events[m - 1], side="right") if m else k0
+    k_last = _count_to(imu_t, events[m - 1]) if m else k0
     n_full = k_last - k0 if full else 0
     fr_geo = np.empty((n_full, 3))
     fr_v = np.empty((n_full, 3))
     fr_q = np.empty((n_full, 4))
-    fr_epoch = np.full(n_full, -1, np.int64)
-    last_ok = np.full(3, t0)  # per kind: the last accepted measurement, s
+    fr_epoch = np.empty(n_full, np.int64)
+    fr_epoch[:] = -1
+    last_ok = np.empty(3)  # per kind: the last accepted measurement, s
+    last_ok[:] = t0
     resets = 0
     have_f = False
     structured = False
@@ -376,6 +410,10 @@ def run(
     s_out = np.zeros(kalman.MAX_ROWS)
     axis = np.zeros(kalman.MAX_ROWS, np.int64)
     tables = (r_tab, r_gate_tab, gate_tab)
+    # the kinds as run-time integers, not literals: numba compiles one _measure for all four
+    # (a literal kind compiled one per kind, 4 s more on a first run, for no speed measured)
+    kind_baro, kind_pos = np.int64(BARO_HEIGHT), np.int64(GNSS_POSITION)
+    kind_vel, kind_mag = np.int64(GNSS_VELOCITY), np.int64(MAG_FIELD)
     arm = np.zeros(3)  # the antenna about the IMU (NED, m) and its velocity (m/s), for resets
     arm_v = np.zeros(3)
     work = (idx, val, nnz, z, r, r_gate, y_out, s_out, u_work, axis)
@@ -413,9 +451,7 @@ def run(
             )
             if full:
                 row = k_cur - k0
-                fr_geo[row, 0], fr_geo[row, 1], fr_geo[row, 2] = mech[M_LAT], mech[M_LON], mech[M_H]
-                fr_v[row] = v
-                fr_q[row] = q
+                _full_row(fr_geo, fr_v, fr_q, row, mech[M_LAT], mech[M_LON], mech[M_H], v, q)
                 fr_epoch[row] = o - 1
             t_cur = imu_t[k_cur]
             k_cur += 1
@@ -489,7 +525,7 @@ def run(
         nav[NAV_M_PER_RAD_LAT], nav[NAV_M_PER_RAD_LON] = per_lat, per_lon
         for j in range(b_first, b_count):  # the baro samples since the last epoch, in order
             meas[0], meas[1] = b_y[j], t_e - b_t[j]
-            _, n_b, acc = _measure(BARO_HEIGHT, x, p, nav, c, meas, lever, n_pos, tables, work)
+            _, n_b, acc = _measure(kind_baro, x, p, nav, c, meas, lever, n_pos, tables, work)
             b_y[j], b_s[j], b_nis[j], b_ok[j] = y_out[0], s_out[0], n_b, acc
             b_r[j], b_rg[j] = r[0], r_gate[0]
             if acc:
@@ -508,7 +544,7 @@ def run(
             for i in range(3):
                 meas[MEAS_VALUE + i] = g_val[gi, i]
                 meas[MEAS_R + i], meas[MEAS_R_GATE + i] = g_r[gi, i], g_rg[gi, i]
-            k, n_p, acc_p = _measure(GNSS_POSITION, x, p, nav, c, meas, lever, n_pos, tables, work)
+            k, n_p, acc_p = _measure(kind_pos, x, p, nav, c, meas, lever, n_pos, tables, work)
             for i in range(k):
                 inn[o, axis[i]], inn_s[o, axis[i]] = y_out[i], s_out[i]
                 inn_r[o, axis[i]], inn_rg[o, axis[i]] = r[i], r_gate[i]
@@ -516,9 +552,7 @@ def run(
             for i in range(3):
                 meas[MEAS_VALUE + i] = g_val[gi, 3 + i]
                 meas[MEAS_R + i], meas[MEAS_R_GATE + i] = g_r[gi, 3 + i], g_rg[gi, 3 + i]
-            k_v, n_v, acc_v = _measure(
-                GNSS_VELOCITY, x, p, nav, c, meas, lever, n_pos, tables, work
-            )
+            k_v, n_v, acc_v = _measure(kind_vel, x, p, nav, c, meas, lever, n_pos, tables, work)
             for i in range(k_v):
                 inn[o, 3 + axis[i]], inn_s[o, 3 + axis[i]] = y_out[i], s_out[i]
                 inn_r[o, 3 + axis[i]], inn_rg[o, 3 + axis[i]] = r[i], r_gate[i]
@@ -569,9 +603,7 @@ def run(
                 meas[MEAS_VALUE + 2] = mb[2] - age * wz - comp[_MB + 2]
                 for a in range(3):
                     nav[NAV_FIELD + a] = m_earth[j_mag, a]
-                k_m, n_m, acc_m = _measure(
-                    MAG_FIELD, x, p, nav, c, meas, lever, n_pos, tables, work
-                )
+                k_m, n_m, acc_m = _measure(kind_mag, x, p, nav, c, meas, lever, n_pos, tables, work)
                 for i in range(k_m):
                     inn[o, 6 + axis[i]], inn_s[o, 6 + axis[i]] = y_out[i], s_out[i]
                     inn_r[o, 6 + axis[i]], inn_rg[o, 6 + axis[i]] = r[i], r_gate[i]
@@ -583,7 +615,8 @@ def run(
             break
         reset_at[o] = reset_here
         if store:
-            st_x[o] = x
+            for i in range(n):
+                st_x[o, i] = x[i]
             st_r[o] = reset_here
             kalman.pack_upper_into(p, st_pp[o])
         # closed-loop feedback, then the error state is zero again
@@ -618,17 +651,18 @@ def run(
         mech[M_LAT], mech[M_LON], mech[M_H] = lat, lon, h
         if full and k_cur > k0:  # the sample at the epoch: corrected
             row = k_cur - 1 - k0
-            fr_geo[row, 0], fr_geo[row, 1], fr_geo[row, 2] = lat, lon, h
-            fr_v[row] = v
-            fr_q[row] = q
+            _full_row(fr_geo, fr_v, fr_q, row, lat, lon, h, v, q)
             fr_epoch[row] = o
         out_t[o] = t_cur
         out_geo[o, 0], out_geo[o, 1], out_geo[o, 2] = lat, lon, h
-        out_v[o] = v
-        out_q[o] = q
+        for i in range(3):
+            out_v[o, i] = v[i]
+        for i in range(4):
+            out_q[o, i] = q[i]
         for i in range(n):
             out_sig[o, i] = np.sqrt(p[i, i])
-        out_comp[o] = comp
+        for i in range(n - N_NAV):
+            out_comp[o, i] = comp[i]
         o += 1
     return (
         out_t,

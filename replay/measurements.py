@@ -140,15 +140,16 @@ def baro_into(
 
 
 @njit(cache=True)
-def _gnss_tail(kind, meas, lever_b, arm, idx, val, nnz, r, r_gate, axis, gate_tab, m):
+def _gnss_tail(meas, lever_b, arm, idx, val, nnz, r, r_gate, axis, gates, m):
     """The GNSS kinds' common end: the lever arm's rows on the misalignment, the R per axis,
-    and (rows, gate)."""
+    and (rows, gate); ``gates`` is the kind's row of the gate table (the kind itself is not
+    passed: a literal kind would make numba compile this once per kind)."""
     if lever_b[0] != 0.0 or lever_b[1] != 0.0 or lever_b[2] != 0.0:
         _skew_rows(idx, val, nnz, arm, axis, m)
     for i in range(m):
         r[i] = meas[MEAS_R + axis[i]]
         r_gate[i] = meas[MEAS_R_GATE + axis[i]]
-    return m, gate_tab[kind, m]
+    return m, gates[m]
 
 
 @njit(cache=True)
@@ -174,7 +175,7 @@ def gnss_position_into(
     arm = np.zeros(3)
     if lever_b[0] != 0.0 or lever_b[1] != 0.0 or lever_b[2] != 0.0:
         _rotate_into(mat_nb, lever_b, arm)
-    m = 0
+    m = np.int64(0)  # int64 from the start: a literal 0 has numba compile _gnss_tail twice
     for a in range(n_pos):
         if np.isnan(meas[MEAS_VALUE + a]):
             continue
@@ -187,7 +188,7 @@ def gnss_position_into(
         idx[m, 0], val[m, 0], nnz[m], axis[m] = POS0 + a, 1.0, 1, a
         m += 1
     return _gnss_tail(
-        GNSS_POSITION, meas, lever_b, arm, idx, val, nnz, r, r_gate, axis, gate_tab, m
+        meas, lever_b, arm, idx, val, nnz, r, r_gate, axis, gate_tab[GNSS_POSITION], m
     )
 
 
@@ -214,7 +215,7 @@ def gnss_velocity_into(
     arm = np.zeros(3)
     if lever_b[0] != 0.0 or lever_b[1] != 0.0 or lever_b[2] != 0.0:
         antenna_velocity_into(mat_nb, nav[NAV_W : NAV_W + 3], lever_b, arm)
-    m = 0
+    m = np.int64(0)  # int64 from the start: a literal 0 has numba compile _gnss_tail twice
     for a in range(3):
         if np.isnan(meas[MEAS_VALUE + a]):
             continue
@@ -222,7 +223,7 @@ def gnss_velocity_into(
         idx[m, 0], val[m, 0], nnz[m], axis[m] = VEL0 + a, 1.0, 1, a
         m += 1
     return _gnss_tail(
-        GNSS_VELOCITY, meas, lever_b, arm, idx, val, nnz, r, r_gate, axis, gate_tab, m
+        meas, lever_b, arm, idx, val, nnz, r, r_gate, axis, gate_tab[GNSS_VELOCITY], m
     )
 
 

@@ -388,6 +388,9 @@ class _Writer:
             MinMax-decimate to ``max_hz`` where the samples are faster.
         """
         n = t.size
+        # one layout for the compiled row pickers (a column of a 2-D array is strided, and
+        # each layout is a compilation of its own on a first run)
+        v = np.ascontiguousarray(v)
         hit = self._breaks.get(id(t))
         if hit is None or hit[0] is not t:  # the series on one time base share its breaks
             hit = (t, *_breaks(t, self.gaps), self._gap_edges(t))
@@ -410,7 +413,7 @@ class _Writer:
             index = np.flatnonzero(_minmax_rows(t, v, fixed, 1.0 / bin_s))
             how = f"min and max of each {bin_s:g} s"
         if (tolerance is not None or relative > 0) and self.simplify and n > 2:
-            tol = np.asarray(0.0 if tolerance is None else tolerance, float).reshape(-1)
+            tol = np.ascontiguousarray(0.0 if tolerance is None else tolerance, float).reshape(-1)
             if index is None:
                 index = np.flatnonzero(_simplified_rows(t, v, tol, relative, fixed))
             else:

@@ -208,7 +208,7 @@ def step_into(s, dt, ax, ay, az, bx, by, bz, c, qw):  # pragma: no cover - compi
     s[M_DT] = dt
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _step(
     lat,
     lon,

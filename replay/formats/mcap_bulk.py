@@ -506,9 +506,7 @@ def _walk(data, start, end, top_level, msgs, others, indexed):  # pragma: no cov
             break
         if op == _OP_MESSAGE and n >= _MESSAGE_HEADER:
             if n_msgs == msgs.shape[0]:
-                grown = np.empty((2 * n_msgs + 256, 5), dtype=np.int64)
-                grown[:n_msgs] = msgs[:n_msgs]
-                msgs = grown
+                msgs = _grown(msgs, n_msgs, 2 * n_msgs + 256)
             b = p + _RECORD_HEADER
             msgs[n_msgs, 0] = p
             msgs[n_msgs, 1] = n
@@ -533,15 +531,25 @@ def _walk(data, start, end, top_level, msgs, others, indexed):  # pragma: no cov
                 n_unknown += 1
         else:
             if n_others == others.shape[0]:
-                grown = np.empty((2 * n_others + 16, 3), dtype=np.int64)
-                grown[:n_others] = others[:n_others]
-                others = grown
+                others = _grown(others, n_others, 2 * n_others + 16)
             others[n_others, 0] = op
             others[n_others, 1] = p
             others[n_others, 2] = n
             n_others += 1
         p += _RECORD_HEADER + n
     return msgs, n_msgs, others, n_others, n_unknown, p, status
+
+
+@njit(cache=True)
+def _grown(rows, n, size):  # pragma: no cover - compiled
+    """A (size, k) int64 table holding ``rows``' first ``n`` rows, copied element by element
+    (a slice assignment would make numba compile its shape-mismatch message, seconds on a
+    first run)."""
+    out = np.empty((size, rows.shape[1]), dtype=np.int64)
+    for i in range(n):
+        for j in range(rows.shape[1]):
+            out[i, j] = rows[i, j]
+    return out
 
 
 @njit(cache=True, nogil=True)
