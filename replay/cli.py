@@ -472,6 +472,10 @@ def _main(argv: Sequence[str] | None) -> int:
     items = list(zip(args.logs, rrds, tables, strict=True))
     if not args.info and (args.scheduler is not None or args.workers not in (None, 1)):
         return _replay_spread(items, args, options)
+    if not args.info:  # a first run: the later stages' kernels compile in a second process
+        from replay.warmup import start
+
+        start()
     codes = []
     for item in items:  # in this process: the output streams as each log is done
         code, obj = _replay_guarded(item, args, options)

@@ -1,0 +1,168 @@
+"""A first run's later kernels, compiled ahead in a second process.
+
+On the first run after install numba's cache is empty, and one process compiles every kernel
+in turn as it is first called: the reader's, the loose filter's loop (most of it), then the
+separate scheme's mechanization, the smoother's backward pass and the recording's row pickers.
+Those last ones do not wait on the log or on the loose filter, and their arguments' types are
+known before the log is read (``SIGNATURES``). Where this process has two CPUs and their cache
+is empty, :func:`start` compiles them in a child process (``python -m replay.warmup``) into the
+same cache while this one reads the log and compiles the loose loop; each is then loaded from
+the cache where it is first called.
+
+Nothing waits for the child and nothing depends on it. A kernel that is not in the cache yet
+when it is called (a slow child, a failed one, a signature that does not match the call) is
+compiled where it is called, as without this module; the cache's writes are numba's own. One
+child at a time compiles (a lock file), so runs started together do not compile the same
+kernels over and over. ``tests/test_warmup.py`` checks that the signatures are the calls'.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import subprocess
+import sys
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+#: the kernels compiled ahead, in the order they are needed: (module, function)
+KERNELS = (
+    ("replay.loose_kernel", "_measure"),
+    ("replay.strapdown", "_mechanize"),
+    ("replay.smoother", "_rts"),
+    ("replay.recording", "_minmax_rows"),
+    ("replay.recording", "_simplified_rows"),
+)
+
+
+def signatures() -> dict[tuple[str, str], tuple[Any, ...]]:
+    """Each kernel's argument types (numba types) as the replay calls it."""
+    from numba import types
+
+    f8, i8 = types.float64, types.int64
+    vec, mat, flags, ints = (
+        types.float64[::1],
+        types.float64[:, ::1],
+        types.boolean[::1],
+        types.int64[::1],
+    )
+    tables = types.Tuple((vec, vec, mat))  # R, R_gate, gate per kind
+    work = types.Tuple((types.int64[:, ::1], mat, ints, vec, vec, vec, vec, vec, vec, ints))
+    return {
+        # kind, x, p, nav, c, meas, lever, n_pos, tables, work
+        ("replay.loose_kernel", "_measure"): (i8, vec, mat, vec, mat, vec, vec, i8, tables, work),
+        # t0, t, dth, dv, lat, lon, h, v0, q0, r_idx, r_val, r_flag
+        ("replay.strapdown", "_mechanize"): (
+            f8,
+            vec,
+            mat,
+            mat,
+            f8,
+            f8,
+            f8,
+            vec,
+            vec,
+            ints,
+            mat,
+            ints,
+        ),
+        # x_plus, p_plus, p_minus, phi, reset, n_dense
+        ("replay.smoother", "_rts"): (mat, mat, mat, mat, flags, i8),
+        # t, v, fixed, bins_per_s
+        ("replay.recording", "_minmax_rows"): (vec, vec, flags, f8),
+        # t, v, tol, relative, fixed
+        ("replay.recording", "_simplified_rows"): (vec, vec, vec, f8, flags),
+    }
+
+
+def dispatcher(kernel: tuple[str, str]) -> Any:
+    """The numba dispatcher of ``(module, function)``, one of ``KERNELS``."""
+    from replay import loose_kernel, recording, smoother, strapdown
+
+    modules = {
+        "replay.loose_kernel": loose_kernel,
+        "replay.strapdown": strapdown,
+        "replay.smoother": smoother,
+        "replay.recording": recording,
+    }
+    module, name = kernel
+    if kernel not in KERNELS:
+        raise KeyError(f"{module}.{name} is not a kernel compiled ahead")
+    return getattr(modules[module], name)
+
+
+def uncached(kernels: tuple[tuple[str, str], ...] = KERNELS) -> list[tuple[str, str]]:
+    """The kernels whose numba cache holds nothing for their current source."""
+    out = []
+    for kernel in kernels:
+        try:  # numba's cache index: empty when missing, or made from another source
+            index = dispatcher(kernel)._cache._cache_file._load_index()
+        except Exception:  # an internal of numba's: where it has moved, compile nothing ahead
+            continue
+        if not index:
+            out.append(kernel)
+    return out
+
+
+def start() -> subprocess.Popen[bytes] | None:
+    """The child compiling the uncached kernels, or None (all cached, or one CPU only)."""
+    from replay.cluster import free_cpus
+
+    if free_cpus() < 2:  # one CPU: the child would only take it from this process
+        return None
+    kernels = uncached()
+    if not kernels:
+        return None
+    names = [f"{module}:{name}" for module, name in kernels]
+    try:
+        return subprocess.Popen(
+            [sys.executable, "-m", "replay.warmup", *names],
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+    except OSError:  # no process to spare: compile where called
+        return None
+
+
+@contextlib.contextmanager
+def _only_child() -> Iterator[bool]:
+    """True while this process holds the warm-up lock (another child compiling: False)."""
+    import fcntl
+
+    lock = Path(tempfile.gettempdir()) / f"insreplay-warmup-{os.getuid()}.lock"
+    with open(lock, "a") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            yield False
+            return
+        try:
+            yield True
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def compile_ahead(kernels: list[tuple[str, str]]) -> None:
+    """Compile ``kernels`` for their ``signatures()`` into numba's cache."""
+    sigs = signatures()
+    for kernel in kernels:
+        if kernel in uncached((kernel,)):  # another run may have compiled it meanwhile
+            dispatcher(kernel).compile(sigs[kernel])
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m replay.warmup module:function ...``: compile those kernels (the lock's
+    holder only); exit 0 either way."""
+    kernels = [tuple(a.split(":", 1)) for a in (sys.argv[1:] if argv is None else argv)]
+    known = [k for k in kernels if k in KERNELS]
+    with _only_child() as mine:
+        if mine:
+            compile_ahead(known)  # type: ignore[arg-type]
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
