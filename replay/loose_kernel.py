@@ -317,6 +317,7 @@ def run(
     out_q = np.empty((n_out, 4))
     out_sig = np.empty((n_out, n))
     out_comp = np.empty((n_out, n - N_NAV))
+    # NaN-filled by assignment, not np.full: that is one more compilation per shape's type
     inn = np.empty((n_out, 9))  # gnss position y (3), gnss velocity y (3), mag y (3)
     inn[:] = np.nan
     inn_s = np.empty((n_out, 9))
