@@ -98,11 +98,25 @@ def _skew_into(out, x, y, z, sign):  # pragma: no cover - compiled
     out[2, 1] = x * sign
 
 
+#: rows of ``transition_into``'s workspace, (TRANSITION_WORK, 3) float64
+TRANSITION_WORK = 18
+
+
 @njit(cache=True)
-def transition_into(lat, h, v, c, f_b, tau_a, tau_g, tau_b, f):  # pragma: no cover - compiled
+def transition_into(lat, h, v, c, f_b, tau_a, tau_g, tau_b, f, work):  # pragma: no cover
     """F at one navigation state into ``f`` (n, n), n >= 22 (the states after the 22nd, the
-    magnetometer's hard iron, are random constants: zero rows); see :func:`transition_matrix`."""
+    magnetometer's hard iron, are random constants: zero rows); see :func:`transition_matrix`.
+
+    ``work`` (TRANSITION_WORK, 3) holds its rates and their derivatives: the filter rebuilds F
+    at every epoch, and allocates nothing there.
+    """
     f[:, :] = 0.0
+    work[:, :] = 0.0
+    w_ie, w_en, dwie_dlat = work[0], work[1], work[2]
+    dwen_dlat, dwen_dh, f_n = work[3], work[4], work[5]
+    # 3x3 blocks, as views of one layout (_skew_into's)
+    dwen_dv, dwie_dp = work[6:9, 0:3], work[9:12, 0:3]
+    dwen_dp, sv = work[12:15, 0:3], work[15:18, 0:3]
     vn, ve, vd = v[0], v[1], v[2]
     s, co = np.sin(lat), np.cos(lat)
     w2 = 1.0 - _E2 * s * s
@@ -122,32 +136,27 @@ def transition_into(lat, h, v, c, f_b, tau_a, tau_g, tau_b, f):  # pragma: no co
     f[pe, pe] = (dr_n * lat_dot + h_dot) / rnh - t * lat_dot
     f[pe, pd] = ve / rnh
     f[pd, VEL0 + 2] = 1.0
-    w_ie = np.array([_W * co, 0.0, -_W * s])
-    w_en = np.array([ve / rnh, -vn / rmh, -ve * t / rnh])
-    dwie_dlat = np.array([-_W * s, 0.0, -_W * co])
-    dwen_dlat = np.array(
-        [-ve * dr_n / rnh**2, vn * dr_m / rmh**2, -ve * (1.0 / (co * co) / rnh - t * dr_n / rnh**2)]
-    )
-    dwen_dh = np.array([-ve / rnh**2, vn / rmh**2, ve * t / rnh**2])
-    dwen_dv = np.zeros((3, 3))
+    w_ie[0], w_ie[1], w_ie[2] = _W * co, 0.0, -_W * s
+    w_en[0], w_en[1], w_en[2] = ve / rnh, -vn / rmh, -ve * t / rnh
+    dwie_dlat[0], dwie_dlat[1], dwie_dlat[2] = -_W * s, 0.0, -_W * co
+    dwen_dlat[0] = -ve * dr_n / rnh**2
+    dwen_dlat[1] = vn * dr_m / rmh**2
+    dwen_dlat[2] = -ve * (1.0 / (co * co) / rnh - t * dr_n / rnh**2)
+    dwen_dh[0], dwen_dh[1], dwen_dh[2] = -ve / rnh**2, vn / rmh**2, ve * t / rnh**2
     dwen_dv[0, 1] = 1.0 / rnh
     dwen_dv[1, 0] = -1.0 / rmh
     dwen_dv[2, 1] = -t / rnh
     # d(w)/d(position error): columns N (via dlat = dp_N / rmh) and D (dh = -dp_D)
-    dwie_dp = np.zeros((3, 3))
-    dwen_dp = np.zeros((3, 3))
     for i in range(3):
         dwie_dp[i, 0] = dwie_dlat[i] / rmh
         dwen_dp[i, 0] = dwen_dlat[i] / rmh
         dwen_dp[i, 2] = -dwen_dh[i]
-    sv = np.zeros((3, 3))
-    _skew_into(sv[0:3, 0:3], vn, ve, vd, 1.0)
-    f_n = np.empty(3)
+    _skew_into(sv, vn, ve, vd, 1.0)
     for i in range(3):
         f_n[i] = c[i, 0] * f_b[0] + c[i, 1] * f_b[1] + c[i, 2] * f_b[2]
     _skew_into(f[VEL0 : VEL0 + 3, ATT0 : ATT0 + 3], f_n[0], f_n[1], f_n[2], 1.0)
-    wc = 2.0 * w_ie + w_en
-    _skew_into(f[VEL0 : VEL0 + 3, VEL0 : VEL0 + 3], wc[0], wc[1], wc[2], -1.0)
+    wc0, wc1, wc2 = 2.0 * w_ie[0] + w_en[0], 2.0 * w_ie[1] + w_en[1], 2.0 * w_ie[2] + w_en[2]
+    _skew_into(f[VEL0 : VEL0 + 3, VEL0 : VEL0 + 3], wc0, wc1, wc2, -1.0)
     for i in range(3):  # [v x] dw_en/dv and [v x] (2 dw_ie/dp + dw_en/dp)
         for j in range(3):
             acc_v, acc_p = 0.0, 0.0
@@ -162,8 +171,8 @@ def transition_into(lat, h, v, c, f_b, tau_a, tau_g, tau_b, f):  # pragma: no co
     dg_dh = (gravity(lat, h + eps_h) - gravity(lat, h - eps_h)) / (2 * eps_h)
     f[VEL0 + 2, pn] += dg_dlat / rmh
     f[VEL0 + 2, pd] += -dg_dh
-    wi = w_ie + w_en
-    _skew_into(f[ATT0 : ATT0 + 3, ATT0 : ATT0 + 3], wi[0], wi[1], wi[2], -1.0)
+    wi0, wi1, wi2 = w_ie[0] + w_en[0], w_ie[1] + w_en[1], w_ie[2] + w_en[2]
+    _skew_into(f[ATT0 : ATT0 + 3, ATT0 : ATT0 + 3], wi0, wi1, wi2, -1.0)
     # element by element: a block assignment would make numba compile its shape-mismatch
     # message (seconds on a first run)
     for i in range(3):
@@ -239,6 +248,7 @@ def transition_matrix(
         imu.gyro.drift.tau_s,
         float(baro_tau_s),
         f,
+        np.empty((TRANSITION_WORK, 3)),
     )
     return f
 

@@ -35,15 +35,18 @@ COV_OK, COV_NOT_FINITE, COV_NOT_POSITIVE = 0, 1, 2
 
 
 @njit(cache=True)
-def predict_into(p, phi, qd, n_dense, out):  # pragma: no cover - compiled
-    """``out = Phi P Phi' + Qd``, symmetrised (P, Phi, Qd, out: (n, n)).
+def predict_into(p, phi, qd, n_dense, out, m):  # pragma: no cover - compiled
+    """``out = Phi P Phi' + Qd``, symmetrised (P, Phi, Qd, out: (n, n)); ``m`` (>= n_dense, n)
+    is workspace (the filter predicts at every epoch, and allocates nothing there).
 
     Rows ``n_dense`` and after of Phi must be diagonal (states that only decay, as Gauss-Markov
     states do): only the first ``n_dense`` rows are multiplied out in full. ``n_dense = n``
     makes no assumption. ``Phi P Phi'`` is symmetric, so only its upper triangle is computed.
     """
     n = p.shape[0]
-    m = np.zeros((n_dense, n))  # the dense rows of Phi P, row by row along the rows of P
+    for i in range(n_dense):  # m: the dense rows of Phi P, row by row along the rows of P
+        for j in range(n):
+            m[i, j] = 0.0
     for i in range(n_dense):
         for k in range(n):
             f = phi[i, k]
@@ -286,6 +289,7 @@ def predict(
         np.ascontiguousarray(qd, float),
         p.shape[0],
         out,
+        np.empty_like(out),
     )
     return phi @ x, out
 

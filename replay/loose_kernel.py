@@ -27,6 +27,7 @@ from replay.error_model import (
     N_STATES,
     POS0,
     SE_BARO,
+    TRANSITION_WORK,
     VEL0,
     noise_into,
     transition_into,
@@ -397,6 +398,11 @@ def run(
     f = np.zeros((n, n))
     phi = np.eye(n)
     qd = np.zeros((n, n))
+    # the workspaces of an epoch, made once: the loop allocates nothing per epoch or sample
+    # (tests/test_loose.py counts its allocations)
+    f_work = np.empty((TRANSITION_WORK, 3))
+    phi_p = np.empty((n, n))
+    x = np.zeros(n)
     qa = np.empty(4)
     qb = np.empty(4)
     nav = np.zeros(NAV_SIZE)
@@ -485,7 +491,7 @@ def run(
             for a in range(3):
                 f_b[a] = -c[2, a] * g_here
         if (not have_f) or t_e - t_f >= prm[P_F_REFRESH] - 1e-9 or abs(dt - dt_f) > 0.01 * dt_f:
-            transition_into(lat, h, v, c, f_b, tau_a, tau_g, tau_b, f)
+            transition_into(lat, h, v, c, f_b, tau_a, tau_g, tau_b, f, f_work)
             kalman.discretize_into(f, dt, phi)
             noise_into(
                 c,
@@ -503,7 +509,7 @@ def run(
             have_f, t_f, dt_f = True, t_e, dt
             structured = kalman.diagonal_below(phi, N_NAV)
         # P = Phi P Phi' + Qd
-        kalman.predict_into(p, phi, qd, N_NAV if structured else n, p_next)
+        kalman.predict_into(p, phi, qd, N_NAV if structured else n, p_next, phi_p)
         p, p_next = p_next, p
         while j_shock < shock_t.shape[0] and shock_t[j_shock] <= t_e:
             _add_shock(p, t_e - shock_t[j_shock], shock_var[j_shock, 0], shock_var[j_shock, 1])
@@ -517,7 +523,8 @@ def run(
             comp[_AD + a] *= da
             comp[_GD + a] *= dg
         comp[SE_BARO] *= db
-        x = np.zeros(n)
+        for i in range(n):
+            x[i] = 0.0
         reset_here = False
         nav[NAV_LAT], nav[NAV_LON], nav[NAV_H] = lat_e, lon_e, h_e
         for a in range(3):

@@ -61,44 +61,56 @@ MEAS_VALUE, MEAS_R, MEAS_R_GATE = 0, 3, 6
 MEAS_SIZE = 9
 
 
+# The measurement step runs at every epoch: its helpers pass 3-vectors as three floats, so that
+# it allocates nothing (``tests/test_loose.py`` counts the loop's allocations).
+
+
 @njit(cache=True)
-def _rotate_into(mat, v, out):  # pragma: no cover - compiled
-    """``out = mat @ v`` for a 3x3 matrix, without a BLAS call."""
-    for i in range(3):
-        out[i] = mat[i, 0] * v[0] + mat[i, 1] * v[1] + mat[i, 2] * v[2]
+def _rotated(mat, x, y, z):  # pragma: no cover - compiled
+    """``mat @ (x, y, z)`` for a 3x3 matrix, as three floats."""
+    return (
+        mat[0, 0] * x + mat[0, 1] * y + mat[0, 2] * z,
+        mat[1, 0] * x + mat[1, 1] * y + mat[1, 2] * z,
+        mat[2, 0] * x + mat[2, 1] * y + mat[2, 2] * z,
+    )
+
+
+@njit(cache=True)
+def _antenna_velocity(mat_nb, w_b, lever_b):  # pragma: no cover - compiled
+    """The antenna's velocity about the IMU, ``mat_nb (w_b x lever_b)``, as three floats."""
+    cx = w_b[1] * lever_b[2] - w_b[2] * lever_b[1]
+    cy = w_b[2] * lever_b[0] - w_b[0] * lever_b[2]
+    cz = w_b[0] * lever_b[1] - w_b[1] * lever_b[0]
+    return _rotated(mat_nb, cx, cy, cz)
 
 
 @njit(cache=True)
 def antenna_velocity_into(mat_nb, w_b, lever_b, out):  # pragma: no cover - compiled
     """The antenna's velocity about the IMU, ``mat_nb (w_b x lever_b)``, into ``out`` (3,)."""
-    c = np.empty(3)
-    c[0] = w_b[1] * lever_b[2] - w_b[2] * lever_b[1]
-    c[1] = w_b[2] * lever_b[0] - w_b[0] * lever_b[2]
-    c[2] = w_b[0] * lever_b[1] - w_b[1] * lever_b[0]
-    _rotate_into(mat_nb, c, out)
+    out[0], out[1], out[2] = _antenna_velocity(mat_nb, w_b, lever_b)
 
 
 @njit(cache=True)
 def antenna_offset_into(mat_nb, lever_b, out):  # pragma: no cover - compiled
     """The antenna's offset from the IMU in NED, ``mat_nb lever_b``, into ``out`` (3,)."""
-    _rotate_into(mat_nb, lever_b, out)
+    out[0], out[1], out[2] = _rotated(mat_nb, lever_b[0], lever_b[1], lever_b[2])
 
 
 @njit(cache=True)
-def _skew_rows(idx, val, nnz, a, axis, n_rows):  # pragma: no cover - compiled
+def _skew_rows(idx, val, nnz, a0, a1, a2, axis, n_rows):  # pragma: no cover - compiled
     """Append ``[a x]`` on the misalignment states to the sparse rows 0..n_rows-1, row ``i``
-    being the NED axis ``axis[i]``."""
+    being the NED axis ``axis[i]``; a = (a0, a1, a2)."""
     for i in range(n_rows):
         ax = axis[i]
         for j in range(3):
             if ax == j:
                 continue
             if ax == 0:
-                v = -a[2] if j == 1 else a[1]
+                v = -a2 if j == 1 else a1
             elif ax == 1:
-                v = a[2] if j == 0 else -a[0]
+                v = a2 if j == 0 else -a0
             else:
-                v = -a[1] if j == 0 else a[0]
+                v = -a1 if j == 0 else a0
             idx[i, nnz[i]] = ATT0 + j
             val[i, nnz[i]] = v
             nnz[i] += 1
@@ -140,12 +152,12 @@ def baro_into(
 
 
 @njit(cache=True)
-def _gnss_tail(meas, lever_b, arm, idx, val, nnz, r, r_gate, axis, gates, m):
+def _gnss_tail(meas, lever_b, a0, a1, a2, idx, val, nnz, r, r_gate, axis, gates, m):
     """The GNSS kinds' common end: the lever arm's rows on the misalignment, the R per axis,
     and (rows, gate); ``gates`` is the kind's row of the gate table (the kind itself is not
     passed: a literal kind would make numba compile this once per kind)."""
     if lever_b[0] != 0.0 or lever_b[1] != 0.0 or lever_b[2] != 0.0:
-        _skew_rows(idx, val, nnz, arm, axis, m)
+        _skew_rows(idx, val, nnz, a0, a1, a2, axis, m)
     for i in range(m):
         r[i] = meas[MEAS_R + axis[i]]
         r_gate[i] = meas[MEAS_R_GATE + axis[i]]
@@ -172,23 +184,23 @@ def gnss_position_into(
 ):  # pragma: no cover - compiled
     """``model`` for ``GNSS_POSITION`` (its arguments but the kind)."""
     _clear(nnz)
-    arm = np.zeros(3)
+    a0, a1, a2 = 0.0, 0.0, 0.0  # the antenna about the IMU, NED, m
     if lever_b[0] != 0.0 or lever_b[1] != 0.0 or lever_b[2] != 0.0:
-        _rotate_into(mat_nb, lever_b, arm)
+        a0, a1, a2 = _rotated(mat_nb, lever_b[0], lever_b[1], lever_b[2])
     m = np.int64(0)  # int64 from the start: a literal 0 has numba compile _gnss_tail twice
     for a in range(n_pos):
         if np.isnan(meas[MEAS_VALUE + a]):
             continue
         if a == 0:
-            z[m] = (nav[NAV_LAT] - meas[0]) * nav[NAV_M_PER_RAD_LAT] + arm[0]
+            z[m] = (nav[NAV_LAT] - meas[0]) * nav[NAV_M_PER_RAD_LAT] + a0
         elif a == 1:
-            z[m] = (nav[NAV_LON] - meas[1]) * nav[NAV_M_PER_RAD_LON] + arm[1]
+            z[m] = (nav[NAV_LON] - meas[1]) * nav[NAV_M_PER_RAD_LON] + a1
         else:
-            z[m] = -(nav[NAV_H] - meas[2]) + arm[2]
+            z[m] = -(nav[NAV_H] - meas[2]) + a2
         idx[m, 0], val[m, 0], nnz[m], axis[m] = POS0 + a, 1.0, 1, a
         m += 1
     return _gnss_tail(
-        meas, lever_b, arm, idx, val, nnz, r, r_gate, axis, gate_tab[GNSS_POSITION], m
+        meas, lever_b, a0, a1, a2, idx, val, nnz, r, r_gate, axis, gate_tab[GNSS_POSITION], m
     )
 
 
@@ -212,9 +224,9 @@ def gnss_velocity_into(
 ):  # pragma: no cover - compiled
     """``model`` for ``GNSS_VELOCITY`` (its arguments but the kind)."""
     _clear(nnz)
-    arm = np.zeros(3)
+    arm = (0.0, 0.0, 0.0)  # the antenna's velocity about the IMU, NED, m/s
     if lever_b[0] != 0.0 or lever_b[1] != 0.0 or lever_b[2] != 0.0:
-        antenna_velocity_into(mat_nb, nav[NAV_W : NAV_W + 3], lever_b, arm)
+        arm = _antenna_velocity(mat_nb, nav[NAV_W : NAV_W + 3], lever_b)
     m = np.int64(0)  # int64 from the start: a literal 0 has numba compile _gnss_tail twice
     for a in range(3):
         if np.isnan(meas[MEAS_VALUE + a]):
@@ -223,7 +235,19 @@ def gnss_velocity_into(
         idx[m, 0], val[m, 0], nnz[m], axis[m] = VEL0 + a, 1.0, 1, a
         m += 1
     return _gnss_tail(
-        meas, lever_b, arm, idx, val, nnz, r, r_gate, axis, gate_tab[GNSS_VELOCITY], m
+        meas,
+        lever_b,
+        arm[0],
+        arm[1],
+        arm[2],
+        idx,
+        val,
+        nnz,
+        r,
+        r_gate,
+        axis,
+        gate_tab[GNSS_VELOCITY],
+        m,
     )
 
 

@@ -113,7 +113,7 @@ def test_predict_uses_the_decaying_rows_only_when_told():
     qd = np.diag(rng.uniform(0.0, 0.1, n))
     assert kalman.diagonal_below(phi, 3) and not kalman.diagonal_below(phi, 2)
     out = np.empty((n, n))
-    kalman.predict_into(p, phi, qd, 3, out)
+    kalman.predict_into(p, phi, qd, 3, out, np.full((3, n), np.nan))  # its workspace dirty
     np.testing.assert_allclose(out, phi @ p @ phi.T + qd, atol=1e-12)
 
 

@@ -457,3 +457,39 @@ def test_averages_that_miss_part_of_their_interval_leave_a_shock_uncertain():
     assert shocks is not None and set(np.round(shocks.t, 3)) == {t[1000].round(3), t[1001].round(3)}
     np.testing.assert_allclose(np.sqrt(shocks.var_velocity), 2.4 / 0.005 * 0.001, rtol=1e-9)
     assert Shocks.from_coverage(t, np.tile([0.0, 0.0, -9.81], (t.size, 1)), covered) is None
+
+
+@pytest.mark.parametrize(
+    ("height", "lever"), [("baro", (0.0, 0.0, 0.0)), ("gnss", (0.3, -0.1, -0.2))]
+)
+def test_the_compiled_loop_allocates_nothing_per_epoch(height, lever):
+    """numba's own count of the loop's allocations is the same for a flight twice as long:
+    its arrays are made once, before the first sample (the issue asks for no allocation per
+    event)."""
+    from numba.core.runtime import _nrt_python, rtsys
+
+    counts = []
+    for duration in (40.0, 80.0):
+        flight = simulate(
+            load_scenario("paper"), SPEC, SimulationConfig(seed=3, duration_s=duration)
+        )
+        start, init = loose_start(flight, SPEC, height, np.random.default_rng(3))
+        options = LooseOptions(height_source=height, lever_arm_b=lever)
+
+        def once(flight=flight, start=start, init=init, options=options):
+            return run_loose(
+                flight, start, SPEC, init, options, baro_offset_m=17.0, store_smoother=True
+            )
+
+        once()  # compiled or loaded before counting
+        enabled = _nrt_python.memsys_stats_enabled()
+        _nrt_python.memsys_enable_stats()
+        try:
+            before = rtsys.get_allocation_stats().alloc
+            result = once()
+            counts.append(rtsys.get_allocation_stats().alloc - before)
+        finally:
+            if not enabled:
+                _nrt_python.memsys_disable_stats()
+        assert result.diagnostics.smoother.x_plus.shape[0] > 10 * duration - 5  # 10 Hz epochs
+    assert counts[0] == counts[1], counts
