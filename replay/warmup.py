@@ -110,7 +110,7 @@ def start() -> subprocess.Popen[bytes] | None:
     """The child compiling the uncached kernels, or None (all cached, or one CPU only)."""
     from replay.cluster import free_cpus
 
-    if free_cpus() < 2:  # one CPU: the child would only take it from this process
+    if free_cpus() < 2 or not sys.executable:  # one CPU: the child would only take it from us
         return None
     kernels = uncached()
     if not kernels:
