@@ -129,10 +129,17 @@ def start() -> subprocess.Popen[bytes] | None:
 
 @contextlib.contextmanager
 def _only_child() -> Iterator[bool]:
-    """True while this process holds the warm-up lock (another child compiling: False)."""
+    """True while this process holds the warm-up lock of its numba cache (another child
+    compiling into the same cache: False). Runs with caches of their own (``NUMBA_CACHE_DIR``)
+    do not wait on each other."""
     import fcntl
 
-    lock = Path(tempfile.gettempdir()) / f"insreplay-warmup-{os.getuid()}.lock"
+    try:
+        folder = Path(dispatcher(KERNELS[0])._cache._cache_path)  # numba's internal, as above
+        folder.mkdir(parents=True, exist_ok=True)
+    except Exception:
+        folder = Path(tempfile.gettempdir())
+    lock = folder / f"insreplay-warmup-{os.getuid()}.lock"
     with open(lock, "a") as f:
         try:
             fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
