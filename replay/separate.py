@@ -86,15 +86,41 @@ class SeparateOptions:
 
 
 def lowpass(x: FloatArray, rate_hz: float, cutoff_hz: float) -> FloatArray:
-    """First-order low-pass along axis 0, started at the first sample (no start transient)."""
-    from scipy.signal import lfilter  # 0.17 s to import: only where a low-pass runs
+    """First-order low-pass along axis 0, started at the first sample (no start transient).
 
+    Parameters
+    ----------
+    x : (n,) or (n, k) float array
+        Samples at ``rate_hz``.
+    rate_hz, cutoff_hz : float
+        Sample rate and the -3 dB cut-off, Hz.
+
+    Returns
+    -------
+    (n,) or (n, k) float array
+        ``y[i] = alpha x[i] + (1 - alpha) y[i - 1]`` with ``y[-1] = x[0]`` and
+        ``alpha = 1 - exp(-2 pi cutoff / rate)`` (the recursion of ``scipy.signal.lfilter``
+        with ``b = [alpha]``, ``a = [1, alpha - 1]``; scipy.signal takes about 1 s to import,
+        which a thread beside the loose filter would spend holding the GIL).
+    """
     alpha = 1.0 - math.exp(-2.0 * math.pi * cutoff_hz / rate_hz)
-    zi = (1.0 - alpha) * np.atleast_1d(x[0])
-    y, _ = lfilter(
-        [alpha], [1.0, -(1.0 - alpha)], x, axis=0, zi=zi[None, ...] if x.ndim > 1 else zi
-    )
-    return y
+    x = np.asarray(x, float)
+    columns = np.ascontiguousarray((x[:, None] if x.ndim == 1 else x).T)
+    y = _first_order(columns, alpha).T
+    return np.ascontiguousarray(y[:, 0] if x.ndim == 1 else y)
+
+
+@njit(cache=True, nogil=True)
+def _first_order(columns, alpha):  # pragma: no cover - numba
+    """The recursion of :func:`lowpass` on each row of ``columns`` (k, n)."""
+    out = np.empty_like(columns)
+    keep = 1.0 - alpha
+    for j in range(columns.shape[0] if columns.shape[1] > 0 else 0):
+        y = columns[j, 0]
+        for i in range(columns.shape[1]):
+            y = alpha * columns[j, i] + keep * y
+            out[j, i] = y
+    return out
 
 
 @njit(cache=True, nogil=True)

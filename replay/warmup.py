@@ -30,6 +30,7 @@ from typing import Any
 #: the kernels compiled ahead, in the order they are needed: (module, function)
 KERNELS = (
     ("replay.loose_kernel", "_measure"),
+    ("replay.separate", "_first_order"),
     ("replay.strapdown", "_mechanize"),
     ("replay.smoother", "_rts"),
     ("replay.recording", "_minmax_rows"),
@@ -53,6 +54,8 @@ def signatures() -> dict[tuple[str, str], tuple[Any, ...]]:
     return {
         # kind, x, p, nav, c, meas, lever, n_pos, tables, work
         ("replay.loose_kernel", "_measure"): (i8, vec, mat, vec, mat, vec, vec, i8, tables, work),
+        # columns, alpha (the baro height's low-pass)
+        ("replay.separate", "_first_order"): (mat, f8),
         # t0, t, dth, dv, lat, lon, h, v0, q0, r_idx, r_val, r_flag
         ("replay.strapdown", "_mechanize"): (
             f8,
@@ -79,10 +82,11 @@ def signatures() -> dict[tuple[str, str], tuple[Any, ...]]:
 
 def dispatcher(kernel: tuple[str, str]) -> Any:
     """The numba dispatcher of ``(module, function)``, one of ``KERNELS``."""
-    from replay import loose_kernel, recording, smoother, strapdown
+    from replay import loose_kernel, recording, separate, smoother, strapdown
 
     modules = {
         "replay.loose_kernel": loose_kernel,
+        "replay.separate": separate,
         "replay.strapdown": strapdown,
         "replay.smoother": smoother,
         "replay.recording": recording,

@@ -228,6 +228,23 @@ def test_lowpass_time_constant_and_baro_sigma():
     assert noise.std() == pytest.approx(expected, rel=0.1)
 
 
+def test_lowpass_is_scipys_first_order_recursion_on_every_column():
+    """The oracle is scipy.signal.lfilter with the same coefficients and start state."""
+    from scipy.signal import lfilter
+
+    rng = np.random.default_rng(32)
+    alpha = 1.0 - math.exp(-2.0 * math.pi * 0.3 / 100.0)
+    for x in (rng.normal(5.0, 1.0, 2000), rng.normal(0.0, 1.0, (2000, 3))):
+        zi = (1.0 - alpha) * np.atleast_1d(x[0])
+        expected, _ = lfilter(
+            [alpha], [1.0, alpha - 1.0], x, axis=0, zi=zi[None, :] if x.ndim > 1 else zi
+        )
+        y = lowpass(x, 100.0, 0.3)
+        assert y.shape == x.shape
+        np.testing.assert_allclose(y, expected, rtol=0, atol=1e-12)
+    assert lowpass(np.zeros((0, 3)), 100.0, 0.3).shape == (0, 3)
+
+
 def test_receiver_filter_smooths_and_its_sigma_is_honest():
     spec = load_spec("vn100")
     flight = simulate(load_scenario("paper"), spec, SimulationConfig(seed=6, duration_s=150))

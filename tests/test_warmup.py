@@ -15,6 +15,7 @@ from numba.core.registry import cpu_target
 
 import replay.loose
 import replay.recording
+import replay.separate
 import replay.smoother
 import replay.strapdown
 from replay import loose_kernel, warmup
@@ -22,6 +23,7 @@ from replay.cli import main as insreplay
 
 SAMPLES = Path(__file__).resolve().parents[1] / "sample_logs"
 PYTHON_CALLED = {  # kernel: (module whose global the replay calls, that global's name)
+    ("replay.separate", "_first_order"): (replay.separate, "_first_order"),
     ("replay.strapdown", "_mechanize"): (replay.strapdown, "_mechanize"),
     ("replay.smoother", "_rts"): (replay.smoother, "_rts"),
     ("replay.recording", "_minmax_rows"): (replay.recording, "_minmax_rows"),
