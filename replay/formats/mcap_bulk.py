@@ -36,10 +36,11 @@ handled as follows (counted in :class:`McapScan`, never raised):
   bad chunk, skipped by its declared length. A Footer not followed by the closing magic is a
   bad record, and reading goes on after it.
 * A chunk that does not decompress, decompresses to another size than ``uncompressed_size``
-  (zstd, lz4), fails its CRC (``uncompressed_crc``, ``zlib.crc32``, checked when non-zero) or
-  uses an unknown compression is skipped whole; reading goes on with the next record. Inside a
-  chunk, a record that runs past the end of the chunk stops the parsing of that chunk (the
-  messages before it are kept, the chunk is counted bad).
+  (zstd, lz4), fails its CRC (``uncompressed_crc``, the CRC-32 of ``zlib.crc32``, here
+  computed by ISA-L, checked when non-zero) or uses an unknown compression is skipped whole;
+  reading goes on with the next record. Inside a chunk, a record that runs past the end of the
+  chunk stops the parsing of that chunk (the messages before it are kept, the chunk is counted
+  bad).
 * Records with unknown opcodes are skipped silently as the spec requires (counted). Inside a
   chunk, records other than Schema, Channel and Message are skipped the same way.
 * Messages shorter than the 22-byte message header, with a log or publish time >= 2**63, on a
@@ -61,13 +62,13 @@ import itertools
 import mmap
 import os
 import threading
-import zlib
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from isal.isal_zlib import crc32  # zlib's CRC-32, 4x faster (ISA-L's SIMD): 0.1 s an hour
 from numba import njit
 
 try:
@@ -680,7 +681,7 @@ def _open_chunk(
     """The records of a chunk, decompressed and checked against its CRC (when non-zero), or
     None and ``(kind, note)`` saying why not."""
     records, failure = _decompress(ref, data, zstd)
-    if records is not None and ref.crc and zlib.crc32(records) != ref.crc:
+    if records is not None and ref.crc and crc32(records) != ref.crc:
         return None, ("crc", f"chunk at byte {ref.start}: CRC mismatch")
     return records, failure
 
@@ -983,7 +984,7 @@ class _Scanner:
     # -- phase 2: chunks and payloads ------------------------------------------------------------
     def read_items(self, workers: int = 0) -> None:
         """Read the chunks and top-level messages in file order; with ``workers``, the chunks
-        are decompressed and checked that many chunks ahead in a thread (zstd and zlib let go
+        are decompressed and checked that many chunks ahead in a thread (zstd and the CRC let go
         of the GIL), while this one walks and decodes."""
         chunks = [item for item in self.items if isinstance(item, _ChunkRef)]
         opened: Iterator[tuple[np.ndarray | None, tuple[str, str]]]
