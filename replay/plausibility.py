@@ -157,18 +157,49 @@ class Limits:
 DEFAULT_LIMITS = Limits()
 
 
+def _as_rows(a: np.ndarray) -> np.ndarray:
+    """``a`` (n, ...) as (n, k), k the product of the other axes (1 for an (n,) array)."""
+    return a.reshape(a.shape[0], math.prod(a.shape[1:]))
+
+
+def rows_any(mask: np.ndarray) -> BoolArray:
+    """(n,) True where any element of each row of an (n, ...) bool array is.
+
+    One column at a time: numpy's reduction along a short last axis (``any(axis=1)`` on an
+    (n, 3) array) is about 5x slower than three element-wise ORs.
+    """
+    m = _as_rows(np.asarray(mask, dtype=bool))
+    out = np.zeros(m.shape[0], dtype=bool)
+    for j in range(m.shape[1]):
+        out |= m[:, j]
+    return out
+
+
+def rows_all(mask: np.ndarray) -> BoolArray:
+    """(n,) True where every element of each row of an (n, ...) bool array is (see
+    :func:`rows_any`)."""
+    m = _as_rows(np.asarray(mask, dtype=bool))
+    out = np.ones(m.shape[0], dtype=bool)
+    for j in range(m.shape[1]):
+        out &= m[:, j]
+    return out
+
+
 def _beyond_per_axis(x: np.ndarray, limit: float) -> BoolArray:
     """(n,) True where any component's magnitude exceeds ``limit`` (NaN passes)."""
-    a = np.abs(np.asarray(x, dtype=np.float64)).reshape(len(x), -1)
-    return (a > limit).any(axis=1)
+    return rows_any(np.abs(np.asarray(x, dtype=np.float64)) > limit)
 
 
 def _norm_beyond(x: np.ndarray, limit: float) -> BoolArray:
     """(n,) True where the norm of the finite components exceeds ``limit``, without overflow."""
-    a = np.abs(np.asarray(x, dtype=np.float64)).reshape(len(x), -1)
-    big = (a > limit).any(axis=1)  # also inf; the norm below then sees only values <= limit
-    small = np.where((a > limit) | np.isnan(a), 0.0, a)
-    return big | (np.sqrt((small * small).sum(axis=1)) > limit)
+    a = _as_rows(np.abs(np.asarray(x, dtype=np.float64)))
+    over = a > limit
+    big = rows_any(over)  # also inf; the norm below then sees only values <= limit
+    small = np.where(over | np.isnan(a), 0.0, a)
+    squares = np.zeros(a.shape[0])
+    for j in range(a.shape[1]):
+        squares += small[:, j] * small[:, j]
+    return big | (np.sqrt(squares) > limit)
 
 
 def _outside(x: np.ndarray, lo: float, hi: float) -> BoolArray:

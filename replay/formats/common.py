@@ -117,7 +117,7 @@ def clean_columns(
     for name in names:
         col = np.asarray(columns[name])
         if col.dtype.kind == "f":
-            finite &= np.isfinite(col.reshape(col.shape[0], -1)).all(axis=1)
+            finite &= plausibility.rows_all(np.isfinite(col))
     t_ok = np.isfinite(t)
     skipped.add(stream, "non-finite time", int((~t_ok).sum()))
     skipped.add(stream, "non-finite value", int((t_ok & ~finite).sum()))
