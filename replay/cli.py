@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import io
 import json
 import math
@@ -388,6 +389,7 @@ def replay_one(
             raise _Failed(EXIT_USAGE, f"{path}: {exc}") from None
         bar.set_postfix_str("filtering" + (" and smoothing" if config.smooth else ""))
         from replay.pipeline import ReplayError, replay_log, replay_without_ins
+        from replay.warmup import import_writers
 
         try:
             with say.catching():
@@ -395,7 +397,10 @@ def replay_one(
                     say.say(f"no INS replay: {use.problems[0]}; GNSS/baro only")
                     result = replay_without_ins(log, config, use.problems[0], name=str(path))
                 else:
-                    result = replay_log(log, config, name=str(path))
+                    writers = None
+                    if rrd is not None or table is not None:  # their imports beside the filter
+                        writers = functools.partial(import_writers, rrd is not None)
+                    result = replay_log(log, config, name=str(path), beside=writers)
         except ReplayError as exc:
             raise _Failed(EXIT_INPUT, f"{path}: {exc}") from None
         bar.update()

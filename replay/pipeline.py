@@ -26,7 +26,7 @@ import dataclasses
 import itertools
 import math
 import warnings
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -779,8 +779,18 @@ def _start(
     raise ReplayError("no initial state: " + "; ".join(failures))
 
 
-def replay_log(log: FlightLog, config: ReplayConfig | None = None, name: str = "") -> ReplayResult:
+def replay_log(
+    log: FlightLog,
+    config: ReplayConfig | None = None,
+    name: str = "",
+    beside: Callable[[], object] | None = None,
+) -> ReplayResult:
     """Run the configured schemes on ``log`` and judge them against its reference.
+
+    ``beside``, where given, is called in the second thread once the separate scheme is done
+    there, while the loose filter's kernel still runs (where two CPUs are free; else not at
+    all); what it returns or raises is ignored. The command line imports the writers'
+    libraries there.
 
     Raises
     ------
@@ -875,7 +885,9 @@ def replay_log(log: FlightLog, config: ReplayConfig | None = None, name: str = "
         results, failed = [], []
         for a, b in spans:
             try:
-                results.append(_replay_span(log.between(a, b), config, dict(notes), name, shocks))
+                results.append(
+                    _replay_span(log.between(a, b), config, dict(notes), name, shocks, beside)
+                )
             except ReplayError as exc:
                 failed.append(f"{a:.1f}-{b:.1f} s ({exc})")
         if not results:
@@ -889,7 +901,7 @@ def replay_log(log: FlightLog, config: ReplayConfig | None = None, name: str = "
         log = log.between(t0, t1)
         if not np.any(log.gnss.fix >= FIX_3D):
             raise ReplayError(f"no GNSS fix in the replayed span {t0:.1f}-{t1:.1f} s")
-    return _naming_faults(_replay_span(log, config, notes, name, shocks), health)
+    return _naming_faults(_replay_span(log, config, notes, name, shocks, beside), health)
 
 
 def _naming_faults(result: ReplayResult, health: ImuHealth) -> ReplayResult:
@@ -915,9 +927,10 @@ def _replay_span(
     notes: dict[str, str],
     name: str,
     shocks: Shocks | None = None,
+    beside: Callable[[], object] | None = None,
 ) -> ReplayResult:
     """``replay_log`` on one stretch of continuous IMU data (``notes`` so far; ``shocks`` the
-    IMU did not resolve, for the loose filter)."""
+    IMU did not resolve, for the loose filter; ``beside`` as for ``replay_log``)."""
     height_source = config.height_source
     if height_source == "baro" and log.baro is None:
         raise ReplayError("--height baro: the log has no barometer (use --height gnss)")
@@ -1013,8 +1026,11 @@ def _replay_span(
 
     schemes: dict[str, SchemeResult] = {}
     both = "loose" in config.schemes and "separate" in config.schemes
-    with _side_by_side(both and config.parallel) as pool:
-        pending = pool.submit(separate_scheme) if pool is not None else None
+    side = both and config.parallel
+    with _side_by_side(side or beside is not None) as pool:
+        pending = pool.submit(separate_scheme) if pool is not None and side else None
+        if pool is not None and beside is not None:
+            pool.submit(beside)  # after the separate scheme: the one worker takes them in turn
         if "loose" in config.schemes:
             schemes.update(
                 _run_loose(
@@ -1107,8 +1123,9 @@ def _replay_span(
 
 @contextlib.contextmanager
 def _side_by_side(wanted: bool) -> Iterator[concurrent.futures.ThreadPoolExecutor | None]:
-    """A second thread for the separate scheme while the loose filter runs, where two CPUs
-    are free to this process (the compiled kernels release the GIL); None otherwise."""
+    """A second thread for the separate scheme (and ``beside``) while the loose filter runs,
+    where two CPUs are free to this process (the compiled kernels release the GIL); None
+    otherwise."""
     from replay.cluster import free_cpus
 
     if not wanted or free_cpus() < 2:

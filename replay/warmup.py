@@ -14,6 +14,12 @@ when it is called (a slow child, a failed one, a signature that does not match t
 compiled where it is called, as without this module; the cache's writes are numba's own. One
 child at a time compiles (a lock file), so runs started together do not compile the same
 kernels over and over. ``tests/test_warmup.py`` checks that the signatures are the calls'.
+
+:func:`import_writers` imports the libraries of the recording and the export ahead of them:
+rerun (0.4-0.8 s) and pandas, which pyarrow imports at its first conversion (0.3-0.7 s). The
+command line has ``replay_log`` call it in its second thread once the separate scheme is done,
+while the loose filter's kernel (which releases the GIL) still runs in this one. Started any
+earlier, the imports only take the GIL from the reader and the filters' set-up (measured).
 """
 
 from __future__ import annotations
@@ -129,6 +135,16 @@ def start() -> subprocess.Popen[bytes] | None:
         )
     except OSError:  # no process to spare: compile where called
         return None
+
+
+def import_writers(recording: bool) -> None:
+    """Import rerun (where ``recording``), pyarrow and pandas; a failure is left for the
+    writer itself to report when it imports them."""
+    with contextlib.suppress(Exception):
+        if recording:
+            import rerun  # noqa: F401
+        import pandas  # noqa: F401
+        import pyarrow  # noqa: F401
 
 
 @contextlib.contextmanager

@@ -260,3 +260,43 @@ def test_the_schemes_side_by_side_give_what_they_give_one_after_the_other(flight
             )
         np.testing.assert_array_equal(a.solution.sigma_position_n, b.solution.sigma_position_n)
         assert a.accuracy == b.accuracy and a.verdict == b.verdict
+
+
+@pytest.mark.parametrize("cpus", [1, 2])
+def test_beside_runs_once_in_the_second_thread_after_the_separate_scheme(flight, monkeypatch, cpus):
+    """``beside`` (the CLI's imports of the writers): with two CPUs free, once, in the second
+    thread, after the separate scheme there; with one, not at all. The results do not change."""
+    import threading
+
+    import replay.cluster
+    import replay.pipeline
+
+    monkeypatch.setattr(replay.cluster, "free_cpus", lambda: cpus)
+    order: list[str] = []
+    separate = replay.pipeline.run_separate
+
+    def spy_separate(*args, **kwargs):
+        out = separate(*args, **kwargs)
+        order.append("separate")
+        return out
+
+    def beside():
+        order.append(f"beside in {threading.current_thread().name}")
+        if threading.current_thread() is threading.main_thread():
+            raise AssertionError("beside ran in the main thread")
+        raise RuntimeError("what beside raises is ignored")
+
+    monkeypatch.setattr(replay.pipeline, "run_separate", spy_separate)
+    config = ReplayConfig(spec=load_spec("vn100"))
+    with_beside = replay_log(flight, config, beside=beside)
+    if cpus == 1:
+        assert order == ["separate"]
+    else:
+        assert len(order) == 2 and order[0] == "separate"
+        assert order[1].startswith("beside in separate")
+    plain = replay_log(flight, config)
+    for key, a in with_beside.schemes.items():
+        assert a.accuracy == plain.schemes[key].accuracy
+    order.clear()  # the loose filter alone: beside still runs beside it
+    replay_log(flight, dataclasses.replace(config, schemes=("loose",)), beside=beside)
+    assert len(order) == (cpus == 2)
