@@ -27,6 +27,7 @@ from replay import atmosphere
 from replay.flightlog import FIX_3D, FlightLog, NavStream, usable_epochs
 from replay.gnss_noise import gnss_noise
 from replay.rotation import euler_from_quat, quat_from_euler, quat_from_rotvec, quat_multiply
+from replay.rows import rows_norm
 from replay.specs import SensorSpec
 from replay.strapdown import NavState
 from replay.timebase import interp_columns, interp_quaternions
@@ -99,8 +100,8 @@ def still_period(log: FlightLog) -> tuple[float, float] | None:
     if imu is None or imu.t.size < 2:
         return None
     g = 9.80665
-    still = (np.abs(np.linalg.norm(imu.accel_b, axis=1) - g) < STILL_ACCEL_MPS2) & (
-        np.linalg.norm(imu.gyro_b, axis=1) < STILL_GYRO_RADPS
+    still = (np.abs(rows_norm(imu.accel_b) - g) < STILL_ACCEL_MPS2) & (
+        rows_norm(imu.gyro_b) < STILL_GYRO_RADPS
     )
     if not still[0]:
         return None

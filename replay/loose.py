@@ -68,6 +68,7 @@ from replay.gnss_noise import RULES, GnssNoise, gnss_noise
 from replay.loose_kernel import OK, PROCESS_FIELDS, node_flags, run
 from replay.magnetic import MagInput
 from replay.measurements import BARO_HEIGHT, GNSS_POSITION, GNSS_VELOCITY, MAG_FIELD, N_KINDS
+from replay.rows import rows_norm
 from replay.solution import Solution
 from replay.specs import GnssSpec, SensorSpec
 from replay.strapdown import NavState, first_after
@@ -147,8 +148,8 @@ class Shocks:
             The replaced rows (none at either end).
         """
         period = 0.5 * (t[rows + 1] - t[rows - 1])
-        dv = np.linalg.norm(accel_b[rows] - accel_kept[rows], axis=1) * period
-        dtheta = np.linalg.norm(gyro_b[rows] - gyro_kept[rows], axis=1) * period
+        dv = rows_norm(accel_b[rows] - accel_kept[rows]) * period
+        dtheta = rows_norm(gyro_b[rows] - gyro_kept[rows]) * period
         return cls(np.asarray(t[rows], float), dv**2, dtheta**2)
 
     @classmethod
@@ -197,7 +198,7 @@ class Shocks:
         """
         dt = np.diff(t)
         gap = np.clip(dt - covered_s[1:], 0.0, None)
-        change = np.linalg.norm(np.diff(accel_b, axis=0), axis=1)
+        change = rows_norm(np.diff(accel_b, axis=0))
         sd = change * gap
         rows = np.nonzero(sd > COVERAGE_MIN_SIGMA_MPS)[0]
         if not rows.size:

@@ -34,6 +34,7 @@ from numpy.typing import NDArray
 
 from replay import geomag
 from replay.flightlog import FlightLog, usable_epochs
+from replay.rows import rows_norm
 from replay.specs import MagSpec
 
 FloatArray = NDArray[np.float64]
@@ -132,15 +133,15 @@ def field_problem(mag: MagInput, imu_t: FloatArray, accel_b: FloatArray) -> str:
     accel_b : (n, 3) float64
         Specific force, body FRD, m/s^2 (about -g on the down axis when level and still).
     """
-    measured = np.linalg.norm(mag.field_b, axis=1)
-    model = np.linalg.norm(mag.earth_n, axis=1)
+    measured = rows_norm(mag.field_b)
+    model = rows_norm(mag.earth_n)
     problems = []
     got, want = float(np.median(measured)), float(np.median(model))
     if abs(got - want) > FIELD_TOLERANCE_T:
         problems.append(f"its intensity is {got * 1e6:.1f} uT where the model has {want * 1e6:.1f}")
     if imu_t.size >= 2:
         f = np.column_stack([np.interp(mag.t, imu_t, accel_b[:, a]) for a in range(3)])
-        norm = np.linalg.norm(f, axis=1)
+        norm = rows_norm(f)
         still = np.abs(norm - 9.80665) < STILL_FRACTION * 9.80665
         if still.sum() >= 10:
             down_b = -f[still] / norm[still, None]

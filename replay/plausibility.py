@@ -58,6 +58,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from replay.earth import A
+from replay.rows import as_rows, rows_any, rows_norm
 from replay.specs import G0
 
 FloatArray = NDArray[np.float64]
@@ -157,34 +158,6 @@ class Limits:
 DEFAULT_LIMITS = Limits()
 
 
-def _as_rows(a: np.ndarray) -> np.ndarray:
-    """``a`` (n, ...) as (n, k), k the product of the other axes (1 for an (n,) array)."""
-    return a.reshape(a.shape[0], math.prod(a.shape[1:]))
-
-
-def rows_any(mask: np.ndarray) -> BoolArray:
-    """(n,) True where any element of each row of an (n, ...) bool array is.
-
-    One column at a time: numpy's reduction along a short last axis (``any(axis=1)`` on an
-    (n, 3) array) is about 5x slower than three element-wise ORs.
-    """
-    m = _as_rows(np.asarray(mask, dtype=bool))
-    out = np.zeros(m.shape[0], dtype=bool)
-    for j in range(m.shape[1]):
-        out |= m[:, j]
-    return out
-
-
-def rows_all(mask: np.ndarray) -> BoolArray:
-    """(n,) True where every element of each row of an (n, ...) bool array is (see
-    :func:`rows_any`)."""
-    m = _as_rows(np.asarray(mask, dtype=bool))
-    out = np.ones(m.shape[0], dtype=bool)
-    for j in range(m.shape[1]):
-        out &= m[:, j]
-    return out
-
-
 def _beyond_per_axis(x: np.ndarray, limit: float) -> BoolArray:
     """(n,) True where any component's magnitude exceeds ``limit`` (NaN passes)."""
     return rows_any(np.abs(np.asarray(x, dtype=np.float64)) > limit)
@@ -192,7 +165,7 @@ def _beyond_per_axis(x: np.ndarray, limit: float) -> BoolArray:
 
 def _norm_beyond(x: np.ndarray, limit: float) -> BoolArray:
     """(n,) True where the norm of the finite components exceeds ``limit``, without overflow."""
-    a = _as_rows(np.abs(np.asarray(x, dtype=np.float64)))
+    a = as_rows(np.abs(np.asarray(x, dtype=np.float64)))
     over = a > limit
     big = rows_any(over)  # also inf; the norm below then sees only values <= limit
     small = np.where(over | np.isnan(a), 0.0, a)
@@ -355,7 +328,7 @@ def attitude_jumps(q: FloatArray, limits: Limits = DEFAULT_LIMITS) -> BoolArray:
     """
     q = np.asarray(q, dtype=np.float64)
     out = np.zeros(q.shape[0], dtype=bool)
-    norm = np.linalg.norm(q, axis=1)
+    norm = rows_norm(q)
     idx = np.flatnonzero(np.isfinite(norm) & (norm > 0.0))
     if idx.size < 3:
         return out

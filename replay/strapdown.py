@@ -31,6 +31,7 @@ from numpy.typing import NDArray
 from replay import earth
 from replay.flightlog import ImuStream, NavStream
 from replay.rotation import mat_from_quat_into, quat_from_rotvec_into, quat_multiply_into
+from replay.rows import rows_norm
 
 FloatArray = NDArray[np.float64]
 
@@ -57,13 +58,13 @@ def step_angles(t: FloatArray, gyro_b: FloatArray) -> FloatArray:
         Body rates, rad/s.
     """
     dt = np.diff(t, prepend=t[0] - (t[1] - t[0]) if t.size > 1 else t[0])
-    return np.linalg.norm(gyro_b, axis=1) * dt
+    return rows_norm(gyro_b) * dt
 
 
 def too_fast(t: FloatArray, gyro_b: FloatArray) -> NDArray[np.bool_]:
     """The samples whose rotation strapdown integration of the log is not judged on
     (:data:`FAST_RATE_RADPS` and :data:`MAX_STEP_ANGLE_RAD` both exceeded), (n,)."""
-    rate = np.linalg.norm(gyro_b, axis=1)
+    rate = rows_norm(gyro_b)
     return (rate > FAST_RATE_RADPS) & (step_angles(t, gyro_b) > MAX_STEP_ANGLE_RAD)
 
 

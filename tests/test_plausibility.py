@@ -23,8 +23,6 @@ from replay.plausibility import (
     implausible,
     position_jumps,
     quiet_nans,
-    rows_all,
-    rows_any,
 )
 from replay.rotation import quat_from_euler
 from replay.specs import G0, load_spec
@@ -343,12 +341,3 @@ def test_a_quiet_stream_has_smaller_spikes_than_a_vibrating_one():
         _, _, rows = despiked(accel, gyro)
         assert set(rows.tolist()) == found, (noise, rows)
 
-
-@pytest.mark.parametrize("shape", [(500,), (500, 3), (500, 3, 3), (0, 3)])
-def test_row_reductions_are_numpys(shape):
-    rng = np.random.default_rng(41)
-    for p in (0.05, 0.5, 0.95):
-        mask = rng.random(shape) < p
-        flat = mask.reshape(shape[0], math.prod(shape[1:]))
-        np.testing.assert_array_equal(rows_any(mask), flat.any(axis=1))
-        np.testing.assert_array_equal(rows_all(mask), flat.all(axis=1))

@@ -20,6 +20,7 @@ from numpy.typing import ArrayLike, NDArray
 from replay import plausibility
 from replay.flightlog import NavStream
 from replay.plausibility import DEFAULT_LIMITS, Limits
+from replay.rows import rows_all
 from replay.timebase import clean_times
 
 
@@ -117,7 +118,7 @@ def clean_columns(
     for name in names:
         col = np.asarray(columns[name])
         if col.dtype.kind == "f":
-            finite &= plausibility.rows_all(np.isfinite(col))
+            finite &= rows_all(np.isfinite(col))
     t_ok = np.isfinite(t)
     skipped.add(stream, "non-finite time", int((~t_ok).sum()))
     skipped.add(stream, "non-finite value", int((t_ok & ~finite).sum()))
