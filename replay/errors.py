@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import atexit
 import os
 import sys
 import threading
@@ -39,7 +40,35 @@ def interruptible(prog: str, main: Callable[[Sequence[str] | None], int], argv) 
     # caller in Python (argv given) keeps its own handler
     if argv is None and threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGINT, signal.SIG_IGN)
+        return leave(code)
     return code
+
+
+def leave(code: int) -> int:
+    """End the command now with exit code ``code``, without the interpreter's teardown.
+
+    stdout and stderr are flushed and the atexit handlers run (rerun's shutdown, logging's),
+    then the process exits: freeing every module and object one by one (rerun's, pandas',
+    numba's and LLVM's) took 0.4-1 s after a replay (measured), for nothing a finished command
+    needs. Where that cannot be done cleanly (a thread other than a daemon still runs, e.g. a
+    Dask client's; stdout is a closed pipe; an interpreter without the handlers' runner) it
+    returns ``code`` for the ordinary exit instead.
+    """
+    others = [t for t in threading.enumerate() if t is not threading.main_thread()]
+    run_handlers = getattr(atexit, "_run_exitfuncs", None)  # CPython's own, used at its exit
+    if run_handlers is None or any(t.is_alive() and not t.daemon for t in others):
+        return code
+    try:
+        sys.stdout.flush()
+        sys.stderr.flush()
+    except (OSError, ValueError):  # a closed pipe or stream: Python's own exit reports it
+        return code
+    run_handlers()
+    try:
+        sys.stdout.flush()
+        sys.stderr.flush()
+    finally:
+        os._exit(code)
 
 
 def raised_by_interrupt(exc: BaseException) -> bool:

@@ -180,3 +180,60 @@ def test_an_input_is_never_overwritten(tmp_path, capsys):
     assert info.value.code == 2
     assert "an input is never overwritten" in capsys.readouterr().err
     assert log.read_bytes() == before
+
+
+def _python(code: str) -> subprocess.CompletedProcess:
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    return subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+        cwd=ROOT,
+        env=env,
+    )
+
+
+def test_the_command_leaves_with_its_code_after_the_exit_handlers():
+    """replay.errors.leave: the atexit handlers run, what they and the command print arrives
+    (stdout a pipe: buffered), and the exit code is the command's."""
+    done = _python(
+        "import atexit, sys\n"
+        "from replay.errors import leave\n"
+        "atexit.register(lambda: print('handler ran'))\n"
+        "print('the table')\n"
+        "sys.stderr.write('a warning\\n')\n"
+        "leave(5)\n"
+        "print('not reached')\n"
+    )
+    assert done.returncode == 5
+    assert done.stdout.splitlines() == ["the table", "handler ran"]
+    assert done.stderr.splitlines() == ["a warning"]
+
+
+def test_leave_returns_for_the_ordinary_exit_while_another_thread_runs():
+    done = _python(
+        "import threading, sys\n"
+        "from replay.errors import leave\n"
+        "stop = threading.Event()\n"
+        "worker = threading.Thread(target=stop.wait)\n"
+        "worker.start()\n"
+        "code = leave(4)\n"
+        "print('returned', code)\n"
+        "stop.set()\n"
+        "sys.exit(code)\n"
+    )
+    assert done.returncode == 4
+    assert done.stdout.strip() == "returned 4"
+
+
+def test_insreplay_as_a_command_exits_with_its_code(tmp_path):
+    rrd = tmp_path / "out.rrd"
+    good = _cli(str(SAMPLE), "-o", str(rrd))
+    out, err = good.communicate(timeout=600)
+    assert good.returncode == 0, err
+    assert "loose/baro" in out and rrd.stat().st_size > 0
+    bad = _cli(str(tmp_path / "missing.mcap"))
+    out, err = bad.communicate(timeout=600)
+    assert bad.returncode != 0 and "missing.mcap" in err

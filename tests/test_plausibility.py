@@ -340,4 +340,3 @@ def test_a_quiet_stream_has_smaller_spikes_than_a_vibrating_one():
         accel[900, 2] -= 4 * 9.81
         _, _, rows = despiked(accel, gyro)
         assert set(rows.tolist()) == found, (noise, rows)
-
