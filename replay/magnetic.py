@@ -43,6 +43,10 @@ MODES = ("auto", "on", "off")
 #: 1-sigma per axis of the model field against the real one, T: WMM's stated main-field error
 #: is about 0.15 uT per component; local crustal fields add as much again
 MODEL_SIGMA_T = 0.3e-6
+#: the model field is evaluated at one fix per this many seconds and interpolated between: a
+#: second of flight (< 100 m) changes the main field by a few nT, against the model's own
+#: MODEL_SIGMA_T (300 nT); the model at every 10 Hz fix took 0.38 s an hour
+FIELD_STEP_S = 1.0
 #: the hard iron's 1-sigma when the spec gives none (a calibrated compass), T
 DEFAULT_HARD_IRON_SIGMA_T = 1.0e-6
 
@@ -161,6 +165,15 @@ def field_problem(mag: MagInput, imu_t: FloatArray, accel_b: FloatArray) -> str:
     )
 
 
+def _spaced(t: FloatArray, step_s: float) -> NDArray[np.int64]:
+    """The indices of the first sample in each ``step_s`` of ``t`` (s, increasing) from its
+    start, and of the last sample."""
+    if t.size == 0:
+        return np.zeros(0, np.int64)
+    first = np.unique(np.floor((t - t[0]) / step_s), return_index=True)[1]
+    return np.union1d(first, [t.size - 1]).astype(np.int64)
+
+
 def mag_input(
     log: FlightLog, spec: MagSpec | None, t_start: float, undulation_m: float = 0.0
 ) -> MagInput | None:
@@ -177,8 +190,10 @@ def mag_input(
     if not usable.any() or not keep.any():
         return None
     t = mag.t[keep]
-    lat, lon = gnss.lat[usable], gnss.lon[usable]
-    h = np.nan_to_num(gnss.height_m[usable]) + (undulation_m if gnss.height_datum == "msl" else 0)
+    at = np.flatnonzero(usable)
+    at = at[_spaced(gnss.t[at], FIELD_STEP_S)]  # the model at one fix a second, interpolated
+    lat, lon = gnss.lat[at], gnss.lon[at]
+    h = np.nan_to_num(gnss.height_m[at]) + (undulation_m if gnss.height_datum == "msl" else 0)
     year, date_note = flight_year(log)
     field = geomag.field_n(lat, lon, h, np.full(lat.size, year))
     dec, dec_note = declination(log, float(lat[0]), float(lon[0]), float(h[0]), year)
@@ -186,7 +201,7 @@ def mag_input(
     # the autopilot has it); the model's intensity and inclination kept
     horizontal = np.hypot(field[:, 0], field[:, 1])
     field = np.column_stack([horizontal * math.cos(dec), horizontal * math.sin(dec), field[:, 2]])
-    t_fix = gnss.t[usable]
+    t_fix = gnss.t[at]
     earth = np.column_stack([np.interp(t, t_fix, field[:, a]) for a in range(3)])
     noise = spec.noise_sigma if spec is not None else 0.5e-6
     hard = spec.hard_iron_sigma if spec is not None else DEFAULT_HARD_IRON_SIGMA_T

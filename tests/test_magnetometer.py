@@ -176,3 +176,24 @@ def test_a_flight_before_the_model_is_held_to_its_first_valid_date():
     new = dataclasses.replace(flight, metadata=dict(flight.metadata, flight_date="2026-03-01"))
     year, note = flight_year(new)
     assert 2026.1 < year < 2026.2 and note == "the flight date 2026-03-01"
+
+
+def test_the_model_field_between_its_points_is_the_models_within_half_a_nt():
+    """mag_input evaluates the model at one fix a second and interpolates: at every
+    magnetometer sample the field is the model's at every fix, interpolated between fixes,
+    within 0.5 nT, far below the model's own error (MODEL_SIGMA_T, 300
+    nT). A model point a minute instead of a second is off by 1.3 nT on this flight."""
+    from replay.flightlog import usable_epochs
+    from replay.magnetic import MODEL_SIGMA_T, flight_year
+
+    flight = simulate(load_scenario("paper"), MEMS, SimulationConfig(seed=5, duration_s=300))
+    got = mag_input(flight, MEMS.mag, 0.0)
+    gnss = flight.gnss
+    ok = usable_epochs(gnss)
+    year, _ = flight_year(flight)
+    every = geomag.field_n(gnss.lat[ok], gnss.lon[ok], gnss.height_m[ok], np.full(ok.sum(), year))
+    horizontal = np.hypot(every[:, 0], every[:, 1])
+    dec = got.declination_rad
+    every = np.column_stack([horizontal * np.cos(dec), horizontal * np.sin(dec), every[:, 2]])
+    expected = np.column_stack([np.interp(got.t, gnss.t[ok], every[:, a]) for a in range(3)])
+    assert np.abs(got.earth_n - expected).max() < 0.5e-9 < MODEL_SIGMA_T
