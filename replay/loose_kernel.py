@@ -595,7 +595,7 @@ def run(
                 resets += 1
                 reset_here = True
                 last_ok[GNSS_VELOCITY] = t_e
-        if use_mag:
+        if use_mag and j_mag < m_t.shape[0]:  # none left once the last one is used
             # the newest magnetometer sample since the last one used, if at most MAG_MAX_AGE_S
             # old: its field carried to the epoch by the body rate (d m_b/dt = -w_b x m_b)
             while j_mag + 1 < m_t.shape[0] and m_t[j_mag + 1] <= t_e:

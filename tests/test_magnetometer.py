@@ -197,3 +197,58 @@ def test_the_model_field_between_its_points_is_the_models_within_half_a_nt():
     every = np.column_stack([horizontal * np.cos(dec), horizontal * np.sin(dec), every[:, 2]])
     expected = np.column_stack([np.interp(got.t, gnss.t[ok], every[:, a]) for a in range(3)])
     assert np.abs(got.earth_n - expected).max() < 0.5e-9 < MODEL_SIGMA_T
+
+
+_MAG_STOPS = """
+import dataclasses, sys
+import numpy as np
+from replay.pipeline import ReplayConfig, replay_log
+from replay.specs import load_spec
+from synth.scenario import load_scenario
+from synth.simulate import SimulationConfig, simulate
+
+spec = load_spec("mems")
+flight = simulate(load_scenario("multirotor"), spec, SimulationConfig(seed=4, duration_s=60))
+mag = flight.mag
+keep = mag.t < 30.0
+columns = {
+    k: v[keep]
+    for k, v in vars(mag).items()
+    if isinstance(v, np.ndarray) and v.shape[:1] == mag.t.shape
+}
+flight = dataclasses.replace(flight, mag=dataclasses.replace(mag, **columns))
+res = replay_log(flight, ReplayConfig(spec=spec, mag="on", schemes=("loose",)))
+inn = res.schemes["loose"].diagnostics.innovations["mag"]
+late = inn.t > mag.t[keep][-1] + 0.1
+print(int(np.isfinite(inn.nis[~late]).sum()), int(np.isfinite(inn.nis[late]).sum()))
+"""
+
+
+def test_a_magnetometer_that_stops_early_is_not_read_past_its_end(tmp_path):
+    """The loose kernel with numba's bounds checks on (a cache of its own): the magnetometer
+    stops at 30 s of a 60 s flight; its updates stop there, and no index passes its end (the
+    kernel read the sample after the last once it was used: IndexError under the checks)."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    env = dict(
+        os.environ,
+        NUMBA_BOUNDSCHECK="1",
+        NUMBA_CACHE_DIR=str(tmp_path / "numba"),
+        PYTHONPATH=str(root),
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", _MAG_STOPS],
+        capture_output=True,
+        text=True,
+        timeout=900,
+        check=False,
+        cwd=root,
+        env=env,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    used, late = map(int, done.stdout.split())
+    assert used > 100 and late == 0
