@@ -1169,6 +1169,9 @@ def _run_loose(
             ": not used (--mag on uses it anyway)" if mag is None else ": used (--mag on)"
         )
         warnings.warn(result.solution.notes["magnetometer"], stacklevel=2)
+    # the magnetometer's samples with the model field at each (80 MB an hour from a 400 Hz
+    # magnetometer) have served: gone before the smoother, at the run's peak of memory
+    del mag
     sol, diag = result.solution, result.diagnostics
     rows = diag.solution_rows
     sigma, sensors = diag.sigma[rows], diag.sensor_errors[rows]
