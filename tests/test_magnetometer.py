@@ -7,6 +7,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+from python_child import run_python
 
 from replay import geomag
 from replay.error_model import ATT0, MAG0, N_STATES_MAG
@@ -228,26 +229,8 @@ def test_a_magnetometer_that_stops_early_is_not_read_past_its_end(tmp_path):
     """The loose kernel with numba's bounds checks on (a cache of its own): the magnetometer
     stops at 30 s of a 60 s flight; its updates stop there, and no index passes its end (the
     kernel read the sample after the last once it was used: IndexError under the checks)."""
-    import os
-    import subprocess
-    import sys
-    from pathlib import Path
-
-    root = Path(__file__).resolve().parents[1]
-    env = dict(
-        os.environ,
-        NUMBA_BOUNDSCHECK="1",
-        NUMBA_CACHE_DIR=str(tmp_path / "numba"),
-        PYTHONPATH=str(root),
-    )
-    done = subprocess.run(
-        [sys.executable, "-c", _MAG_STOPS],
-        capture_output=True,
-        text=True,
-        timeout=900,
-        check=False,
-        cwd=root,
-        env=env,
+    done = run_python(
+        _MAG_STOPS, timeout=900, NUMBA_BOUNDSCHECK="1", NUMBA_CACHE_DIR=str(tmp_path / "numba")
     )
     assert done.returncode == 0, done.stderr[-2000:]
     used, late = map(int, done.stdout.split())

@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 import pytest
+from python_child import run_python
 
 import replay.recording
 from replay.cli import main as insreplay
@@ -182,23 +183,10 @@ def test_an_input_is_never_overwritten(tmp_path, capsys):
     assert log.read_bytes() == before
 
 
-def _python(code: str) -> subprocess.CompletedProcess:
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
-    return subprocess.run(
-        [sys.executable, "-c", code],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        check=False,
-        cwd=ROOT,
-        env=env,
-    )
-
-
 def test_the_command_leaves_with_its_code_after_the_exit_handlers():
     """replay.errors.leave: the atexit handlers run, what they and the command print arrives
     (stdout a pipe: buffered), and the exit code is the command's."""
-    done = _python(
+    done = run_python(
         "import atexit, sys\n"
         "from replay.errors import leave\n"
         "atexit.register(lambda: print('handler ran'))\n"
@@ -213,7 +201,7 @@ def test_the_command_leaves_with_its_code_after_the_exit_handlers():
 
 
 def test_leave_returns_for_the_ordinary_exit_while_another_thread_runs():
-    done = _python(
+    done = run_python(
         "import threading, sys\n"
         "from replay.errors import leave\n"
         "stop = threading.Event()\n"
