@@ -150,8 +150,9 @@ def _pack_transition(phi, out):  # pragma: no cover - compiled
 
 @njit(cache=True)
 def _full_row(geo, vel, quat, row, lat, lon, h, v, q):  # pragma: no cover - compiled
-    """Row ``row`` of the full-rate INS: (lat, lon, h), ``v`` (3,) and ``q`` (4,), element by
-    element (a row assignment would make numba compile its shape-mismatch message)."""
+    """Row ``row`` of a solution's position, velocity and attitude (the epochs' or the
+    full-rate INS's): (lat, lon, h), ``v`` (3,) and ``q`` (4,), element by element (a row
+    assignment would make numba compile its shape-mismatch message)."""
     geo[row, 0], geo[row, 1], geo[row, 2] = lat, lon, h
     for i in range(3):
         vel[row, i] = v[i]
@@ -662,11 +663,7 @@ def run(
             _full_row(fr_geo, fr_v, fr_q, row, lat, lon, h, v, q)
             fr_epoch[row] = o
         out_t[o] = t_cur
-        out_geo[o, 0], out_geo[o, 1], out_geo[o, 2] = lat, lon, h
-        for i in range(3):
-            out_v[o, i] = v[i]
-        for i in range(4):
-            out_q[o, i] = q[i]
+        _full_row(out_geo, out_v, out_q, o, lat, lon, h, v, q)
         for i in range(n):
             out_sig[o, i] = np.sqrt(p[i, i])
         for i in range(n - N_NAV):

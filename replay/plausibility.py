@@ -169,10 +169,7 @@ def _norm_beyond(x: np.ndarray, limit: float) -> BoolArray:
     over = a > limit
     big = rows_any(over)  # also inf; the norm below then sees only values <= limit
     small = np.where(over | np.isnan(a), 0.0, a)
-    squares = np.zeros(a.shape[0])
-    for j in range(a.shape[1]):
-        squares += small[:, j] * small[:, j]
-    return big | (np.sqrt(squares) > limit)
+    return big | (rows_norm(small) > limit)
 
 
 def _outside(x: np.ndarray, lo: float, hi: float) -> BoolArray:

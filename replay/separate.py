@@ -41,6 +41,7 @@ from replay.flightlog import FIX_3D, FlightLog, GnssStream, ImuStream, NavStream
 from replay.gnss_noise import gnss_noise
 from replay.loose import Innovations
 from replay.metrics import grid_rows
+from replay.rows import as_rows
 from replay.solution import Solution
 from replay.specs import GnssSpec, ImuSpec, InertialSensorSpec, SensorSpec
 from replay.strapdown import (
@@ -105,21 +106,18 @@ def lowpass(x: FloatArray, rate_hz: float, cutoff_hz: float) -> FloatArray:
     """
     alpha = 1.0 - math.exp(-2.0 * math.pi * cutoff_hz / rate_hz)
     x = np.asarray(x, float)
-    columns = np.ascontiguousarray((x[:, None] if x.ndim == 1 else x).T)
-    y = _first_order(columns, alpha).T
-    return np.ascontiguousarray(y[:, 0] if x.ndim == 1 else y)
+    return _first_order(np.ascontiguousarray(as_rows(x)), alpha).reshape(x.shape)
 
 
 @njit(cache=True, nogil=True)
-def _first_order(columns, alpha):  # pragma: no cover - numba
-    """The recursion of :func:`lowpass` on each row of ``columns`` (k, n)."""
-    out = np.empty_like(columns)
+def _first_order(x, alpha):  # pragma: no cover - numba
+    """The recursion of :func:`lowpass` down each column of ``x`` (n, k)."""
+    out = np.empty_like(x)
     keep = 1.0 - alpha
-    for j in range(columns.shape[0] if columns.shape[1] > 0 else 0):
-        y = columns[j, 0]
-        for i in range(columns.shape[1]):
-            y = alpha * columns[j, i] + keep * y
-            out[j, i] = y
+    for i in range(x.shape[0]):
+        for j in range(x.shape[1]):
+            before = x[0, j] if i == 0 else out[i - 1, j]
+            out[i, j] = alpha * x[i, j] + keep * before
     return out
 
 

@@ -2,12 +2,12 @@
 
 On the first run after install numba's cache is empty, and one process compiles every kernel
 in turn as it is first called: the reader's, the loose filter's loop (most of it), then the
-separate scheme's mechanization, the smoother's backward pass and the recording's row pickers.
-Those last ones do not wait on the log or on the loose filter, and their arguments' types are
-known before the log is read (``SIGNATURES``). Where this process has two CPUs and their cache
-is empty, :func:`start` compiles them in a child process (``python -m replay.warmup``) into the
-same cache while this one reads the log and compiles the loose loop; each is then loaded from
-the cache where it is first called.
+separate scheme's low-pass and mechanization, the smoother's backward pass and the recording's
+row pickers. Those last ones do not wait on the log or on the loose filter, and their
+arguments' types are known before the log is read (:func:`signatures`). Where this process
+has two CPUs and their cache is empty, :func:`start` compiles them in a child process
+(``python -m replay.warmup``) into the same cache while this one reads the log and compiles the
+loose loop; each is then loaded from the cache where it is first called.
 
 Nothing waits for the child and nothing depends on it. A kernel that is not in the cache yet
 when it is called (a slow child, a failed one, a signature that does not match the call) is
@@ -60,7 +60,7 @@ def signatures() -> dict[tuple[str, str], tuple[Any, ...]]:
     return {
         # kind, x, p, nav, c, meas, lever, n_pos, tables, work
         ("replay.loose_kernel", "_measure"): (i8, vec, mat, vec, mat, vec, vec, i8, tables, work),
-        # columns, alpha (the baro height's low-pass)
+        # x (n, k), alpha (the baro height's low-pass)
         ("replay.separate", "_first_order"): (mat, f8),
         # t0, t, dth, dv, lat, lon, h, v0, q0, r_idx, r_val, r_flag
         ("replay.strapdown", "_mechanize"): (
