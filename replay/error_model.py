@@ -211,6 +211,39 @@ def noise_into(c, dt, n_a, n_g, s_a, tau_a, s_g, tau_g, s_b, tau_b, q):  # pragm
     q[BARO0, BARO0] = s_b * s_b * (1.0 - np.exp(-2.0 * dt / tau_b))
 
 
+#: how many entries of Qd ``noise_into`` can make non-zero, the length ``noise_pack_into`` keeps
+N_QD = 25
+
+
+@njit(cache=True)
+def noise_pack_into(q, out):  # pragma: no cover - compiled
+    """The entries of ``q`` (n, n) that ``noise_into`` writes, into ``out`` (N_QD,): the
+    velocity and the attitude 3 x 3 blocks row by row, then the diagonal of the accelerometer
+    drift, the gyro drift and the baro error (all of Qd in 25 numbers instead of 253)."""
+    for i in range(3):
+        for j in range(3):
+            out[3 * i + j] = q[VEL0 + i, VEL0 + j]
+            out[9 + 3 * i + j] = q[ATT0 + i, ATT0 + j]
+    for i in range(3):
+        out[18 + i] = q[ACC_DRIFT0 + i, ACC_DRIFT0 + i]
+        out[21 + i] = q[GYRO_DRIFT0 + i, GYRO_DRIFT0 + i]
+    out[24] = q[BARO0, BARO0]
+
+
+@njit(cache=True)
+def noise_unpack_into(packed, q):  # pragma: no cover - compiled
+    """``noise_pack_into``'s inverse into ``q`` (n, n): writes those 25 entries and leaves the
+    others as they are (zero them once)."""
+    for i in range(3):
+        for j in range(3):
+            q[VEL0 + i, VEL0 + j] = packed[3 * i + j]
+            q[ATT0 + i, ATT0 + j] = packed[9 + 3 * i + j]
+    for i in range(3):
+        q[ACC_DRIFT0 + i, ACC_DRIFT0 + i] = packed[18 + i]
+        q[GYRO_DRIFT0 + i, GYRO_DRIFT0 + i] = packed[21 + i]
+    q[BARO0, BARO0] = packed[24]
+
+
 def transition_matrix(
     lat: float,
     h: float,

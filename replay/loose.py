@@ -270,20 +270,26 @@ class Innovations:
 class SmootherNodes:
     """What :func:`replay.smoother.smooth` needs, per filter epoch (``store_smoother=True``).
 
-    ``x_plus`` (n, 22) is the update's correction, ``p_plus`` / ``p_minus`` (n, 253) the
-    covariance after / before the update as packed upper triangles
-    (``replay.kalman.unpack_upper``), ``phi`` (n, 9 x 22 + 22) the transition that led to
-    ``p_minus``: its first ``N_NAV`` rows, then its diagonal (its later rows are diagonal:
-    the sensor states only decay; ``structured`` (n,) says so per epoch), ``reset`` (n,)
-    whether a GLITCH_RAD-style reset happened at the epoch (not a
-    Kalman update: the backward pass restarts there); ``t``, ``geo`` (lat rad, lon rad,
-    height m), ``velocity_n``, ``quat_nb`` and ``sensor_errors`` (n, 13) the filter's state
-    after the epoch, one row per epoch.
+    ``x_plus`` (n, 22) is the update's correction, ``p_plus`` (n, 253) the covariance after
+    the update as a packed upper triangle (``replay.kalman.unpack_upper``), ``qd`` (n, 25) the
+    process noise of the step into the epoch (``replay.error_model.noise_pack_into``), ``phi``
+    (n, 9 x 22 + 22) its transition: the first ``N_NAV`` rows, then the diagonal (its later
+    rows are diagonal: the sensor states only decay; ``structured`` (n,) says so per epoch),
+    ``reset`` (n,) whether a GLITCH_RAD-style reset happened at the epoch (not a Kalman
+    update: the backward pass restarts there); ``t``, ``geo`` (lat rad, lon rad, height m),
+    ``velocity_n``, ``quat_nb`` and ``sensor_errors`` (n, 13) the filter's state after the
+    epoch, one row per epoch. ``shock_epoch`` (k,), ``shock_age`` (k,) and ``shock_var`` (k,
+    2) are the shocks added to P (``Shocks``): the epoch each was added at (-1: none), its age
+    then (s), its velocity and tilt variance.
+
+    The covariance before each update is not kept (a third less memory):
+    ``replay.smoother`` rebuilds it as the filter made it, from the previous epoch's P+, Phi,
+    Qd and the shocks.
     """
 
     x_plus: FloatArray
     p_plus: FloatArray
-    p_minus: FloatArray
+    qd: FloatArray
     phi: FloatArray
     reset: NDArray[np.bool_]
     structured: NDArray[np.bool_]
@@ -293,23 +299,25 @@ class SmootherNodes:
     quat_nb: FloatArray
     sensor_errors: FloatArray
     height_datum: str
+    shock_epoch: NDArray[np.int64]
+    shock_age: FloatArray
+    shock_var: FloatArray
 
     @property
     def nbytes(self) -> int:
-        return sum(a.nbytes for a in (self.x_plus, self.p_plus, self.p_minus, self.phi))
+        """The bytes of what the backward pass reads."""
+        arrays = (self.x_plus, self.p_plus, self.qd, self.phi, self.shock_epoch, self.shock_age)
+        return sum(a.nbytes for a in arrays) + self.shock_var.nbytes
 
-    def matrices(self) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """P+, P- and Phi as full matrices, (n, n_x, n_x) each (for checks: 2.5x the memory)."""
+    def matrices(self) -> tuple[FloatArray, FloatArray]:
+        """P+ and Phi as full matrices, (n, n_x, n_x) each (for checks); P- is
+        ``replay.smoother.predicted_covariances``."""
         n, n_x = self.x_plus.shape
         phi = np.zeros((n, n_x, n_x))
         phi[:, :N_NAV, :] = self.phi[:, : N_NAV * n_x].reshape(n, N_NAV, n_x)
         i = np.arange(N_NAV, n_x)
         phi[:, i, i] = self.phi[:, N_NAV * n_x + i]
-        return (
-            kalman.unpack_upper(self.p_plus, n_x),
-            kalman.unpack_upper(self.p_minus, n_x),
-            phi,
-        )
+        return kalman.unpack_upper(self.p_plus, n_x), phi
 
 
 @dataclass(frozen=True)
@@ -565,7 +573,7 @@ def run_loose(
             f"of {NAMES[int(raw.status[2])]} is {what}"
         )
     result = _assemble(
-        raw, events[node], n_pos, gnss, gnss_height_offset_m, options, prm, noise, fix
+        raw, events[node], n_pos, gnss, gnss_height_offset_m, options, prm, noise, fix, shock_var
     )
     if mag is not None:
         result.solution.notes["magnetometer"] = mag.note
@@ -709,10 +717,11 @@ class _Raw(NamedTuple):
     """What ``replay.loose_kernel.run`` returns, in its order: per epoch the state after it
     (time, lat/lon/height, velocity, quaternion, sigmas, compensation), the GNSS innovations
     (position 3, velocity 3), their S, NIS and gate decisions, the GLITCH resets, per baro
-    sample (time, innovation, S, NIS, accepted), the smoother's nodes (empty unless stored),
+    sample (time, innovation, S, NIS, accepted), the smoother's nodes (x+, P+, Qd, Phi, the
+    resets and whether Phi was structured: empty unless stored),
     the status, per IMU sample the corrected INS and the epoch it follows (empty unless
     ``full_rate``), then the update's and the gate's R per GNSS / mag row and per baro sample,
-    and the epochs with a reset."""
+    the epochs with a reset, and per shock the epoch it was added at and its age then."""
 
     t: FloatArray
     geo: FloatArray
@@ -732,7 +741,7 @@ class _Raw(NamedTuple):
     baro_accepted: NDArray[np.bool_]
     x_plus: FloatArray
     p_plus: FloatArray
-    p_minus: FloatArray
+    qd: FloatArray
     phi: FloatArray
     reset: NDArray[np.bool_]
     structured: NDArray[np.bool_]
@@ -746,6 +755,8 @@ class _Raw(NamedTuple):
     baro_r_update: FloatArray
     baro_r_gate: FloatArray
     reset_at: NDArray[np.bool_]
+    shock_epoch: NDArray[np.int64]
+    shock_age: FloatArray
 
 
 def _event_lookups(
@@ -771,8 +782,10 @@ def _assemble(
     prm: FilterParameters,
     noise: GnssNoise,
     usable: NDArray[np.bool_],
+    shock_var: FloatArray,
 ) -> LooseResult:
-    """The Solution and Diagnostics of one run from the loop's per-epoch arrays."""
+    """The Solution and Diagnostics of one run from the loop's per-epoch arrays
+    (``shock_var`` (k, 2): the shocks' variances, as the loop took them)."""
     innovations, rejected = {}, {}
     if raw.baro_t.size:
         innovations["baro"] = Innovations(
@@ -812,7 +825,7 @@ def _assemble(
         nodes = SmootherNodes(
             raw.x_plus,
             raw.p_plus,
-            raw.p_minus,
+            raw.qd,
             raw.phi,
             raw.reset,
             raw.structured,
@@ -822,6 +835,9 @@ def _assemble(
             raw.quat_nb,
             raw.sensor_errors[:, : N_STATES - N_NAV],
             datum,
+            raw.shock_epoch,
+            raw.shock_age,
+            shock_var,
         )
     keep = distinct_times(raw.t)
     sensors = raw.sensor_errors[:, : N_STATES - N_NAV]

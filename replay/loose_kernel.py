@@ -24,12 +24,14 @@ from replay.error_model import (
     GYRO_DRIFT0,
     MAG0,
     N_NAV,
+    N_QD,
     N_STATES,
     POS0,
     SE_BARO,
     TRANSITION_WORK,
     VEL0,
     noise_into,
+    noise_pack_into,
     transition_into,
 )
 from replay.measurements import (
@@ -124,10 +126,10 @@ def _zero_state(x, p, i, variance):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _add_shock(p, age, var_v, var_tilt):  # pragma: no cover - compiled
+def add_shock(p, age, var_v, var_tilt):  # pragma: no cover - compiled
     """Add to ``p`` a velocity step of variance ``var_v`` per NED axis made ``age`` s ago
     (the position carries it since: variance age^2 var_v, covariance age var_v) and a tilt
-    step of variance ``var_tilt``."""
+    step of variance ``var_tilt`` (the filter's, and the smoother's where it rebuilds P-)."""
     for a in range(3):
         p[VEL0 + a, VEL0 + a] += var_v
         p[POS0 + a, POS0 + a] += age * age * var_v
@@ -292,15 +294,17 @@ def run(
     (m/s), NaN where the receiver gives none; ``g_r`` and ``g_rg`` (n_gnss, 6) the update's and
     the gate's variance per axis (``replay.gnss_noise``). ``r_tab``, ``r_gate_tab``,
     ``gate_tab`` are ``replay.measurements.model``'s per-kind tables, ``prm`` the
-    ``PROCESS_FIELDS``. With ``store`` the smoother's nodes (x+, P+ and P- as packed
-    triangles, ``kalman.pack_upper_into``, Phi as ``_pack_transition``'s dense rows and
-    diagonal, and whether Phi's later rows were diagonal, per epoch) are kept; with ``full``
-    the corrected INS at every IMU sample. The 23rd output, ``status``
+    ``PROCESS_FIELDS``. With ``store`` the smoother's nodes (x+, P+ as a packed triangle,
+    ``kalman.pack_upper_into``, Phi as ``_pack_transition``'s dense rows and diagonal, Qd as
+    ``noise_pack_into``'s 25 numbers, and whether Phi's later rows were diagonal, per epoch)
+    are kept: P- is not, the smoother rebuilds it from them (``replay.smoother``); with
+    ``full`` the corrected INS at every IMU sample. The 23rd output, ``status``
     (3,), is ``(OK, nan, -1)`` or a ``replay.kalman.check_covariance`` verdict with the epoch
     time and the state, at which the loop stopped. ``shock_t`` (n_shock,) are the times of
     shocks the IMU did not resolve (``replay.loose.Shocks``) and ``shock_var`` (n_shock, 2)
     their velocity (m^2/s^2) and tilt (rad^2) variance per NED axis, added to P at the epoch
-    that follows each (its position by the time since the shock).
+    that follows each (its position by the time since the shock); the last two outputs say
+    per shock the epoch it was added at (-1: after the last) and its age then (s).
     """
     glitch_s, tau_a, tau_g, tau_b = prm[P_GLITCH], prm[P_TAU_A], prm[P_TAU_G], prm[P_TAU_B]
     n = p0.shape[0]  # 22, or 25 with the magnetometer's hard iron
@@ -353,7 +357,12 @@ def run(
     # the smoother's nodes: P+ and P- as packed triangles, Phi as its dense rows and diagonal
     n_tri = n * (n + 1) // 2
     st_pp = np.empty((n_st, n_tri))
-    st_pm = np.empty((n_st, n_tri))
+    st_qd = np.empty((n_st, N_QD))  # Qd (noise_pack_into): with Phi and P+, P- is rebuilt
+    n_shock = shock_t.shape[0]
+    sh_epoch = np.empty(n_shock, np.int64)  # per shock: the epoch it was added at (-1: none)
+    sh_age = np.zeros(n_shock)  # and its age then, s
+    for j in range(n_shock):
+        sh_epoch[j] = -1
     st_phi = np.empty((n_st, N_NAV * n + n))
     st_structured = np.zeros(n_st, np.bool_)
     status = np.array([OK, np.nan, -1.0])
@@ -512,11 +521,13 @@ def run(
         # P = Phi P Phi' + Qd
         kalman.predict_into(p, phi, qd, N_NAV if structured else n, p_next, phi_p)
         p, p_next = p_next, p
-        while j_shock < shock_t.shape[0] and shock_t[j_shock] <= t_e:
-            _add_shock(p, t_e - shock_t[j_shock], shock_var[j_shock, 0], shock_var[j_shock, 1])
+        while j_shock < n_shock and shock_t[j_shock] <= t_e:
+            age = t_e - shock_t[j_shock]
+            add_shock(p, age, shock_var[j_shock, 0], shock_var[j_shock, 1])
+            sh_epoch[j_shock], sh_age[j_shock] = o, age
             j_shock += 1
         if store:
-            kalman.pack_upper_into(p, st_pm[o])
+            noise_pack_into(qd, st_qd[o])
             _pack_transition(phi, st_phi[o])
             st_structured[o] = structured
         da, dg, db = np.exp(-dt / tau_a), np.exp(-dt / tau_g), np.exp(-dt / tau_b)
@@ -688,7 +699,7 @@ def run(
         b_ok,
         st_x,
         st_pp,
-        st_pm,
+        st_qd,
         st_phi,
         st_r,
         st_structured,
@@ -702,4 +713,6 @@ def run(
         b_r,
         b_rg,
         reset_at,
+        sh_epoch,
+        sh_age,
     )

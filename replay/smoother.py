@@ -13,7 +13,10 @@ and the smoothed state is the filtered (post-update) state corrected by ``s_k``.
 the filter's epochs (``run_loose(..., store_smoother=True)``): the GNSS epochs, and one per
 ``update_interval_s`` in outages, so that the baro samples between them are inside the epochs'
 batched updates and the recursion is exact at 10 Hz rather than a 22x22 step per baro sample.
-The backward pass is compiled (``_rts``).
+The backward pass is compiled (``_rts``). The filter keeps P+, Phi and Qd per node, not P-:
+``P-_{k+1} = Phi_{k+1} P+_k Phi_{k+1}' + Qd_{k+1}`` (plus the shocks added at the node) is
+rebuilt here with the filter's own arithmetic (``replay.kalman.predict_into``'s, term by term),
+so it is the filter's P- to the bit (``tests/test_loose.py``), for a third less memory.
 """
 
 from __future__ import annotations
@@ -32,10 +35,12 @@ from replay.error_model import (
     POS0,
     SENSORS,
     VEL,
+    noise_unpack_into,
     remove_position_error,
 )
 from replay.flightlog import NavStream
-from replay.loose import LooseResult, distinct_times
+from replay.loose import LooseResult, SmootherNodes, distinct_times
+from replay.loose_kernel import add_shock
 from replay.rotation import quat_from_rotvec, quat_multiply, quat_normalize
 
 FloatArray = NDArray[np.float64]
@@ -104,16 +109,79 @@ def _cholesky_solve_into(a, b, x):  # pragma: no cover - compiled
     return True
 
 
+@njit(cache=True)
+def _phi_p_into(f, pp, n_dense, a):  # pragma: no cover - compiled
+    """``a = Phi P`` for ``f`` packed as ``replay.loose_kernel._pack_transition`` packs Phi
+    (its first ``n_dense`` rows, then its diagonal) and ``pp`` (n, n): the dense rows summed
+    as ``replay.kalman.predict_into`` sums them, skipping Phi's zeros."""
+    n_x = pp.shape[0]
+    for i in range(n_dense):
+        for j in range(n_x):
+            a[i, j] = 0.0
+        for m in range(n_x):
+            c = f[i * n_x + m]
+            if c != 0.0:
+                for j in range(n_x):
+                    a[i, j] += c * pp[m, j]
+    for i in range(n_dense, n_x):
+        d = f[n_dense * n_x + i]
+        for j in range(n_x):
+            a[i, j] = d * pp[i, j]
+
+
+@njit(cache=True)
+def _predicted_into(a, pp, f, n_dense, q, pm):  # pragma: no cover - compiled
+    """``pm = Phi P Phi' + Q`` from ``a = Phi P`` (``_phi_p_into``), ``pp`` = P, the packed
+    ``f`` and ``q`` (n, n): ``replay.kalman.predict_into``'s terms in its order, so that the
+    filter's P- comes back to the bit."""
+    n_x = pp.shape[0]
+    diag = n_dense * n_x
+    for i in range(n_dense):
+        for j in range(i, n_dense):  # two dense rows
+            acc = 0.0
+            for m in range(n_x):
+                acc += a[i, m] * f[j * n_x + m]
+            v = acc + 0.5 * (q[i, j] + q[j, i])
+            pm[i, j] = v
+            pm[j, i] = v
+        for j in range(n_dense, n_x):  # a dense row against a decaying one
+            v = a[i, j] * f[diag + j] + 0.5 * (q[i, j] + q[j, i])
+            pm[i, j] = v
+            pm[j, i] = v
+    for i in range(n_dense, n_x):  # both decaying
+        for j in range(i, n_x):
+            v = f[diag + i] * pp[i, j] * f[diag + j] + 0.5 * (q[i, j] + q[j, i])
+            pm[i, j] = v
+            pm[j, i] = v
+
+
+@njit(cache=True)
+def _shocks_at(node, shock_epoch, end):  # pragma: no cover - compiled
+    """The shocks added at ``node``, ``lo..hi``, among the first ``end``: the epochs of the
+    shocks added do not decrease, and those never added (-1) come after them."""
+    hi = end
+    while hi > 0 and (shock_epoch[hi - 1] > node or shock_epoch[hi - 1] < 0):
+        hi -= 1
+    lo = hi
+    while lo > 0 and shock_epoch[lo - 1] == node:
+        lo -= 1
+    return lo, hi
+
+
 @njit(cache=True, nogil=True)
-def _rts(x_plus, p_plus, p_minus, phi, reset, n_dense):  # pragma: no cover - compiled
+def _rts(
+    x_plus, p_plus, qd, phi, reset, n_dense, shock_epoch, shock_age, shock_var
+):  # pragma: no cover
     """The backward pass: smoothed errors s (n, n_x) and their variances (n, n_x), and False
     where a P- was not positive definite (the pass stops there). At an epoch with a reset (not
     a Kalman update) the pass restarts from the filter's estimate before it.
 
-    ``p_plus`` / ``p_minus`` are packed triangles, ``phi`` the first ``n_dense`` rows of each
-    transition then its diagonal (``replay.loose.SmootherNodes``). Per node, with C' solved
-    from ``P-_{k+1} C' = Phi_{k+1} P+_k`` by Cholesky: ``s_k = C (s_{k+1} + x+_{k+1})`` and
-    ``Ps_k = P+_k + C (Ps_{k+1} - P-_{k+1}) C'``, everything on preallocated workspaces."""
+    ``p_plus`` are packed triangles, ``qd`` Qd packed by ``noise_pack_into``, ``phi`` the first
+    ``n_dense`` rows of each transition then its diagonal, the shocks as the filter added them
+    (``replay.loose.SmootherNodes``). Per node, P-_{k+1} is rebuilt from P+_k, Phi_{k+1},
+    Qd_{k+1} and the shocks; with C' solved from ``P-_{k+1} C' = Phi_{k+1} P+_k`` by
+    Cholesky: ``s_k = C (s_{k+1} + x+_{k+1})`` and ``Ps_k = P+_k + C (Ps_{k+1} - P-_{k+1})
+    C'``, everything on preallocated workspaces."""
     n, n_x = x_plus.shape
     s = np.zeros((n, n_x))
     var = np.empty((n, n_x))
@@ -124,6 +192,8 @@ def _rts(x_plus, p_plus, p_minus, phi, reset, n_dense):  # pragma: no cover - co
     ct = np.empty((n_x, n_x))
     e = np.empty((n_x, n_x))  # C (Ps - P-)
     v = np.empty(n_x)
+    q = np.zeros((n_x, n_x))  # Qd: noise_unpack_into writes the same entries at every node
+    end = shock_epoch.shape[0]
     kalman.unpack_upper_into(p_plus[n - 1], ps)
     for i in range(n_x):
         var[n - 1, i] = ps[i, i]
@@ -135,20 +205,14 @@ def _rts(x_plus, p_plus, p_minus, phi, reset, n_dense):  # pragma: no cover - co
                     ps[i, j] = pp[i, j]
                 var[k, i] = ps[i, i]
             continue  # s[k] = 0: the filtered state
-        kalman.unpack_upper_into(p_minus[k + 1], pm)
         f = phi[k + 1]
-        for i in range(n_dense):  # Phi P+: dense rows, then the diagonal ones
-            for j in range(n_x):
-                a[i, j] = 0.0
-            for m in range(n_x):
-                c = f[i * n_x + m]
-                if c != 0.0:
-                    for j in range(n_x):
-                        a[i, j] += c * pp[m, j]
-        for i in range(n_dense, n_x):
-            d = f[n_dense * n_x + i]
-            for j in range(n_x):
-                a[i, j] = d * pp[i, j]
+        _phi_p_into(f, pp, n_dense, a)
+        noise_unpack_into(qd[k + 1], q)
+        _predicted_into(a, pp, f, n_dense, q, pm)  # P-_{k+1}, then its shocks in their order
+        lo, end = _shocks_at(k + 1, shock_epoch, end)
+        for j in range(lo, end):
+            add_shock(pm, shock_age[j], shock_var[j, 0], shock_var[j, 1])
+        end = lo
         for i in range(n_x):  # Ps - P-, kept in pm's place after the factorisation uses pm
             for j in range(n_x):
                 e[i, j] = ps[i, j] - pm[i, j]
@@ -186,6 +250,53 @@ def _rts(x_plus, p_plus, p_minus, phi, reset, n_dense):  # pragma: no cover - co
     return s, var, True
 
 
+def _rts_nodes(nodes: SmootherNodes) -> tuple:
+    """``_rts``'s arguments from the nodes."""
+    return (
+        nodes.x_plus,
+        nodes.p_plus,
+        nodes.qd,
+        nodes.phi,
+        nodes.reset,
+        N_NAV,
+        nodes.shock_epoch,
+        nodes.shock_age,
+        np.ascontiguousarray(nodes.shock_var, dtype=float).reshape(-1, 2),
+    )
+
+
+def predicted_covariances(nodes: SmootherNodes) -> FloatArray:
+    """The filter's P- at every node as the backward pass rebuilds it, (n, n_x, n_x); the
+    first node's is NaN (it follows the initial covariance, which the nodes do not hold)."""
+    n, n_x = nodes.x_plus.shape
+    out = np.full((n, n_x, n_x), np.nan)
+    if n < 2:
+        return out
+    _predicted_all(*_rts_nodes(nodes), out)
+    return out
+
+
+@njit(cache=True)
+def _predicted_all(
+    x_plus, p_plus, qd, phi, reset, n_dense, shock_epoch, shock_age, shock_var, out
+):  # pragma: no cover - compiled
+    """``out[k]`` = P-_k for k >= 1, as ``_rts`` rebuilds it."""
+    n, n_x = x_plus.shape
+    pp = np.empty((n_x, n_x))
+    a = np.empty((n_x, n_x))
+    q = np.zeros((n_x, n_x))
+    end = shock_epoch.shape[0]
+    for k in range(n - 2, -1, -1):
+        kalman.unpack_upper_into(p_plus[k], pp)
+        _phi_p_into(phi[k + 1], pp, n_dense, a)
+        noise_unpack_into(qd[k + 1], q)
+        _predicted_into(a, pp, phi[k + 1], n_dense, q, out[k + 1])
+        lo, end = _shocks_at(k + 1, shock_epoch, end)
+        for j in range(lo, end):
+            add_shock(out[k + 1], shock_age[j], shock_var[j, 0], shock_var[j, 1])
+        end = lo
+
+
 def smooth(result: LooseResult) -> Smoothed:
     """Backward RTS pass over a filter run made with ``store_smoother=True``."""
     nodes = result.diagnostics.smoother
@@ -193,7 +304,7 @@ def smooth(result: LooseResult) -> Smoothed:
         raise ValueError("the filter run holds no smoother nodes: run it with store_smoother=True")
     if not nodes.structured.all():
         raise ValueError("a transition's sensor rows are not diagonal: the nodes cannot hold it")
-    s, var, ok = _rts(nodes.x_plus, nodes.p_plus, nodes.p_minus, nodes.phi, nodes.reset, N_NAV)
+    s, var, ok = _rts(*_rts_nodes(nodes))
     if not ok:
         raise ValueError("a predicted covariance of the filter is not positive definite")
     lat, lon, h = remove_position_error(

@@ -77,8 +77,8 @@ def signatures() -> dict[tuple[str, str], tuple[Any, ...]]:
             mat,
             ints,
         ),
-        # x_plus, p_plus, p_minus, phi, reset, n_dense
-        ("replay.smoother", "_rts"): (mat, mat, mat, mat, flags, i8),
+        # x_plus, p_plus, qd, phi, reset, n_dense, shock_epoch, shock_age, shock_var
+        ("replay.smoother", "_rts"): (mat, mat, mat, mat, flags, i8, ints, vec, mat),
         # t, v, fixed, bins_per_s
         ("replay.recording", "_minmax_rows"): (vec, vec, flags, f8),
         # t, v, tol, relative, fixed

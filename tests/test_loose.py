@@ -326,7 +326,7 @@ def test_batched_epochs_keep_the_per_sample_filters_accuracy():
 
 
 def test_the_compiled_rts_pass_is_the_textbook_recursion():
-    from replay.smoother import _rts
+    from replay.smoother import _rts, _rts_nodes, predicted_covariances
 
     flight = simulate(load_scenario("paper"), SPEC, SimulationConfig(seed=19, duration_s=20.0))
     start, init = loose_start(flight, SPEC, "baro", np.random.default_rng(19))
@@ -334,11 +334,13 @@ def test_the_compiled_rts_pass_is_the_textbook_recursion():
     nodes = result.diagnostics.smoother
     assert not nodes.reset.any()
     assert nodes.structured.all()
-    s, var, ok = _rts(nodes.x_plus, nodes.p_plus, nodes.p_minus, nodes.phi, nodes.reset, 9)
+    s, var, ok = _rts(*_rts_nodes(nodes))
     assert ok
     # textbook RTS with explicit inverses, in the closed-loop form of replay.smoother, on the
-    # nodes unpacked to full matrices
-    p_plus, p_minus, phi = nodes.matrices()
+    # nodes unpacked to full matrices (P- as the pass rebuilds it: the next test checks it
+    # against the filter's own)
+    p_plus, phi = nodes.matrices()
+    p_minus = predicted_covariances(nodes)
     np.testing.assert_array_equal(p_plus, np.swapaxes(p_plus, 1, 2))
     n = nodes.x_plus.shape[0]
     s_ref, ps = np.zeros((n, 22)), p_plus[-1]
@@ -351,9 +353,48 @@ def test_the_compiled_rts_pass_is_the_textbook_recursion():
         var_ref[k] = np.diag(ps)
     np.testing.assert_allclose(s, s_ref, rtol=1e-6, atol=1e-9 * np.abs(s_ref).max())
     np.testing.assert_allclose(var, var_ref, rtol=1e-6, atol=0)
-    # the storage an hour of flight needs at 10 Hz epochs: packed, 0.21 GB (it was 0.42)
+    # the storage an hour of flight needs at 10 Hz epochs: packed, without P-, 0.15 GB (it
+    # was 0.42, then 0.21 with P- packed too)
     per_hour = nodes.nbytes / (nodes.t[-1] - nodes.t[0]) * 3600.0
-    assert per_hour < 0.22e9
+    assert per_hour < 0.16e9
+
+
+def test_the_smoother_rebuilds_the_filters_own_predicted_covariance():
+    """The nodes keep P+, Phi and Qd, not P-: the backward pass rebuilds P- with the filter's
+    arithmetic. With GNSS heights nothing updates the filter in an outage, so its P+ there is
+    its P-: the rebuilt P- must be it to the bit, the shocks added inside the outage (a second
+    of clipping: one per IMU sample, tens an epoch) included. Where fixes came in, the update
+    can only have lowered each variance from the rebuilt P-, the north one at every fix."""
+    from replay.loose import Shocks
+    from replay.smoother import predicted_covariances
+
+    flight = simulate(
+        load_scenario("paper"),
+        SPEC,
+        SimulationConfig(seed=20, duration_s=30.0, outages=((15.0, 22.0),)),
+    )
+    imu = flight.imu
+    clipped = (imu.t > 17.0) & (imu.t < 18.0) & (np.arange(imu.t.size) % 7 == 0)
+    shocks = Shocks.from_clipping(imu.t, clipped)
+    start, init = loose_start(flight, SPEC, "gnss", np.random.default_rng(20))
+    options = LooseOptions(height_source="gnss")
+    result = run_loose(flight, start, SPEC, init, options, store_smoother=True, shocks=shocks)
+    nodes = result.diagnostics.smoother
+    p_plus, _ = nodes.matrices()
+    p_minus = predicted_covariances(nodes)
+    assert np.isnan(p_minus[0]).all()  # it follows the initial covariance: not held
+    quiet = (nodes.t > 15.2) & (nodes.t < 21.8)  # no fix: nothing updates P
+    assert quiet.sum() > 60
+    np.testing.assert_array_equal(p_minus[quiet], p_plus[quiet])
+    added = nodes.shock_epoch[nodes.shock_epoch >= 0]
+    assert added.size == shocks.t.size and np.all(quiet[added])
+    assert np.bincount(added).max() > 10  # many shocks at one epoch, added in their order
+    updated = (nodes.t < 14.8) | (nodes.t > 22.2)  # a fix at every epoch
+    updated[0] = False
+    d_plus = np.diagonal(p_plus[updated], axis1=1, axis2=2)
+    d_minus = np.diagonal(p_minus[updated], axis1=1, axis2=2)
+    assert np.all(d_plus <= d_minus * (1.0 + 1e-12))
+    assert np.all(d_plus[:, 0] < d_minus[:, 0])  # each fix lowers the north variance
 
 
 def test_a_baro_step_is_rejected_then_reset_to():
