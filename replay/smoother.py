@@ -168,6 +168,23 @@ def _shocks_at(node, shock_epoch, end):  # pragma: no cover - compiled
     return lo, hi
 
 
+@njit(cache=True)
+def _rebuild_into(node, pp, f, qd_node, n_dense, shocks, end, a, q, pm):  # pragma: no cover
+    """The filter's P- at ``node`` into ``pm``, from the previous node's P+ (``pp``, full),
+    this node's packed Phi ``f`` and Qd ``qd_node``, and the shocks ``(epoch, age, var)``
+    added there among the first ``end``; ``a`` (n, n) and ``q`` (n, n, zero but for Qd's
+    entries) are workspaces, ``a`` = Phi P+ on return. Returns where the shocks of the nodes
+    before end."""
+    shock_epoch, shock_age, shock_var = shocks
+    _phi_p_into(f, pp, n_dense, a)
+    noise_unpack_into(qd_node, q)
+    _predicted_into(a, pp, f, n_dense, q, pm)
+    lo, hi = _shocks_at(node, shock_epoch, end)
+    for j in range(lo, hi):  # in the order the filter added them
+        add_shock(pm, shock_age[j], shock_var[j, 0], shock_var[j, 1])
+    return lo
+
+
 @njit(cache=True, nogil=True)
 def _rts(
     x_plus, p_plus, qd, phi, reset, n_dense, shock_epoch, shock_age, shock_var
@@ -193,6 +210,7 @@ def _rts(
     e = np.empty((n_x, n_x))  # C (Ps - P-)
     v = np.empty(n_x)
     q = np.zeros((n_x, n_x))  # Qd: noise_unpack_into writes the same entries at every node
+    shocks = (shock_epoch, shock_age, shock_var)
     end = shock_epoch.shape[0]
     kalman.unpack_upper_into(p_plus[n - 1], ps)
     for i in range(n_x):
@@ -205,14 +223,7 @@ def _rts(
                     ps[i, j] = pp[i, j]
                 var[k, i] = ps[i, i]
             continue  # s[k] = 0: the filtered state
-        f = phi[k + 1]
-        _phi_p_into(f, pp, n_dense, a)
-        noise_unpack_into(qd[k + 1], q)
-        _predicted_into(a, pp, f, n_dense, q, pm)  # P-_{k+1}, then its shocks in their order
-        lo, end = _shocks_at(k + 1, shock_epoch, end)
-        for j in range(lo, end):
-            add_shock(pm, shock_age[j], shock_var[j, 0], shock_var[j, 1])
-        end = lo
+        end = _rebuild_into(k + 1, pp, phi[k + 1], qd[k + 1], n_dense, shocks, end, a, q, pm)
         for i in range(n_x):  # Ps - P-, kept in pm's place after the factorisation uses pm
             for j in range(n_x):
                 e[i, j] = ps[i, j] - pm[i, j]
@@ -285,16 +296,13 @@ def _predicted_all(
     pp = np.empty((n_x, n_x))
     a = np.empty((n_x, n_x))
     q = np.zeros((n_x, n_x))
+    shocks = (shock_epoch, shock_age, shock_var)
     end = shock_epoch.shape[0]
     for k in range(n - 2, -1, -1):
         kalman.unpack_upper_into(p_plus[k], pp)
-        _phi_p_into(phi[k + 1], pp, n_dense, a)
-        noise_unpack_into(qd[k + 1], q)
-        _predicted_into(a, pp, phi[k + 1], n_dense, q, out[k + 1])
-        lo, end = _shocks_at(k + 1, shock_epoch, end)
-        for j in range(lo, end):
-            add_shock(out[k + 1], shock_age[j], shock_var[j, 0], shock_var[j, 1])
-        end = lo
+        end = _rebuild_into(
+            k + 1, pp, phi[k + 1], qd[k + 1], n_dense, shocks, end, a, q, out[k + 1]
+        )
 
 
 def smooth(result: LooseResult) -> Smoothed:
