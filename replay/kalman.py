@@ -159,19 +159,18 @@ def scalar_update(x, p, idx, val, nnz, z, r, u):  # pragma: no cover - compiled
     y = z - _row_dot(idx, val, nnz, x)
     for i in range(n):  # x = x + k y, k = P h / s
         x[i] += u[i] * inv_s * y
-    # A = (I - k h') P = P - k u'; then P = A (I - k h')' + r k k' = A - (A h) k' + r k k',
-    # with A h = u - k (h' u): P_ij - k_i u_j + (r k_i - b_i) k_j, b_i = u_i - k_i h'u. The
-    # result is symmetric term by term: the upper triangle is computed and mirrored (P stays
-    # exactly symmetric, at half the work); k is formed once, in u's workspace after u
+    # (I - k h') P (I - k h')' + r k k' = P - k u' - u k' + (h'u + r) k k', u = P h. Each
+    # element is computed as P_ij - (k_i u_j + u_i k_j) + (k_i k_j) s: swapping i and j swaps
+    # only the operands of a product or of a sum, so P stays exactly symmetric with every row
+    # computed whole (contiguous, vectorised: twice as fast as half of it and its mirror);
+    # k is formed once, in u's workspace after u
     for i in range(n):
         u[n + i] = u[i] * inv_s
     for i in range(n):
-        k_i = u[n + i]
-        c_i = r * k_i - (u[i] - k_i * hu)
-        for j in range(i, n):
-            a = p[i, j] - k_i * u[j] + c_i * u[n + j]
-            p[i, j] = a
-            p[j, i] = a
+        k_i, u_i = u[n + i], u[i]
+        for j in range(n):
+            k_j = u[n + j]
+            p[i, j] = p[i, j] - (k_i * u[j] + u_i * k_j) + (k_i * k_j) * s
     return y, s
 
 
