@@ -30,10 +30,10 @@ differences of the equations.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 from numpy.typing import NDArray
 
 from replay import earth
+from replay.jit import njit
 from replay.specs import ImuSpec, SensorSpec
 
 FloatArray = NDArray[np.float64]

@@ -1,20 +1,107 @@
-"""numba compilation on first use.
+"""numba compilation: the project's ``njit``, with caches that know what a kernel calls.
+
+numba caches a compiled function under a stamp of its own source file only. A kernel that
+calls kernels of other modules (the loose filter's loop calls the Kalman core, the strapdown,
+the measurement models) has their compiled code inside its own, so after an edit to
+``replay/kalman.py`` numba would go on loading the loop compiled with the old Kalman update.
+``njit`` here is ``numba.njit`` with one difference: the caches of the functions it compiles
+from this project's files (``ROOTS``) are stamped with their own file and with every kernel
+file of the project (:func:`project_stamp`), so an edit to any of them compiles them anew. A
+file is a kernel file when it holds ``njit`` or ``compiled(``; the stamp is of contents, as
+numba's own is, so an edit undone does not recompile.
 
 A module whose compiled forms only some runs need (the command line's start, ``--help``) keeps
-plain functions and compiles them here when first called, so that importing it does not import
-numba (0.3 s). ``compiled(fn)`` is ``numba.njit(cache=True)(fn)``, made once per function.
+plain functions and compiles them when first called with :func:`compiled`, so that importing it
+does not import numba (0.3 s). Neither importing this module nor calling ``njit`` before a
+kernel is compiled needs more than numba itself.
 """
 
 from __future__ import annotations
 
 import functools
+import hashlib
+import os
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
+
+#: the folders whose functions' caches carry the project's stamp: the two packages
+ROOTS: tuple[Path, ...] = (
+    Path(__file__).resolve().parent,
+    Path(__file__).resolve().parents[1] / "synth",
+)
+
+
+def njit(*args: Any, **kwargs: Any) -> Any:
+    """``numba.njit(*args, **kwargs)``, its cache stamped with the project's kernel files."""
+    import numba
+
+    _stamp_caches()
+    return numba.njit(*args, **kwargs)
 
 
 @functools.cache
 def compiled(fn: Callable[..., Any]) -> Any:
     """``fn`` compiled with ``njit(cache=True)``, the same dispatcher at every call."""
-    from numba import njit
-
     return njit(cache=True)(fn)
+
+
+def project_stamp(roots: tuple[Path, ...] | None = None) -> str:
+    """SHA-256 of the paths (relative to their root) and contents of the kernel files under
+    ``roots`` (default ``ROOTS``): the ``.py`` files that hold ``njit`` or ``compiled(``."""
+    digest = hashlib.sha256()
+    for root in ROOTS if roots is None else roots:
+        if not root.is_dir():
+            continue
+        for path in sorted(root.rglob("*.py")):
+            text = path.read_bytes()
+            if b"njit" in text or b"compiled(" in text:
+                digest.update(os.fsencode(path.relative_to(root).as_posix()) + b"\0")
+                digest.update(hashlib.sha256(text).digest())
+    return digest.hexdigest()
+
+
+@functools.cache
+def _current_stamp() -> str:
+    """:func:`project_stamp` of ``ROOTS``, once per process."""
+    return project_stamp()
+
+
+def _ours(py_file: str) -> bool:
+    """Whether ``py_file`` lies under ``ROOTS``."""
+    try:
+        path = Path(py_file).resolve()
+    except OSError:
+        return False
+    return any(path.is_relative_to(root) for root in ROOTS)
+
+
+@functools.cache
+def _stamp_caches() -> bool:
+    """Put locators first in numba's list that stamp this project's functions with
+    :func:`project_stamp`; False (numba's own caching) where numba's internals have moved."""
+    try:
+        from numba.core import caching
+
+        bases = (caching.UserProvidedCacheLocator, caching.InTreeCacheLocator)
+        impl = getattr(caching, "CacheImpl", None) or caching._CacheImpl  # numba < 0.61
+        classes = impl._locator_classes
+    except (ImportError, AttributeError):
+        return False
+
+    class _Stamped:
+        """A locator whose stamp is its file's and the project's kernel files'."""
+
+        def get_source_stamp(self: Any) -> Any:
+            return (super().get_source_stamp(), _current_stamp())  # type: ignore[misc]
+
+        @classmethod
+        def from_function(cls, py_func: Any, py_file: str) -> Any:
+            if not _ours(py_file):
+                return None
+            return super().from_function(py_func, py_file)  # type: ignore[misc]
+
+    stamped = [type(f"Stamped{base.__name__}", (_Stamped, base), {}) for base in bases]
+    if not any(getattr(c, "__name__", "").startswith("Stamped") for c in classes):
+        classes[:0] = stamped
+    return True

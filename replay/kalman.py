@@ -22,8 +22,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 from numpy.typing import NDArray
+
+from replay.jit import njit
 
 FloatArray = NDArray[np.float64]
 MAX_ROWS = 3  #: rows of one measurement vector

@@ -13,7 +13,6 @@ truth, the Kalman core against batch least squares, the Monte Carlo NEES.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 
 from replay import earth, kalman, rotation
 from replay.error_model import (
@@ -34,6 +33,7 @@ from replay.error_model import (
     noise_pack_into,
     transition_into,
 )
+from replay.jit import njit
 from replay.measurements import (
     BARO_HEIGHT,
     GNSS_POSITION,

@@ -32,11 +32,11 @@ Kinds (errors INS minus true, ``replay.error_model``'s states):
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 from numpy.typing import NDArray
 
 from replay import kalman
 from replay.error_model import ATT0, BARO0, MAG0, N_STATES, N_STATES_MAG, POS0, VEL0
+from replay.jit import njit
 
 FloatArray = NDArray[np.float64]
 

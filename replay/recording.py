@@ -71,13 +71,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numba import njit
 from numpy.typing import NDArray
 
 from replay import chi_square, earth, heights
 from replay.error_model import SE_ACC_BIAS, SE_ACC_DRIFT, SE_BARO, SE_GYRO_BIAS, SE_GYRO_DRIFT
 from replay.flightlog import FIX_3D, FlightLog, NavStream
 from replay.formats.atomic import atomic_output
+from replay.jit import njit
 from replay.pipeline import (
     JUDGING_RATE_HZ,
     ReplayConfig,

@@ -8,8 +8,9 @@ vectors. Vectorised over leading dimensions.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 from numpy.typing import ArrayLike, NDArray
+
+from replay.jit import njit
 
 FloatArray = NDArray[np.float64]
 

@@ -33,12 +33,12 @@ import math
 from dataclasses import dataclass, replace
 
 import numpy as np
-from numba import njit
 from numpy.typing import NDArray
 
 from replay import earth, heights, kalman
 from replay.flightlog import FIX_3D, FlightLog, GnssStream, ImuStream, NavStream, usable_epochs
 from replay.gnss_noise import gnss_noise
+from replay.jit import njit
 from replay.loose import Innovations
 from replay.metrics import grid_rows
 from replay.rows import as_rows

@@ -24,7 +24,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 from numpy.typing import NDArray
 
 from replay import kalman
@@ -39,6 +38,7 @@ from replay.error_model import (
     remove_position_error,
 )
 from replay.flightlog import NavStream
+from replay.jit import njit
 from replay.loose import LooseResult, SmootherNodes, distinct_times
 from replay.loose_kernel import add_shock
 from replay.rotation import quat_from_rotvec, quat_multiply, quat_normalize

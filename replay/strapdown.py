@@ -25,11 +25,11 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from numba import njit
 from numpy.typing import NDArray
 
 from replay import earth
 from replay.flightlog import ImuStream, NavStream
+from replay.jit import njit
 from replay.rotation import mat_from_quat_into, quat_from_rotvec_into, quat_multiply_into
 from replay.rows import rows_norm
 

@@ -59,9 +59,9 @@ from dataclasses import dataclass, field, replace
 from types import MappingProxyType
 
 import numpy as np
-from numba import njit
 from numpy.typing import NDArray
 
+from replay.jit import njit
 from replay.plausibility import quiet_nans
 
 __all__ = ["DataflashFormat", "DataflashScan", "scan_dataflash"]

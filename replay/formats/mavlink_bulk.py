@@ -32,11 +32,11 @@ from dataclasses import dataclass, field
 from types import MappingProxyType
 
 import numpy as np
-from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 from replay.formats.common import C_TYPES
 from replay.formats.mcap_bulk import release
+from replay.jit import njit
 
 __all__ = ["MavBatch", "TlogScan", "decode_tlog", "encode_tlog"]
 

@@ -69,7 +69,8 @@ from typing import Any
 
 import numpy as np
 from isal.isal_zlib import crc32  # zlib's CRC-32, 4x faster (ISA-L's SIMD): 0.1 s an hour
-from numba import njit
+
+from replay.jit import njit
 
 try:
     import zstandard

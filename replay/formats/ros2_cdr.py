@@ -29,9 +29,9 @@ from dataclasses import dataclass
 from types import MappingProxyType
 
 import numpy as np
-from numba import njit
 from numpy.typing import ArrayLike
 
+from replay.jit import njit
 from replay.plausibility import quiet_nans
 
 __all__ = [

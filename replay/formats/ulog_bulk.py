@@ -66,10 +66,10 @@ from types import MappingProxyType
 from typing import Any
 
 import numpy as np
-from numba import njit
 from numpy.typing import NDArray
 
 from replay.formats.common import LogFormatError
+from replay.jit import njit
 
 __all__ = ["SYNC_MAGIC", "UlogData", "UlogDataset", "decode_ulog"]
 
