@@ -173,8 +173,8 @@ def _rebuild_into(node, pp, f, qd_node, n_dense, shocks, end, a, q, pm):  # prag
     """The filter's P- at ``node`` into ``pm``, from the previous node's P+ (``pp``, full),
     this node's packed Phi ``f`` and Qd ``qd_node``, and the shocks ``(epoch, age, var)``
     added there among the first ``end``; ``a`` (n, n) and ``q`` (n, n, zero but for Qd's
-    entries) are workspaces, ``a`` = Phi P+ on return. Returns where the shocks of the nodes
-    before end."""
+    entries) are workspaces, ``a`` = Phi P+ on return. Returns the ``end`` for the node
+    before (the first shock of this one)."""
     shock_epoch, shock_age, shock_var = shocks
     _phi_p_into(f, pp, n_dense, a)
     noise_unpack_into(qd_node, q)
