@@ -354,15 +354,14 @@ def run(
     b_rg[:] = np.nan
     st_x = np.zeros((n_st, n))
     st_r = np.zeros(n_st, np.bool_)  # a reset at the epoch: the smoother must not cross it
-    # the smoother's nodes: P+ and P- as packed triangles, Phi as its dense rows and diagonal
+    # the smoother's nodes: P+ as a packed triangle, Phi as its dense rows and diagonal
     n_tri = n * (n + 1) // 2
     st_pp = np.empty((n_st, n_tri))
     st_qd = np.empty((n_st, N_QD))  # Qd (noise_pack_into): with Phi and P+, P- is rebuilt
     n_shock = shock_t.shape[0]
     sh_epoch = np.empty(n_shock, np.int64)  # per shock: the epoch it was added at (-1: none)
+    sh_epoch[:] = -1
     sh_age = np.zeros(n_shock)  # and its age then, s
-    for j in range(n_shock):
-        sh_epoch[j] = -1
     st_phi = np.empty((n_st, N_NAV * n + n))
     st_structured = np.zeros(n_st, np.bool_)
     status = np.array([OK, np.nan, -1.0])
