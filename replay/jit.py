@@ -10,6 +10,14 @@ file of the project (:func:`project_stamp`), so an edit to any of them compiles 
 file is a kernel file when it holds ``njit`` or ``compiled(``; the stamp is of contents, as
 numba's own is, so an edit undone does not recompile.
 
+numba's first compilation or cache load imports its NumPy registries; one of them,
+``numba.np.arraymath``, probes for BLAS by importing ``scipy.linalg`` (0.25-0.4 s measured here,
+a third of numba's start), only to choose the inner loop of ``np.correlate`` and
+``np.convolve``. No kernel here uses them, nor any other BLAS call, so :func:`njit` imports
+that module first with the probe failing (:func:`_without_blas_probe`). A kernel that does
+call BLAS (``np.dot``, ``np.linalg``) still imports it where it is compiled, as numba always
+does.
+
 A module whose compiled forms only some runs need (the command line's start, ``--help``) keeps
 plain functions and compiles them when first called with :func:`compiled`, so that importing it
 does not import numba (0.3 s). Neither importing this module nor calling ``njit`` before a
@@ -36,6 +44,7 @@ def njit(*args: Any, **kwargs: Any) -> Any:
     """``numba.njit(*args, **kwargs)``, its cache stamped with the project's kernel files."""
     import numba
 
+    _without_blas_probe()
     _stamp_caches()
     return numba.njit(*args, **kwargs)
 
@@ -74,6 +83,29 @@ def _ours(py_file: str) -> bool:
     except OSError:
         return False
     return any(path.is_relative_to(root) for root in ROOTS)
+
+
+@functools.cache
+def _without_blas_probe() -> bool:
+    """Import ``numba.np.arraymath`` with its BLAS probe failing; True where this process did.
+
+    The probe is ``import scipy.linalg.cython_blas``; a ``None`` in ``sys.modules`` makes it
+    raise ImportError at once, and is removed again, so that any later import of scipy's
+    BLAS (numba's own, for a kernel that calls it) is a real one. Where the module is loaded
+    already, or scipy's BLAS is, nothing is done.
+    """
+    import sys
+
+    blas = "scipy.linalg.cython_blas"
+    if "numba.np.arraymath" in sys.modules or blas in sys.modules:
+        return False
+    sys.modules[blas] = None  # type: ignore[assignment]
+    try:
+        import numba.np.arraymath  # noqa: F401
+    finally:
+        if sys.modules.get(blas, 0) is None:
+            del sys.modules[blas]
+    return True
 
 
 @functools.cache

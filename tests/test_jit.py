@@ -103,3 +103,33 @@ def test_an_edited_callee_recompiles_its_cached_caller(tmp_path, stamped):
     assert run(2) == "3"
     assert run(3) == ("4" if stamped else "3")
     assert any(Path(tmp_path / "cache").rglob("*.nbi"))  # the caches were written
+
+
+def test_kernels_run_without_scipy_and_blas_still_compiles(tmp_path):
+    """numba's BLAS probe is skipped: a replay kernel runs with scipy.linalg never imported, no
+    ``None`` is left in ``sys.modules``, and a kernel that calls BLAS (``np.dot``) still
+    compiles and gives the product."""
+    code = textwrap.dedent(
+        """
+        import sys
+        import numpy as np
+        from replay import kalman
+        from replay.jit import njit
+        p = np.eye(3)
+        packed = np.empty(6)
+        kalman.pack_upper_into(p, packed)
+        print(packed.sum(), "scipy.linalg" in sys.modules,
+              any(m is None for k, m in sys.modules.items() if k.startswith("scipy")))
+
+        @njit
+        def dot(a, b):
+            return np.dot(a, b)
+
+        print(dot(np.arange(3.0), np.arange(3.0)), "scipy.linalg" in sys.modules)
+        """
+    )
+    out = run_python(code, NUMBA_CACHE_DIR=str(tmp_path / "cache"))
+    assert out.returncode == 0, out.stderr
+    first, second = out.stdout.strip().splitlines()
+    assert first == "3.0 False False"  # (numba imports scipy itself: its version, 20 ms)
+    assert second == "5.0 True"  # 0 + 1 + 4, through scipy's BLAS, imported where needed
