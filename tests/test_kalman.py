@@ -124,3 +124,55 @@ def test_check_covariance_names_the_first_bad_state():
     assert kalman.check_covariance(p) == (kalman.COV_NOT_POSITIVE, 2)
     p[2, 2], p[1, 3] = 1.0, np.nan
     assert kalman.check_covariance(p) == (kalman.COV_NOT_FINITE, 1)
+
+
+def _row(states, values):
+    idx = np.zeros(kalman.MAX_NNZ, np.int64)
+    val = np.zeros(kalman.MAX_NNZ)
+    idx[: len(states)], val[: len(states)] = states, values
+    return idx, val, len(states)
+
+
+def test_a_batch_of_scalar_updates_equals_the_sequential_ones():
+    """``batch_update`` / ``batch_close`` against ``gated_update`` one row at a time: rows on
+    three shared states (the baro's), some rejected by the gate, one on other states (the
+    batch closes and opens again) and one on four (updated at once)."""
+    rng = np.random.default_rng(52)
+    n = 25
+    x0, p0 = rng.normal(size=n), _random_pd(rng, n)
+    shared = [8, 20, 5]
+    rows = [_row(shared, [-1.0, -1.0, rng.uniform(0, 0.1)]) for _ in range(10)]
+    rows[6] = _row([3, 4], [1.0, 0.5])  # other states
+    rows[8] = _row([1, 2, 3, 9], [1.0, 0.2, -0.3, 0.1])  # more than a batch holds
+    z = rng.normal(size=len(rows))
+    z[[2, 7]] = 40.0  # beyond the gate
+    r, r_gate, gate = 0.5, 0.4, 9.0
+    x_seq, p_seq = x0.copy(), p0.copy()
+    x_b, p_b = x0.copy(), p0.copy()
+    u = np.zeros(2 * n)
+    batch = kalman.batch_workspace(n)
+    y_out, s_out = np.zeros(kalman.MAX_ROWS), np.zeros(kalman.MAX_ROWS)
+    accepted = []
+    for (idx, val, nnz), zi in zip(rows, z, strict=True):
+        two = (np.vstack([idx] * kalman.MAX_ROWS), np.vstack([val] * kalman.MAX_ROWS))
+        nnz3 = np.full(kalman.MAX_ROWS, nnz)
+        zz, rr, rg = np.full(3, zi), np.full(3, r), np.full(3, r_gate)
+        nis, ok = kalman.gated_update(
+            x_seq, p_seq, two[0], two[1], nnz3, 1, zz, rr, rg, gate, y_out, s_out, u
+        )
+        y, s, nis_b, ok_b = kalman.batch_update(
+            x_b, p_b, idx, val, nnz, zi, r, r_gate, gate, batch, u
+        )
+        assert ok_b == ok
+        assert (y, s, nis_b) == pytest.approx((y_out[0], s_out[0], nis), rel=1e-10)
+        accepted.append(ok)
+    kalman.batch_close(x_b, p_b, batch)
+    assert accepted.count(False) == 2 and not accepted[2] and not accepted[7]
+    np.testing.assert_allclose(x_b, x_seq, rtol=0, atol=1e-12 * np.abs(x_seq).max())
+    np.testing.assert_allclose(p_b, p_seq, rtol=0, atol=1e-12 * np.abs(p_seq).max())
+    assert np.array_equal(p_b, p_b.T)  # exactly symmetric
+    assert not np.allclose(p_b, p0)  # the updates did move P
+    closed = p_b.copy(), x_b.copy()
+    kalman.batch_close(x_b, p_b, batch)  # closed: a second close changes nothing
+    np.testing.assert_array_equal(p_b, closed[0])
+    np.testing.assert_array_equal(x_b, closed[1])
