@@ -131,8 +131,9 @@ class ReplayConfig:
         scheme's, and the loose filter's INS between its epochs (its sigmas held from the last
         epoch). The smoother's stays at the filter's epochs.
     parallel : bool
-        Run the separate scheme in a second thread beside the loose filter where two CPUs are
-        free (the results are the same either way).
+        Run the separate scheme in a second thread beside the loose filter, and the smoother
+        there beside the judging of the filter, where two CPUs are free (the results are the
+        same either way).
     """
 
     schemes: tuple[str, ...] = SCHEMES
@@ -1122,16 +1123,18 @@ def _replay_span(
 
 
 @contextlib.contextmanager
-def _side_by_side(wanted: bool) -> Iterator[concurrent.futures.ThreadPoolExecutor | None]:
-    """A second thread for the separate scheme (and ``beside``) while the loose filter runs,
-    where two CPUs are free to this process (the compiled kernels release the GIL); None
-    otherwise."""
+def _side_by_side(
+    wanted: bool, name: str = "separate"
+) -> Iterator[concurrent.futures.ThreadPoolExecutor | None]:
+    """A second thread (named after ``name``) for the separate scheme (and ``beside``) while
+    the loose filter runs, or for the smoother while the filter is judged, where two CPUs are
+    free to this process (the compiled kernels release the GIL); None otherwise."""
     from replay.cluster import free_cpus
 
     if not wanted or free_cpus() < 2:
         yield None
         return
-    with concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="separate") as pool:
+    with concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix=name) as pool:
         yield pool
 
 
@@ -1177,6 +1180,32 @@ def _run_loose(
     sigma, sensors = diag.sigma[rows], diag.sensor_errors[rows]
     if result.full_rate is not None:  # the corrected INS at every IMU sample
         sol, sigma, sensors = _full_rate_loose(result)
+    with _side_by_side(config.smooth and config.parallel, "smoother") as pool:
+        # the smoother's backward pass (a kernel that releases the GIL) beside the judging of
+        # the filter, where two CPUs are free; else after it, in this thread
+        smoothing = pool.submit(smooth, result) if pool is not None else None
+        out = _smoothed(result, sol, sigma, sensors, diag, smoothing, reference, undulation, config)
+    for key, res in out.items():  # the smoother has no innovations: judged on its NEES
+        v = verdict_of(res, reference.kind)
+        out[key] = dataclasses.replace(res, verdict=v)
+    return out
+
+
+def _smoothed(
+    result: LooseResult,
+    sol: Solution,
+    sigma: FloatArray,
+    sensors: FloatArray,
+    diag: Diagnostics,
+    smoothing: concurrent.futures.Future | None,
+    reference: Reference,
+    undulation: float | None,
+    config: ReplayConfig,
+) -> dict[str, SchemeResult]:
+    """The loose filter judged, then its smoother's solution (``smoothing``'s, or smoothed
+    here when None) where ``config.smooth``: {key: SchemeResult} before the verdicts."""
+    from replay.smoother import smooth
+
     out = {
         "loose": _judged(
             "loose",
@@ -1191,7 +1220,7 @@ def _run_loose(
         )
     }
     if config.smooth:
-        sm = smooth(result)
+        sm = smoothing.result() if smoothing is not None else smooth(result)
         # the nodes (0.2 GB an hour) have served: nothing after the smoother reads them
         del result
         diag = dataclasses.replace(diag, smoother=None)
@@ -1218,9 +1247,6 @@ def _run_loose(
             undulation,
             config.full_rate,
         )
-    for key, res in out.items():  # the smoother has no innovations: judged on its NEES
-        v = verdict_of(res, reference.kind)
-        out[key] = dataclasses.replace(res, verdict=v)
     return out
 
 

@@ -263,6 +263,44 @@ def test_the_schemes_side_by_side_give_what_they_give_one_after_the_other(flight
 
 
 @pytest.mark.parametrize("cpus", [1, 2])
+def test_the_smoother_runs_beside_the_judging_of_the_filter(flight, monkeypatch, cpus):
+    """With two CPUs free the smoother runs in a second thread while this one judges the
+    filter (its kernel releases the GIL); with one, here, after it."""
+    import threading
+
+    import replay.cluster
+    import replay.pipeline
+    import replay.smoother
+
+    monkeypatch.setattr(replay.cluster, "free_cpus", lambda: cpus)
+    order: list[str] = []
+    smooth, judged = replay.smoother.smooth, replay.pipeline._judged
+
+    def spy_smooth(result):
+        order.append(f"smooth in {threading.current_thread().name}")
+        return smooth(result)
+
+    def spy_judged(key, *args, **kwargs):
+        if threading.current_thread() is threading.main_thread():
+            order.append(f"judged {key}")
+        return judged(key, *args, **kwargs)
+
+    monkeypatch.setattr(replay.smoother, "smooth", spy_smooth)
+    monkeypatch.setattr(replay.pipeline, "_judged", spy_judged)
+    config = ReplayConfig(spec=load_spec("vn100"), smooth=True, schemes=("loose",))
+    result = replay_log(flight, config)
+    assert "loose_smoothed" in result.schemes
+    (where,) = [o for o in order if o.startswith("smooth")]
+    if cpus == 2:
+        assert where.startswith("smooth in smoother")
+    else:
+        assert where == "smooth in MainThread"
+        # one thread: the filter is judged before the smoother runs, the smoother's after
+        smoothed_judged = order.index("judged loose_smoothed")
+        assert order.index("judged loose") < order.index(where) < smoothed_judged
+
+
+@pytest.mark.parametrize("cpus", [1, 2])
 def test_beside_runs_once_in_the_second_thread_after_the_separate_scheme(flight, monkeypatch, cpus):
     """``beside`` (the CLI's imports of the writers): with two CPUs free, once, in the second
     thread, after the separate scheme there; with one, not at all. The results do not change."""
