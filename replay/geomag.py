@@ -55,6 +55,48 @@ def _flat(*args: ArrayLike) -> list[FloatArray]:
     return [np.ravel(a) for a in arrays]
 
 
+def _geoid_table_lazily() -> None:
+    """Have geomaglib's geoid table load only where it is used.
+
+    ``wmm`` imports ``geomaglib.util``, which imports ``geomaglib.geoid``: a 1441 x 721 grid
+    written as 8 MB of Python source, 0.13 s to import (``python -X importtime``), for the
+    conversion of heights above the geoid, which :func:`field_n` never asks for (its heights
+    are ellipsoidal). A stand-in module takes its place in ``sys.modules``; its first
+    attribute asked for (PEP 562's module ``__getattr__``) runs the real module and copies it
+    in. (``importlib.util.LazyLoader`` does not serve: on Python 3.11 the import system's own
+    look at ``__spec__``, when geomaglib.util imports the module, already loads it.) Nothing
+    is done where it is imported already or not found.
+    """
+    import importlib.util
+    import sys
+    import types
+    from pathlib import Path
+
+    name = "geomaglib.geoid"
+    if name in sys.modules:
+        return
+    package = importlib.util.find_spec("geomaglib")  # a top-level name: found, not imported
+    if package is None or not package.submodule_search_locations:
+        return
+    path = Path(next(iter(package.submodule_search_locations))) / "geoid.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    if spec is None or spec.loader is None or not path.is_file():
+        return
+    stand_in = types.ModuleType(name)
+    stand_in.__spec__, stand_in.__file__ = spec, str(path)
+
+    def load(attr: str) -> object:
+        real = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(real)  # type: ignore[union-attr]
+        vars(stand_in).update(vars(real))
+        del vars(stand_in)["__getattr__"]
+        sys.modules[name] = stand_in
+        return getattr(stand_in, attr)
+
+    stand_in.__getattr__ = load  # type: ignore[method-assign]
+    sys.modules[name] = stand_in
+
+
 def field_n(
     lat_rad: ArrayLike, lon_rad: ArrayLike, height_m: ArrayLike, decimal_year: ArrayLike
 ) -> FloatArray:
@@ -79,7 +121,8 @@ def field_n(
     ValueError
         A time outside the model's validity, or a latitude outside +-90 deg.
     """
-    from wmm import wmm_calc  # imported here: the package loads in ~0.5 s
+    _geoid_table_lazily()
+    from wmm import wmm_calc  # imported here: the package loads in ~0.3 s
 
     lat, lon, h, year = _flat(lat_rad, lon_rad, height_m, decimal_year)
     if np.any(~np.isfinite(year)) or np.any(year < VALID_FROM) or np.any(year >= VALID_UNTIL):

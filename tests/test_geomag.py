@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import datetime as dt
 import math
+import textwrap
 
 import numpy as np
 import pytest
+from python_child import run_python
 
 from replay import geomag
 
@@ -88,3 +90,25 @@ def test_decimal_year_and_validity():
         geomag.field_n(0.0, 0.0, 0.0, 2030.0)
     with pytest.raises(ValueError, match="WMM2025 is valid"):
         geomag.field_n(0.0, 0.0, 0.0, 2024.5)
+
+
+def test_the_geoid_table_loads_only_where_it_is_used():
+    """A field from a fresh process leaves geomaglib's geoid table (0.13 s to import, not
+    used for ellipsoidal heights) unexecuted, gives the published value, and the table still
+    loads in full at its first use."""
+    code = textwrap.dedent(
+        """
+        import math, sys
+        from replay import geomag
+        b = geomag.field_n(math.radians(89), math.radians(-121), 28e3, 2025.0)[0] / geomag.NT
+        table = sys.modules["geomaglib.geoid"]
+        print("geoid" in vars(table), round(b[2], 3))
+        from geomaglib import util
+        print(len(table.geoid["height_buffer"]), util.geoid.geoid["cols"], "geoid" in vars(table))
+        """
+    )
+    out = run_python(code)
+    assert out.returncode == 0, out.stderr
+    before, after = out.stdout.strip().splitlines()
+    assert before == "False 56194.289"
+    assert after == f"{1441 * 721} 1441 True"
