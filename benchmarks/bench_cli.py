@@ -17,11 +17,16 @@ outages, seed 1) are synthesized once with ``inssynth`` into ``--cache`` (defaul
 
 and, unless ``--no-cold``, the first run after install: ``insreplay`` on the bundled sample log
 with an empty numba cache (``NUMBA_CACHE_DIR`` pointed at a new folder).
+
+The packages' bytecode is written first (``compileall``), as a regular ``pip install`` does:
+where ``PYTHONDONTWRITEBYTECODE`` is set (as on this project's VM) an edited checkout would
+otherwise compile its sources at every start (0.1-0.15 s measured).
 """
 
 from __future__ import annotations
 
 import argparse
+import compileall
 import json
 import os
 import resource
@@ -196,6 +201,9 @@ def main() -> None:
         return
     durations = [float(d) for d in args.durations.split(",")]
     formats = args.formats.split(",")
+    root = Path(__file__).resolve().parents[1]
+    for package in ("replay", "synth"):
+        compileall.compile_dir(root / package, quiet=1)
     taskset = shutil.which("taskset")
     print(f"{os.cpu_count()} CPUs; wall = median of {args.repeat}; RSS = peak resident set")
     if not args.no_cold:
