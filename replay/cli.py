@@ -399,7 +399,9 @@ def replay_one(
                 else:
                     writers = None
                     if rrd is not None or table is not None:  # their imports beside the filter
-                        writers = functools.partial(import_writers, rrd is not None)
+                        writers = functools.partial(
+                            import_writers, rrd is not None, table is not None
+                        )
                     result = replay_log(log, config, name=str(path), beside=writers)
         except ReplayError as exc:
             raise _Failed(EXIT_INPUT, f"{path}: {exc}") from None
@@ -407,7 +409,10 @@ def replay_one(
         code = EXIT_OK
         if rrd is not None:
             bar.set_postfix_str("writing the recording")
-            code = max(code, _write(path, rrd, lambda: _recording(result, log, path, config, rrd)))
+            code = max(
+                code,
+                _write(path, rrd, lambda: _recording(result, log, path, config, rrd, table)),
+            )
             bar.update()
         if table is not None:
             from replay.export import write_export
@@ -427,8 +432,15 @@ def replay_one(
     return code, None
 
 
-def _recording(result: Any, log: Any, path: Path, config: Any, rrd: Path) -> None:
+def _recording(
+    result: Any, log: Any, path: Path, config: Any, rrd: Path, table: Path | None
+) -> None:
     from replay.recording import recording_id, write_recording
+
+    if table is None:  # no export after it: pyarrow need not import pandas for rerun
+        from replay.warmup import arrow_without_pandas
+
+        arrow_without_pandas()
 
     write_recording(result, log, rrd, recording_id(path, repr(config)), config=config)
 

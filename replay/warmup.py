@@ -16,7 +16,8 @@ child at a time compiles (a lock file), so runs started together do not compile 
 kernels over and over. ``tests/test_warmup.py`` checks that the signatures are the calls'.
 
 :func:`import_writers` imports the libraries of the recording and the export ahead of them:
-rerun (0.4-0.8 s) and pandas, which pyarrow imports at its first conversion (0.3-0.7 s). The
+rerun (0.4-0.8 s), pyarrow, and pandas for an export (0.3-0.7 s; without an export,
+pyarrow is kept from importing it: :func:`arrow_without_pandas`). The
 command line has ``replay_log`` call it in its second thread once the separate scheme is done,
 while the loose filter's kernel (which releases the GIL) still runs in this one. Started any
 earlier, the imports only take the GIL from the reader and the filters' set-up (measured).
@@ -137,14 +138,48 @@ def start() -> subprocess.Popen[bytes] | None:
         return None
 
 
-def import_writers(recording: bool) -> None:
-    """Import rerun (where ``recording``), pyarrow and pandas; a failure is left for the
-    writer itself to report when it imports them."""
+def import_writers(recording: bool, export: bool = True) -> None:
+    """Import rerun (where ``recording``), pyarrow, and pandas where ``export`` (else
+    :func:`arrow_without_pandas`); a failure is left for the writer itself to report when it
+    imports them."""
     with contextlib.suppress(Exception):
         if recording:
             import rerun  # noqa: F401
-        import pandas  # noqa: F401
+        if export:
+            import pandas  # noqa: F401
         import pyarrow  # noqa: F401
+    if not export:
+        arrow_without_pandas()
+
+
+def arrow_without_pandas() -> bool:
+    """Settle pyarrow on "no pandas" for this process, unless pandas is imported already;
+    True where this call did.
+
+    pyarrow imports pandas (0.5 s here) at its first conversion of a Python sequence, to check
+    whether it is a pandas object, and keeps what it found for the rest of the process; rerun
+    converts its components that way, so a recording alone would import pandas for nothing.
+    The command line calls this where it writes no export (which does need pandas): the first
+    conversion runs with ``None`` in ``sys.modules["pandas"]``, which fails that import at
+    once, and the entry is removed again, so a later ``import pandas`` is a real one (pyarrow
+    itself keeps to its verdict). ``tests/test_cli_replay.py`` checks that the recording is
+    written and pandas never imported.
+    """
+    if "pandas" in sys.modules:
+        return False
+    try:
+        import pyarrow as pa
+    except ImportError:
+        return False
+    sys.modules["pandas"] = None  # type: ignore[assignment]
+    try:
+        pa.array([0], type=pa.uint8())
+    except Exception:  # pyarrow's own failure: its writers report it where they meet it
+        return False
+    finally:
+        if sys.modules.get("pandas", 0) is None:
+            del sys.modules["pandas"]
+    return True
 
 
 @contextlib.contextmanager

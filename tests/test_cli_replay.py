@@ -422,3 +422,29 @@ def test_the_soaring_plane_is_judged_where_its_imu_can_follow(realdata):
     assert "fast rotation" in result.notes
     for s in result.schemes.values():
         assert s.accuracy.samples < s.judged.size and s.verdict is not None
+
+
+@pytest.mark.parametrize("export", [False, True])
+def test_a_recording_alone_does_not_import_pandas(tmp_path, export):
+    """pyarrow would import pandas (0.5 s) at rerun's first conversion; with no export after
+    the recording the command keeps it from doing so (replay.warmup.arrow_without_pandas), and
+    the recording is still one rerun verifies. With an export pandas is imported and used."""
+    from python_child import run_python
+
+    rrd, table = tmp_path / "out.rrd", tmp_path / "out.parquet"
+    args = [SAMPLE, "--scheme", "loose", "-o", str(rrd), *(["--export", str(table)] * export)]
+    code = (
+        "import sys\n"
+        "from replay.cli import main\n"
+        f"code = main({args!r})\n"
+        "print(code, 'pandas' in sys.modules, sys.modules.get('pandas', 0) is None)\n"
+    )
+    out = run_python(code, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().splitlines()[-1] == f"0 {export} False"
+    env = dict(os.environ, HOME=str(tmp_path))
+    done = subprocess.run(
+        [_rerun_command(), "rrd", "verify", str(rrd)], capture_output=True, text=True, env=env
+    )
+    assert done.returncode == 0, done.stderr
+    assert table.exists() == export
