@@ -176,21 +176,6 @@ def scalar_update(x, p, idx, val, nnz, z, r, u):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _gated_scalar(x, p, idx, val, nnz, z, r, r_gate, gate, u):  # pragma: no cover - compiled
-    """One row's gate and update (``gated_update`` for ``m = 1``): (y, S, NIS, accepted)."""
-    y = z - _row_dot(idx, val, nnz, x)
-    hph = 0.0
-    for ja in range(nnz):
-        for jb in range(nnz):
-            hph += val[ja] * p[idx[ja], idx[jb]] * val[jb]
-    nis = y * y / (hph + r_gate)
-    if nis > gate:
-        return y, hph + r, nis, False
-    scalar_update(x, p, idx, val, nnz, z, r, u)
-    return y, hph + r, nis, True
-
-
-@njit(cache=True)
 def gated_update(x, p, idx, val, nnz, m, z, r, r_gate, gate, y_out, s_out, u):  # pragma: no cover
     """A measurement vector of ``m`` rows: the chi-square gate, then sequential scalar updates.
 
@@ -216,11 +201,17 @@ def gated_update(x, p, idx, val, nnz, m, z, r, r_gate, gate, y_out, s_out, u):  
     accepted : bool
     """
     if m == 1:  # a scalar: no matrices
-        y0, s0, nis, accepted = _gated_scalar(
-            x, p, idx[0], val[0], nnz[0], z[0], r[0], r_gate[0], gate, u
-        )
-        y_out[0], s_out[0] = y0, s0
-        return nis, accepted
+        y0 = z[0] - _row_dot(idx[0], val[0], nnz[0], x)
+        hph = 0.0
+        for ja in range(nnz[0]):
+            for jb in range(nnz[0]):
+                hph += val[0, ja] * p[idx[0, ja], idx[0, jb]] * val[0, jb]
+        y_out[0], s_out[0] = y0, hph + r[0]
+        nis = y0 * y0 / (hph + r_gate[0])
+        if nis > gate:
+            return nis, False
+        scalar_update(x, p, idx[0], val[0], nnz[0], z[0], r[0], u)
+        return nis, True
     for i in range(m):
         y_out[i] = z[i] - _row_dot(idx[i], val[i], nnz[i], x)
     # S_gate = H P H' + R_gate (lower triangle) and its Cholesky factor L, in place in u: S
@@ -257,166 +248,6 @@ def gated_update(x, p, idx, val, nnz, m, z, r, r_gate, gate, y_out, s_out, u):  
     for i in range(m):
         scalar_update(x, p, idx[i], val[i], nnz[i], z[i], r[i], u)
     return nis, True
-
-
-#: the most states the rows of one batch of scalar updates may share (``batch_update``)
-BATCH_STATES = 3
-
-
-@njit(cache=True)
-def _batch_row(idx, val, nnz, states, d, a):  # pragma: no cover - compiled
-    """The row on the batch's states: ``a`` (d,); False where it sees another state."""
-    for k in range(d):
-        a[k] = 0.0
-    for j in range(nnz):
-        k = 0
-        while k < d and states[k] != idx[j]:
-            k += 1
-        if k == d:
-            return False
-        a[k] += val[j]
-    return True
-
-
-@njit(cache=True)
-def _batch_open(x, p, idx, nnz, batch):  # pragma: no cover - compiled
-    """Open a batch on the states of one row (in its order); their number, 0 if more than
-    ``BATCH_STATES``."""
-    states, g, mats, vecs, _ = batch
-    d = 0
-    for j in range(nnz):
-        k = 0
-        while k < d and states[k] != idx[j]:
-            k += 1
-        if k == d:
-            if d == BATCH_STATES:
-                return 0
-            states[d] = idx[j]
-            d += 1
-    n = x.shape[0]
-    for k in range(d):
-        for i in range(n):
-            g[k, i] = p[states[k], i]
-        for m in range(d):
-            mats[0, k, m] = p[states[k], states[m]]
-            mats[1, k, m] = mats[0, k, m]
-            mats[2, k, m] = 0.0
-        vecs[0, k] = x[states[k]]
-        vecs[1, k] = 0.0
-    states[BATCH_STATES] = d
-    return d
-
-
-@njit(cache=True)
-def batch_update(x, p, idx, val, nnz, z, r, r_gate, gate, batch, u):  # pragma: no cover
-    """One gated scalar update in a batch: (y, S, NIS, accepted), as ``gated_update`` with one
-    row gives them, but with P and x left as they were until :func:`batch_close`.
-
-    The rows of a batch all see the same few states (``E``, at most ``BATCH_STATES``: the baro
-    row sees the down position and velocity and the baro error). Then every update's gain lies
-    in the span of ``G = P0 E'``: after any of them ``P = P0 - G W G'`` and ``x = x0 + G w``
-    for a small ``W`` (d, d) and ``w`` (d,). The batch keeps those, and ``E P E'`` and ``E x``
-    for the gates, so that each row costs O(d^2) and the close one O(d n^2): ten baro samples
-    an epoch cost one rank-3 update, not ten rank-1 ones. With ``u = P h = G b``,
-    ``b = (I - W E P0 E') a`` (``h = a E``): ``w += b y / S``, ``W += b b' / S``. The sums are
-    those of the sequential updates in exact arithmetic (tests/test_kalman.py); the product
-    form is not needed for the few-state recursion, and the close keeps P exactly symmetric.
-
-    A row that sees another state closes the batch and opens one on its own; one that sees
-    more than ``BATCH_STATES`` states is updated at once, as ``gated_update`` does.
-    ``batch`` is ``batch_workspace``'s; ``u`` (2 n,) workspace.
-    """
-    states, _, mats, vecs, _ = batch
-    d = states[BATCH_STATES]
-    a = vecs[2]
-    if d > 0 and not _batch_row(idx, val, nnz, states, d, a):
-        batch_close(x, p, batch)
-        d = 0
-    if d == 0:
-        d = _batch_open(x, p, idx, nnz, batch)
-        if d == 0:
-            return _gated_scalar(x, p, idx, val, nnz, z, r, r_gate, gate, u)
-        _batch_row(idx, val, nnz, states, d, a)
-    sig0, sig, wm = mats[0], mats[1], mats[2]
-    xi, wv, c, e, b = vecs[0], vecs[1], vecs[3], vecs[4], vecs[5]
-    y = z
-    hph = 0.0
-    for k in range(d):
-        y -= a[k] * xi[k]
-        acc = 0.0
-        for m in range(d):
-            acc += sig[k, m] * a[m]
-        c[k] = acc  # E P h'
-        hph += a[k] * acc
-    nis = y * y / (hph + r_gate)
-    s = hph + r
-    if nis > gate:
-        return y, s, nis, False
-    for k in range(d):
-        acc = 0.0
-        for m in range(d):
-            acc += sig0[k, m] * a[m]
-        e[k] = acc  # E P0 h'
-    for k in range(d):
-        acc = a[k]
-        for m in range(d):
-            acc -= wm[k, m] * e[m]
-        b[k] = acc
-    inv_s = 1.0 / s
-    f = y * inv_s
-    for k in range(d):
-        wv[k] += b[k] * f
-        xi[k] += c[k] * f
-    for k in range(d):
-        for m in range(d):
-            wm[k, m] += (b[k] * b[m]) * inv_s
-            sig[k, m] -= (c[k] * c[m]) * inv_s
-    return y, s, nis, True
-
-
-@njit(cache=True)
-def batch_close(x, p, batch):  # pragma: no cover - compiled
-    """Apply a batch's updates to x and P (``batch_update``); the batch is closed after."""
-    states, g, mats, vecs, t = batch
-    d = states[BATCH_STATES]
-    if d == 0:
-        return
-    states[BATCH_STATES] = 0
-    n = x.shape[0]
-    wm, wv = mats[2], vecs[1]
-    for i in range(n):
-        acc = 0.0
-        for k in range(d):
-            acc += g[k, i] * wv[k]
-        x[i] += acc
-    for k in range(d):  # t = W G'
-        for i in range(n):
-            acc = 0.0
-            for m in range(d):
-                acc += wm[k, m] * g[m, i]
-            t[k, i] = acc
-    # P -= G W G', one state of the batch at a time, each term symmetric in i and j: P stays
-    # exactly symmetric with its rows computed whole
-    for k in range(d):
-        for i in range(n):
-            gi, ti = g[k, i], t[k, i]
-            for j in range(n):
-                p[i, j] -= 0.5 * (gi * t[k, j] + ti * g[k, j])
-
-
-@njit(cache=True)
-def batch_workspace(n):  # pragma: no cover - compiled
-    """A closed batch for ``n`` states: (states (BATCH_STATES + 1,) int64, the last one the
-    batch's size; G (BATCH_STATES, n); (E P0 E', E P E', W) (3, B, B); (E x, w, a, E P h',
-    E P0 h', b) (6, B); W G' (B, n))."""
-    b = BATCH_STATES
-    return (
-        np.zeros(b + 1, np.int64),
-        np.zeros((b, n)),
-        np.zeros((3, b, b)),
-        np.zeros((6, b)),
-        np.zeros((b, n)),
-    )
 
 
 @njit(cache=True)

@@ -170,19 +170,8 @@ def _measure(kind, x, p, nav, c, meas, lever, n_pos, tables, work):  # pragma: n
     (idx, val, nnz, z, r, r_gate, y_out, s_out, u, axis). Returns (rows, NIS, accepted): (0,
     NaN, False) when nothing was measured.
     """
-    idx, val, nnz, z, r, r_gate, y_out, s_out, u, _ = work
-    k, gate = _rows(kind, nav, c, meas, lever, n_pos, tables, work)
-    if k == 0:
-        return 0, np.nan, False
-    nis, accepted = kalman.gated_update(x, p, idx, val, nnz, k, z, r, r_gate, gate, y_out, s_out, u)
-    return k, nis, accepted
-
-
-@njit(cache=True)
-def _rows(kind, nav, c, meas, lever, n_pos, tables, work):  # pragma: no cover - compiled
-    """The rows of one measurement of ``kind`` into ``work`` (``_measure``'s): (rows, gate)."""
     r_tab, r_gate_tab, gate_tab = tables
-    idx, val, nnz, z, r, r_gate, _, _, _, axis = work
+    idx, val, nnz, z, r, r_gate, y_out, s_out, u, axis = work
     if kind == BARO_HEIGHT:
         k, gate = baro_into(
             nav,
@@ -255,7 +244,10 @@ def _rows(kind, nav, c, meas, lever, n_pos, tables, work):  # pragma: no cover -
             r_gate,
             axis,
         )
-    return k, gate
+    if k == 0:
+        return 0, np.nan, False
+    nis, accepted = kalman.gated_update(x, p, idx, val, nnz, k, z, r, r_gate, gate, y_out, s_out, u)
+    return k, nis, accepted
 
 
 @njit(cache=True, nogil=True)
@@ -441,7 +433,6 @@ def run(
     arm = np.zeros(3)  # the antenna about the IMU (NED, m) and its velocity (m/s), for resets
     arm_v = np.zeros(3)
     work = (idx, val, nnz, z, r, r_gate, y_out, s_out, u_work, axis)
-    batch = kalman.batch_workspace(n)
     b_count, b_first = 0, 0
     o = 0
     for e in range(m):
@@ -551,28 +542,21 @@ def run(
             nav[NAV_V + a] = v[a]
             nav[NAV_W + a] = w_b[a]
         nav[NAV_M_PER_RAD_LAT], nav[NAV_M_PER_RAD_LON] = per_lat, per_lon
-        # the baro samples since the last epoch, in order, in one batch (kalman.batch_update:
-        # their rows see the same three states, so ten samples cost one rank-3 update of P)
-        for j in range(b_first, b_count):
+        for j in range(b_first, b_count):  # the baro samples since the last epoch, in order
             meas[0], meas[1] = b_y[j], t_e - b_t[j]
-            _, gate_b = _rows(kind_baro, nav, c, meas, lever, n_pos, tables, work)
-            y_b, s_b, n_b, acc = kalman.batch_update(
-                x, p, idx[0], val[0], nnz[0], z[0], r[0], r_gate[0], gate_b, batch, u_work
-            )
-            b_y[j], b_s[j], b_nis[j], b_ok[j] = y_b, s_b, n_b, acc
+            _, n_b, acc = _measure(kind_baro, x, p, nav, c, meas, lever, n_pos, tables, work)
+            b_y[j], b_s[j], b_nis[j], b_ok[j] = y_out[0], s_out[0], n_b, acc
             b_r[j], b_rg[j] = r[0], r_gate[0]
             if acc:
                 last_ok[BARO_HEIGHT] = b_t[j]
             elif b_t[j] - last_ok[BARO_HEIGHT] > glitch_s:
                 # baro rejected for too long: the INS height is wrong, not the baro; reset it
-                kalman.batch_close(x, p, batch)
-                x_down = x[POS0 + 2] - y_b  # the innovation of this sample becomes zero
+                x_down = x[POS0 + 2] - y_out[0]  # the innovation of this sample becomes zero
                 _zero_state(x, p, POS0 + 2, r_tab[BARO_HEIGHT])
                 x[POS0 + 2] = x_down
                 resets += 1
                 reset_here = True
                 last_ok[BARO_HEIGHT] = b_t[j]
-        kalman.batch_close(x, p, batch)
         b_first = b_count
         gi = ev_gnss[e]
         if gi >= 0 and g_ok[gi]:
