@@ -1184,45 +1184,24 @@ def _run_loose(
         # the smoother's backward pass (a kernel that releases the GIL) beside the judging of
         # the filter, where two CPUs are free; else after it, in this thread
         smoothing = pool.submit(smooth, result) if pool is not None else None
-        out = _smoothed(result, sol, sigma, sensors, diag, smoothing, reference, undulation, config)
-    for key, res in out.items():  # the smoother has no innovations: judged on its NEES
-        v = verdict_of(res, reference.kind)
-        out[key] = dataclasses.replace(res, verdict=v)
-    return out
-
-
-def _smoothed(
-    result: LooseResult,
-    sol: Solution,
-    sigma: FloatArray,
-    sensors: FloatArray,
-    diag: Diagnostics,
-    smoothing: concurrent.futures.Future | None,
-    reference: Reference,
-    undulation: float | None,
-    config: ReplayConfig,
-) -> dict[str, SchemeResult]:
-    """The loose filter judged, then its smoother's solution (``smoothing``'s, or smoothed
-    here when None) where ``config.smooth``: {key: SchemeResult} before the verdicts."""
-    from replay.smoother import smooth
-
-    out = {
-        "loose": _judged(
-            "loose",
-            sol,
-            sigma[:, ATT],
-            sensors,
-            sigma[:, SENSORS],
-            diag,
-            reference,
-            undulation,
-            config.full_rate,
-        )
-    }
+        out = {
+            "loose": _judged(
+                "loose",
+                sol,
+                sigma[:, ATT],
+                sensors,
+                sigma[:, SENSORS],
+                diag,
+                reference,
+                undulation,
+                config.full_rate,
+            )
+        }
+        if config.smooth:
+            sm = smoothing.result() if smoothing is not None else smooth(result)
     if config.smooth:
-        sm = smoothing.result() if smoothing is not None else smooth(result)
         # the nodes (0.2 GB an hour) have served: nothing after the smoother reads them
-        del result
+        del result, smoothing
         diag = dataclasses.replace(diag, smoother=None)
         out["loose"] = dataclasses.replace(out["loose"], diagnostics=diag)
         ssol = Solution(
@@ -1247,6 +1226,9 @@ def _smoothed(
             undulation,
             config.full_rate,
         )
+    for key, res in out.items():  # the smoother has no innovations: judged on its NEES
+        v = verdict_of(res, reference.kind)
+        out[key] = dataclasses.replace(res, verdict=v)
     return out
 
 
