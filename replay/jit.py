@@ -26,10 +26,12 @@ kernel is compiled needs more than numba itself.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import os
-from collections.abc import Callable
+import sys
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -85,26 +87,36 @@ def _ours(py_file: str) -> bool:
     return any(path.is_relative_to(root) for root in ROOTS)
 
 
+@contextlib.contextmanager
+def import_failing(name: str) -> Iterator[bool]:
+    """While inside, ``import name`` raises ImportError at once (a ``None`` in ``sys.modules``),
+    unless ``name`` is imported already (then nothing is blocked: False). The entry is removed
+    again on leaving, so that a later import of ``name`` is a real one."""
+    if name in sys.modules:
+        yield False
+        return
+    sys.modules[name] = None  # type: ignore[assignment]
+    try:
+        yield True
+    finally:
+        if sys.modules.get(name, 0) is None:
+            del sys.modules[name]
+
+
 @functools.cache
 def _without_blas_probe() -> bool:
     """Import ``numba.np.arraymath`` with its BLAS probe failing; True where this process did.
 
-    The probe is ``import scipy.linalg.cython_blas``; a ``None`` in ``sys.modules`` makes it
-    raise ImportError at once, and is removed again, so that any later import of scipy's
-    BLAS (numba's own, for a kernel that calls it) is a real one. Where the module is loaded
-    already, or scipy's BLAS is, nothing is done.
+    The probe is ``import scipy.linalg.cython_blas``, made to fail by :func:`import_failing`,
+    so that any later import of scipy's BLAS (numba's own, for a kernel that calls it) is a
+    real one. Where the module is loaded already, or scipy's BLAS is, nothing is done.
     """
-    import sys
-
-    blas = "scipy.linalg.cython_blas"
-    if "numba.np.arraymath" in sys.modules or blas in sys.modules:
+    if "numba.np.arraymath" in sys.modules:
         return False
-    sys.modules[blas] = None  # type: ignore[assignment]
-    try:
+    with import_failing("scipy.linalg.cython_blas") as blocked:
+        if not blocked:
+            return False
         import numba.np.arraymath  # noqa: F401
-    finally:
-        if sys.modules.get(blas, 0) is None:
-            del sys.modules[blas]
     return True
 
 

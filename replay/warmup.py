@@ -161,24 +161,24 @@ def arrow_without_pandas() -> bool:
     converts its components that way, so a recording alone would import pandas for nothing.
     The command line calls this where it writes no export (which does need pandas): the first
     conversion runs with ``None`` in ``sys.modules["pandas"]``, which fails that import at
-    once, and the entry is removed again, so a later ``import pandas`` is a real one (pyarrow
-    itself keeps to its verdict). ``tests/test_cli_replay.py`` checks that the recording is
-    written and pandas never imported.
+    once (``replay.jit.import_failing``), and the entry is removed again, so a later
+    ``import pandas`` is a real one (pyarrow itself keeps to its verdict).
+    ``tests/test_cli_replay.py`` checks that the recording is written and pandas never
+    imported.
     """
+    from replay.jit import import_failing
+
     if "pandas" in sys.modules:
         return False
     try:
         import pyarrow as pa
     except ImportError:
         return False
-    sys.modules["pandas"] = None  # type: ignore[assignment]
-    try:
-        pa.array([0], type=pa.uint8())
-    except Exception:  # pyarrow's own failure: its writers report it where they meet it
-        return False
-    finally:
-        if sys.modules.get("pandas", 0) is None:
-            del sys.modules["pandas"]
+    with import_failing("pandas"):
+        try:
+            pa.array([0], type=pa.uint8())
+        except Exception:  # pyarrow's own failure: its writers report it where they meet it
+            return False
     return True
 
 
