@@ -86,10 +86,11 @@ def bench_loose(spec, flight) -> None:
     nodes = result.diagnostics.smoother
     smooth(result)  # compile / load the cache
     line(
-        "RTS smoother (backward pass)",
+        "RTS smoother, one thread",
         best(lambda: smooth(result), 2),
         f"; {nodes.x_plus.shape[0]} nodes, {nodes.nbytes / 1e9 / hours:.2f} GB per hour",
     )
+    line("RTS smoother, gains a block ahead", best(lambda: smooth(result, parallel=True), 2))
 
 
 if __name__ == "__main__":

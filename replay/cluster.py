@@ -33,6 +33,20 @@ def free_cpus() -> int:
     return len(affinity(0)) if affinity is not None else (os.cpu_count() or 1)
 
 
+@contextlib.contextmanager
+def second_thread(wanted: bool, name: str) -> Iterator[Any]:
+    """A pool of one thread (named after ``name``) for work beside this thread's, where
+    ``wanted`` and two CPUs are free to this process (the work is a kernel that releases the
+    GIL); None otherwise, for the caller to do the work in turn."""
+    if not wanted or free_cpus() < 2:
+        yield None
+        return
+    import concurrent.futures
+
+    with concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix=name) as pool:
+        yield pool
+
+
 @dataclass(frozen=True)
 class Outcome:
     """One task's result.

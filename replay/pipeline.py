@@ -20,19 +20,18 @@ processes or a Dask cluster. It
 
 from __future__ import annotations
 
-import concurrent.futures
-import contextlib
 import dataclasses
 import itertools
 import math
 import warnings
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
 
 from replay import earth, heights
+from replay.cluster import second_thread
 from replay.error_model import ATT, POS, SENSORS, VEL, position_error_n
 from replay.errors import ReplayError
 from replay.flightlog import FIX_3D, FlightLog, GnssStream, NavStream, usable_epochs
@@ -132,7 +131,8 @@ class ReplayConfig:
         epoch). The smoother's stays at the filter's epochs.
     parallel : bool
         Run the separate scheme in a second thread beside the loose filter, and the smoother
-        there beside the judging of the filter, where two CPUs are free (the results are the
+        there beside the judging of the filter, its gains a block ahead in a third
+        (``replay.smoother.backward_pass``), where two CPUs are free (the results are the
         same either way).
     """
 
@@ -1028,7 +1028,7 @@ def _replay_span(
     schemes: dict[str, SchemeResult] = {}
     both = "loose" in config.schemes and "separate" in config.schemes
     side = both and config.parallel
-    with _side_by_side(side or beside is not None) as pool:
+    with second_thread(side or beside is not None, "separate") as pool:
         pending = pool.submit(separate_scheme) if pool is not None and side else None
         if pool is not None and beside is not None:
             pool.submit(beside)  # after the separate scheme: the one worker takes them in turn
@@ -1122,22 +1122,6 @@ def _replay_span(
     )
 
 
-@contextlib.contextmanager
-def _side_by_side(
-    wanted: bool, name: str = "separate"
-) -> Iterator[concurrent.futures.ThreadPoolExecutor | None]:
-    """A second thread (named after ``name``) for the separate scheme (and ``beside``) while
-    the loose filter runs, or for the smoother while the filter is judged, where two CPUs are
-    free to this process (the compiled kernels release the GIL); None otherwise."""
-    from replay.cluster import free_cpus
-
-    if not wanted or free_cpus() < 2:
-        yield None
-        return
-    with concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix=name) as pool:
-        yield pool
-
-
 def _run_loose(
     log: FlightLog,
     start: NavState,
@@ -1180,10 +1164,10 @@ def _run_loose(
     sigma, sensors = diag.sigma[rows], diag.sensor_errors[rows]
     if result.full_rate is not None:  # the corrected INS at every IMU sample
         sol, sigma, sensors = _full_rate_loose(result)
-    with _side_by_side(config.smooth and config.parallel, "smoother") as pool:
-        # the smoother's backward pass (a kernel that releases the GIL) beside the judging of
+    with second_thread(config.smooth and config.parallel, "smoother") as pool:
+        # the smoother's backward pass (kernels that release the GIL) beside the judging of
         # the filter, where two CPUs are free; else after it, in this thread
-        smoothing = pool.submit(smooth, result) if pool is not None else None
+        smoothing = pool.submit(smooth, result, config.parallel) if pool is not None else None
         out = {
             "loose": _judged(
                 "loose",
@@ -1198,7 +1182,7 @@ def _run_loose(
             )
         }
         if config.smooth:
-            sm = smoothing.result() if smoothing is not None else smooth(result)
+            sm = smoothing.result() if smoothing is not None else smooth(result, config.parallel)
     if config.smooth:
         # the nodes (0.2 GB an hour) have served: nothing after the smoother reads them
         del result, smoothing

@@ -13,7 +13,10 @@ and the smoothed state is the filtered (post-update) state corrected by ``s_k``.
 the filter's epochs (``run_loose(..., store_smoother=True)``): the GNSS epochs, and one per
 ``update_interval_s`` in outages, so that the baro samples between them are inside the epochs'
 batched updates and the recursion is exact at 10 Hz rather than a 22x22 step per baro sample.
-The backward pass is compiled (``_rts``). The filter keeps P+, Phi and Qd per node, not P-:
+The backward pass is compiled, in blocks of nodes (:func:`backward_pass`): per node the gain
+C_k from the filter's nodes alone (``_gains``), then the recursion (``_recursion``), so that
+where two CPUs are free one block's gains are computed while the recursion runs through the
+block after it. The filter keeps P+, Phi and Qd per node, not P-:
 ``P-_{k+1} = Phi_{k+1} P+_k Phi_{k+1}' + Qd_{k+1}`` (plus the shocks added at the node) is
 rebuilt here with the filter's own arithmetic (``replay.kalman.predict_into``'s, term by term),
 so it is the filter's P- to the bit (``tests/test_loose.py``), for a third less memory.
@@ -27,6 +30,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from replay import kalman
+from replay.cluster import second_thread
 from replay.error_model import (
     ATT,
     N_NAV,
@@ -69,41 +73,41 @@ class Smoothed:
 
 
 @njit(cache=True)
-def _cholesky_solve_into(a, b, x):  # pragma: no cover - compiled
-    """``x = a^-1 b`` for a symmetric positive definite ``a`` (n, n), ``b`` (n, m); ``a`` is
-    overwritten by its Cholesky factor (lower). Returns False where ``a`` is not positive
-    definite (``x`` then undefined)."""
+def _cholesky_solve_into(a, b, x, lo):  # pragma: no cover - compiled
+    """``x = a^-1 b`` for a symmetric positive definite ``a`` (n, n), ``b`` (n, m), by the
+    Cholesky factor of ``a`` (lower), written into ``lo``'s lower triangle (``a`` is left as it
+    is). Returns False where ``a`` is not positive definite (``x`` then undefined)."""
     n, m = b.shape
     for j in range(n):
         d = a[j, j]
         for k in range(j):
-            d -= a[j, k] * a[j, k]
+            d -= lo[j, k] * lo[j, k]
         if not d > 0.0:
             return False
         d = np.sqrt(d)
-        a[j, j] = d
+        lo[j, j] = d
         for i in range(j + 1, n):
             acc = a[i, j]
             for k in range(j):
-                acc -= a[i, k] * a[j, k]
-            a[i, j] = acc / d
+                acc -= lo[i, k] * lo[j, k]
+            lo[i, j] = acc / d
     # L y = b, row by row (each row an axpy over the m columns), then L' x = y
     for i in range(n):
         for c in range(m):
             x[i, c] = b[i, c]
         for k in range(i):
-            f = a[i, k]
+            f = lo[i, k]
             for c in range(m):
                 x[i, c] -= f * x[k, c]
-        inv = 1.0 / a[i, i]
+        inv = 1.0 / lo[i, i]
         for c in range(m):
             x[i, c] *= inv
     for i in range(n - 1, -1, -1):
         for k in range(i + 1, n):
-            f = a[k, i]
+            f = lo[k, i]
             for c in range(m):
                 x[i, c] -= f * x[k, c]
-        inv = 1.0 / a[i, i]
+        inv = 1.0 / lo[i, i]
         for c in range(m):
             x[i, c] *= inv
     return True
@@ -185,37 +189,54 @@ def _rebuild_into(node, pp, f, qd_node, n_dense, shocks, end, a, q, pm):  # prag
     return lo
 
 
-@njit(cache=True, nogil=True)
-def _rts(
-    x_plus, p_plus, qd, phi, reset, n_dense, shock_epoch, shock_age, shock_var
-):  # pragma: no cover
-    """The backward pass: smoothed errors s (n, n_x) and their variances (n, n_x), and False
-    where a P- was not positive definite (the pass stops there). At an epoch with a reset (not
-    a Kalman update) the pass restarts from the filter's estimate before it.
+#: nodes per block of the backward pass (two blocks' gains and P- in flight: 5 MB)
+BLOCK = 256
 
-    ``p_plus`` are packed triangles, ``qd`` Qd packed by ``noise_pack_into``, ``phi`` the first
-    ``n_dense`` rows of each transition then its diagonal, the shocks as the filter added them
-    (``replay.loose.SmootherNodes``). Per node, P-_{k+1} is rebuilt from P+_k, Phi_{k+1},
-    Qd_{k+1} and the shocks; with C' solved from ``P-_{k+1} C' = Phi_{k+1} P+_k`` by
-    Cholesky: ``s_k = C (s_{k+1} + x+_{k+1})`` and ``Ps_k = P+_k + C (Ps_{k+1} - P-_{k+1})
-    C'``, everything on preallocated workspaces."""
-    n, n_x = x_plus.shape
-    s = np.zeros((n, n_x))
-    var = np.empty((n, n_x))
-    ps = np.empty((n_x, n_x))
+
+@njit(cache=True, nogil=True)
+def _gains(
+    p_plus, qd, phi, reset, n_dense, shock_epoch, shock_age, shock_var, lo, hi, end, ct, pm
+):  # pragma: no cover - compiled
+    """The backward pass's gains over nodes ``hi - 1`` down to ``lo``: per node k (but where
+    node k + 1 is a reset), P-_{k+1} rebuilt into ``pm[k - lo]`` and ``C_k'``, solved from
+    ``P-_{k+1} C_k' = Phi_{k+1} P+_k`` by Cholesky, into ``ct[k - lo]``. ``end`` is the number
+    of shocks added at nodes up to ``hi`` (``_shocks_at``'s start). Returns the highest k whose
+    P-_{k+1} is not positive definite (the pass stops there), else -1.
+
+    None of this reads the recursion's results, so one block's gains are computed while the
+    recursion (``_recursion``) runs through the block after it.
+    """
+    n_x = ct.shape[1]
     pp = np.empty((n_x, n_x))
-    pm = np.empty((n_x, n_x))
-    a = np.empty((n_x, n_x))  # Phi P+, then C' = P-^-1 Phi P+
-    ct = np.empty((n_x, n_x))
-    e = np.empty((n_x, n_x))  # C (Ps - P-)
-    v = np.empty(n_x)
+    a = np.empty((n_x, n_x))  # Phi P+
     q = np.zeros((n_x, n_x))  # Qd: noise_unpack_into writes the same entries at every node
     shocks = (shock_epoch, shock_age, shock_var)
-    end = shock_epoch.shape[0]
-    kalman.unpack_upper_into(p_plus[n - 1], ps)
-    for i in range(n_x):
-        var[n - 1, i] = ps[i, i]
-    for k in range(n - 2, -1, -1):
+    for k in range(hi - 1, lo - 1, -1):
+        if reset[k + 1]:
+            continue
+        kalman.unpack_upper_into(p_plus[k], pp)
+        o = k - lo
+        pm_k = pm[o]
+        end = _rebuild_into(k + 1, pp, phi[k + 1], qd[k + 1], n_dense, shocks, end, a, q, pm_k)
+        # P+ has served: its place takes the factor of P-, which the recursion reads as it is
+        if not _cholesky_solve_into(pm_k, a, ct[o], pp):
+            return k
+    return -1
+
+
+@njit(cache=True, nogil=True)
+def _recursion(x_plus, p_plus, reset, lo, hi, ct, pm, s, var, ps):  # pragma: no cover
+    """The RTS recursion over nodes ``hi - 1`` down to ``lo`` with ``_gains``'s ``ct`` and
+    ``pm`` of the block: ``s_k = C_k (s_{k+1} + x+_{k+1})`` into ``s[k]``, ``Ps_k = P+_k +
+    C_k (Ps_{k+1} - P-_{k+1}) C_k'`` carried in ``ps`` (Ps_hi on entry), its diagonal into
+    ``var[k]``. At a reset at node k + 1 the pass restarts from the filter's estimate (s_k = 0,
+    Ps_k = P+_k)."""
+    n_x = ps.shape[0]
+    pp = np.empty((n_x, n_x))
+    e = np.empty((n_x, n_x))  # Ps - P-
+    w = np.empty((n_x, n_x))  # (Ps - P-) C'
+    v = np.empty(n_x)
+    for k in range(hi - 1, lo - 1, -1):
         kalman.unpack_upper_into(p_plus[k], pp)
         if reset[k + 1]:
             for i in range(n_x):
@@ -223,46 +244,90 @@ def _rts(
                     ps[i, j] = pp[i, j]
                 var[k, i] = ps[i, i]
             continue  # s[k] = 0: the filtered state
-        end = _rebuild_into(k + 1, pp, phi[k + 1], qd[k + 1], n_dense, shocks, end, a, q, pm)
-        for i in range(n_x):  # Ps - P-, kept in pm's place after the factorisation uses pm
+        o = k - lo
+        ct_k, pm_k = ct[o], pm[o]
+        for i in range(n_x):
             for j in range(n_x):
-                e[i, j] = ps[i, j] - pm[i, j]
-        if not _cholesky_solve_into(pm, a, ct):
-            return s, var, False
+                e[i, j] = ps[i, j] - pm_k[i, j]
         for i in range(n_x):
             v[i] = s[k + 1, i] + x_plus[k + 1, i]
         for j in range(n_x):  # s_k = C v = ct' v
             vj = v[j]
             for i in range(n_x):
-                s[k, i] += ct[j, i] * vj
+                s[k, i] += ct_k[j, i] * vj
         # Ps = P+ + ct' (Ps - P-) ct: first w = (Ps - P-) ct, row by row, then ct' w
         for i in range(n_x):
             for j in range(n_x):
-                pm[i, j] = 0.0
+                w[i, j] = 0.0
             for m in range(n_x):
                 c = e[i, m]
                 for j in range(n_x):
-                    pm[i, j] += c * ct[m, j]
+                    w[i, j] += c * ct_k[m, j]
         for i in range(n_x):
             for j in range(n_x):
                 ps[i, j] = pp[i, j]
         for m in range(n_x):
             for i in range(n_x):
-                c = ct[m, i]
+                c = ct_k[m, i]
                 if c != 0.0:
                     for j in range(n_x):
-                        ps[i, j] += c * pm[m, j]
+                        ps[i, j] += c * w[m, j]
         for i in range(n_x):  # symmetric, as the exact product is
             for j in range(i + 1, n_x):
                 h = 0.5 * (ps[i, j] + ps[j, i])
                 ps[i, j] = h
                 ps[j, i] = h
             var[k, i] = ps[i, i]
+
+
+def backward_pass(
+    nodes: SmootherNodes, parallel: bool = False
+) -> tuple[FloatArray, FloatArray, bool]:
+    """The RTS backward pass over the nodes: the smoothed errors s (n, n_x) and their
+    variances (n, n_x), and False where a P- was not positive definite (the pass stops there).
+
+    The nodes go in blocks of ``BLOCK`` from the end: ``_gains`` (P- and the gain, which need
+    only the filter's nodes) and then ``_recursion``. With ``parallel`` and two CPUs free, the
+    next block's gains are computed in a second thread while this one runs the recursion (both
+    kernels release the GIL); the arithmetic is the same either way, to the bit.
+    """
+    x_plus, p_plus, qd, phi, reset, n_dense, shock_epoch, shock_age, shock_var = _node_arrays(nodes)
+    n, n_x = x_plus.shape
+    s = np.zeros((n, n_x))
+    var = np.empty((n, n_x))
+    ps = kalman.unpack_upper(p_plus[n - 1], n_x)
+    var[n - 1] = np.diag(ps)
+    # the blocks from the end; per block the shocks added up to its top node
+    bounds = [(max(0, hi - BLOCK), hi) for hi in range(n - 1, 0, -BLOCK)]
+    added = int(np.count_nonzero(shock_epoch >= 0))  # added first, in epoch order
+    ends = np.searchsorted(shock_epoch[:added], [hi for _, hi in bounds], side="right")
+    rows = min(BLOCK, max(n - 1, 1))
+    buffers = [(np.empty((rows, n_x, n_x)), np.empty((rows, n_x, n_x))) for _ in range(2)]
+
+    def gains(b: int) -> int:
+        lo, hi = bounds[b]
+        ct, pm = buffers[b % 2]
+        args = (p_plus, qd, phi, reset, n_dense, shock_epoch, shock_age, shock_var)
+        return _gains(*args, lo, hi, int(ends[b]), ct, pm)
+
+    with second_thread(parallel and len(bounds) > 1, "smoother_gains") as pool:
+        ahead = pool.submit(gains, 0) if pool is not None else None
+        for b, (lo, hi) in enumerate(bounds):
+            bad = ahead.result() if ahead is not None else gains(b)
+            if pool is not None and b + 1 < len(bounds):
+                ahead = pool.submit(gains, b + 1)  # into the other buffers
+            ct, pm = buffers[b % 2]
+            if bad >= 0:  # the recursion reaches no further down than that node
+                rest = bad + 1 - lo  # the block's rows from that node's successor on
+                _recursion(x_plus, p_plus, reset, bad + 1, hi, ct[rest:], pm[rest:], s, var, ps)
+                return s, var, False
+            _recursion(x_plus, p_plus, reset, lo, hi, ct, pm, s, var, ps)
     return s, var, True
 
 
-def _rts_nodes(nodes: SmootherNodes) -> tuple:
-    """``_rts``'s arguments from the nodes."""
+def _node_arrays(nodes: SmootherNodes) -> tuple:
+    """The backward pass's arrays from the nodes: x+, P+, Qd, Phi, the resets, Phi's dense rows
+    and the shocks' epoch, age and variances."""
     return (
         nodes.x_plus,
         nodes.p_plus,
@@ -283,7 +348,7 @@ def predicted_covariances(nodes: SmootherNodes) -> FloatArray:
     out = np.full((n, n_x, n_x), np.nan)
     if n < 2:
         return out
-    _predicted_all(*_rts_nodes(nodes), out)
+    _predicted_all(*_node_arrays(nodes), out)
     return out
 
 
@@ -291,7 +356,7 @@ def predicted_covariances(nodes: SmootherNodes) -> FloatArray:
 def _predicted_all(
     x_plus, p_plus, qd, phi, reset, n_dense, shock_epoch, shock_age, shock_var, out
 ):  # pragma: no cover - compiled
-    """``out[k]`` = P-_k for k >= 1, as ``_rts`` rebuilds it."""
+    """``out[k]`` = P-_k for k >= 1, as ``_gains`` rebuilds it."""
     n, n_x = x_plus.shape
     pp = np.empty((n_x, n_x))
     a = np.empty((n_x, n_x))
@@ -305,14 +370,15 @@ def _predicted_all(
         )
 
 
-def smooth(result: LooseResult) -> Smoothed:
-    """Backward RTS pass over a filter run made with ``store_smoother=True``."""
+def smooth(result: LooseResult, parallel: bool = False) -> Smoothed:
+    """Backward RTS pass over a filter run made with ``store_smoother=True`` (``parallel``:
+    :func:`backward_pass`'s, the same result)."""
     nodes = result.diagnostics.smoother
     if nodes is None or nodes.x_plus.shape[0] == 0:
         raise ValueError("the filter run holds no smoother nodes: run it with store_smoother=True")
     if not nodes.structured.all():
         raise ValueError("a transition's sensor rows are not diagonal: the nodes cannot hold it")
-    s, var, ok = _rts(*_rts_nodes(nodes))
+    s, var, ok = backward_pass(nodes, parallel)
     if not ok:
         raise ValueError("a predicted covariance of the filter is not positive definite")
     lat, lon, h = remove_position_error(

@@ -39,7 +39,8 @@ KERNELS = (
     ("replay.loose_kernel", "_measure"),
     ("replay.separate", "_first_order"),
     ("replay.strapdown", "_mechanize"),
-    ("replay.smoother", "_rts"),
+    ("replay.smoother", "_gains"),
+    ("replay.smoother", "_recursion"),
     ("replay.recording", "_minmax_rows"),
     ("replay.recording", "_simplified_rows"),
 )
@@ -56,6 +57,7 @@ def signatures() -> dict[tuple[str, str], tuple[Any, ...]]:
         types.boolean[::1],
         types.int64[::1],
     )
+    blocks = types.float64[:, :, ::1]  # the smoother's per-node matrices of a block
     tables = types.Tuple((vec, vec, mat))  # R, R_gate, gate per kind
     work = types.Tuple((types.int64[:, ::1], mat, ints, vec, vec, vec, vec, vec, vec, ints))
     return {
@@ -78,8 +80,25 @@ def signatures() -> dict[tuple[str, str], tuple[Any, ...]]:
             mat,
             ints,
         ),
-        # x_plus, p_plus, qd, phi, reset, n_dense, shock_epoch, shock_age, shock_var
-        ("replay.smoother", "_rts"): (mat, mat, mat, mat, flags, i8, ints, vec, mat),
+        # p_plus, qd, phi, reset, n_dense, shock_epoch, shock_age, shock_var, lo, hi, end,
+        # ct, pm
+        ("replay.smoother", "_gains"): (
+            mat,
+            mat,
+            mat,
+            flags,
+            i8,
+            ints,
+            vec,
+            mat,
+            i8,
+            i8,
+            i8,
+            blocks,
+            blocks,
+        ),
+        # x_plus, p_plus, reset, lo, hi, ct, pm, s, var, ps
+        ("replay.smoother", "_recursion"): (mat, mat, flags, i8, i8, blocks, blocks, mat, mat, mat),
         # t, v, fixed, bins_per_s
         ("replay.recording", "_minmax_rows"): (vec, vec, flags, f8),
         # t, v, tol, relative, fixed

@@ -326,7 +326,7 @@ def test_batched_epochs_keep_the_per_sample_filters_accuracy():
 
 
 def test_the_compiled_rts_pass_is_the_textbook_recursion():
-    from replay.smoother import _rts, _rts_nodes, predicted_covariances
+    from replay.smoother import backward_pass, predicted_covariances
 
     flight = simulate(load_scenario("paper"), SPEC, SimulationConfig(seed=19, duration_s=20.0))
     start, init = loose_start(flight, SPEC, "baro", np.random.default_rng(19))
@@ -334,7 +334,7 @@ def test_the_compiled_rts_pass_is_the_textbook_recursion():
     nodes = result.diagnostics.smoother
     assert not nodes.reset.any()
     assert nodes.structured.all()
-    s, var, ok = _rts(*_rts_nodes(nodes))
+    s, var, ok = backward_pass(nodes)
     assert ok
     # textbook RTS with explicit inverses, in the closed-loop form of replay.smoother, on the
     # nodes unpacked to full matrices (P- as the pass rebuilds it: the next test checks it
@@ -365,20 +365,9 @@ def test_the_smoother_rebuilds_the_filters_own_predicted_covariance():
     its P-: the rebuilt P- must be it to the bit, the shocks added inside the outage (a second
     of clipping: one per IMU sample, tens an epoch) included. Where fixes came in, the update
     can only have lowered each variance from the rebuilt P-, the north one at every fix."""
-    from replay.loose import Shocks
     from replay.smoother import predicted_covariances
 
-    flight = simulate(
-        load_scenario("paper"),
-        SPEC,
-        SimulationConfig(seed=20, duration_s=30.0, outages=((15.0, 22.0),)),
-    )
-    imu = flight.imu
-    clipped = (imu.t > 17.0) & (imu.t < 18.0) & (np.arange(imu.t.size) % 7 == 0)
-    shocks = Shocks.from_clipping(imu.t, clipped)
-    start, init = loose_start(flight, SPEC, "gnss", np.random.default_rng(20))
-    options = LooseOptions(height_source="gnss")
-    result = run_loose(flight, start, SPEC, init, options, store_smoother=True, shocks=shocks)
+    result, shocks = _shocked_run()
     nodes = result.diagnostics.smoother
     p_plus, _ = nodes.matrices()
     p_minus = predicted_covariances(nodes)
@@ -534,3 +523,90 @@ def test_the_compiled_loop_allocates_nothing_per_epoch(height, lever):
                 _nrt_python.memsys_disable_stats()
         assert result.diagnostics.smoother.x_plus.shape[0] > 10 * duration - 5  # 10 Hz epochs
     assert counts[0] == counts[1], counts
+
+
+def _shocked_run():
+    """The filter's run over a 30 s flight with a GNSS outage and a second of clipping inside
+    it (one shock per IMU sample: tens an epoch), GNSS heights, with the smoother's nodes; and
+    the shocks."""
+    from replay.loose import Shocks
+
+    flight = simulate(
+        load_scenario("paper"),
+        SPEC,
+        SimulationConfig(seed=20, duration_s=30.0, outages=((15.0, 22.0),)),
+    )
+    imu = flight.imu
+    clipped = (imu.t > 17.0) & (imu.t < 18.0) & (np.arange(imu.t.size) % 7 == 0)
+    shocks = Shocks.from_clipping(imu.t, clipped)
+    start, init = loose_start(flight, SPEC, "gnss", np.random.default_rng(20))
+    options = LooseOptions(height_source="gnss")
+    result = run_loose(flight, start, SPEC, init, options, store_smoother=True, shocks=shocks)
+    return result, shocks
+
+
+def _with_resets(nodes):
+    """The nodes with resets put at four epochs, two of them adjacent."""
+    reset = nodes.reset.copy()
+    reset[[50, 63, 64, 140]] = True
+    return dataclasses.replace(nodes, reset=reset)
+
+
+@pytest.mark.parametrize("cpus", [1, 2])
+def test_the_backward_pass_in_blocks_and_threads_is_the_one_pass_to_the_bit(monkeypatch, cpus):
+    """In blocks of 7 nodes, the gains computed a block ahead in a second thread (two CPUs) or
+    in turn (one), the pass gives the arrays of one block over all nodes to the bit: the
+    shocks' bookkeeping and the restarts at resets cross the blocks' edges."""
+    import threading
+
+    import replay.cluster
+    import replay.smoother
+
+    nodes = _with_resets(_shocked_run()[0].diagnostics.smoother)
+    assert np.bincount(nodes.shock_epoch[nodes.shock_epoch >= 0]).max() > 10
+    monkeypatch.setattr(replay.smoother, "BLOCK", nodes.t.size)
+    s_one, var_one, ok_one = replay.smoother.backward_pass(nodes)
+    assert ok_one
+    monkeypatch.setattr(replay.smoother, "BLOCK", 7)
+    monkeypatch.setattr(replay.cluster, "free_cpus", lambda: cpus)
+    threads = set()
+    gains = replay.smoother._gains
+
+    def spy_gains(*args):
+        threads.add(threading.current_thread().name.split("_")[:2] == ["smoother", "gains"])
+        return gains(*args)
+
+    monkeypatch.setattr(replay.smoother, "_gains", spy_gains)
+    s, var, ok = replay.smoother.backward_pass(nodes, parallel=True)
+    assert ok
+    np.testing.assert_array_equal(s, s_one)
+    np.testing.assert_array_equal(var, var_one)
+    assert threads == {cpus == 2}  # the gains' thread: a second one only with two CPUs
+    at_reset = np.flatnonzero(nodes.reset)[1:] - 1  # s is zero where the pass restarted
+    assert not s[at_reset].any() and s[at_reset + 1].any()
+
+
+@pytest.mark.parametrize("block", [7, 1000])
+def test_the_backward_pass_stops_at_a_predicted_covariance_not_positive_definite(
+    monkeypatch, block
+):
+    """A P- that is not positive definite (a negative process noise at one node) stops the
+    pass there, in whichever block it falls: the nodes after it are smoothed as in a pass
+    without it, and the smoother says why it cannot go on."""
+    import replay.smoother
+
+    result = _shocked_run()[0]
+    nodes = _with_resets(result.diagnostics.smoother)
+    monkeypatch.setattr(replay.smoother, "BLOCK", block)
+    s_good, var_good, _ = replay.smoother.backward_pass(nodes)
+    qd = nodes.qd.copy()
+    qd[200, 0] = -1e6  # the north velocity's: P-_200 is not positive definite
+    bad = dataclasses.replace(nodes, qd=qd)
+    s, var, ok = replay.smoother.backward_pass(bad, parallel=True)
+    assert not ok
+    np.testing.assert_array_equal(s[200:], s_good[200:])
+    np.testing.assert_array_equal(var[200:], var_good[200:])
+    assert not s[:199].any()  # nothing below the node whose gain could not be solved
+    diagnostics = dataclasses.replace(result.diagnostics, smoother=bad)
+    with pytest.raises(ValueError, match="not positive definite"):
+        replay.smoother.smooth(dataclasses.replace(result, diagnostics=diagnostics))

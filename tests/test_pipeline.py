@@ -276,9 +276,9 @@ def test_the_smoother_runs_beside_the_judging_of_the_filter(flight, monkeypatch,
     order: list[str] = []
     smooth, judged = replay.smoother.smooth, replay.pipeline._judged
 
-    def spy_smooth(result):
+    def spy_smooth(result, *args):
         order.append(f"smooth in {threading.current_thread().name}")
-        return smooth(result)
+        return smooth(result, *args)
 
     def spy_judged(key, *args, **kwargs):
         if threading.current_thread() is threading.main_thread():

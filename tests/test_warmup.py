@@ -25,7 +25,8 @@ SAMPLES = Path(__file__).resolve().parents[1] / "sample_logs"
 PYTHON_CALLED = {  # kernel: (module whose global the replay calls, that global's name)
     ("replay.separate", "_first_order"): (replay.separate, "_first_order"),
     ("replay.strapdown", "_mechanize"): (replay.strapdown, "_mechanize"),
-    ("replay.smoother", "_rts"): (replay.smoother, "_rts"),
+    ("replay.smoother", "_gains"): (replay.smoother, "_gains"),
+    ("replay.smoother", "_recursion"): (replay.smoother, "_recursion"),
     ("replay.recording", "_minmax_rows"): (replay.recording, "_minmax_rows"),
     ("replay.recording", "_simplified_rows"): (replay.recording, "_simplified_rows"),
 }
@@ -99,10 +100,10 @@ def test_a_second_child_leaves_the_compiling_to_the_first(monkeypatch):
     monkeypatch.setattr(warmup, "compile_ahead", compiled.append)
     with warmup._only_child() as mine:
         assert mine
-        assert warmup.main(["replay.smoother:_rts"]) == 0  # the lock is held: nothing compiled
+        assert warmup.main(["replay.smoother:_gains"]) == 0  # the lock is held: nothing compiled
     assert compiled == []
-    assert warmup.main(["replay.smoother:_rts", "os:system"]) == 0  # unknown names are ignored
-    assert compiled == [[("replay.smoother", "_rts")]]
+    assert warmup.main(["replay.smoother:_gains", "os:system"]) == 0  # unknown names are ignored
+    assert compiled == [[("replay.smoother", "_gains")]]
 
 
 def test_no_child_on_one_cpu_or_a_warm_cache(monkeypatch):
