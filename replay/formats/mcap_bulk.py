@@ -303,14 +303,14 @@ class McapColumns:
 # --------------------------------------------------------------------------------------------
 # compiled record walking
 # --------------------------------------------------------------------------------------------
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _u16(data, i):  # pragma: no cover - compiled
     # indices >= 0 taken as unsigned: no wraparound checks, so that the loads combine
     u = np.uint64(i)
     return np.int64(data[u]) | (np.int64(data[u + np.uint64(1)]) << 8)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _u32(data, i):  # pragma: no cover - compiled
     u = np.uint64(i)
     return (
@@ -321,7 +321,7 @@ def _u32(data, i):  # pragma: no cover - compiled
     )
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _i64(data, i):  # pragma: no cover - compiled
     """Little-endian uint64 at ``i`` as the int64 of the same bits (>= 2**63 is negative)."""
     u = np.uint64(i)
@@ -331,7 +331,7 @@ def _i64(data, i):  # pragma: no cover - compiled
     return np.int64(bits)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _u64(data, i):  # pragma: no cover - compiled
     """Little-endian uint64 at ``i``."""
     return np.uint64(_i64(data, i))
@@ -352,7 +352,7 @@ def _skip_prefixed(data, o, limit, width):  # pragma: no cover - compiled
     return o + np.int64(count)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _body_fits(data, op, b, length):  # pragma: no cover - compiled
     """Whether the fields of a record (opcode ``op``, body at ``b``) fit in its ``length``.
 
@@ -542,7 +542,7 @@ def _walk(data, start, end, top_level, msgs, others, indexed):  # pragma: no cov
     return msgs, n_msgs, others, n_others, n_unknown, p, status
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _grown(rows, n, size):  # pragma: no cover - compiled
     """A (size, k) int64 table holding ``rows``' first ``n`` rows, copied element by element
     (a slice assignment would make numba compile its shape-mismatch message, seconds on a
