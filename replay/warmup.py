@@ -1,10 +1,12 @@
 """A first run's later kernels, compiled ahead in a second process.
 
 On the first run after install numba's cache is empty, and one process compiles every kernel
-in turn as it is first called: the reader's, the loose filter's loop (most of it), then the
-separate scheme's low-pass and mechanization, the smoother's backward pass and the recording's
-row pickers. Those last ones do not wait on the log or on the loose filter, and their
-arguments' types are known before the log is read (:func:`signatures`). Where this process
+in turn as it is first called: the reader's, a few small ones between the read and the loose
+filter (the time stamps' cleaning, the start's rotations, the filter's epochs), the loose
+filter's loop (most of it), then the separate scheme's low-pass and mechanization, the
+smoother's backward pass and the recording's row pickers. All but the reader's and the loop's
+own do not wait on the log or on the loose filter, and their arguments' types are known before
+the log is read (:func:`signatures`). Where this process
 has two CPUs and their cache is empty, :func:`start` compiles them in a child process
 (``python -m replay.warmup``) into the same cache while this one reads the log and compiles the
 loose loop; each is then loaded from the cache where it is first called.
@@ -34,11 +36,17 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-#: the kernels compiled ahead, in the order they are needed: (module, function)
+#: the kernels compiled ahead, in the order they are needed: (module, function). The first
+#: five are small ones this process calls between the read and the loose loop (the time
+#: stamps' cleaning, the start's rotations, the epochs, the separate scheme's low-pass)
 KERNELS = (
-    ("replay.loose_kernel", "_measure"),
+    ("replay.timebase", "_clean"),
+    ("replay.rotation", "_rows_multiply"),
+    ("replay.rotation", "_rows_from_rotvec"),
+    ("replay.loose_kernel", "node_flags"),
     ("replay.separate", "_first_order"),
-    ("replay.strapdown", "_mechanize"),
+    ("replay.strapdown", "_mechanize"),  # its strapdown step the loose loop calls too
+    ("replay.loose_kernel", "_measure"),
     ("replay.smoother", "_gains"),
     ("replay.smoother", "_recursion"),
     ("replay.recording", "_minmax_rows"),
@@ -61,6 +69,13 @@ def signatures() -> dict[tuple[str, str], tuple[Any, ...]]:
     tables = types.Tuple((vec, vec, mat))  # R, R_gate, gate per kind
     work = types.Tuple((types.int64[:, ::1], mat, ints, vec, vec, vec, vec, vec, vec, ints))
     return {
+        # t, max_jump
+        ("replay.timebase", "_clean"): (vec, f8),
+        # p, q, out; rv, out
+        ("replay.rotation", "_rows_multiply"): (mat, mat, mat),
+        ("replay.rotation", "_rows_from_rotvec"): (mat, mat),
+        # events, ev_gnss, g_ok, t0, interval
+        ("replay.loose_kernel", "node_flags"): (vec, ints, flags, f8, f8),
         # kind, x, p, nav, c, meas, lever, n_pos, tables, work
         ("replay.loose_kernel", "_measure"): (i8, vec, mat, vec, mat, vec, vec, i8, tables, work),
         # x (n, k), alpha (the baro height's low-pass)
@@ -108,9 +123,12 @@ def signatures() -> dict[tuple[str, str], tuple[Any, ...]]:
 
 def dispatcher(kernel: tuple[str, str]) -> Any:
     """The numba dispatcher of ``(module, function)``, one of ``KERNELS``."""
-    from replay import loose_kernel, recording, separate, smoother, strapdown
+    from replay import loose_kernel, recording, rotation, separate, smoother, strapdown, timebase
+    from replay.jit import compiled
 
     modules = {
+        "replay.timebase": timebase,
+        "replay.rotation": rotation,
         "replay.loose_kernel": loose_kernel,
         "replay.separate": separate,
         "replay.strapdown": strapdown,
@@ -120,7 +138,10 @@ def dispatcher(kernel: tuple[str, str]) -> Any:
     module, name = kernel
     if kernel not in KERNELS:
         raise KeyError(f"{module}.{name} is not a kernel compiled ahead")
-    return getattr(modules[module], name)
+    fn = getattr(modules[module], name)
+    # a plain function that its module compiles on first use (replay.jit.compiled): the same
+    # dispatcher as that module's
+    return fn if hasattr(fn, "py_func") else compiled(fn)
 
 
 def uncached(kernels: tuple[tuple[str, str], ...] = KERNELS) -> list[tuple[str, str]]:

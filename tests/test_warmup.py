@@ -15,14 +15,19 @@ from numba.core.registry import cpu_target
 
 import replay.loose
 import replay.recording
+import replay.rotation
 import replay.separate
 import replay.smoother
 import replay.strapdown
+import replay.timebase
 from replay import loose_kernel, warmup
 from replay.cli import main as insreplay
 
 SAMPLES = Path(__file__).resolve().parents[1] / "sample_logs"
 PYTHON_CALLED = {  # kernel: (module whose global the replay calls, that global's name)
+    ("replay.rotation", "_rows_multiply"): (replay.rotation, "_rows_multiply"),
+    ("replay.rotation", "_rows_from_rotvec"): (replay.rotation, "_rows_from_rotvec"),
+    ("replay.loose_kernel", "node_flags"): (replay.loose, "node_flags"),
     ("replay.separate", "_first_order"): (replay.separate, "_first_order"),
     ("replay.strapdown", "_mechanize"): (replay.strapdown, "_mechanize"),
     ("replay.smoother", "_gains"): (replay.smoother, "_gains"),
@@ -65,6 +70,22 @@ def test_the_signatures_are_those_of_the_calls(log, monkeypatch, tmp_path):
     for module, name in PYTHON_CALLED.values():
         _spy(monkeypatch, module, name, seen)
     _spy(monkeypatch, replay.loose, "run", seen)
+    compiled = replay.timebase.compiled  # _clean is compiled where first called
+
+    def spy_compiled(fn):
+        kernel = compiled(fn)
+        if fn is not replay.timebase._clean:
+            return kernel
+
+        def called(*args):
+            seen.setdefault(("replay.timebase", "_clean"), set()).add(
+                tuple(numba.typeof(a) for a in args)
+            )
+            return kernel(*args)
+
+        return called
+
+    monkeypatch.setattr(replay.timebase, "compiled", spy_compiled)
     monkeypatch.setattr(warmup, "start", lambda: None)  # no child here: the calls are what counts
     rrd = tmp_path / "out.rrd"
     assert insreplay([str(SAMPLES / log), "--smooth", "-o", str(rrd), "--json"]) == 0
@@ -72,6 +93,7 @@ def test_the_signatures_are_those_of_the_calls(log, monkeypatch, tmp_path):
     assert set(sigs) == set(warmup.KERNELS)
     for kernel, (module, name) in PYTHON_CALLED.items():
         assert seen[(module.__name__, name)] == {sigs[kernel]}, kernel
+    assert seen[("replay.timebase", "_clean")] == {sigs[("replay.timebase", "_clean")]}
     (run_args,) = seen[("replay.loose", "run")]
     assert _measure_call_types(run_args) == {sigs[("replay.loose_kernel", "_measure")]}
 
