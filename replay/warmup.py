@@ -208,13 +208,13 @@ def arrow_without_pandas() -> bool:
     """
     from replay.jit import import_failing
 
-    if "pandas" in sys.modules:
-        return False
     try:
         import pyarrow as pa
     except ImportError:
         return False
-    with import_failing("pandas"):
+    with import_failing("pandas") as blocked:
+        if not blocked:  # imported already: pyarrow will find it
+            return False
         try:
             pa.array([0], type=pa.uint8())
         except Exception:  # pyarrow's own failure: its writers report it where they meet it

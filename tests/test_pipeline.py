@@ -265,7 +265,7 @@ def test_the_schemes_side_by_side_give_what_they_give_one_after_the_other(flight
 @pytest.mark.parametrize("cpus", [1, 2])
 def test_the_smoother_runs_beside_the_judging_of_the_filter(flight, monkeypatch, cpus):
     """With two CPUs free the smoother runs in a second thread while this one judges the
-    filter (its kernel releases the GIL); with one, here, after it."""
+    filter (its kernels release the GIL); with one, here, after it."""
     import threading
 
     import replay.cluster
