@@ -62,13 +62,16 @@ viewer draws as a break, so no line is drawn across an outage. Entity paths:
 from __future__ import annotations
 
 import ast
+import contextlib
 import dataclasses
 import hashlib
 import itertools
 import os
+import threading
 import uuid
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 from numpy.typing import NDArray
@@ -1469,12 +1472,7 @@ def write_recording(
     w = _Writer(rec, np.asarray(gaps, float).reshape(-1, 2), _full_rate(result, config))
     options = _loose_options(result, config)
     probability = options.gate_probability if options is not None else ReplayConfig.gate_probability
-    # rerun's own file sink hangs for ever (in its flush, and when the stream is dropped)
-    # once a write fails, e.g. on a full disk: the recording is encoded into memory instead
-    # (an hour's: about 60 MB) and written into our own temporary file, whose write raises
-    # the OSError. The stream is read once: reads part-way give streams that do not join.
-    stream = rec.binary_stream()
-    try:
+    with _encoded_into(rec, path):
         rec.send_recording_name(Path(result.log).name or "insreplay")
         _tracks(w, result, log)
         _heights(w, result, log)
@@ -1489,13 +1487,81 @@ def write_recording(
         _verdicts(w, result)
         _notes(w)
         rec.send_blueprint(blueprint(result, w), make_active=True, make_default=True)
-    finally:
-        rec.disconnect()  # the encoder finishes the stream (its footer)
-        data = stream.read(flush=True, flush_timeout_sec=FLUSH_TIMEOUT_S) or b""
-    with atomic_output(path) as f:
-        f.write(data)
     return w.paths
 
 
 #: how long the encoder may take to finish the stream, s (an hour's recording: well under 5 s)
 FLUSH_TIMEOUT_S = 300.0
+
+#: where this process reaches its own file descriptors by path (Linux), for rerun's file sink
+_OWN_FDS = Path("/proc/self/fd")
+#: the pipe between rerun's encoder and the file, bytes (1 MiB: Linux's limit for any user)
+_PIPE_BYTES = 1 << 20
+
+
+@contextlib.contextmanager
+def _encoded_into(rec: Any, path: str | os.PathLike[str]) -> Iterator[None]:
+    """Send to ``rec`` inside the block; the recording is then in ``path``, whole (atomically).
+
+    rerun's own file sink encodes in a thread of its own as the chunks are sent, beside this
+    one's Python (0.3 s of an hour's 0.8 s, measured), but it hangs for ever (in its flush, and
+    when the stream is dropped) once a write fails, e.g. on a full disk. So it writes into a
+    pipe (opened by its path under ``/proc/self/fd``), and a thread of ours writes what comes
+    out into our own temporary file (:func:`atomic_output`), whose write raises the
+    ``OSError``; after a failure the thread reads the pipe to its end, so that the encoder
+    never waits on it. Where there is no such path to a pipe, the recording is encoded into
+    memory (an hour's: about 60 MB) and written at the end.
+
+    Raises
+    ------
+    OSError
+        The file could not be written; nothing is left at ``path`` in place of what was
+        there.
+    """
+    if not _OWN_FDS.is_dir():
+        stream = rec.binary_stream()
+        try:
+            yield
+        finally:
+            rec.disconnect()  # the encoder finishes the stream (its footer)
+            # read once: reads part-way give streams that do not join
+            data = stream.read(flush=True, flush_timeout_sec=FLUSH_TIMEOUT_S) or b""
+        with atomic_output(path) as f:
+            f.write(data)
+        return
+    import fcntl
+
+    with atomic_output(path) as f:
+        out, into = os.pipe()
+        with contextlib.suppress(OSError, AttributeError):  # a smaller pipe only wakes more
+            fcntl.fcntl(into, fcntl.F_SETPIPE_SZ, _PIPE_BYTES)
+        failed: list[BaseException] = []
+        writer = threading.Thread(
+            target=_drain, args=(out, f, failed), name="recording_writer", daemon=True
+        )
+        writer.start()
+        try:
+            rec.save(str(_OWN_FDS / str(into)))  # rerun opens a descriptor of its own
+        finally:
+            os.close(into)  # the pipe ends where rerun closes its descriptor
+        try:
+            yield
+        finally:
+            rec.disconnect()  # the encoder finishes the stream (its footer) and closes it
+            writer.join()
+        if failed:
+            raise failed[0]
+
+
+def _drain(out: int, f: BinaryIO, failed: list[BaseException]) -> None:
+    """Write what comes out of the pipe ``out`` into ``f`` until the pipe ends; the first
+    failure goes into ``failed``, and what comes after it is read and dropped."""
+    try:
+        while chunk := os.read(out, _PIPE_BYTES):
+            if not failed:
+                try:
+                    f.write(chunk)
+                except BaseException as exc:  # raised in the caller's thread
+                    failed.append(exc)
+    finally:
+        os.close(out)

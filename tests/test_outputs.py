@@ -70,13 +70,17 @@ def test_a_full_disk_under_the_recording_exits_5_in_one_line(full_disk):
     assert list(full_disk.iterdir()) == []
 
 
+@pytest.mark.parametrize("piped", [True, False], ids=["piped", "in_memory"])
 def test_a_failed_write_of_the_recording_exits_5_and_keeps_the_old_file(
-    monkeypatch, tmp_path, capsys
+    monkeypatch, tmp_path, capsys, piped
 ):
     """The disk fills part-way through writing the recording (ENOSPC): exit 5 in one line,
-    the old file as it was, no temporary file left."""
+    the old file as it was, no temporary file left; whether rerun's encoder writes through
+    our pipe (where ``/proc/self/fd`` is) or into memory."""
     import errno
 
+    if not piped:
+        monkeypatch.setattr(replay.recording, "_OWN_FDS", tmp_path / "no such directory")
     target = tmp_path / "out.rrd"
     target.write_bytes(GOOD)
     real = replay.recording.atomic_output

@@ -330,6 +330,54 @@ def test_recordings_stay_deterministic(sample, written, tmp_path):
     assert same.returncode == 0, same.stderr[-4000:]
 
 
+def test_the_piped_recording_is_the_one_encoded_in_memory(sample, written, tmp_path, monkeypatch):
+    """rerun's file sink through our pipe writes the recording the in-memory encoder writes
+    (rerun's own ``rrd compare``), also when our writer is slow enough for the pipe to fill
+    while rerun finishes the stream; no thread or descriptor is left behind."""
+    import contextlib
+    import threading
+    import time
+
+    log, config, result = sample
+    assert recording._OWN_FDS.is_dir(), "this test needs /proc/self/fd (Linux)"
+    real = recording.atomic_output
+    writes = []
+
+    @contextlib.contextmanager
+    def slow(path):
+        with real(path) as f:
+
+            class Slow:
+                def write(self, data: bytes) -> None:
+                    writes.append(len(data))
+                    time.sleep(0.2 if len(writes) == 1 else 0.01)  # the encoder waits on us
+                    f.write(data)
+
+            yield Slow()
+
+    fds = len(os.listdir("/proc/self/fd"))
+    monkeypatch.setattr(recording, "atomic_output", slow)
+    piped = tmp_path / "piped.rrd"
+    write_recording(result, log, piped, RID, config)
+    assert len(writes) > 1  # the stream came through the pipe in pieces
+    assert not [t for t in threading.enumerate() if t.name == "recording_writer"]
+    assert len(os.listdir("/proc/self/fd")) == fds
+    monkeypatch.setattr(recording, "atomic_output", real)
+    monkeypatch.setattr(recording, "_OWN_FDS", tmp_path / "no such directory")
+    in_memory = tmp_path / "in_memory.rrd"
+    write_recording(result, log, in_memory, RID, config)
+    env = dict(os.environ, HOME=str(tmp_path))
+    same = subprocess.run(
+        [_rerun_command(), "rrd", "compare", "--unordered", str(piped), str(in_memory)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+        timeout=300,
+    )
+    assert same.returncode == 0, same.stderr[-4000:]
+
+
 def test_noisy_lines_are_drawn_to_their_full_spread(written):
     """Every line is aggregated min-max where a pixel holds many samples: the viewer's default
     (the average of min and max) drew the baro innovations at about a third of their spread,
