@@ -1509,8 +1509,8 @@ def _encoded_into(rec: Any, path: str | os.PathLike[str]) -> Iterator[None]:
     pipe (opened by its path under ``/proc/self/fd``), and a thread of ours writes what comes
     out into our own temporary file (:func:`atomic_output`), whose write raises the
     ``OSError``; after a failure the thread reads the pipe to its end, so that the encoder
-    never waits on it. Where there is no such path to a pipe, the recording is encoded into
-    memory (an hour's: about 60 MB) and written at the end.
+    never waits on it. Where there is no such path to a pipe (or rerun cannot open it), the
+    recording is encoded into memory (an hour's: about 60 MB) and written at the end.
 
     Raises
     ------
@@ -1518,7 +1518,8 @@ def _encoded_into(rec: Any, path: str | os.PathLike[str]) -> Iterator[None]:
         The file could not be written; nothing is left at ``path`` in place of what was
         there.
     """
-    if not _OWN_FDS.is_dir():
+    out = _pipe_sink(rec) if _OWN_FDS.is_dir() else None
+    if out is None:
         stream = rec.binary_stream()
         try:
             yield
@@ -1529,28 +1530,44 @@ def _encoded_into(rec: Any, path: str | os.PathLike[str]) -> Iterator[None]:
         with atomic_output(path) as f:
             f.write(data)
         return
+    started = False
+    try:
+        with atomic_output(path) as f:
+            failed: list[BaseException] = []
+            writer = threading.Thread(
+                target=_drain, args=(out, f, failed), name="recording_writer", daemon=True
+            )
+            writer.start()
+            started = True
+            try:
+                yield
+            finally:
+                rec.disconnect()  # the encoder finishes the stream (its footer) and closes it
+                writer.join()
+            if failed:
+                raise failed[0]
+    finally:
+        if not started:  # no reader: rerun's stream (its header only) ends, then the pipe
+            rec.disconnect()
+            os.close(out)
+
+
+def _pipe_sink(rec: Any) -> int | None:
+    """rerun's file sink of ``rec`` on a new pipe: the pipe's read end, or None (nothing left
+    open) where rerun cannot open the pipe by its path."""
     import fcntl
 
-    with atomic_output(path) as f:
-        out, into = os.pipe()
-        with contextlib.suppress(OSError, AttributeError):  # a smaller pipe only wakes more
-            fcntl.fcntl(into, fcntl.F_SETPIPE_SZ, _PIPE_BYTES)
-        failed: list[BaseException] = []
-        writer = threading.Thread(
-            target=_drain, args=(out, f, failed), name="recording_writer", daemon=True
-        )
-        writer.start()
-        try:
-            rec.save(str(_OWN_FDS / str(into)))  # rerun opens a descriptor of its own
-        finally:
-            os.close(into)  # the pipe ends where rerun closes its descriptor
-        try:
-            yield
-        finally:
-            rec.disconnect()  # the encoder finishes the stream (its footer) and closes it
-            writer.join()
-        if failed:
-            raise failed[0]
+    out, into = os.pipe()
+    with contextlib.suppress(OSError, AttributeError):  # a smaller pipe only wakes more
+        fcntl.fcntl(into, fcntl.F_SETPIPE_SZ, _PIPE_BYTES)
+    try:
+        rec.save(str(_OWN_FDS / str(into)))  # rerun opens a descriptor of its own
+    except Exception:  # rerun's own error types: encode into memory instead
+        os.close(out)
+        return None
+    finally:
+        os.close(into)  # the pipe ends where rerun closes its descriptor
+    return out
 
 
 def _drain(out: int, f: BinaryIO, failed: list[BaseException]) -> None:

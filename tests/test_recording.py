@@ -314,13 +314,11 @@ def _rerun_command() -> str:
     return found
 
 
-def test_recordings_stay_deterministic(sample, written, tmp_path):
-    log, config, result = sample
-    again = tmp_path / "again.rrd"
-    write_recording(result, log, again, RID, config)
+def _assert_same_recording(a, b, tmp_path):
+    """rerun's own ``rrd compare`` finds the recordings ``a`` and ``b`` the same."""
     env = dict(os.environ, HOME=str(tmp_path))
     same = subprocess.run(
-        [_rerun_command(), "rrd", "compare", "--unordered", str(written), str(again)],
+        [_rerun_command(), "rrd", "compare", "--unordered", str(a), str(b)],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         text=True,
@@ -328,6 +326,13 @@ def test_recordings_stay_deterministic(sample, written, tmp_path):
         timeout=300,
     )
     assert same.returncode == 0, same.stderr[-4000:]
+
+
+def test_recordings_stay_deterministic(sample, written, tmp_path):
+    log, config, result = sample
+    again = tmp_path / "again.rrd"
+    write_recording(result, log, again, RID, config)
+    _assert_same_recording(written, again, tmp_path)
 
 
 def test_the_piped_recording_is_the_one_encoded_in_memory(sample, written, tmp_path, monkeypatch):
@@ -366,16 +371,26 @@ def test_the_piped_recording_is_the_one_encoded_in_memory(sample, written, tmp_p
     monkeypatch.setattr(recording, "_OWN_FDS", tmp_path / "no such directory")
     in_memory = tmp_path / "in_memory.rrd"
     write_recording(result, log, in_memory, RID, config)
-    env = dict(os.environ, HOME=str(tmp_path))
-    same = subprocess.run(
-        [_rerun_command(), "rrd", "compare", "--unordered", str(piped), str(in_memory)],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        text=True,
-        env=env,
-        timeout=300,
-    )
-    assert same.returncode == 0, same.stderr[-4000:]
+    _assert_same_recording(piped, in_memory, tmp_path)
+
+
+def test_a_pipe_rerun_cannot_open_falls_back_to_memory(sample, written, tmp_path, monkeypatch):
+    """Where rerun's file sink cannot open the pipe, the recording is encoded in memory: the
+    same recording (rerun's ``rrd compare``), and no descriptor left open."""
+    import rerun as rr
+
+    log, config, result = sample
+
+    def refused(self, path, *args, **kwargs):
+        raise RuntimeError(f"cannot open {path}")
+
+    monkeypatch.setattr(rr.RecordingStream, "save", refused)
+    fds = len(os.listdir("/proc/self/fd")) if recording._OWN_FDS.is_dir() else 0
+    again = tmp_path / "again.rrd"
+    write_recording(result, log, again, RID, config)
+    if recording._OWN_FDS.is_dir():
+        assert len(os.listdir("/proc/self/fd")) == fds
+    _assert_same_recording(written, again, tmp_path)
 
 
 def test_noisy_lines_are_drawn_to_their_full_spread(written):
