@@ -1543,7 +1543,9 @@ def _encoded_into(rec: Any, path: str | os.PathLike[str]) -> Iterator[None]:
                 yield
             finally:
                 rec.disconnect()  # the encoder finishes the stream (its footer) and closes it
-                writer.join()
+                writer.join(FLUSH_TIMEOUT_S)
+            if writer.is_alive():  # rerun never closed its end of the pipe
+                raise TimeoutError(f"rerun's encoder did not finish in {FLUSH_TIMEOUT_S:g} s")
             if failed:
                 raise failed[0]
     finally:

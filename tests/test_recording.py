@@ -374,6 +374,35 @@ def test_the_piped_recording_is_the_one_encoded_in_memory(sample, written, tmp_p
     _assert_same_recording(piped, in_memory, tmp_path)
 
 
+def test_an_encoder_that_does_not_finish_leaves_no_file(sample, tmp_path, monkeypatch):
+    """When the piped stream does not end in time, the write fails with a TimeoutError (an
+    OSError: the command says it in one line) and leaves nothing at the path."""
+    import contextlib
+    import time
+
+    log, config, result = sample
+    assert recording._OWN_FDS.is_dir(), "this test needs /proc/self/fd (Linux)"
+    real = recording.atomic_output
+
+    @contextlib.contextmanager
+    def stalled(path):
+        with real(path) as f:
+
+            class Stalled:
+                def write(self, data: bytes) -> None:
+                    time.sleep(0.5)
+                    f.write(data)
+
+            yield Stalled()
+
+    monkeypatch.setattr(recording, "atomic_output", stalled)
+    monkeypatch.setattr(recording, "FLUSH_TIMEOUT_S", 0.1)
+    target = tmp_path / "out.rrd"
+    with pytest.raises(TimeoutError, match="did not finish"):
+        write_recording(result, log, target, RID, config)
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_a_pipe_rerun_cannot_open_falls_back_to_memory(sample, written, tmp_path, monkeypatch):
     """Where rerun's file sink cannot open the pipe, the recording is encoded in memory: the
     same recording (rerun's ``rrd compare``), and no descriptor left open."""
