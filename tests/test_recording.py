@@ -344,7 +344,8 @@ def test_the_piped_recording_is_the_one_encoded_in_memory(sample, written, tmp_p
     import time
 
     log, config, result = sample
-    assert recording._OWN_FDS.is_dir(), "this test needs /proc/self/fd (Linux)"
+    if not recording._OWN_FDS.is_dir():
+        pytest.skip("needs /proc/self/fd (Linux): rerun writes into the pipe by that path")
     real = recording.atomic_output
     writes = []
 
@@ -381,7 +382,8 @@ def test_an_encoder_that_does_not_finish_leaves_no_file(sample, tmp_path, monkey
     import time
 
     log, config, result = sample
-    assert recording._OWN_FDS.is_dir(), "this test needs /proc/self/fd (Linux)"
+    if not recording._OWN_FDS.is_dir():
+        pytest.skip("needs /proc/self/fd (Linux): rerun writes into the pipe by that path")
     real = recording.atomic_output
 
     @contextlib.contextmanager
