@@ -123,14 +123,22 @@ def signatures() -> dict[tuple[str, str], tuple[Any, ...]]:
 
 def dispatcher(kernel: tuple[str, str]) -> Any:
     """The numba dispatcher of ``(module, function)``, one of ``KERNELS``."""
-    import importlib
-
+    from replay import loose_kernel, recording, rotation, separate, smoother, strapdown, timebase
     from replay.jit import compiled
 
+    modules = {
+        "replay.timebase": timebase,
+        "replay.rotation": rotation,
+        "replay.loose_kernel": loose_kernel,
+        "replay.separate": separate,
+        "replay.strapdown": strapdown,
+        "replay.smoother": smoother,
+        "replay.recording": recording,
+    }
     module, name = kernel
     if kernel not in KERNELS:
         raise KeyError(f"{module}.{name} is not a kernel compiled ahead")
-    fn = getattr(importlib.import_module(module), name)
+    fn = getattr(modules[module], name)
     # a plain function that its module compiles on first use (replay.jit.compiled): the same
     # dispatcher as that module's
     return fn if hasattr(fn, "py_func") else compiled(fn)
