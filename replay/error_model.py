@@ -84,7 +84,7 @@ _A, _E2, _W = earth.A, earth.E2, earth.RATE
 N = N_STATES
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _skew_into(out, x, y, z, sign):  # pragma: no cover - compiled
     """The off-diagonal entries of the (3, 3) block ``out`` = sign * [v x], v = (x, y, z).
 
@@ -215,7 +215,7 @@ def noise_into(c, dt, n_a, n_g, s_a, tau_a, s_g, tau_g, s_b, tau_b, q):  # pragm
 N_QD = 25
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def noise_pack_into(q, out):  # pragma: no cover - compiled
     """The entries of ``q`` (n, n) that ``noise_into`` writes, into ``out`` (N_QD,): the
     velocity and the attitude 3 x 3 blocks row by row, then the diagonal of the accelerometer
@@ -230,7 +230,7 @@ def noise_pack_into(q, out):  # pragma: no cover - compiled
     out[24] = q[BARO0, BARO0]
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def noise_unpack_into(packed, q):  # pragma: no cover - compiled
     """``noise_pack_into``'s inverse into ``q`` (n, n): writes those 25 entries and leaves the
     others as they are (zero them once)."""

@@ -69,7 +69,7 @@ def predict_into(p, phi, qd, n_dense, out, m):  # pragma: no cover - compiled
             out[j, i] = a
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def discretize_into(f, dt, phi):  # pragma: no cover - compiled
     """``phi = I + F dt + (F dt)^2 / 2``, the transition over ``dt`` s of ``dx/dt = F x`` to
     second order (F, phi: (n, n)); the zeros of F are skipped (an error model's F is sparse)."""
@@ -100,7 +100,7 @@ def pack_upper_into(p, out):  # pragma: no cover - compiled
             o += 1
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def unpack_upper_into(packed, p):  # pragma: no cover - compiled
     """``pack_upper_into``'s inverse: the symmetric (n, n) ``p`` from its packed triangle."""
     n = p.shape[0]
@@ -133,7 +133,7 @@ def diagonal_below(phi, n_dense):  # pragma: no cover - compiled
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _row_dot(idx, val, nnz, v):  # pragma: no cover - compiled
     """``h . v`` for one sparse row."""
     acc = 0.0
@@ -142,7 +142,7 @@ def _row_dot(idx, val, nnz, v):  # pragma: no cover - compiled
     return acc
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def scalar_update(x, p, idx, val, nnz, z, r, u):  # pragma: no cover - compiled
     """One scalar measurement ``z = h' x + v``, ``v ~ N(0, r)``, in place (Joseph product form).
 

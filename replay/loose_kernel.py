@@ -101,7 +101,7 @@ def node_flags(events, ev_gnss, g_ok, t0, interval):  # pragma: no cover - compi
     return flags
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _count_to(t, x):  # pragma: no cover - compiled
     """How many of the increasing ``t`` are <= ``x``: ``np.searchsorted(t, x, side="right")``
     by bisection (numba's searchsorted is a second of compiling on a first run)."""
@@ -115,7 +115,7 @@ def _count_to(t, x):  # pragma: no cover - compiled
     return lo
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _zero_state(x, p, i, variance):  # pragma: no cover - compiled
     """A reset of state ``i``: no error left, its covariance row and column cleared."""
     x[i] = 0.0
@@ -125,7 +125,7 @@ def _zero_state(x, p, i, variance):  # pragma: no cover - compiled
     p[i, i] = variance
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def add_shock(p, age, var_v, var_tilt):  # pragma: no cover - compiled
     """Add to ``p`` a velocity step of variance ``var_v`` per NED axis made ``age`` s ago
     (the position carries it since: variance age^2 var_v, covariance age var_v) and a tilt
@@ -138,7 +138,7 @@ def add_shock(p, age, var_v, var_tilt):  # pragma: no cover - compiled
         p[ATT0 + a, ATT0 + a] += var_tilt
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _pack_transition(phi, out):  # pragma: no cover - compiled
     """Phi's first ``N_NAV`` rows, then its diagonal, into ``out`` (N_NAV n + n,): all of a
     transition whose later rows are diagonal (the sensor states only decay)."""
@@ -150,7 +150,7 @@ def _pack_transition(phi, out):  # pragma: no cover - compiled
         out[N_NAV * n + i] = phi[i, i]
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _full_row(geo, vel, quat, row, lat, lon, h, v, q):  # pragma: no cover - compiled
     """Row ``row`` of a solution's position, velocity and attitude (the epochs' or the
     full-rate INS's): (lat, lon, h), ``v`` (3,) and ``q`` (4,), element by element (a row

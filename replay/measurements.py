@@ -65,7 +65,7 @@ MEAS_SIZE = 9
 # it allocates nothing (``tests/test_loose.py`` counts the loop's allocations).
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _rotated(mat, x, y, z):  # pragma: no cover - compiled
     """``mat @ (x, y, z)`` for a 3x3 matrix, as three floats."""
     return (
@@ -75,7 +75,7 @@ def _rotated(mat, x, y, z):  # pragma: no cover - compiled
     )
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _antenna_velocity(mat_nb, w_b, lever_b):  # pragma: no cover - compiled
     """The antenna's velocity about the IMU, ``mat_nb (w_b x lever_b)``, as three floats."""
     cx = w_b[1] * lever_b[2] - w_b[2] * lever_b[1]
@@ -84,19 +84,19 @@ def _antenna_velocity(mat_nb, w_b, lever_b):  # pragma: no cover - compiled
     return _rotated(mat_nb, cx, cy, cz)
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def antenna_velocity_into(mat_nb, w_b, lever_b, out):  # pragma: no cover - compiled
     """The antenna's velocity about the IMU, ``mat_nb (w_b x lever_b)``, into ``out`` (3,)."""
     out[0], out[1], out[2] = _antenna_velocity(mat_nb, w_b, lever_b)
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def antenna_offset_into(mat_nb, lever_b, out):  # pragma: no cover - compiled
     """The antenna's offset from the IMU in NED, ``mat_nb lever_b``, into ``out`` (3,)."""
     out[0], out[1], out[2] = _rotated(mat_nb, lever_b[0], lever_b[1], lever_b[2])
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _skew_rows(idx, val, nnz, a0, a1, a2, axis, n_rows):  # pragma: no cover - compiled
     """Append ``[a x]`` on the misalignment states to the sparse rows 0..n_rows-1, row ``i``
     being the NED axis ``axis[i]``; a = (a0, a1, a2)."""
@@ -116,13 +116,13 @@ def _skew_rows(idx, val, nnz, a0, a1, a2, axis, n_rows):  # pragma: no cover - c
             nnz[i] += 1
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _clear(nnz):  # pragma: no cover - compiled
     for i in range(nnz.shape[0]):
         nnz[i] = 0
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def baro_into(
     nav,
     mat_nb,
@@ -151,7 +151,7 @@ def baro_into(
     return 1, gate_tab[BARO_HEIGHT, 1]
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _gnss_tail(meas, lever_b, a0, a1, a2, idx, val, nnz, r, r_gate, axis, gates, m):
     """The GNSS kinds' common end: the lever arm's rows on the misalignment, the R per axis,
     and (rows, gate); ``gates`` is the kind's row of the gate table (the kind itself is not
@@ -164,7 +164,7 @@ def _gnss_tail(meas, lever_b, a0, a1, a2, idx, val, nnz, r, r_gate, axis, gates,
     return m, gates[m]
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def gnss_position_into(
     nav,
     mat_nb,
@@ -204,7 +204,7 @@ def gnss_position_into(
     )
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def gnss_velocity_into(
     nav,
     mat_nb,
@@ -251,7 +251,7 @@ def gnss_velocity_into(
     )
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def mag_into(
     nav,
     mat_nb,

@@ -25,7 +25,7 @@ def skew(v: ArrayLike) -> FloatArray:
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def quat_multiply_into(p, q, out):  # pragma: no cover - compiled
     """Hamilton product ``p * q`` of two (4,) quaternions into ``out`` (4,)."""
     out[0] = p[0] * q[0] - p[1] * q[1] - p[2] * q[2] - p[3] * q[3]
@@ -70,7 +70,7 @@ def quat_normalize(q: ArrayLike) -> FloatArray:
     return np.where(q[..., :1] < 0.0, -q, q)
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def quat_from_rotvec_into(x, y, z, out):  # pragma: no cover - compiled
     """Quaternion of the rotation vector ``(x, y, z)`` (rad) into ``out`` (4,)."""
     a = np.sqrt(x * x + y * y + z * z)
@@ -105,7 +105,7 @@ def rotvec_from_quat(q: ArrayLike) -> FloatArray:
     return k * q[..., 1:]
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def mat_from_quat_into(q, out):  # pragma: no cover - compiled
     """Rotation matrix of a unit (4,) quaternion into ``out`` (3, 3)."""
     w, x, y, z = q[0], q[1], q[2], q[3]

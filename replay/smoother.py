@@ -72,7 +72,7 @@ class Smoothed:
     negative_variances: str = ""
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _cholesky_solve_into(a, b, x, lo):  # pragma: no cover - compiled
     """``x = a^-1 b`` for a symmetric positive definite ``a`` (n, n), ``b`` (n, m), by the
     Cholesky factor of ``a`` (lower), written into ``lo``'s lower triangle (``a`` is left as it
@@ -113,7 +113,7 @@ def _cholesky_solve_into(a, b, x, lo):  # pragma: no cover - compiled
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _phi_p_into(f, pp, n_dense, a):  # pragma: no cover - compiled
     """``a = Phi P`` for ``f`` packed as ``replay.loose_kernel._pack_transition`` packs Phi
     (its first ``n_dense`` rows, then its diagonal) and ``pp`` (n, n): the dense rows summed
@@ -133,7 +133,7 @@ def _phi_p_into(f, pp, n_dense, a):  # pragma: no cover - compiled
             a[i, j] = d * pp[i, j]
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _predicted_into(a, pp, f, n_dense, q, pm):  # pragma: no cover - compiled
     """``pm = Phi P Phi' + Q`` from ``a = Phi P`` (``_phi_p_into``), ``pp`` = P, the packed
     ``f`` and ``q`` (n, n): ``replay.kalman.predict_into``'s terms in its order, so that the
@@ -159,7 +159,7 @@ def _predicted_into(a, pp, f, n_dense, q, pm):  # pragma: no cover - compiled
             pm[j, i] = v
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _shocks_at(node, shock_epoch, end):  # pragma: no cover - compiled
     """The shocks added at ``node``, ``lo..hi``, among the first ``end``: the epochs of the
     shocks added do not decrease, and those never added (-1) come after them."""
@@ -172,7 +172,7 @@ def _shocks_at(node, shock_epoch, end):  # pragma: no cover - compiled
     return lo, hi
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def _rebuild_into(node, pp, f, qd_node, n_dense, shocks, end, a, q, pm):  # pragma: no cover
     """The filter's P- at ``node`` into ``pm``, from the previous node's P+ (``pp``, full),
     this node's packed Phi ``f`` and Qd ``qd_node``, and the shocks ``(epoch, age, var)``

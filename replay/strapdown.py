@@ -151,7 +151,7 @@ M_DT = 19  #: the previous interval, s (-1: none yet, no two-sample terms)
 MECH_SIZE = 20
 
 
-@njit(cache=True)
+@njit(cache=True, no_cpython_wrapper=True)
 def state_into(lat, lon, h, v, q, s):  # pragma: no cover - compiled
     """A mechanization state at rest in its history (no previous interval) into ``s``."""
     s[M_LAT], s[M_LON], s[M_H] = lat, lon, h

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ast
 import importlib
 import pkgutil
 import textwrap
@@ -133,3 +134,107 @@ def test_kernels_run_without_scipy_and_blas_still_compiles(tmp_path):
     first, second = out.stdout.strip().splitlines()
     assert first == "3.0 False False"  # (numba imports scipy itself: its version, 20 ms)
     assert second == "5.0 True"  # 0 + 1 + 4, through scipy's BLAS, imported where needed
+
+
+ROOT = Path(__file__).resolve().parents[1]
+#: where Python code that could call a kernel lives
+SOURCES = ("replay", "synth", "tests", "benchmarks")
+
+
+def _is_njit(decorator: ast.expr) -> tuple[bool, bool]:
+    """(is it ``njit``/``njit(...)``, does it give ``no_cpython_wrapper=True``)."""
+    call = decorator if isinstance(decorator, ast.Call) else None
+    target = call.func if call else decorator
+    name = target.attr if isinstance(target, ast.Attribute) else getattr(target, "id", "")
+    if name != "njit":
+        return False, False
+    inner = any(
+        k.arg == "no_cpython_wrapper" and isinstance(k.value, ast.Constant) and k.value.value
+        for k in (call.keywords if call else ())
+    )
+    return True, inner
+
+
+def _trees() -> dict[Path, ast.Module]:
+    return {
+        path: ast.parse(path.read_text(), str(path))
+        for folder in SOURCES
+        for path in sorted((ROOT / folder).rglob("*.py"))
+    }
+
+
+def _python_calls_of(names: set[str], tree: ast.Module) -> list[tuple[int, str]]:
+    """(line, name) of each call of ``names`` from code numba does not compile: module level
+    or a function that is neither ``njit``-decorated nor handed to ``compiled``."""
+    handed = {
+        a.id
+        for node in ast.walk(tree)
+        if isinstance(node, ast.Call) and getattr(node.func, "id", None) == "compiled"
+        for a in node.args
+        if isinstance(a, ast.Name)
+    }
+    found = []
+
+    def visit(node: ast.AST, compiled_here: bool) -> None:
+        for child in ast.iter_child_nodes(node):
+            here = compiled_here
+            if isinstance(child, ast.FunctionDef | ast.AsyncFunctionDef):
+                here = child.name in handed or any(_is_njit(d)[0] for d in child.decorator_list)
+            if isinstance(child, ast.Call) and not compiled_here:
+                f = child.func
+                name = f.attr if isinstance(f, ast.Attribute) else getattr(f, "id", None)
+                if name in names:
+                    found.append((child.lineno, name))
+            visit(child, here)
+
+    visit(tree, False)
+    return found
+
+
+def test_kernels_without_a_python_wrapper_are_called_only_from_kernels():
+    """A kernel compiled with ``no_cpython_wrapper=True`` (a callee of other kernels: its
+    Python entry is not compiled, 0.05-0.3 s each on a first run) crashes the interpreter
+    when Python calls it instead of raising. So no Python code of the project or its tests
+    may call one by name; they are called from compiled code only (and that path runs in
+    the loose filter's and the smoother's tests)."""
+    trees = _trees()
+    inner = {
+        node.name
+        for tree in trees.values()
+        for node in ast.walk(tree)
+        if isinstance(node, ast.FunctionDef) and any(_is_njit(d)[1] for d in node.decorator_list)
+    }
+    assert {"_pack_transition", "scalar_update", "_header_end"} <= inner  # the scan sees them
+    calls = [
+        f"{path.relative_to(ROOT)}:{line} calls {name}"
+        for path, tree in trees.items()
+        for line, name in _python_calls_of(inner, tree)
+    ]
+    assert not calls, calls
+
+
+def test_the_scan_finds_a_python_call_of_an_inner_kernel():
+    """The scan above can fail: a call from a plain function is found, calls from compiled
+    code (decorated, or handed to ``compiled``) are not."""
+    tree = ast.parse(
+        textwrap.dedent(
+            """
+            @njit(cache=True, no_cpython_wrapper=True)
+            def k(x):
+                return x
+
+            @njit(cache=True)
+            def caller(x):
+                return k(x)
+
+            def handed(x):
+                return mod.k(x)
+
+            def plain(x):
+                return mod.k(x) + caller(x)
+
+            fast = compiled(handed)
+            """
+        )
+    )
+    assert _python_calls_of({"k"}, tree) == [(14, "k")]

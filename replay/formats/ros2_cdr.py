@@ -942,7 +942,7 @@ NavSatFix ``position`` (latitude, longitude, altitude), ``covariance_diagonal``
 ``position_covariance_type``, 0), JointState ``position``."""
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, no_cpython_wrapper=True)
 def _u32_at(src, i):  # pragma: no cover - compiled
     """The little-endian uint32 at ``i`` (indices unsigned: no wraparound checks, so that the
     four loads become one)."""
@@ -955,7 +955,7 @@ def _u32_at(src, i):  # pragma: no cover - compiled
     )
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, no_cpython_wrapper=True)
 def _f8_bits(src, i):  # pragma: no cover - compiled
     """The little-endian float64 at ``i`` as its uint64 bits, a signalling NaN made quiet."""
     u = np.uint64(i)
@@ -969,7 +969,7 @@ def _f8_bits(src, i):  # pragma: no cover - compiled
     return bits
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, no_cpython_wrapper=True)
 def _utf8_ok(src, lo, hi):  # pragma: no cover - compiled
     """Whether ``src[lo:hi]`` is valid UTF-8 (as Python's strict decoder has it)."""
     i = lo
@@ -1005,7 +1005,7 @@ def _utf8_ok(src, lo, hi):  # pragma: no cover - compiled
     return True
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, no_cpython_wrapper=True)
 def _string_end(src, a, size, off, unit):  # pragma: no cover - compiled
     """Checks of a uint32 length at message offset ``_ENCAP + off`` (``off`` 4-aligned
     first): it fits, and ``unit`` bytes per counted item fit after it. Returns (off after the
@@ -1020,7 +1020,7 @@ def _string_end(src, a, size, off, unit):  # pragma: no cover - compiled
     return off + 4, value
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, no_cpython_wrapper=True)
 def _header_end(src, a, size):  # pragma: no cover - compiled
     """Offset (after the encapsulation) where the body of the message at ``src[a:a+size]``
     starts, or -1 if the encapsulation, the header or its frame_id does not decode."""
@@ -1032,7 +1032,7 @@ def _header_end(src, a, size):  # pragma: no cover - compiled
     return off + n
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, no_cpython_wrapper=True)
 def _stamp_ns(src, a):  # pragma: no cover - compiled
     sec = _u32_at(src, a + 4)
     if sec >= 1 << 31:
@@ -1088,7 +1088,7 @@ def _decode_fixed(src, starts, sizes, runs, stamps, bits, values, row, bad):  # 
     return row
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, no_cpython_wrapper=True)
 def _joint_layout(src, a, size, out):  # pragma: no cover - compiled
     """Layout of the JointState message at ``src[a:a+size]``: ``out`` = (names, positions,
     velocities, efforts, byte offset of the positions in the message); False if it does not
