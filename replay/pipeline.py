@@ -78,6 +78,7 @@ from replay.strapdown import (
 )
 from replay.timebase import inside_spans, merge_spans, shifted
 from replay.verdict import Verdict, verdict_of
+from replay.warmup import SEPARATE_KERNELS, await_ahead
 
 FloatArray = NDArray[np.float64]
 SCHEMES = ("loose", "separate")
@@ -987,7 +988,9 @@ def _replay_span(
         log, config, undulation if ins_ellipsoid and undulation else 0.0, baro_offset or 0.0
     )
 
-    def separate_scheme() -> SchemeResult:
+    def separate_scheme(beside_loose: bool = False) -> SchemeResult:
+        if beside_loose:  # off the critical path: a first run's kernels are the child's to compile
+            await_ahead(SEPARATE_KERNELS)
         options = SeparateOptions(
             height_source=height_source,
             restart_hz=config.restart_hz,
@@ -1029,7 +1032,7 @@ def _replay_span(
     both = "loose" in config.schemes and "separate" in config.schemes
     side = both and config.parallel
     with second_thread(side or beside is not None, "separate") as pool:
-        pending = pool.submit(separate_scheme) if pool is not None and side else None
+        pending = pool.submit(separate_scheme, True) if pool is not None and side else None
         if pool is not None and beside is not None:
             pool.submit(beside)  # after the separate scheme: the one worker takes them in turn
         if "loose" in config.schemes:

@@ -11,11 +11,13 @@ has two CPUs and their cache is empty, :func:`start` compiles them in a child pr
 (``python -m replay.warmup``) into the same cache while this one reads the log and compiles the
 loose loop; each is then loaded from the cache where it is first called.
 
-Nothing waits for the child and nothing depends on it. A kernel that is not in the cache yet
-when it is called (a slow child, a failed one, a signature that does not match the call) is
-compiled where it is called, as without this module; the cache's writes are numba's own. One
-child at a time compiles (a lock file), so runs started together do not compile the same
-kernels over and over. ``tests/test_warmup.py`` checks that the signatures are the calls'.
+Nothing depends on the child, and only the separate scheme's thread, which runs beside the
+loose filter off the critical path, waits for it (:func:`await_ahead`, bounded). A kernel that
+is not in the cache yet when it is called (a slow child, a failed one, a signature that does
+not match the call) is compiled where it is called, as without this module; the cache's
+writes are numba's own. One child at a time compiles (a lock file), so runs started together
+do not compile the same kernels over and over. ``tests/test_warmup.py`` checks that the
+signatures are the calls'.
 
 :func:`import_writers` imports the libraries of the recording and the export ahead of them:
 rerun (0.4-0.8 s), pyarrow, and pandas for an export (0.3-0.7 s; without an export,
@@ -32,6 +34,7 @@ import os
 import subprocess
 import sys
 import tempfile
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -52,6 +55,13 @@ KERNELS = (
     ("replay.recording", "_minmax_rows"),
     ("replay.recording", "_simplified_rows"),
 )
+
+
+#: the kernels of the separate scheme (its baro low-pass and its mechanization): its thread
+#: waits for the child's rather than compile them (:func:`await_ahead`)
+SEPARATE_KERNELS = (("replay.separate", "_first_order"), ("replay.strapdown", "_mechanize"))
+#: the longest :func:`await_ahead` waits for the child, s (its whole list takes 13-18 s)
+AWAIT_TIMEOUT_S = 60.0
 
 
 def signatures() -> dict[tuple[str, str], tuple[Any, ...]]:
@@ -222,29 +232,73 @@ def arrow_without_pandas() -> bool:
     return True
 
 
-@contextlib.contextmanager
-def _only_child() -> Iterator[bool]:
-    """True while this process holds the warm-up lock of its numba cache (another child
-    compiling into the same cache: False). Runs with caches of their own (``NUMBA_CACHE_DIR``)
-    do not wait on each other."""
-    import fcntl
-
+def _lock_path() -> Path:
+    """The warm-up lock of this process's numba cache (in the cache's folder)."""
     try:
         folder = Path(dispatcher(KERNELS[0])._cache._cache_path)  # numba's internal, as above
         folder.mkdir(parents=True, exist_ok=True)
     except Exception:
         folder = Path(tempfile.gettempdir())
-    lock = folder / f"insreplay-warmup-{os.getuid()}.lock"
-    with open(lock, "a") as f:
-        try:
-            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            yield False
-            return
+    return folder / f"insreplay-warmup-{os.getuid()}.lock"
+
+
+@contextlib.contextmanager
+def _only_child(patience_s: float = 0.0) -> Iterator[bool]:
+    """True while this process holds the warm-up lock of its numba cache (another child
+    compiling into the same cache: False). Runs with caches of their own (``NUMBA_CACHE_DIR``)
+    do not wait on each other. ``patience_s``: how long to keep trying for the lock (the
+    child's, so that :func:`await_ahead`'s probe of the lock, held for a moment, cannot make
+    it give its list up)."""
+    import fcntl
+
+    deadline = time.monotonic() + patience_s
+    with open(_lock_path(), "a") as f:
+        while True:
+            try:
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except OSError:
+                if time.monotonic() >= deadline:
+                    yield False
+                    return
+                time.sleep(0.01)
         try:
             yield True
         finally:
             fcntl.flock(f, fcntl.LOCK_UN)
+
+
+#: how long the child keeps trying for the warm-up lock, s
+CHILD_PATIENCE_S = 0.25
+
+
+def _child_compiling() -> bool:
+    """Whether a child holds the warm-up lock of this process's numba cache now."""
+    with _only_child() as free:
+        return not free
+
+
+def await_ahead(
+    kernels: tuple[tuple[str, str], ...],
+    timeout_s: float = AWAIT_TIMEOUT_S,
+    poll_s: float = 0.02,
+) -> bool:
+    """Wait while a child compiles ahead some of ``kernels`` (of ``KERNELS``) that are not
+    in the cache yet; True when all of them are cached at return.
+
+    For work off the critical path: the separate scheme's thread, which would otherwise
+    compile its mechanization itself where the child has not finished it, holding numba's
+    one compiler lock while this process's main thread waits to compile the loose loop
+    (0.6-0.9 s of a first run). It returns at once where every kernel is cached (every
+    later run) or no child holds the lock; after ``timeout_s`` (a child that hangs) the
+    caller compiles what is missing itself, as without this module.
+    """
+    deadline = time.monotonic() + timeout_s
+    while uncached(kernels):
+        if time.monotonic() >= deadline or not _child_compiling():
+            return False
+        time.sleep(poll_s)
+    return True
 
 
 def compile_ahead(kernels: list[tuple[str, str]]) -> None:
@@ -260,7 +314,7 @@ def main(argv: list[str] | None = None) -> int:
     holder only); exit 0 either way."""
     kernels = [tuple(a.split(":", 1)) for a in (sys.argv[1:] if argv is None else argv)]
     known = [k for k in kernels if k in KERNELS]
-    with _only_child() as mine:
+    with _only_child(CHILD_PATIENCE_S) as mine:
         if mine:
             compile_ahead(known)  # type: ignore[arg-type]
     return 0

@@ -6,12 +6,16 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import textwrap
+import threading
+import time
 from pathlib import Path
 
 import numba
 import pytest
 from numba.core import compiler, ir, typed_passes
 from numba.core.registry import cpu_target
+from python_child import run_python
 
 import replay.loose
 import replay.recording
@@ -142,3 +146,93 @@ def test_no_child_on_one_cpu_or_a_warm_cache(monkeypatch):
     (argv,) = started[0]
     assert argv[1:3] == ["-m", "replay.warmup"]
     assert argv[3:] == [f"{m}:{n}" for m, n in warmup.KERNELS]
+
+
+def test_await_ahead_returns_at_once_without_a_child(monkeypatch):
+    """Every kernel cached: True; some missing and no child holding the lock: False at once
+    (the caller compiles them itself, as without a child)."""
+    monkeypatch.setattr(warmup, "uncached", lambda kernels=warmup.KERNELS: [])
+    assert warmup.await_ahead(warmup.SEPARATE_KERNELS, timeout_s=5.0)
+    monkeypatch.setattr(warmup, "uncached", lambda kernels=warmup.KERNELS: list(kernels))
+    t0 = time.monotonic()
+    assert not warmup.await_ahead(warmup.SEPARATE_KERNELS, timeout_s=5.0)
+    assert time.monotonic() - t0 < 1.0
+
+
+def test_await_ahead_waits_while_the_lock_is_held(monkeypatch):
+    """While a child holds the lock: until the kernels are cached (True), or ``timeout_s``
+    (False)."""
+    checks = []
+
+    def cached_on_the_fourth_look(kernels=warmup.KERNELS):
+        checks.append(1)
+        return [] if len(checks) >= 4 else list(kernels)
+
+    monkeypatch.setattr(warmup, "uncached", cached_on_the_fourth_look)
+    with warmup._only_child() as mine:  # this test plays the child
+        assert mine
+        assert warmup._child_compiling()  # the probe sees the lock held (another descriptor)
+        assert warmup.await_ahead(warmup.SEPARATE_KERNELS, timeout_s=5.0, poll_s=0.01)
+        assert len(checks) == 4
+        monkeypatch.setattr(warmup, "uncached", lambda kernels=warmup.KERNELS: list(kernels))
+        t0 = time.monotonic()
+        assert not warmup.await_ahead(warmup.SEPARATE_KERNELS, timeout_s=0.3, poll_s=0.01)
+        assert 0.3 <= time.monotonic() - t0 < 2.0
+    assert not warmup._child_compiling()
+
+
+def test_the_child_is_not_put_off_by_a_probe_of_the_lock(monkeypatch):
+    """The lock held for a moment (as ``await_ahead``'s probe holds it) when the child starts:
+    the child waits for it (``CHILD_PATIENCE_S``) and compiles its list."""
+    compiled = []
+    monkeypatch.setattr(warmup, "compile_ahead", compiled.append)
+    held = threading.Event()
+
+    def hold_briefly():
+        with warmup._only_child() as mine:
+            assert mine
+            held.set()
+            time.sleep(warmup.CHILD_PATIENCE_S / 3)
+
+    holder = threading.Thread(target=hold_briefly)
+    holder.start()
+    held.wait(5.0)
+    assert warmup.main(["replay.smoother:_gains"]) == 0
+    holder.join()
+    assert compiled == [[("replay.smoother", "_gains")]]
+
+
+def test_await_ahead_gets_the_childs_kernel(tmp_path):
+    """End to end, in a process of its own with an empty cache: a real child compiles the
+    separate scheme's low-pass; ``await_ahead`` returns True once the child has cached it,
+    and the process that waited compiled nothing itself."""
+    code = textwrap.dedent(
+        """
+        import subprocess, sys, time
+        from replay import warmup
+        kernel = ("replay.separate", "_first_order")
+        assert warmup.uncached((kernel,)) == [kernel]
+        argv = [sys.executable, "-m", "replay.warmup", "replay.separate:_first_order"]
+        child = subprocess.Popen(argv)
+        t0 = time.monotonic()
+        while not warmup._child_compiling() and child.poll() is None and time.monotonic() < t0 + 30:
+            time.sleep(0.005)
+        print(warmup.await_ahead((kernel,), timeout_s=60.0), warmup.uncached((kernel,)),
+              len(warmup.dispatcher(kernel).overloads))
+        child.wait()
+        """
+    )
+    out = run_python(code, NUMBA_CACHE_DIR=str(tmp_path / "numba"))
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["True", "[]", "0"]
+
+
+def test_the_separate_scheme_beside_the_loose_filter_waits_for_the_child(monkeypatch):
+    """The pipeline's side thread asks for the separate scheme's kernels before it runs."""
+    asked = []
+    monkeypatch.setattr("replay.pipeline.await_ahead", lambda kernels: asked.append(kernels))
+    assert insreplay([str(SAMPLES / "paper_exp2.mcap"), "--scheme", "loose"]) == 0
+    assert asked == []  # no separate scheme
+    monkeypatch.setattr("replay.cluster.free_cpus", lambda: 2)
+    assert insreplay([str(SAMPLES / "paper_exp2.mcap")]) == 0
+    assert asked == [warmup.SEPARATE_KERNELS]
