@@ -141,12 +141,15 @@ ROOT = Path(__file__).resolve().parents[1]
 SOURCES = ("replay", "synth", "tests", "benchmarks")
 
 
+def _name(node: ast.expr) -> str | None:
+    """The last name of ``f`` or ``module.f`` (None for anything else)."""
+    return node.attr if isinstance(node, ast.Attribute) else getattr(node, "id", None)
+
+
 def _is_njit(decorator: ast.expr) -> tuple[bool, bool]:
     """(is it ``njit``/``njit(...)``, does it give ``no_cpython_wrapper=True``)."""
     call = decorator if isinstance(decorator, ast.Call) else None
-    target = call.func if call else decorator
-    name = target.attr if isinstance(target, ast.Attribute) else getattr(target, "id", "")
-    if name != "njit":
+    if _name(call.func if call else decorator) != "njit":
         return False, False
     inner = any(
         k.arg == "no_cpython_wrapper" and isinstance(k.value, ast.Constant) and k.value.value
@@ -180,11 +183,8 @@ def _python_calls_of(names: set[str], tree: ast.Module) -> list[tuple[int, str]]
             here = compiled_here
             if isinstance(child, ast.FunctionDef | ast.AsyncFunctionDef):
                 here = child.name in handed or any(_is_njit(d)[0] for d in child.decorator_list)
-            if isinstance(child, ast.Call) and not compiled_here:
-                f = child.func
-                name = f.attr if isinstance(f, ast.Attribute) else getattr(f, "id", None)
-                if name in names:
-                    found.append((child.lineno, name))
+            if isinstance(child, ast.Call) and not compiled_here and _name(child.func) in names:
+                found.append((child.lineno, _name(child.func)))
             visit(child, here)
 
     visit(tree, False)
