@@ -459,8 +459,10 @@ def _write(path: Path, target: Path, write: Any) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the exit code (130 on Ctrl-C)."""
     from replay.errors import interruptible
+    from replay.gc_policy import batch_thresholds
 
-    return interruptible("insreplay", _main, argv)
+    with batch_thresholds():
+        return interruptible("insreplay", _main, argv)
 
 
 def _main(argv: Sequence[str] | None) -> int:

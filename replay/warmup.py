@@ -39,6 +39,8 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+from replay.gc_policy import batch_thresholds
+
 #: the kernels compiled ahead, in the order they are needed: (module, function). The first
 #: five are small ones this process calls between the read and the loose loop (the time
 #: stamps' cleaning, the start's rotations, the epochs, the separate scheme's low-pass)
@@ -314,7 +316,7 @@ def main(argv: list[str] | None = None) -> int:
     holder only); exit 0 either way."""
     kernels = [tuple(a.split(":", 1)) for a in (sys.argv[1:] if argv is None else argv)]
     known = [k for k in kernels if k in KERNELS]
-    with _only_child(CHILD_PATIENCE_S) as mine:
+    with _only_child(CHILD_PATIENCE_S) as mine, batch_thresholds():
         if mine:
             compile_ahead(known)  # type: ignore[arg-type]
     return 0

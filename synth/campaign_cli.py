@@ -223,8 +223,10 @@ def timing(outcomes: Sequence[Outcome], t_epoch: float, wall_s: float, workers: 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the exit code (130 on Ctrl-C)."""
     from replay.errors import interruptible
+    from replay.gc_policy import batch_thresholds
 
-    return interruptible("insreplay-campaign", _main, argv)
+    with batch_thresholds():
+        return interruptible("insreplay-campaign", _main, argv)
 
 
 def _main(argv: Sequence[str] | None) -> int:

@@ -234,8 +234,10 @@ def px4_estimate(log) -> tuple[NavStream, float]:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the exit code (130 on Ctrl-C)."""
     from replay.errors import interruptible
+    from replay.gc_policy import batch_thresholds
 
-    return interruptible("inssynth", _main, argv)
+    with batch_thresholds():
+        return interruptible("inssynth", _main, argv)
 
 
 def _main(argv: Sequence[str] | None) -> int:
