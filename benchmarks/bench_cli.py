@@ -11,8 +11,12 @@ outages, seed 1) are synthesized once with ``inssynth`` into ``--cache`` (defaul
 
 - wall time (median of ``--repeat``) and peak RSS of ``insreplay LOG --smooth -o out.rrd``, of
   the same with ``--export out.parquet``, and of the first on one core (``taskset -c 0``);
+- the CPU time (user + system, median) of the first, and that divided by the CPUs: the least
+  wall time its work could take on them, however well it ran side by side;
 - each stage of the first command in a fresh process (imports, read, loose filter, smoother,
-  separate scheme, metrics and verdicts, recording, export), with the peak RSS after it;
+  separate scheme, metrics and verdicts, recording, export), with the peak RSS after it, and
+  the cyclic garbage collector's pauses over the whole job (``gc``, under the command's
+  ``replay.gc_policy`` thresholds);
 - the size of the ``.rrd``;
 
 and, unless ``--no-cold``, the first run after install: ``insreplay`` on the bundled sample log
@@ -27,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import compileall
+import gc
 import json
 import os
 import resource
@@ -74,8 +79,9 @@ def flight(cache: Path, duration_s: float, fmt: str) -> Path:
     return path
 
 
-def run(cmd: list[str], env: dict[str, str] | None = None) -> tuple[float, float]:
-    """Wall time (s) and peak RSS (GB) of one command (its own rusage, via wait4)."""
+def run(cmd: list[str], env: dict[str, str] | None = None) -> tuple[float, float, float]:
+    """Wall time (s), peak RSS (GB) and CPU time (user + system, s) of one command (its own
+    rusage, via wait4)."""
     t0 = time.perf_counter()
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
     _, status, usage = os.wait4(proc.pid, 0)
@@ -84,13 +90,17 @@ def run(cmd: list[str], env: dict[str, str] | None = None) -> tuple[float, float
     code = os.waitstatus_to_exitcode(status)
     if code != 0:
         raise RuntimeError(f"{' '.join(cmd)} exited {code}: {err[-2000:]}")
-    return wall, usage.ru_maxrss / 1e6
+    return wall, usage.ru_maxrss / 1e6, usage.ru_utime + usage.ru_stime
 
 
-def timed(cmd: list[str], repeat: int) -> tuple[float, float]:
-    """Median wall time and the largest peak RSS of ``repeat`` runs."""
+def timed(cmd: list[str], repeat: int) -> tuple[float, float, float]:
+    """Median wall time, the largest peak RSS and the median CPU time of ``repeat`` runs."""
     runs = [run(cmd) for _ in range(repeat)]
-    return statistics.median(w for w, _ in runs), max(r for _, r in runs)
+    return (
+        statistics.median(w for w, _, _ in runs),
+        max(r for _, r, _ in runs),
+        statistics.median(c for _, _, c in runs),
+    )
 
 
 def stages_child(log_path: str, out_dir: str) -> None:
@@ -99,9 +109,21 @@ def stages_child(log_path: str, out_dir: str) -> None:
     The stages are timed by wrapping the functions the pipeline calls (benchmark-side only);
     ``metrics`` is the judging of every scheme (errors against the reference, accuracy,
     verdicts), ``loose`` the filter alone."""
+    from replay.gc_policy import BATCH_THRESHOLDS
+
+    gc.set_threshold(*BATCH_THRESHOLDS)  # as the command runs (replay.cli.main)
     t_start = time.perf_counter()
     marks: dict[str, float] = dict.fromkeys(STAGES, 0.0)
     rss: dict[str, float] = {}
+    pauses = [0.0, 0.0]  # the collector's: total, start of the current one
+
+    def collector(phase: str, info: dict) -> None:
+        if phase == "start":
+            pauses[1] = time.perf_counter()
+        else:
+            pauses[0] += time.perf_counter() - pauses[1]
+
+    gc.callbacks.append(collector)
 
     def peak() -> float:
         return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
@@ -156,6 +178,7 @@ def stages_child(log_path: str, out_dir: str) -> None:
     inner = sum(marks[s] for s in ("loose", "smoother", "separate", "metrics"))
     marks["replay, rest"] = replay_s - inner
     marks["total"] = time.perf_counter() - t_start
+    marks["gc"] = pauses[0]
     json.dump(
         {
             "seconds": marks,
@@ -182,7 +205,9 @@ def cold_first_run() -> float:
     """Wall time of the first run after install on the sample log, numba cache empty."""
     with tempfile.TemporaryDirectory() as tmp:
         env = dict(os.environ, NUMBA_CACHE_DIR=str(Path(tmp) / "numba"))
-        wall, _ = run(["insreplay", str(SAMPLE), "--smooth", "-o", str(Path(tmp) / "s.rrd")], env)
+        wall, _, _ = run(
+            ["insreplay", str(SAMPLE), "--smooth", "-o", str(Path(tmp) / "s.rrd")], env
+        )
     return wall
 
 
@@ -210,7 +235,9 @@ def main() -> None:
         print(
             f"first run after install (empty numba cache), {SAMPLE.name}: {cold_first_run():.1f} s"
         )
-    header = ["log", "smooth -o", "+ --export", "1 core", *STAGES, "rest", "rrd MB"]
+    cpus = os.cpu_count() or 1
+    header = ["log", "smooth -o", "CPU (/CPUs)", "+ --export", "1 core", *STAGES, "rest", "gc"]
+    header.append("rrd MB")
     print(" | ".join(header))
     for duration in durations:
         for fmt in formats:
@@ -227,10 +254,12 @@ def main() -> None:
             cells = [
                 f"{duration / 60:g} min {fmt}",
                 f"{smooth[0]:.2f} s {smooth[1]:.2f} GB",
+                f"{smooth[2]:.2f} s ({smooth[2] / cpus:.2f} s)",
                 f"{export[0]:.2f} s {export[1]:.2f} GB",
                 f"{one[0]:.2f} s" if one else "-",
                 *(f"{sec[s]:.2f} s {rss.get(s, float('nan')):.2f} GB" for s in STAGES),
                 f"{sec['replay, rest']:.2f} s",
+                f"{sec['gc']:.2f} s",
                 f"{st['rrd_mb']:.0f}",
             ]
             print(" | ".join(cells), flush=True)
