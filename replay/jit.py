@@ -28,6 +28,14 @@ numba then crashes the interpreter instead of raising; ``tests/test_jit.py`` sca
 project and its tests for such a call. Together they made the first run after install (cold
 cache, the sample log) 3.7 s shorter: the median of 6 alternated pairs' differences.
 
+numba's type inference tries a call's overloads in turn and words an error for each that does
+not fit, its parts highlighted through colorama (15 000 times in the loose loop's typing),
+which wraps ``sys.stdout`` and ``sys.stderr`` anew every time. Nothing here prints them, so
+importing this module sets ``NUMBA_DISABLE_ERROR_MESSAGE_HIGHLIGHTING`` (numba's own switch,
+read when numba is imported; a value already set is left as it is): the loop's typing
+2.48-2.59 s -> 2.31-2.38 s (3 alternated pairs, its callees cached). numba's error messages
+are then plain text.
+
 A module whose compiled forms only some runs need (the command line's start, ``--help``) keeps
 plain functions and compiles them when first called with :func:`compiled`, so that importing it
 does not import numba (0.3 s). Neither importing this module nor calling ``njit`` before a
@@ -44,6 +52,9 @@ import sys
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
+
+# before numba is imported (see the module's docstring): plain error messages, worded faster
+os.environ.setdefault("NUMBA_DISABLE_ERROR_MESSAGE_HIGHLIGHTING", "1")
 
 #: the folders whose functions' caches carry the project's stamp: the two packages
 ROOTS: tuple[Path, ...] = (

@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import ast
 import importlib
+import os
 import pkgutil
+import subprocess
+import sys
 import textwrap
 from pathlib import Path
 
@@ -134,6 +137,35 @@ def test_kernels_run_without_scipy_and_blas_still_compiles(tmp_path):
     first, second = out.stdout.strip().splitlines()
     assert first == "3.0 False False"  # (numba imports scipy itself: its version, 20 ms)
     assert second == "5.0 True"  # 0 + 1 + 4, through scipy's BLAS, imported where needed
+
+
+@pytest.mark.parametrize(
+    ("given", "expected"), [(None, "NOPColorScheme"), ("", "HighlightColorScheme")]
+)
+def test_numba_words_its_errors_plainly_unless_told_otherwise(given, expected):
+    """Importing ``replay.jit`` switches numba's error highlighting off (numba reads the switch
+    when it is imported), and leaves a value the user set."""
+    key = "NUMBA_DISABLE_ERROR_MESSAGE_HIGHLIGHTING"
+    env = {k: v for k, v in os.environ.items() if k != key}
+    if given is not None:
+        env[key] = given
+    code = (
+        "import os, replay.jit, numba.core.errors as e; "
+        f"print(type(e.termcolor()).__name__, repr(os.environ[{key!r}]))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+        cwd=ROOT,
+        env=dict(env, PYTHONPATH=str(ROOT)),
+    )
+    assert out.returncode == 0, out.stderr
+    name, value = out.stdout.split()
+    assert name == expected
+    assert value == repr("1" if given is None else given)
 
 
 ROOT = Path(__file__).resolve().parents[1]
