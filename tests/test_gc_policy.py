@@ -2,9 +2,9 @@
 
 import contextlib
 import gc
-import weakref
 
 import pytest
+from python_child import run_python
 
 import replay.cli
 import replay.warmup
@@ -12,53 +12,48 @@ import synth.campaign_cli
 import synth.cli
 from replay.gc_policy import BATCH_THRESHOLDS, batch_thresholds
 
+#: in a fresh interpreter, as a command starts: what a first run's imports and numba's compiler
+#: do to the collector (many containers that live on, cycles that die young), under the batch
+#: thresholds and under CPython's defaults; printed: full collections, young ones, and whether
+#: a cycle made first was freed, per setting
+WORKLOAD = """
+import gc, weakref
+from replay.gc_policy import BATCH_THRESHOLDS, batch_thresholds
 
-class _Node:
-    def __init__(self) -> None:
-        self.me = self  # a cycle: only the collector frees it
+class Node:
+    def __init__(self):
+        self.me = self
 
-
-def _collections(work, thresholds):
-    """The generations collected while ``work()`` runs under ``thresholds``."""
+def collections(thresholds):
     gc.collect()
     seen = []
-
     def callback(phase, info):
         if phase == "start":
             seen.append(info["generation"])
-
     gc.callbacks.append(callback)
-    try:
-        with batch_thresholds(thresholds):
-            work()
-    finally:
-        gc.callbacks.remove(callback)
-    return seen
+    with batch_thresholds(thresholds):
+        first = Node()
+        ref = weakref.ref(first)
+        del first
+        kept = [[i] for i in range(300_000)]
+        for _ in range(100_000):
+            Node()
+    gc.callbacks.remove(callback)
+    del kept
+    return seen.count(2), len(seen) - seen.count(2), ref() is None
 
-
-def _compiler_like():
-    """What a first run's imports and numba's compiler do to the collector: many containers
-    that live on, and cycles that die young. Returns a reference to one of the first cycles."""
-    first = _Node()
-    ref = weakref.ref(first)
-    del first
-    kept = [[i] for i in range(300_000)]
-    for _ in range(100_000):
-        _Node()
-    return ref, kept
+for thresholds in (BATCH_THRESHOLDS, (700, 10, 10)):
+    print(*collections(thresholds))
+"""
 
 
 def test_batch_thresholds_collect_young_cycles_without_a_full_collection():
-    out = {}
-
-    def work():
-        out["ref"], out["kept"] = _compiler_like()
-
-    seen = _collections(work, BATCH_THRESHOLDS)
-    assert seen and 2 not in seen
-    assert out["ref"]() is None  # the cycle was collected by a young generation
-    # the same work under CPython's defaults walks everything again, more than once
-    assert _collections(work, (700, 10, 10)).count(2) >= 2
+    out = run_python(WORKLOAD)
+    assert out.returncode == 0, out.stderr
+    batch, default = (line.split() for line in out.stdout.strip().splitlines())
+    full, young, freed = batch
+    assert full == "0" and int(young) > 0 and freed == "True"  # cycles still collected
+    assert int(default[0]) >= 2  # CPython's defaults walk everything again, more than once
 
 
 def test_batch_thresholds_restore_the_callers_even_after_an_error():
