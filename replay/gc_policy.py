@@ -1,7 +1,8 @@
-"""The cyclic garbage collector's thresholds for a batch run (the command, the warm-up child).
+"""The cyclic garbage collector's thresholds for a batch run (the commands, the warm-up child).
 
 CPython collects its youngest generation after every 700 net allocations of container objects,
-the next after 10 of those and the oldest, every object there is, after 10 of the next. A replay
+the next after 10 of those and the oldest, every object there is, after 10 of the next (once a
+quarter of it is new since the last time). A replay
 allocates few containers once it runs (its data are arrays), but its imports and, on a first
 run, numba's compiler build large graphs of them that live long enough to be promoted: every
 full collection then walks all of them again, and none of it is garbage. Measured on this
