@@ -9,7 +9,13 @@ own do not wait on the log or on the loose filter, and their arguments' types ar
 the log is read (:func:`signatures`). Where this process
 has two CPUs and their cache is empty, :func:`start` compiles them in a child process
 (``python -m replay.warmup``) into the same cache while this one reads the log and compiles the
-loose loop; each is then loaded from the cache where it is first called.
+loose loop; each is then loaded from the cache where it is first called. Two of them are the
+loop's own callees, the strapdown step and the measurement step, which the loop's typing loads
+from the cache if the child has written them by the time it reaches them: so the child takes
+them right after the small ones, before the separate scheme's mechanization. In a first-run
+timeline (17.7 s) the child had the measurement step cached 1.3 s before the loop reached it
+(0.1-0.3 s with the mechanization first, where a slower child would have left this process to
+compile it itself: 5-6 s).
 
 Nothing depends on the child, and only the separate scheme's thread, which runs beside the
 loose filter off the critical path, waits for it (:func:`await_ahead`, bounded). A kernel that
@@ -50,8 +56,13 @@ KERNELS = (
     ("replay.rotation", "_rows_from_rotvec"),
     ("replay.loose_kernel", "node_flags"),
     ("replay.separate", "_first_order"),
-    ("replay.strapdown", "_mechanize"),  # its strapdown step the loose loop calls too
+    # the strapdown step, which the loose loop's typing reaches early (2-3 s into it), then the
+    # loop's measurement step, which it reaches 6-7 s into it (5-6 s to compile); the separate
+    # scheme's mechanization after them, its step cached by then, since only the separate
+    # scheme's thread, off the critical path, waits for it
+    ("replay.strapdown", "_step"),
     ("replay.loose_kernel", "_measure"),
+    ("replay.strapdown", "_mechanize"),
     ("replay.smoother", "_gains"),
     ("replay.smoother", "_recursion"),
     ("replay.recording", "_minmax_rows"),
@@ -88,6 +99,9 @@ def signatures() -> dict[tuple[str, str], tuple[Any, ...]]:
         ("replay.rotation", "_rows_from_rotvec"): (mat, mat),
         # events, ev_gnss, g_ok, t0, interval
         ("replay.loose_kernel", "node_flags"): (vec, ints, flags, f8, f8),
+        # lat, lon, h, v0..2, previous v0..2, previous increments cx..cz, ex..ez, dt_last, q,
+        # dt, ax, ay, az, bx, by, bz, c, qw
+        ("replay.strapdown", "_step"): (*(f8,) * 16, vec, *(f8,) * 7, mat, mat),
         # kind, x, p, nav, c, meas, lever, n_pos, tables, work
         ("replay.loose_kernel", "_measure"): (i8, vec, mat, vec, mat, vec, vec, i8, tables, work),
         # x (n, k), alpha (the baro height's low-pass)

@@ -28,6 +28,7 @@ from replay import loose_kernel, warmup
 from replay.cli import main as insreplay
 
 SAMPLES = Path(__file__).resolve().parents[1] / "sample_logs"
+MECHANIZE = replay.strapdown._mechanize  # the dispatcher (the test below spies on its global)
 PYTHON_CALLED = {  # kernel: (module whose global the replay calls, that global's name)
     ("replay.rotation", "_rows_multiply"): (replay.rotation, "_rows_multiply"),
     ("replay.rotation", "_rows_from_rotvec"): (replay.rotation, "_rows_from_rotvec"),
@@ -51,21 +52,32 @@ def _spy(monkeypatch, module, name, seen):
     monkeypatch.setattr(module, name, called)
 
 
-def _measure_call_types(run_args):
-    """The argument types of ``_measure`` as numba types ``loose_kernel.run`` for ``run_args``
-    (type inference only, nothing compiled for ``run``)."""
-    func_ir = compiler.run_frontend(loose_kernel.run.py_func)
+def _call_types(kernel, args, callee):
+    """The argument types (numba types) with which ``kernel``, typed for ``args``, calls the
+    dispatcher ``callee`` (type inference only, nothing compiled for ``kernel``)."""
+    func_ir = compiler.run_frontend(kernel.py_func)
     typing, target = cpu_target.typing_context, cpu_target.target_context
     typing.refresh()
     target.refresh()
-    typed = typed_passes.type_inference_stage(typing, target, func_ir, run_args, None)
+    typed = typed_passes.type_inference_stage(typing, target, func_ir, args, None)
     found = set()
     for inst, sig in typed.calltypes.items():
         if isinstance(inst, ir.Expr) and inst.op == "call":
             fn = typed.typemap[inst.func.name]
-            if isinstance(fn, numba.types.Dispatcher) and fn.dispatcher is loose_kernel._measure:
+            if isinstance(fn, numba.types.Dispatcher) and fn.dispatcher is callee:
                 found.add(tuple(sig.args))
     return found
+
+
+def _step_call_types(kernel, args):
+    """The types of ``strapdown._step``'s calls by ``kernel``: its own, and those through
+    ``strapdown.step_into`` (inlined where ``kernel`` is compiled, a call here)."""
+    strapdown = replay.strapdown
+    return _call_types(kernel, args, strapdown._step) | {
+        types
+        for into in _call_types(kernel, args, strapdown.step_into)
+        for types in _call_types(strapdown.step_into, into, strapdown._step)
+    }
 
 
 @pytest.mark.parametrize("log", ["paper_exp1.mcap", "paper_exp2.tlog"])
@@ -99,7 +111,14 @@ def test_the_signatures_are_those_of_the_calls(log, monkeypatch, tmp_path):
         assert seen[(module.__name__, name)] == {sigs[kernel]}, kernel
     assert seen[("replay.timebase", "_clean")] == {sigs[("replay.timebase", "_clean")]}
     (run_args,) = seen[("replay.loose", "run")]
-    assert _measure_call_types(run_args) == {sigs[("replay.loose_kernel", "_measure")]}
+    assert _call_types(loose_kernel.run, run_args, loose_kernel._measure) == {
+        sigs[("replay.loose_kernel", "_measure")]
+    }
+    # the strapdown step, compiled ahead for the loose loop (and the separate scheme's
+    # mechanization, which calls it the same way)
+    step = {sigs[("replay.strapdown", "_step")]}
+    assert _step_call_types(loose_kernel.run, run_args) == step
+    assert _step_call_types(MECHANIZE, sigs[("replay.strapdown", "_mechanize")]) == step
 
 
 def _child_env(cache: Path) -> dict[str, str]:
