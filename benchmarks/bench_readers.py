@@ -112,12 +112,22 @@ def _messages(path: Path) -> int:
 
 def _fresh_peak_rss_mb(path: Path) -> tuple[float, float]:
     """(peak RSS in MB, wall s) of a new process that imports the reader and reads ``path``
-    once (its first read: the compiled kernels are loaded from numba's cache)."""
+    once (its first read: the compiled kernels are loaded from numba's cache).
+
+    The peak is the process's own high-water mark (``VmHWM`` in ``/proc/self/status``), not
+    ``ru_maxrss``: Linux starts a child's ``ru_maxrss`` at what its parent held when it forked
+    (measured: 1935 MB for an empty child of a 2 GB parent, whose own mark was 13 MB), and this
+    benchmark's process holds the simulated flight."""
     code = (
         "import resource, sys, time\n"
         "from replay.logs import read_log\n"
         "t = time.perf_counter(); read_log(sys.argv[1]); t = time.perf_counter() - t\n"
-        "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, t)\n"
+        "try:\n"
+        "    with open('/proc/self/status') as f:\n"
+        "        kib = next(int(x.split()[1]) for x in f if x.startswith('VmHWM:'))\n"
+        "except (OSError, StopIteration):  # not Linux: the rusage figure\n"
+        "    kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
+        "print(kib / 1024, t)\n"
     )
     out = subprocess.run(
         [sys.executable, "-c", code, str(path)], check=True, capture_output=True, text=True
