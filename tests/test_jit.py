@@ -4,10 +4,7 @@ from __future__ import annotations
 
 import ast
 import importlib
-import os
 import pkgutil
-import subprocess
-import sys
 import textwrap
 from pathlib import Path
 
@@ -146,22 +143,12 @@ def test_numba_words_its_errors_plainly_unless_told_otherwise(given, expected):
     """Importing ``replay.jit`` switches numba's error highlighting off (numba reads the switch
     when it is imported), and leaves a value the user set."""
     key = "NUMBA_DISABLE_ERROR_MESSAGE_HIGHLIGHTING"
-    env = {k: v for k, v in os.environ.items() if k != key}
-    if given is not None:
-        env[key] = given
+    unset = f"os.environ.pop({key!r}, None); " if given is None else ""  # as a fresh shell's
     code = (
-        "import os, replay.jit, numba.core.errors as e; "
+        f"import os; {unset}import replay.jit, numba.core.errors as e; "
         f"print(type(e.termcolor()).__name__, repr(os.environ[{key!r}]))"
     )
-    out = subprocess.run(
-        [sys.executable, "-c", code],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        check=False,
-        cwd=ROOT,
-        env=dict(env, PYTHONPATH=str(ROOT)),
-    )
+    out = run_python(code, **({} if given is None else {key: given}))
     assert out.returncode == 0, out.stderr
     name, value = out.stdout.split()
     assert name == expected
