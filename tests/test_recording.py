@@ -3,6 +3,7 @@ threshold, no line across a gap, outage bands, datums, track sizes, verdicts, de
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
 import shutil
@@ -335,6 +336,19 @@ def test_recordings_stay_deterministic(sample, written, tmp_path):
     _assert_same_recording(written, again, tmp_path)
 
 
+def _descriptors() -> set[tuple[str, str]]:
+    """This process's open file descriptors, each with what it points to (Linux).
+
+    A leak is a pair that was not there before; counting them instead failed in CI where an
+    earlier test's writer thread, still draining its stalled pipe, closed its own descriptor
+    meanwhile."""
+    fds = set()
+    for name in os.listdir("/proc/self/fd"):
+        with contextlib.suppress(OSError):  # the listing's own descriptor is gone already
+            fds.add((name, os.readlink(f"/proc/self/fd/{name}")))
+    return fds
+
+
 def test_the_piped_recording_is_the_one_encoded_in_memory(sample, written, tmp_path, monkeypatch):
     """rerun's file sink through our pipe writes the recording the in-memory encoder writes
     (rerun's own ``rrd compare``), also when our writer is slow enough for the pipe to fill
@@ -361,13 +375,13 @@ def test_the_piped_recording_is_the_one_encoded_in_memory(sample, written, tmp_p
 
             yield Slow()
 
-    fds = len(os.listdir("/proc/self/fd"))
+    before = _descriptors()
     monkeypatch.setattr(recording, "atomic_output", slow)
     piped = tmp_path / "piped.rrd"
     write_recording(result, log, piped, RID, config)
     assert len(writes) > 1  # the stream came through the pipe in pieces
     assert not [t for t in threading.enumerate() if t.name == "recording_writer"]
-    assert len(os.listdir("/proc/self/fd")) == fds
+    assert _descriptors() - before == set()
     monkeypatch.setattr(recording, "atomic_output", real)
     monkeypatch.setattr(recording, "_OWN_FDS", tmp_path / "no such directory")
     in_memory = tmp_path / "in_memory.rrd"
@@ -416,11 +430,11 @@ def test_a_pipe_rerun_cannot_open_falls_back_to_memory(sample, written, tmp_path
         raise RuntimeError(f"cannot open {path}")
 
     monkeypatch.setattr(rr.RecordingStream, "save", refused)
-    fds = len(os.listdir("/proc/self/fd")) if recording._OWN_FDS.is_dir() else 0
+    before = _descriptors() if recording._OWN_FDS.is_dir() else set()
     again = tmp_path / "again.rrd"
     write_recording(result, log, again, RID, config)
     if recording._OWN_FDS.is_dir():
-        assert len(os.listdir("/proc/self/fd")) == fds
+        assert _descriptors() - before == set()
     _assert_same_recording(written, again, tmp_path)
 
 
