@@ -375,12 +375,12 @@ def test_the_piped_recording_is_the_one_encoded_in_memory(sample, written, tmp_p
 
             yield Slow()
 
-    before = _descriptors()
+    before, threads = _descriptors(), set(threading.enumerate())
     monkeypatch.setattr(recording, "atomic_output", slow)
     piped = tmp_path / "piped.rrd"
     write_recording(result, log, piped, RID, config)
     assert len(writes) > 1  # the stream came through the pipe in pieces
-    assert not [t for t in threading.enumerate() if t.name == "recording_writer"]
+    assert not [t for t in set(threading.enumerate()) - threads if t.name == "recording_writer"]
     assert _descriptors() - before == set()
     monkeypatch.setattr(recording, "atomic_output", real)
     monkeypatch.setattr(recording, "_OWN_FDS", tmp_path / "no such directory")
