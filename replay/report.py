@@ -76,6 +76,19 @@ def _cell(x: float, digits: int) -> str:
     return f"{x:.{digits}f}" if math.isfinite(x) else "-"
 
 
+def _name_parts(name: str) -> tuple[str, str]:
+    """A scheme's name as the table's first column shows it, and what the line below the row
+    adds: the name up to its first " (" or "; ", and the rest. The autopilot's row names its
+    source there (over 130 characters on a PX4 log, which made every row of the table as
+    wide); a scheme's own name (``loose/baro``, ``separate/gnss/0.2Hz/kf``) has neither.
+    """
+    cuts = [i for i in (name.find(" ("), name.find("; ")) if i > 0]
+    if not cuts:
+        return name, ""
+    cut = min(cuts)
+    return name[:cut], name[cut:].removeprefix(";").strip()
+
+
 def format_table(result: ReplayResult) -> str:
     """The accuracy table of one log, for a terminal."""
     ref = result.reference
@@ -87,20 +100,24 @@ def format_table(result: ReplayResult) -> str:
     if result.gnss_gaps:
         gaps = ", ".join(f"{a:.1f}-{b:.1f}" for a, b in result.gnss_gaps)
         lines.append(f"  GNSS gaps (s): {gaps}")
-    width = max([len(s.name) for s in result.schemes.values()] + [6])
+    names = {key: _name_parts(s.name) for key, s in result.schemes.items()}
+    width = max([len(head) for head, _ in names.values()] + [6])
     head = f"  {'scheme':{width}s} {'verdict':14s} {'samples':>8s}"
     sub = f"  {'':{width}s} {'':14s} {'':>8s}"
     for k in ACCURACY_KEYS:
         head += f" | {_HEADINGS[k]:^15s}"
         sub += f" | {'rms':>7s} {'max':>7s}"
     lines += [head, sub]
-    for s in result.schemes.values():
+    for key, s in result.schemes.items():
         verdict = s.verdict.value if s.verdict is not None else "-"
-        row = f"  {s.name:{width}s} {verdict.upper():14s} {s.accuracy.samples:8d}"
+        head, rest = names[key]
+        row = f"  {head:{width}s} {verdict.upper():14s} {s.accuracy.samples:8d}"
         for k in ACCURACY_KEYS:
             d = 3 if k in ("height_m", "velocity_mps", "attitude_deg") else 2
             row += f" | {_cell(s.accuracy.rms[k], d):>7s} {_cell(s.accuracy.max[k], d):>7s}"
         lines.append(row)
+        if rest:
+            lines.append(f"  {'':{width}s} {rest}")
         if s.verdict is not None and s.verdict.reasons:
             lines.append(f"  {'':{width}s} {'; '.join(s.verdict.reasons)}")
         if s.diagnostics is not None and (s.diagnostics.rejected or s.diagnostics.resets):
