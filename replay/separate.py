@@ -591,6 +591,29 @@ def run_separate(
     )
 
 
+def _velocity_integral(
+    t0: float, v0: FloatArray, t: FloatArray, velocity_n: FloatArray
+) -> FloatArray:
+    """The trapezoid integral of the velocity from ``t0`` (start velocity ``v0``) to each of
+    the times ``t`` (n,), NED m, (n, 3): the displacement since the start.
+
+    One (n, 3) array (the increments, summed in place) and the steps (n,): an hour's 400 Hz
+    solution is 1.44 M rows, and the sum with the start prepended to copies of the velocity
+    and time took six full-rate arrays (about 0.2 GB).
+    """
+    out = np.empty_like(velocity_n, dtype=float)
+    if not t.size:
+        return out
+    np.add(velocity_n[1:], velocity_n[:-1], out=out[1:])
+    out[0] = v0 + velocity_n[0]
+    steps = np.empty(t.size)
+    steps[0] = t[0] - t0
+    np.subtract(t[1:], t[:-1], out=steps[1:])
+    steps *= 0.5
+    out *= steps[:, None]
+    return np.cumsum(out, axis=0, out=out)
+
+
 def _sigma_rows(sigma: FreeInsSigma, rows: NDArray[np.int64]) -> FreeInsSigma:
     return FreeInsSigma(
         sigma.position_n[rows], sigma.velocity_n[rows], sigma.tilt[rows], sigma.heading[rows]
@@ -871,14 +894,10 @@ def free_ins_sigma(
     t = nav.t[rows]
     acc, gyr = imu.accel, imu.gyro
     g = earth.gravity(nav.lat[rows], nav.height_m[rows])[:, None]
-    # the INS velocity and its integral from t0, with the start state as row 0
-    t_ext = np.concatenate([[t0], nav.t])
-    v_ext = np.vstack([np.asarray(v0, float)[None, :], nav.velocity_n])
-    c_ext = np.vstack(
-        [np.zeros((1, 3)), np.cumsum(0.5 * (v_ext[1:] + v_ext[:-1]) * np.diff(t_ext)[:, None], 0)]
-    )
+    # the INS velocity and its integral from t0 at the rows and at the restarts
     velocity_n = nav.velocity_n[rows]
-    c_now = c_ext[1:][rows]
+    integral = _velocity_integral(t0, np.asarray(v0, float), nav.t, nav.velocity_n)
+    c_now = integral[rows]
 
     def accel_terms(tau: FloatArray) -> tuple[FloatArray, FloatArray]:  # velocity, position
         d = acc.drift
@@ -899,11 +918,14 @@ def free_ins_sigma(
     v_tilt, v_head = tilt0**2 + v_gyro, heading0**2 + v_gyro
     # horizontal position and velocity, and the vertical velocity, since their restart
     i = np.searchsorted(t_pv, t, side="right") - 1
-    r = np.searchsorted(t_ext, t_pv[i])  # the restart's row in t_ext
+    r = np.searchsorted(nav.t, t_pv[i])  # the restart's row (or the first row after t0)
+    at_start = t_pv[i] <= t0  # before the first row: the start state
+    v_r = np.where(at_start[:, None], np.asarray(v0, float), nav.velocity_n[r])
+    c_r = np.where(at_start[:, None], 0.0, integral[r])
     tau = t - t_pv[i]
     t_r = t_pv[i] - t0
-    dv = velocity_n - v_ext[r]
-    dp = c_now - c_ext[r] - v_ext[r] * tau[:, None]
+    dv = velocity_n - v_r
+    dp = c_now - c_r - v_r * tau[:, None]
     acc_v, acc_p = accel_terms(tau)
     d = gyr.drift
     v_rate = gyr.bias_sigma**2 + d.sigma**2

@@ -604,3 +604,22 @@ def test_the_thinned_solution_is_the_full_one_at_the_grid_rows(height):
     a, b = full.innovations["gnss_position"], thin.innovations["gnss_position"]
     np.testing.assert_array_equal(a.nis, b.nis)
     np.testing.assert_array_equal(a.innovation, b.innovation)
+
+
+def test_the_velocity_integral_is_scipys_cumulative_trapezoid_from_the_start():
+    """The displacement since the start that the sigma's heading terms use: scipy's own
+    trapezoid over the start state and the rows, at every row."""
+    from scipy.integrate import cumulative_trapezoid
+
+    from replay.separate import _velocity_integral
+
+    rng = np.random.default_rng(5)
+    t0 = 10.0
+    t = t0 + np.cumsum(rng.uniform(0.002, 0.003, 2000))
+    velocity = np.cumsum(rng.normal(0.0, 0.05, (2000, 3)), axis=0) + np.array([12.0, -3.0, 0.5])
+    v0 = np.array([11.9, -2.9, 0.4])
+    expected = cumulative_trapezoid(np.vstack([v0, velocity]), np.concatenate([[t0], t]), axis=0)
+    np.testing.assert_allclose(
+        _velocity_integral(t0, v0, t, velocity), expected, rtol=1e-12, atol=1e-12
+    )
+    assert _velocity_integral(t0, v0, t[:0], velocity[:0]).shape == (0, 3)
