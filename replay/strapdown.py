@@ -112,7 +112,9 @@ def first_after(imu: ImuStream, t0: float) -> int:
 
 
 def increments(imu: ImuStream, t0: float) -> tuple[FloatArray, FloatArray, FloatArray, int]:
-    """Angle and velocity increments of the samples after ``t0``.
+    """Angle and velocity increments of the samples after ``t0``: the rule the mechanization
+    (``_mechanize``) applies sample by sample, as arrays (``tests/test_strapdown.py`` holds
+    the two to each other).
 
     Returns
     -------
@@ -298,7 +300,13 @@ def _step(
 
 
 @njit(cache=True, nogil=True)
-def _mechanize(t0, t, dth, dv, lat, lon, h, v0, q0, r_idx, r_val, r_flag):  # pragma: no cover
+def _mechanize(
+    t0, t, gyro, accel, point, prev, lat, lon, h, v0, q0, r_idx, r_val, r_flag
+):  # pragma: no cover - compiled
+    """:func:`mechanize` on arrays: the rates and specific forces (m, 3) after ``t0`` made
+    into :func:`increments`' increments sample by sample, with the same arithmetic (for point
+    samples the trapezoid with the previous sample, ``prev`` (6,) before the first: gyro,
+    accel), so that no (m, 3) array of them is made."""
     n = t.shape[0]
     out_lat = np.empty(n)
     out_lon = np.empty(n)
@@ -314,9 +322,27 @@ def _mechanize(t0, t, dth, dv, lat, lon, h, v0, q0, r_idx, r_val, r_flag):  # pr
     dt_last = -1.0
     cx = cy = cz = ex = ey = ez = 0.0
     j = 0
+    g0, g1, g2, f0, f1, f2 = prev[0], prev[1], prev[2], prev[3], prev[4], prev[5]
     for k in range(n):
         dt = t[k] - t_prev
-        ax, ay, az, bx, by, bz = dth[k, 0], dth[k, 1], dth[k, 2], dv[k, 0], dv[k, 1], dv[k, 2]
+        if point:
+            ax = 0.5 * (gyro[k, 0] + g0) * dt
+            ay = 0.5 * (gyro[k, 1] + g1) * dt
+            az = 0.5 * (gyro[k, 2] + g2) * dt
+            bx = 0.5 * (accel[k, 0] + f0) * dt
+            by = 0.5 * (accel[k, 1] + f1) * dt
+            bz = 0.5 * (accel[k, 2] + f2) * dt
+            g0, g1, g2, f0, f1, f2 = (
+                gyro[k, 0],
+                gyro[k, 1],
+                gyro[k, 2],
+                accel[k, 0],
+                accel[k, 1],
+                accel[k, 2],
+            )
+        else:
+            ax, ay, az = gyro[k, 0] * dt, gyro[k, 1] * dt, gyro[k, 2] * dt
+            bx, by, bz = accel[k, 0] * dt, accel[k, 1] * dt, accel[k, 2] * dt
         lat, lon, h, wn, we, wd = _step(
             lat,
             lon,
@@ -386,13 +412,22 @@ def mechanize(imu: ImuStream, start: NavState, resets: Resets | None = None) -> 
     NavStream
         The state after each sample (after any reset at that sample).
     """
-    t, dth, dv, _ = increments(imu, start.t)
+    first = first_after(imu, start.t)
+    t = imu.t[first:]
+    # the sample before the first interval's end, for point samples' trapezoid (the first
+    # itself where there is none before it: increments' rule)
+    before = max(first - 1, 0) if first < imu.t.size else first
+    prev = np.zeros(6)
+    if before < imu.t.size:
+        prev[:3], prev[3:] = imu.gyro_b[before], imu.accel_b[before]
     r = resets or Resets()
     lat, lon, h, v, q = _mechanize(
         float(start.t),
         t,
-        np.ascontiguousarray(dth),
-        np.ascontiguousarray(dv),
+        np.ascontiguousarray(imu.gyro_b[first:], dtype=float),
+        np.ascontiguousarray(imu.accel_b[first:], dtype=float),
+        imu.sample_kind == "point",
+        prev,
         float(start.lat),
         float(start.lon),
         float(start.height_m),

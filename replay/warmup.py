@@ -106,12 +106,14 @@ def signatures() -> dict[tuple[str, str], tuple[Any, ...]]:
         ("replay.loose_kernel", "_measure"): (i8, vec, mat, vec, mat, vec, vec, i8, tables, work),
         # x (n, k), alpha (the baro height's low-pass)
         ("replay.separate", "_first_order"): (mat, f8),
-        # t0, t, dth, dv, lat, lon, h, v0, q0, r_idx, r_val, r_flag
+        # t0, t, gyro, accel, point, prev, lat, lon, h, v0, q0, r_idx, r_val, r_flag
         ("replay.strapdown", "_mechanize"): (
             f8,
             vec,
             mat,
             mat,
+            types.boolean,
+            vec,
             f8,
             f8,
             f8,

@@ -190,3 +190,36 @@ def test_point_samples_and_resets():
     out = mechanize(imu, start, resets)
     assert out.lat[1999] == lat_reset and out.velocity_n[1999, 0] == 1.0
     assert out.lat[2000] > lat_reset  # moving north at 1 m/s from there
+
+
+@pytest.mark.parametrize("start_at", ["before the first sample", "between samples"])
+def test_point_samples_integrate_as_the_increments_make_them(start_at):
+    """The mechanization makes each point sample's increment inside its loop: the same as
+    integrating the interval averages that ``increments`` makes of the samples (the trapezoid
+    with the sample before, the first sample itself where there is none before the start)."""
+    from replay.strapdown import increments
+
+    rng = np.random.default_rng(11)
+    t = np.cumsum(rng.uniform(0.002, 0.003, 4000))
+    gyro = np.cumsum(rng.normal(0.0, 2e-3, (4000, 3)), axis=0)
+    accel = np.cumsum(rng.normal(0.0, 2e-2, (4000, 3)), axis=0) + np.array([0.3, -0.2, -9.8])
+    point = ImuStream(t=t, gyro_b=gyro, accel_b=accel, sample_kind="point")
+    t0 = t[0] - 0.0025 if start_at == "before the first sample" else 0.5 * (t[999] + t[1000])
+    start = NavState(
+        t=t0,
+        lat=math.radians(59.9),
+        lon=math.radians(29.9),
+        height_m=25.0,
+        velocity_n=np.array([15.0, 12.0, -0.5]),
+        quat_nb=quat_from_euler(0.02, -0.03, 0.7),
+    )
+    t_inc, dth, dv, _ = increments(point, t0)
+    dt = np.diff(np.concatenate([[t0], t_inc]))[:, None]
+    averages = ImuStream(t=t_inc, gyro_b=dth / dt, accel_b=dv / dt, sample_kind="interval_average")
+    a, b = mechanize(point, start), mechanize(averages, start)
+    np.testing.assert_array_equal(a.t, b.t)
+    np.testing.assert_allclose(a.lat, b.lat, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(a.lon, b.lon, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(a.height_m, b.height_m, rtol=0, atol=1e-8)
+    np.testing.assert_allclose(a.velocity_n, b.velocity_n, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(a.quat_nb, b.quat_nb, rtol=0, atol=1e-12)
