@@ -73,8 +73,7 @@ from replay.strapdown import (
     FAST_RATE_RADPS,
     MAX_STEP_ANGLE_RAD,
     NavState,
-    step_angles,
-    too_fast,
+    fast_steps,
 )
 from replay.timebase import inside_spans, merge_spans, shifted
 from replay.verdict import Verdict, verdict_of
@@ -466,8 +465,7 @@ def fast_rotation(imu) -> tuple[list[tuple[float, float]], float] | None:
     """The spans where the body turns too fast for the log's IMU (``strapdown.too_fast``)
     (widened by ``FAST_MARGIN_S``, merged) and the largest rotation in one sample (deg); None if
     none."""
-    angle = step_angles(imu.t, imu.gyro_b)
-    fast = too_fast(imu.t, imu.gyro_b)
+    fast, angle = fast_steps(imu.t, imu.gyro_b)
     if not fast.any():
         return None
     per_sample = float(np.degrees(np.max(angle[fast])))

@@ -46,9 +46,11 @@ FAST_RATE_RADPS = math.radians(200.0)
 MAX_STEP_ANGLE_RAD = math.radians(4.0)
 
 
-def step_angles(t: FloatArray, gyro_b: FloatArray) -> FloatArray:
-    """The rotation in each IMU sample, ``|w| dt`` (rad), (n,); the first sample's interval is
-    taken as the second's.
+def fast_steps(t: FloatArray, gyro_b: FloatArray) -> tuple[NDArray[np.bool_], FloatArray]:
+    """The samples whose rotation strapdown integration of the log is not judged on
+    (:data:`FAST_RATE_RADPS` and :data:`MAX_STEP_ANGLE_RAD` both exceeded), and the rotation in
+    each sample, ``|w| dt`` (rad; the first sample's interval taken as the second's), (n,)
+    each: one norm of the rates for both (an hour's 1.44 M rows).
 
     Parameters
     ----------
@@ -57,15 +59,14 @@ def step_angles(t: FloatArray, gyro_b: FloatArray) -> FloatArray:
     gyro_b : (n, 3) float64
         Body rates, rad/s.
     """
-    dt = np.diff(t, prepend=t[0] - (t[1] - t[0]) if t.size > 1 else t[0])
-    return rows_norm(gyro_b) * dt
+    rate = rows_norm(gyro_b)
+    angle = rate * np.diff(t, prepend=t[0] - (t[1] - t[0]) if t.size > 1 else t[0])
+    return (rate > FAST_RATE_RADPS) & (angle > MAX_STEP_ANGLE_RAD), angle
 
 
 def too_fast(t: FloatArray, gyro_b: FloatArray) -> NDArray[np.bool_]:
-    """The samples whose rotation strapdown integration of the log is not judged on
-    (:data:`FAST_RATE_RADPS` and :data:`MAX_STEP_ANGLE_RAD` both exceeded), (n,)."""
-    rate = rows_norm(gyro_b)
-    return (rate > FAST_RATE_RADPS) & (step_angles(t, gyro_b) > MAX_STEP_ANGLE_RAD)
+    """:func:`fast_steps`' samples alone, (n,)."""
+    return fast_steps(t, gyro_b)[0]
 
 
 _REGULAR = 0.1  # relative interval mismatch up to which the two-sample corrections apply

@@ -223,3 +223,19 @@ def test_point_samples_integrate_as_the_increments_make_them(start_at):
     np.testing.assert_allclose(a.height_m, b.height_m, rtol=0, atol=1e-8)
     np.testing.assert_allclose(a.velocity_n, b.velocity_n, rtol=0, atol=1e-10)
     np.testing.assert_allclose(a.quat_nb, b.quat_nb, rtol=0, atol=1e-12)
+
+
+def test_fast_steps_flag_a_50_hz_imu_at_250_deg_s_and_not_a_400_hz_one():
+    """Strapdown is not judged where the body turns faster than 200 deg/s and more than 4 deg
+    in one sample: 250 deg/s is 5 deg a sample at 50 Hz, 0.625 deg at 400 Hz."""
+    from replay.strapdown import fast_steps, too_fast
+
+    for rate_hz, flagged in ((50.0, True), (400.0, False)):
+        t = np.arange(1, 201) / rate_hz
+        gyro = np.zeros((200, 3))
+        gyro[100:150] = np.array([0.6, 0.0, -0.8]) * math.radians(250.0)  # |w| = 250 deg/s
+        fast, angle = fast_steps(t, gyro)
+        np.testing.assert_allclose(angle[100:150], math.radians(250.0) / rate_hz, rtol=1e-12)
+        assert angle[0] == 0.0 and not angle[:100].any()
+        assert fast[100:150].all() == flagged and not fast[:100].any() and not fast[150:].any()
+        np.testing.assert_array_equal(too_fast(t, gyro), fast)
