@@ -101,7 +101,7 @@ def format_table(result: ReplayResult) -> str:
         gaps = ", ".join(f"{a:.1f}-{b:.1f}" for a, b in result.gnss_gaps)
         lines.append(f"  GNSS gaps (s): {gaps}")
     names = {key: _name_parts(s.name) for key, s in result.schemes.items()}
-    width = max([len(head) for head, _ in names.values()] + [6])
+    width = max([len(shown) for shown, _ in names.values()] + [6])
     head = f"  {'scheme':{width}s} {'verdict':14s} {'samples':>8s}"
     sub = f"  {'':{width}s} {'':14s} {'':>8s}"
     for k in ACCURACY_KEYS:
@@ -110,8 +110,8 @@ def format_table(result: ReplayResult) -> str:
     lines += [head, sub]
     for key, s in result.schemes.items():
         verdict = s.verdict.value if s.verdict is not None else "-"
-        head, rest = names[key]
-        row = f"  {head:{width}s} {verdict.upper():14s} {s.accuracy.samples:8d}"
+        shown, rest = names[key]
+        row = f"  {shown:{width}s} {verdict.upper():14s} {s.accuracy.samples:8d}"
         for k in ACCURACY_KEYS:
             d = 3 if k in ("height_m", "velocity_mps", "attitude_deg") else 2
             row += f" | {_cell(s.accuracy.rms[k], d):>7s} {_cell(s.accuracy.max[k], d):>7s}"

@@ -112,36 +112,6 @@ def first_after(imu: ImuStream, t0: float) -> int:
     return int(np.searchsorted(imu.t, t0, side="right"))
 
 
-def increments(imu: ImuStream, t0: float) -> tuple[FloatArray, FloatArray, FloatArray, int]:
-    """Angle and velocity increments of the samples after ``t0``: the rule the mechanization
-    (``_mechanize``) applies sample by sample, as arrays (``tests/test_strapdown.py`` holds
-    the two to each other).
-
-    Returns
-    -------
-    t : (m,) float64
-        Interval ends, s (samples with ``t > t0``).
-    dtheta, dvel : (m, 3) float64
-        rad and m/s over each interval; the first interval starts at ``t0``.
-    first : int
-        Index in ``imu`` of the first sample used.
-    """
-    first = first_after(imu, t0)
-    t = imu.t[first:]
-    prev = np.concatenate([[t0], t[:-1]])
-    dt = (t - prev)[:, None]
-    gyro, accel = imu.gyro_b[first:], imu.accel_b[first:]
-    if imu.sample_kind == "point" and first > 0:
-        gyro_prev = np.vstack([imu.gyro_b[first - 1 : first], gyro[:-1]])
-        accel_prev = np.vstack([imu.accel_b[first - 1 : first], accel[:-1]])
-        return t, 0.5 * (gyro + gyro_prev) * dt, 0.5 * (accel + accel_prev) * dt, first
-    if imu.sample_kind == "point" and t.size > 1:
-        gyro_prev = np.vstack([gyro[:1], gyro[:-1]])
-        accel_prev = np.vstack([accel[:1], accel[:-1]])
-        return t, 0.5 * (gyro + gyro_prev) * dt, 0.5 * (accel + accel_prev) * dt, first
-    return t, gyro * dt, accel * dt, first
-
-
 # The state one step carries, a (MECH_SIZE,) float64 array that ``step_into`` updates in place
 # (a running loop, e.g. the loose filter's, keeps one and corrects it at its epochs).
 M_LAT, M_LON, M_H = 0, 1, 2  #: rad, rad, m (ellipsoidal)
@@ -305,9 +275,9 @@ def _mechanize(
     t0, t, gyro, accel, point, prev, lat, lon, h, v0, q0, r_idx, r_val, r_flag
 ):  # pragma: no cover - compiled
     """:func:`mechanize` on arrays: the rates and specific forces (m, 3) after ``t0`` made
-    into :func:`increments`' increments sample by sample, with the same arithmetic (for point
-    samples the trapezoid with the previous sample, ``prev`` (6,) before the first: gyro,
-    accel), so that no (m, 3) array of them is made."""
+    into increments sample by sample (``gyro dt``, ``accel dt``; for point samples the
+    trapezoid with the previous sample, ``prev`` (6,) before the first: gyro, accel), so that
+    no (m, 3) array of them is made."""
     n = t.shape[0]
     out_lat = np.empty(n)
     out_lon = np.empty(n)
@@ -416,10 +386,10 @@ def mechanize(imu: ImuStream, start: NavState, resets: Resets | None = None) -> 
     first = first_after(imu, start.t)
     t = imu.t[first:]
     # the sample before the first interval's end, for point samples' trapezoid (the first
-    # itself where there is none before it: increments' rule)
-    before = max(first - 1, 0) if first < imu.t.size else first
+    # itself where there is none before it)
+    before = max(first - 1, 0)
     prev = np.zeros(6)
-    if before < imu.t.size:
+    if imu.t.size:
         prev[:3], prev[3:] = imu.gyro_b[before], imu.accel_b[before]
     r = resets or Resets()
     lat, lon, h, v, q = _mechanize(

@@ -193,12 +193,10 @@ def test_point_samples_and_resets():
 
 
 @pytest.mark.parametrize("start_at", ["before the first sample", "between samples"])
-def test_point_samples_integrate_as_the_increments_make_them(start_at):
-    """The mechanization makes each point sample's increment inside its loop: the same as
-    integrating the interval averages that ``increments`` makes of the samples (the trapezoid
-    with the sample before, the first sample itself where there is none before the start)."""
-    from replay.strapdown import increments
-
+def test_point_samples_integrate_as_their_trapezoids_means(start_at):
+    """The mechanization makes each point sample's increment inside its loop, by the
+    trapezoid with the sample before (the first sample itself where there is none before the
+    start): the same as integrating those trapezoids' means as interval averages."""
     rng = np.random.default_rng(11)
     t = np.cumsum(rng.uniform(0.002, 0.003, 4000))
     gyro = np.cumsum(rng.normal(0.0, 2e-3, (4000, 3)), axis=0)
@@ -213,9 +211,15 @@ def test_point_samples_integrate_as_the_increments_make_them(start_at):
         velocity_n=np.array([15.0, 12.0, -0.5]),
         quat_nb=quat_from_euler(0.02, -0.03, 0.7),
     )
-    t_inc, dth, dv, _ = increments(point, t0)
-    dt = np.diff(np.concatenate([[t0], t_inc]))[:, None]
-    averages = ImuStream(t=t_inc, gyro_b=dth / dt, accel_b=dv / dt, sample_kind="interval_average")
+    first = int(np.searchsorted(t, t0, side="right"))  # the first sample after the start
+    before = max(first - 1, 0)
+
+    def means(x):  # per interval ending at a sample after t0: the trapezoid's mean
+        return 0.5 * (x[first:] + np.vstack([x[before : before + 1], x[first:-1]]))
+
+    averages = ImuStream(
+        t=t[first:], gyro_b=means(gyro), accel_b=means(accel), sample_kind="interval_average"
+    )
     a, b = mechanize(point, start), mechanize(averages, start)
     np.testing.assert_array_equal(a.t, b.t)
     np.testing.assert_allclose(a.lat, b.lat, rtol=0, atol=1e-14)
